@@ -1,0 +1,44 @@
+"""Environments, demonstration simulators, loaders and bundled datasets."""
+
+from .core import MDP, MISSING_ACTION, Trajectories
+from .environments import (
+    ACTION_NAMES,
+    GaussianMotion,
+    circular_continuous_expert,
+    circular_expert_policy,
+    circular_grid_expert,
+    circular_task_continuous,
+    circular_task_grid,
+    grid_coords,
+    gridworld,
+    random_mdp,
+)
+from .io import atomic_path, load_mdp, load_trajectories, save_mdp, save_trajectories
+from .registry import Dataset, dataset_names, describe_datasets, load_dataset
+from .simulate import sample_trajectories
+
+__all__ = [
+    "ACTION_NAMES",
+    "MDP",
+    "MISSING_ACTION",
+    "Dataset",
+    "GaussianMotion",
+    "Trajectories",
+    "atomic_path",
+    "circular_continuous_expert",
+    "circular_expert_policy",
+    "circular_grid_expert",
+    "circular_task_continuous",
+    "circular_task_grid",
+    "dataset_names",
+    "describe_datasets",
+    "grid_coords",
+    "gridworld",
+    "load_dataset",
+    "load_mdp",
+    "load_trajectories",
+    "random_mdp",
+    "sample_trajectories",
+    "save_mdp",
+    "save_trajectories",
+]

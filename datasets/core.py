@@ -1,0 +1,382 @@
+"""Core data types: the reward-free MDP and a batch of demonstration trajectories.
+
+Both are JAX pytrees with fixed shapes.  They validate their contents when a user constructs
+them; pytree reconstruction inside ``jit``/``vmap`` bypasses validation (the values are
+tracers there, and were already checked).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+#: Sentinel for an action that was not observed (in ``Trajectories.actions``).
+MISSING_ACTION = -1
+
+_ROW_SUM_TOL = 1e-5
+
+
+def _is_concrete(x: Any) -> bool:
+    return not isinstance(x, jax.core.Tracer)
+
+
+def _as_array(name: str, value: Any) -> np.ndarray:
+    try:
+        return np.asarray(value)
+    except Exception as err:  # ragged nested lists end up here
+        raise ValueError(f"{name}: expected an array, got {type(value).__name__} ({err})") from err
+
+
+class _Validated:
+    """Mixin: dataclass pytree whose unflatten skips ``__post_init__`` validation."""
+
+    _fields: tuple[str, ...] = ()
+
+    def tree_flatten(self):
+        return tuple(getattr(self, f) for f in self._fields), None
+
+    @classmethod
+    def tree_unflatten(cls, aux, children):
+        obj = object.__new__(cls)
+        for f, v in zip(cls._fields, children, strict=True):
+            object.__setattr__(obj, f, v)
+        return obj
+
+    def replace(self, **changes):
+        return dataclasses.replace(self, **changes)
+
+
+@jax.tree_util.register_pytree_node_class
+@dataclasses.dataclass(frozen=True, eq=False)
+class MDP(_Validated):
+    """A finite MDP without reward, ``(S, A, T)`` plus an initial distribution.
+
+    Exactly one representation of the transition model is given:
+
+    * dense:  ``transitions[s, a, s'] = T(s' | s, a)``, shape ``[S, A, S]``;
+    * sparse: padded successor lists ``successors[s, a, k]`` (int) with probabilities
+      ``probs[s, a, k]``, shapes ``[S, A, K]``; padding entries have probability 0.
+
+    Args:
+      transitions: dense transition tensor ``[S, A, S]`` (rows sum to one).
+      successors: sparse successor indices ``[S, A, K]``.
+      probs: sparse successor probabilities ``[S, A, K]``.
+      initial: initial state distribution ``[S]`` (default uniform).
+      coords: optional state coordinates ``[S, d]`` for plots and geometric distances.
+
+    Example:
+      >>> import numpy as np
+      >>> T = np.zeros((2, 1, 2)); T[0, 0, 1] = T[1, 0, 0] = 1.0
+      >>> mdp = MDP(transitions=T)
+      >>> mdp.num_states, mdp.num_actions
+      (2, 1)
+    """
+
+    transitions: Any = None
+    successors: Any = None
+    probs: Any = None
+    initial: Any = None
+    coords: Any = None
+
+    _fields = ("transitions", "successors", "probs", "initial", "coords")
+
+    def __post_init__(self):
+        dense = self.transitions is not None
+        sparse = self.successors is not None or self.probs is not None
+        if dense == sparse:
+            raise ValueError(
+                "MDP: give either `transitions` [S, A, S] or both `successors` and `probs` "
+                f"[S, A, K]; got transitions={'set' if dense else 'None'}, "
+                f"successors/probs={'set' if sparse else 'None'}"
+            )
+        if dense:
+            T = _as_array("transitions", self.transitions)
+            if T.ndim != 3 or T.shape[0] != T.shape[2]:
+                raise ValueError(f"transitions: expected shape [S, A, S], got {T.shape}")
+            _check_probabilities("transitions", T, axis=-1)
+            num_states = T.shape[0]
+            object.__setattr__(self, "transitions", jnp.asarray(T, dtype=_float()))
+        else:
+            if self.successors is None or self.probs is None:
+                raise ValueError("MDP: a sparse MDP needs both `successors` and `probs`")
+            succ = _as_array("successors", self.successors)
+            p = _as_array("probs", self.probs)
+            if succ.ndim != 3 or succ.shape != p.shape:
+                raise ValueError(
+                    f"successors/probs: expected equal shapes [S, A, K], got {succ.shape} "
+                    f"and {p.shape}"
+                )
+            if not np.issubdtype(succ.dtype, np.integer):
+                raise ValueError(f"successors: expected integers, got dtype {succ.dtype}")
+            num_states = succ.shape[0]
+            if succ.size and (succ.min() < 0 or succ.max() >= num_states):
+                raise ValueError(
+                    f"successors: expected indices in [0, {num_states}), got range "
+                    f"[{succ.min()}, {succ.max()}]"
+                )
+            _check_probabilities("probs", p, axis=-1)
+            object.__setattr__(self, "successors", jnp.asarray(succ, dtype=jnp.int32))
+            object.__setattr__(self, "probs", jnp.asarray(p, dtype=_float()))
+        if self.initial is None:
+            init = np.full(num_states, 1.0 / num_states)
+        else:
+            init = _as_array("initial", self.initial)
+            if init.shape != (num_states,):
+                raise ValueError(f"initial: expected shape [{num_states}], got {init.shape}")
+            _check_probabilities("initial", init, axis=0)
+        object.__setattr__(self, "initial", jnp.asarray(init, dtype=_float()))
+        if self.coords is not None:
+            c = _as_array("coords", self.coords)
+            if c.ndim != 2 or c.shape[0] != num_states:
+                raise ValueError(f"coords: expected shape [{num_states}, d], got {c.shape}")
+            if not np.all(np.isfinite(c)):
+                raise ValueError("coords: expected finite values, found NaN or inf")
+            object.__setattr__(self, "coords", jnp.asarray(c, dtype=_float()))
+
+    # -- sizes ---------------------------------------------------------------------------
+    @property
+    def is_sparse(self) -> bool:
+        return self.transitions is None
+
+    @property
+    def num_states(self) -> int:
+        arr = self.successors if self.is_sparse else self.transitions
+        return int(arr.shape[0])
+
+    @property
+    def num_actions(self) -> int:
+        arr = self.successors if self.is_sparse else self.transitions
+        return int(arr.shape[1])
+
+    @property
+    def num_successors(self) -> int:
+        """``K`` for a sparse MDP, ``S`` for a dense one."""
+        return int(self.successors.shape[2]) if self.is_sparse else self.num_states
+
+    # -- conversions and queries ----------------------------------------------------------
+    def to_dense(self) -> jax.Array:
+        """The dense transition tensor ``[S, A, S]`` (duplicates in sparse lists add up)."""
+        if not self.is_sparse:
+            return self.transitions
+        S, A, _ = self.successors.shape
+        out = jnp.zeros((S, A, S), self.probs.dtype)
+        s_idx = jnp.arange(S)[:, None, None]
+        a_idx = jnp.arange(A)[None, :, None]
+        return out.at[s_idx, a_idx, self.successors].add(self.probs)
+
+    def expected_next(self, values: jax.Array) -> jax.Array:
+        """``E[values[s'] | s, a]`` for every ``(s, a)``: ``[S, A, ...]`` from ``values [S, ...]``."""
+        if self.is_sparse:
+            gathered = values[self.successors]  # [S, A, K, ...]
+            weights = self.probs.reshape(self.probs.shape + (1,) * (values.ndim - 1))
+            return jnp.sum(weights * gathered, axis=2)
+        return jnp.tensordot(self.transitions, values, axes=([2], [0]))
+
+    def transition_prob(self, state, action, next_state) -> jax.Array:
+        """``T(next_state | state, action)``, elementwise over broadcastable index arrays."""
+        if self.is_sparse:
+            succ = self.successors[state, action]  # [..., K]
+            p = self.probs[state, action]
+            hit = succ == jnp.expand_dims(next_state, -1)
+            return jnp.sum(jnp.where(hit, p, 0.0), axis=-1)
+        return self.transitions[state, action, next_state]
+
+    def action_displacement(self) -> jax.Array | None:
+        """Expected displacement ``E[x(s') - x(s) | s, a]`` ``[S, A, d]``, if coords exist."""
+        if self.coords is None:
+            return None
+        return self.expected_next(self.coords) - self.coords[:, None, :]
+
+
+def _float():
+    return jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
+
+
+def _check_probabilities(name: str, p: np.ndarray, axis: int) -> None:
+    if not np.all(np.isfinite(p)):
+        raise ValueError(f"{name}: expected finite probabilities, found NaN or inf")
+    if p.size and p.min() < 0:
+        raise ValueError(f"{name}: expected non-negative probabilities, found {p.min():.3g}")
+    sums = p.sum(axis=axis)
+    bad = np.abs(sums - 1.0) > _ROW_SUM_TOL
+    if np.any(bad):
+        where = np.argwhere(bad)[0]
+        raise ValueError(
+            f"{name}: expected rows that sum to 1, but the row at index {tuple(where.tolist())} "
+            f"sums to {sums[tuple(where)]:.6g} ({int(bad.sum())} such rows)"
+        )
+
+
+@jax.tree_util.register_pytree_node_class
+@dataclasses.dataclass(frozen=True, eq=False)
+class Trajectories(_Validated):
+    """A batch of (possibly ragged) demonstration trajectories.
+
+    Args:
+      states: ``[N, T]`` integer states of a finite MDP, or ``[N, T, d]`` float coordinates
+        of a continuous space.
+      actions: optional ``[N, T]`` integer actions; ``MISSING_ACTION`` (-1) marks a step
+        whose action was not observed.
+      mask: ``[N, T]`` booleans, True where the step exists (default: all True).  Valid steps
+        of each trajectory must form a prefix.
+
+    Padding entries (where ``mask`` is False) are replaced by 0 so that they index safely.
+
+    Example:
+      >>> demos = Trajectories(states=[[0, 1, 2], [2, 1, 0]])
+      >>> demos.num_trajectories, demos.max_length, demos.is_continuous
+      (2, 3, False)
+    """
+
+    states: Any = None
+    actions: Any = None
+    mask: Any = None
+
+    _fields = ("states", "actions", "mask")
+
+    def __post_init__(self):
+        if self.states is None:
+            raise ValueError("states: expected an array [N, T] or [N, T, d], got None")
+        if isinstance(self.states, list | tuple) and self.mask is None:
+            lengths = {len(np.atleast_1d(row)) for row in self.states}
+            if len(lengths) > 1:
+                raise ValueError(
+                    f"states: rows have different lengths {sorted(lengths)}; pass a `mask` "
+                    "for ragged trajectories, or build them with Trajectories.from_sequences"
+                )
+        states = _as_array("states", self.states)
+        if states.dtype == object:
+            raise ValueError("states: rows have different lengths; pass a `mask`")
+        if states.ndim not in (2, 3):
+            raise ValueError(f"states: expected shape [N, T] or [N, T, d], got {states.shape}")
+        if states.shape[0] == 0 or states.shape[1] == 0:
+            raise ValueError(f"states: expected at least one step, got shape {states.shape}")
+        N, T = states.shape[:2]
+        if self.mask is None:
+            mask = np.ones((N, T), bool)
+        else:
+            mask = _as_array("mask", self.mask)
+            if mask.shape != (N, T):
+                raise ValueError(f"mask: expected shape [{N}, {T}], got {mask.shape}")
+            mask = mask.astype(bool)
+        if not mask.any():
+            raise ValueError("mask: the dataset is empty (no valid step)")
+        # Valid steps must be a prefix of each row: ragged trajectories are right-padded.
+        if np.any(mask[:, 1:] & ~mask[:, :-1]):
+            raise ValueError("mask: valid steps of each trajectory must form a prefix (right padding)")
+        continuous = states.ndim == 3
+        if continuous:
+            if not np.issubdtype(states.dtype, np.floating):
+                states = states.astype(float)
+            if not np.all(np.isfinite(states[mask])):
+                raise ValueError("states: continuous coordinates contain NaN or inf")
+            states = np.where(mask[..., None], states, 0.0)
+            states = jnp.asarray(states, dtype=_float())
+        else:
+            if np.issubdtype(states.dtype, np.floating):
+                valid = states[mask]
+                if not np.all(np.isfinite(valid)) or np.any(valid != np.round(valid)):
+                    raise ValueError(
+                        "states: expected integer state indices for a finite MDP (or [N, T, d] "
+                        "coordinates for a continuous space), found non-integer values"
+                    )
+            elif not np.issubdtype(states.dtype, np.integer):
+                raise ValueError(f"states: expected integers, got dtype {states.dtype}")
+            if np.any(states[mask] < 0):
+                raise ValueError(f"states: expected indices >= 0, found {states[mask].min()}")
+            states = jnp.asarray(np.where(mask, states, 0), dtype=jnp.int32)
+        if self.actions is not None:
+            actions = _as_array("actions", self.actions)
+            if actions.shape != (N, T):
+                raise ValueError(f"actions: expected shape [{N}, {T}], got {actions.shape}")
+            if np.issubdtype(actions.dtype, np.floating):
+                valid = actions[mask]
+                if np.any(valid != np.round(valid)):
+                    raise ValueError("actions: expected integer action indices")
+            if np.any(actions[mask] < MISSING_ACTION):
+                raise ValueError(
+                    f"actions: expected indices >= 0 (or {MISSING_ACTION} for a missing action), "
+                    f"found {actions[mask].min()}"
+                )
+            actions = jnp.asarray(np.where(mask, actions, MISSING_ACTION), dtype=jnp.int32)
+            object.__setattr__(self, "actions", actions)
+        object.__setattr__(self, "states", states)
+        object.__setattr__(self, "mask", jnp.asarray(mask))
+
+    @classmethod
+    def from_sequences(cls, states, actions=None) -> Trajectories:
+        """Pad a list of variable-length sequences into a batch with a mask."""
+        if len(states) == 0:
+            raise ValueError("states: the dataset is empty (no trajectory)")
+        seqs = [np.asarray(s) for s in states]
+        N, T = len(seqs), max(len(s) for s in seqs)
+        tail = seqs[0].shape[1:]
+        dtype = np.result_type(*[s.dtype for s in seqs])
+        out = np.zeros((N, T) + tail, dtype)
+        mask = np.zeros((N, T), bool)
+        for i, s in enumerate(seqs):
+            out[i, : len(s)] = s
+            mask[i, : len(s)] = True
+        acts = None
+        if actions is not None:
+            acts = np.full((N, T), MISSING_ACTION, np.int64)
+            for i, a in enumerate(actions):
+                acts[i, : len(a)] = a
+        return cls(states=out, actions=acts, mask=mask)
+
+    # -- sizes ---------------------------------------------------------------------------
+    @property
+    def num_trajectories(self) -> int:
+        return int(self.states.shape[0])
+
+    @property
+    def max_length(self) -> int:
+        return int(self.states.shape[1])
+
+    @property
+    def is_continuous(self) -> bool:
+        return self.states.ndim == 3
+
+    @property
+    def lengths(self) -> jax.Array:
+        return jnp.sum(self.mask, axis=1)
+
+    @property
+    def num_steps(self) -> int:
+        return int(np.asarray(self.mask).sum())
+
+    def validate_for(self, mdp: MDP, *, argument: str = "demos") -> None:
+        """Check that these trajectories live on ``mdp``'s finite state and action spaces."""
+        if self.is_continuous:
+            raise ValueError(
+                f"{argument}: continuous-state trajectories ([N, T, d] coordinates) were given "
+                "for a finite MDP, which needs integer state indices [N, T]"
+            )
+        if not _is_concrete(self.states):
+            return
+        mask = np.asarray(self.mask)
+        states = np.asarray(self.states)[mask]
+        if states.max() >= mdp.num_states:
+            raise ValueError(
+                f"{argument}.states: expected indices in [0, {mdp.num_states}), found "
+                f"{states.max()}"
+            )
+        if self.actions is not None:
+            actions = np.asarray(self.actions)[mask]
+            if actions.size and actions.max() >= mdp.num_actions:
+                raise ValueError(
+                    f"{argument}.actions: expected indices in [0, {mdp.num_actions}), found "
+                    f"{actions.max()}"
+                )
+
+    def __repr__(self) -> str:
+        kind = "continuous" if self.is_continuous else "finite"
+        acts = "none" if self.actions is None else "observed"
+        return (
+            f"Trajectories({self.num_trajectories} trajectories, max length {self.max_length}, "
+            f"{kind} states, actions {acts})"
+        )

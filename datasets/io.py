@@ -1,0 +1,231 @@
+"""Reading and writing demonstrations and MDPs (``.npz`` and ``.csv``), atomically."""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from .core import MDP, MISSING_ACTION, Trajectories
+
+_ID_COLUMNS = ("trajectory", "t")
+
+
+@contextlib.contextmanager
+def atomic_path(path: str | os.PathLike):
+    """Yield a temporary path beside ``path``; move it into place only if the block succeeds.
+
+    An interrupted or failing writer leaves no partial file at ``path``.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp" + path.suffix, dir=path.parent)
+    os.close(fd)
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(tmp, 0o666 & ~umask)  # mkstemp creates 0600; give the file the usual mode
+    try:
+        yield Path(tmp)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+
+
+def save_trajectories(path: str | os.PathLike, demos: Trajectories) -> None:
+    """Write ``demos`` to ``.npz`` (arrays ``states``, ``actions``, ``mask``) or ``.csv``.
+
+    The CSV has one row per valid step: ``trajectory,t,state[,action]`` for finite states, or
+    ``trajectory,t,x,y,...[,action]`` (coordinate columns ``x0, x1, ...`` beyond 2-D) for
+    continuous ones.  Missing actions are written as ``-1``.
+    """
+    path = Path(path)
+    states = np.asarray(demos.states)
+    mask = np.asarray(demos.mask)
+    actions = None if demos.actions is None else np.asarray(demos.actions)
+    if path.suffix == ".npz":
+        arrays = {"states": states, "mask": mask}
+        if actions is not None:
+            arrays["actions"] = actions
+        with atomic_path(path) as tmp, open(tmp, "wb") as f:
+            np.savez(f, **arrays)
+        return
+    if path.suffix != ".csv":
+        raise ValueError(f"path: expected a .npz or .csv file name, got {path.name!r}")
+    if demos.is_continuous:
+        d = states.shape[2]
+        coord_cols = ["x", "y"] if d == 2 else [f"x{i}" for i in range(d)]
+    else:
+        coord_cols = ["state"]
+    header = list(_ID_COLUMNS) + coord_cols + ([] if actions is None else ["action"])
+    with atomic_path(path) as tmp, open(tmp, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(header)
+        for n, t in zip(*np.nonzero(mask), strict=True):
+            row = [int(n), int(t)]
+            row += [repr(float(v)) for v in states[n, t]] if demos.is_continuous else [int(states[n, t])]
+            if actions is not None:
+                row.append(int(actions[n, t]))
+            w.writerow(row)
+
+
+def load_trajectories(path: str | os.PathLike) -> Trajectories:
+    """Read demonstrations from ``.npz`` or ``.csv`` (see :func:`save_trajectories`).
+
+    CSV columns: ``trajectory`` and ``t`` (required), then either ``state`` (finite) or
+    coordinate columns (any other numeric columns, e.g. ``x,y``; continuous), and optionally
+    ``action``.  Rows may come in any order; ``t`` must be unique within a trajectory and its
+    sorted values give the order of the steps (ragged lengths are padded with a mask).
+    """
+    path = Path(path)
+    if not path.exists():
+        raise ValueError(f"path: no such file {str(path)!r}")
+    if path.suffix == ".npz":
+        with np.load(path) as z:
+            if "states" not in z.files:
+                raise ValueError(
+                    f"{path.name}: expected an array named 'states' (and optional 'actions', "
+                    f"'mask'), found {sorted(z.files)}"
+                )
+            unknown = set(z.files) - {"states", "actions", "mask"}
+            if unknown:
+                raise ValueError(
+                    f"{path.name}: unexpected arrays {sorted(unknown)}; expected 'states', "
+                    "'actions', 'mask'"
+                )
+            return Trajectories(
+                states=z["states"],
+                actions=z["actions"] if "actions" in z.files else None,
+                mask=z["mask"] if "mask" in z.files else None,
+            )
+    if path.suffix != ".csv":
+        raise ValueError(f"path: expected a .npz or .csv file, got {path.name!r}")
+    return _load_csv(path)
+
+
+def _load_csv(path: Path) -> Trajectories:
+    with open(path, newline="") as f:
+        reader = csv.reader(f)
+        try:
+            header = [h.strip() for h in next(reader)]
+        except StopIteration:
+            raise ValueError(f"{path.name}: the file is empty (expected a header row)") from None
+        rows = [r for r in reader if r]
+    missing = [c for c in _ID_COLUMNS if c not in header]
+    if missing:
+        raise ValueError(
+            f"{path.name}: missing column(s) {missing}; expected columns "
+            f"'trajectory,t,state[,action]' or 'trajectory,t,x,y,...[,action]', found {header}"
+        )
+    if len(set(header)) != len(header):
+        raise ValueError(f"{path.name}: duplicate column names in {header}")
+    value_cols = [c for c in header if c not in _ID_COLUMNS and c != "action"]
+    if not value_cols:
+        raise ValueError(
+            f"{path.name}: no state column; expected 'state' or coordinate columns such as "
+            f"'x,y', found {header}"
+        )
+    continuous = "state" not in value_cols
+    if not continuous and len(value_cols) > 1:
+        extra = [c for c in value_cols if c != "state"]
+        raise ValueError(f"{path.name}: unexpected column(s) {extra} beside 'state'")
+    if not rows:
+        raise ValueError(f"{path.name}: the dataset is empty (no data rows)")
+    idx = {c: header.index(c) for c in header}
+
+    def column(name, kind):
+        out = []
+        for line, r in enumerate(rows, start=2):
+            try:
+                out.append(kind(r[idx[name]]))
+            except (ValueError, IndexError):
+                cell = r[idx[name]] if idx[name] < len(r) else "<missing>"
+                raise ValueError(
+                    f"{path.name}, line {line}, column {name!r}: expected a "
+                    f"{'number' if kind is float else 'integer'}, found {cell!r}"
+                ) from None
+        return np.array(out)
+
+    def integer(cell):
+        v = float(cell)
+        if v != round(v):
+            raise ValueError
+        return int(round(v))
+
+    traj = column("trajectory", str)
+    t = column("t", integer)
+    ids, traj_index = np.unique(traj, return_inverse=True)
+    # Keep trajectories in order of first appearance (not lexicographic order of ids).
+    first = np.array([np.argmax(traj_index == i) for i in range(len(ids))])
+    rank = np.empty(len(ids), int)
+    rank[np.argsort(first)] = np.arange(len(ids))
+    traj_index = rank[traj_index]
+    values = np.stack([column(c, float) for c in value_cols], axis=-1)
+    if not continuous:
+        v = values[:, 0]
+        if np.any(v != np.round(v)):
+            raise ValueError(f"{path.name}, column 'state': expected integer state indices")
+        values = v.astype(np.int64)
+    actions = column("action", integer) if "action" in header else None
+    order = np.lexsort((t, traj_index))
+    N = len(ids)
+    seqs, acts = [], []
+    for n in range(N):
+        sel = order[traj_index[order] == n]
+        tn = t[sel]
+        if len(np.unique(tn)) != len(tn):
+            raise ValueError(
+                f"{path.name}, column 't': trajectory {ids[np.argsort(first)][n]!r} repeats a "
+                "time index"
+            )
+        seqs.append(values[sel])
+        if actions is not None:
+            acts.append(actions[sel])
+    return Trajectories.from_sequences(seqs, None if actions is None else acts)
+
+
+def save_mdp(path: str | os.PathLike, mdp: MDP) -> None:
+    """Write ``mdp`` to ``.npz`` (``transitions`` or ``successors``/``probs``, ``initial``, ``coords``)."""
+    arrays = {"initial": np.asarray(mdp.initial)}
+    if mdp.is_sparse:
+        arrays.update(successors=np.asarray(mdp.successors), probs=np.asarray(mdp.probs))
+    else:
+        arrays["transitions"] = np.asarray(mdp.transitions)
+    if mdp.coords is not None:
+        arrays["coords"] = np.asarray(mdp.coords)
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
+        np.savez(f, **arrays)
+
+
+def load_mdp(path: str | os.PathLike) -> MDP:
+    """Read a finite MDP from ``.npz`` (see :func:`save_mdp`)."""
+    path = Path(path)
+    if not path.exists():
+        raise ValueError(f"path: no such file {str(path)!r}")
+    if path.suffix != ".npz":
+        raise ValueError(f"path: expected an .npz file for an MDP, got {path.name!r}")
+    with np.load(path) as z:
+        files = set(z.files)
+        known = {"transitions", "successors", "probs", "initial", "coords"}
+        if files - known:
+            raise ValueError(f"{path.name}: unexpected arrays {sorted(files - known)}; expected {sorted(known)}")
+        if "transitions" not in files and not {"successors", "probs"} <= files:
+            raise ValueError(
+                f"{path.name}: expected 'transitions' [S, A, S] or 'successors' and 'probs' "
+                f"[S, A, K], found {sorted(files)}"
+            )
+        return MDP(**{k: z[k] for k in files})
+
+
+__all__ = [
+    "MISSING_ACTION",
+    "atomic_path",
+    "load_mdp",
+    "load_trajectories",
+    "save_mdp",
+    "save_trajectories",
+]

@@ -1,0 +1,22 @@
+"""Algorithms: planning, samplers, the ``fit`` runner, diagnostics, reports and the CLI.
+
+This package never imports :mod:`behaviorzoo.models`: models are found through the
+``behaviorzoo.models`` entry-point group (:mod:`behaviorzoo.inference.registry`).
+"""
+
+from . import gibbs, planning
+from .diagnostics import load_posterior, save_posterior, summary_table
+from .mcmc import CollapsedActionGibbs, kernel_for
+from .runner import fit, predictive_policy
+
+__all__ = [
+    "CollapsedActionGibbs",
+    "fit",
+    "gibbs",
+    "kernel_for",
+    "load_posterior",
+    "planning",
+    "predictive_policy",
+    "save_posterior",
+    "summary_table",
+]

@@ -1,0 +1,152 @@
+"""Every ArviZ call of behaviorzoo lives in this module (so the ArviZ version changes here only).
+
+Partitions and latent actions are not identifiable quantities to judge convergence on; the
+diagnostics use label-invariant scalars only (the log joint, the mean policy entropy, and in
+later models the number of tables).
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any
+
+import warnings
+
+with warnings.catch_warnings():
+    # ArviZ 0.23 announces its 1.0 refactor on import; the API used here is stable in 0.23.x.
+    warnings.simplefilter("ignore", FutureWarning)
+    import arviz as az
+import numpy as np
+
+from behaviorzoo.datasets.io import atomic_path
+
+#: R-hat above this is flagged (Vehtari et al. 2021).
+RHAT_THRESHOLD = 1.01
+#: Bulk/tail ESS below this many draws per chain is flagged.
+MIN_ESS_PER_CHAIN = 100
+
+_DIMS = {
+    "actions": ["step"],
+    "states": ["trajectory", "time"],
+    "mask": ["trajectory", "time"],
+    "parent_index": ["step"],
+    "latent_mask": ["step"],
+    "counted_mask": ["step"],
+    "observed_actions": ["step"],
+    "concentration": ["policy_row", "action"],
+    "coords": ["state", "coord"],
+    "action_displacement": ["state", "action", "coord"],
+}
+
+
+def to_inference_data(
+    *,
+    posterior: dict[str, np.ndarray],
+    sample_stats: dict[str, np.ndarray],
+    observed_data: dict[str, np.ndarray],
+    constant_data: dict[str, np.ndarray],
+    attrs: dict[str, Any],
+):
+    """Assemble an ``arviz.InferenceData`` (``[chain, draw, ...]`` arrays in the first two)."""
+    dims = dict(_DIMS)
+    if observed_data["states"].ndim == 3:
+        dims["states"] = ["trajectory", "time", "coord"]
+    if "actions" in observed_data:
+        observed_data = dict(observed_data)
+        observed_data["observed_actions_grid"] = observed_data.pop("actions")
+        dims["observed_actions_grid"] = ["trajectory", "time"]
+    idata = az.from_dict(
+        posterior=posterior,
+        sample_stats=sample_stats,
+        observed_data=observed_data,
+        constant_data=constant_data,
+        dims=dims,
+        attrs=attrs,
+    )
+    return idata
+
+
+def save_posterior(idata, path: str | os.PathLike) -> None:
+    """Write ``idata`` to netCDF atomically (no half-written file on interruption)."""
+    with atomic_path(path) as tmp:
+        idata.to_netcdf(str(tmp))
+
+
+def load_posterior(path: str | os.PathLike):
+    """Read an ``InferenceData`` written by :func:`save_posterior`."""
+    if not os.path.exists(path):
+        raise ValueError(f"posterior: no such file {str(path)!r}")
+    try:
+        idata = az.from_netcdf(str(path))
+    except Exception as err:
+        raise ValueError(f"posterior: {str(path)!r} is not a readable netCDF posterior ({err})") from err
+    if "posterior" not in idata.groups():
+        raise ValueError(f"posterior: {str(path)!r} has no 'posterior' group")
+    return idata
+
+
+def label_invariant_variables(idata) -> list[str]:
+    """Scalar-per-draw variables on which convergence is judged."""
+    out = []
+    for group in ("sample_stats", "posterior"):
+        ds = getattr(idata, group, None)
+        if ds is None:
+            continue
+        for name in ("log_joint", "policy_entropy", "num_tables"):
+            if name in ds and ds[name].ndim == 2:
+                out.append((group, name))
+    return out
+
+
+def summary_table(idata) -> list[dict[str, Any]]:
+    """R-hat and ESS of the label-invariant quantities, with flags.
+
+    Returns:
+      One dict per variable: ``name, mean, sd, r_hat, ess_bulk, ess_tail, flags``.
+    """
+    rows = []
+    num_chains = idata.posterior.sizes["chain"]
+    min_ess = MIN_ESS_PER_CHAIN * num_chains
+    for group, name in label_invariant_variables(idata):
+        values = getattr(idata, group)[name].values
+        finite = np.all(np.isfinite(values))
+        if num_chains > 1 and finite:
+            r_hat = float(az.rhat(values))
+        else:
+            r_hat = float("nan")
+        ess_bulk = float(az.ess(values, method="bulk")) if finite else float("nan")
+        ess_tail = float(az.ess(values, method="tail")) if finite else float("nan")
+        flags = []
+        if num_chains < 2:
+            flags.append("R-hat needs >= 2 chains")
+        elif not r_hat <= RHAT_THRESHOLD:
+            flags.append(f"R-hat > {RHAT_THRESHOLD}")
+        if not min(ess_bulk, ess_tail) >= min_ess:
+            flags.append(f"ESS < {min_ess}")
+        rows.append(
+            {
+                "name": name,
+                "mean": float(np.mean(values)),
+                "sd": float(np.std(values)),
+                "r_hat": r_hat,
+                "ess_bulk": ess_bulk,
+                "ess_tail": ess_tail,
+                "flags": flags,
+            }
+        )
+    return rows
+
+
+def plot_trace(idata, var_name: str, group: str = "sample_stats"):
+    """Trace and density plot (an ``arviz.plot_trace`` figure)."""
+    data = getattr(idata, group)[var_name].to_dataset()
+    axes = az.plot_trace(data, var_names=[var_name], compact=True, show=False)
+    return axes.ravel()[0].figure
+
+
+def plot_rank(idata, var_name: str, group: str = "sample_stats"):
+    """Rank plot across chains (an ``arviz.plot_rank`` figure)."""
+    data = getattr(idata, group)[var_name].to_dataset()
+    ax = az.plot_rank(data, var_names=[var_name], show=False)
+    ax = np.atleast_1d(ax).ravel()[0]
+    return ax.figure

@@ -1,0 +1,217 @@
+"""NumPyro adapters: read a model's trace, build the matching kernel, run it under ``MCMC``.
+
+A kernel is chosen from what the model *says* in its trace, never from its name: a latent
+sample site marked ``infer={"collapsed": "dirichlet-categorical", "parent": P,
+"parent_index": idx}`` is a categorical whose probabilities are rows ``idx`` of the
+Dirichlet site ``P``; the adapter integrates ``P`` out and runs the collapsed Gibbs sweep
+of :mod:`behaviorzoo.inference.gibbs`.  Swapping the Dirichlet concentration, the transition
+model or the data in the model file needs no change here.
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpyro.distributions as dist
+from numpyro import handlers
+from numpyro.infer.mcmc import MCMCKernel
+
+from . import gibbs
+
+DIRICHLET_CATEGORICAL = "dirichlet-categorical"
+
+
+def trace_model(model, model_args, model_kwargs, substitutions=None):
+    seeded = handlers.seed(model, rng_seed=0)
+    if substitutions:
+        seeded = handlers.substitute(seeded, data=substitutions)
+    return handlers.trace(seeded).get_trace(*model_args, **model_kwargs)
+
+
+def _site_mask(site) -> jax.Array:
+    fn = site["fn"]
+    mask = getattr(fn, "_mask", True) if isinstance(fn, dist.MaskedDistribution) else True
+    if site.get("mask") is not None:
+        mask = mask & site["mask"]
+    return jnp.broadcast_to(jnp.asarray(mask, bool), fn.batch_shape)
+
+
+def _collapsed_sites(trace) -> tuple[str, list[str]]:
+    latent, observed = [], []
+    for name, site in trace.items():
+        if site["type"] != "sample" or site["infer"].get("collapsed") != DIRICHLET_CATEGORICAL:
+            continue
+        (observed if site["is_observed"] else latent).append(name)
+    if len(latent) != 1:
+        raise ValueError(
+            "model: expected exactly one latent site marked "
+            f"infer={{'collapsed': '{DIRICHLET_CATEGORICAL}'}}, found {latent}"
+        )
+    return latent[0], observed
+
+
+def has_collapsed_actions(model, model_args, model_kwargs) -> bool:
+    tr = trace_model(model, model_args, model_kwargs)
+    return any(
+        s["type"] == "sample" and s["infer"].get("collapsed") == DIRICHLET_CATEGORICAL
+        for s in tr.values()
+    )
+
+
+class ActionModelInfo(NamedTuple):
+    """What the adapter read from the trace (also written to ``constant_data``)."""
+
+    site: str  # name of the latent action site
+    parent: str  # name of the Dirichlet site integrated out
+    observed_actions: jax.Array  # [N] observed values (0 where latent)
+    observed_mask: jax.Array  # [N]
+
+
+def action_problem(model, model_args, model_kwargs) -> tuple[gibbs.ActionProblem, ActionModelInfo]:
+    """Build the collapsed-Gibbs problem of a Dirichlet-categorical action model from its trace.
+
+    The likelihood of each candidate action value is found by re-running the model with the
+    latent site set to that value at every step (one ``vmap`` over the ``A`` values) and
+    adding up the log-probabilities of the observed sites in the same plate.  This is valid
+    because a step's action influences only its own step's children.
+    """
+    tr = trace_model(model, model_args, model_kwargs)
+    latent_name, observed_names = _collapsed_sites(tr)
+    site = tr[latent_name]
+    parent_name = site["infer"]["parent"]
+    parent = tr[parent_name]
+    if not isinstance(parent["fn"], dist.Dirichlet):
+        raise ValueError(
+            f"model: site {parent_name!r} must be a Dirichlet to be integrated out, got "
+            f"{type(parent['fn']).__name__}"
+        )
+    concentration = jnp.broadcast_to(
+        parent["fn"].concentration, parent["fn"].batch_shape + parent["fn"].event_shape
+    )
+    num_actions = concentration.shape[-1]
+    parent_index = jnp.asarray(site["infer"]["parent_index"], jnp.int32)
+    (num_steps,) = site["fn"].batch_shape
+    latent = _site_mask(site)
+    plate_names = {f.name for f in site["cond_indep_stack"]}
+    collapsed = {latent_name, *observed_names}
+
+    observed_mask = jnp.zeros(num_steps, bool)
+    observed_actions = jnp.zeros(num_steps, jnp.int32)
+    for name in observed_names:
+        s = tr[name]
+        if not jnp.array_equal(jnp.asarray(s["infer"]["parent_index"]), parent_index):
+            raise ValueError(f"model: observed site {name!r} must share the latent site's parents")
+        m = _site_mask(s)
+        observed_mask = observed_mask | m
+        observed_actions = jnp.where(m, s["value"], observed_actions).astype(jnp.int32)
+
+    def child_log_lik(value):
+        sub = trace_model(
+            model, model_args, model_kwargs, {latent_name: jnp.full(num_steps, value, jnp.int32)}
+        )
+        total = jnp.zeros(num_steps, concentration.dtype)
+        for name, s in sub.items():
+            if s["type"] != "sample" or not s["is_observed"] or name in collapsed:
+                continue
+            if not plate_names & {f.name for f in s["cond_indep_stack"]}:
+                continue
+            total = total + jnp.broadcast_to(s["fn"].log_prob(s["value"]), (num_steps,))
+        return total
+
+    log_lik = jax.vmap(child_log_lik)(jnp.arange(num_actions)).T  # [N, A]
+    problem = gibbs.ActionProblem(
+        parent_index=parent_index,
+        log_lik=log_lik,
+        latent=latent,
+        counted=latent | observed_mask,
+        concentration=concentration,
+    )
+    return problem, ActionModelInfo(latent_name, parent_name, observed_actions, observed_mask)
+
+
+class CollapsedActionMCMCState(NamedTuple):
+    z: dict  # {"actions": [N]}: the sample field collected by MCMC
+    counts: jax.Array
+    log_joint: jax.Array
+    num_changed: jax.Array
+    problem: gibbs.ActionProblem
+    rng_key: jax.Array
+
+
+class CollapsedActionGibbs(MCMCKernel):
+    """``numpyro.infer.MCMC`` kernel: collapsed Gibbs over a model's latent actions.
+
+    Example:
+      >>> from numpyro.infer import MCMC
+      >>> # mcmc = MCMC(CollapsedActionGibbs(static_model), num_warmup=100, num_samples=500)
+      >>> # mcmc.run(jax.random.PRNGKey(0), demos, mdp=mdp, extra_fields=("log_joint",))
+    """
+
+    sample_field = "z"
+
+    def __init__(self, model):
+        self._model = model
+        self.site_name = "actions"
+
+    @property
+    def model(self):
+        return self._model
+
+    def init(self, rng_key, num_warmup, init_params, model_args, model_kwargs):
+        problem, info = action_problem(self._model, model_args, model_kwargs)
+        self.site_name = info.site
+        k_init, k_next = jax.random.split(rng_key)
+        if init_params is not None and info.site in init_params:
+            actions = jnp.where(problem.latent, init_params[info.site], info.observed_actions)
+        else:
+            actions = gibbs.initial_actions(k_init, problem, info.observed_actions)
+        st = gibbs.init(problem, actions)
+        return CollapsedActionMCMCState(
+            {info.site: st.actions}, st.counts, st.log_joint, jnp.array(0), problem, k_next
+        )
+
+    def sample(self, state, model_args, model_kwargs):
+        key, sub = jax.random.split(state.rng_key)
+        (actions,) = state.z.values()
+        inner = gibbs.ActionGibbsState(actions, state.counts, state.log_joint)
+        new, info = gibbs.step(sub, inner, state.problem)
+        return CollapsedActionMCMCState(
+            {self.site_name: new.actions},
+            new.counts,
+            new.log_joint,
+            info.num_changed,
+            state.problem,
+            key,
+        )
+
+    def postprocess_fn(self, model_args, model_kwargs):
+        return lambda z: z
+
+    def get_diagnostics_str(self, state):
+        return f"log joint {float(state.log_joint):.1f}, changed {int(state.num_changed)}"
+
+
+def kernel_for(model, model_args, model_kwargs) -> tuple[MCMCKernel, tuple[str, ...]]:
+    """The kernel that belongs to ``model`` (read from its trace) and its extra fields."""
+    if has_collapsed_actions(model, model_args, model_kwargs):
+        return CollapsedActionGibbs(model), ("log_joint", "num_changed")
+    raise ValueError(
+        f"model: {getattr(model, '__name__', model)!r} declares no site that a behaviorzoo "
+        "kernel can sample (expected a latent site marked infer={'collapsed': ...})"
+    )
+
+
+def model_constant_data(kernel: MCMCKernel, model_args, model_kwargs) -> dict[str, Any]:
+    """Arrays describing the sampled problem, for ``constant_data`` and predictions."""
+    if isinstance(kernel, CollapsedActionGibbs):
+        problem, info = action_problem(kernel.model, model_args, model_kwargs)
+        return {
+            "parent_index": problem.parent_index,
+            "latent_mask": problem.latent,
+            "counted_mask": problem.counted,
+            "observed_actions": info.observed_actions,
+            "concentration": problem.concentration,
+        }
+    raise ValueError(f"kernel: unknown kernel {type(kernel).__name__}")

@@ -1,0 +1,165 @@
+"""Self-contained HTML diagnostics reports (images embedded) and the pictures in them.
+
+matplotlib is imported only when a report or figure is made.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import io
+import os
+from typing import Any
+
+import numpy as np
+
+from behaviorzoo.datasets.io import atomic_path
+
+from . import diagnostics
+from .runner import predictive_policy
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _png(fig) -> str:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
+    _pyplot().close(fig)
+    return base64.b64encode(buf.getvalue()).decode("ascii")
+
+
+def _visits(idata, num_states: int) -> np.ndarray:
+    obs = idata.observed_data
+    states = np.asarray(obs["states"].values)
+    mask = np.asarray(obs["mask"].values).astype(bool)
+    if states.ndim != 2:
+        return np.zeros(num_states)
+    return np.bincount(states[mask].astype(int), minlength=num_states).astype(float)
+
+
+def policy_figure(policy: np.ndarray, sd: np.ndarray, coords, displacement, visits):
+    """Arrow field of the expected move under ``policy`` over an entropy map; uncertainty map.
+
+    The arrow at state ``s`` is ``Σ_a π(a|s) E[x(s') − x(s) | s, a]``: the mean displacement
+    the policy produces through the known dynamics (so it works for any action set).
+    """
+    plt = _pyplot()
+    S, A = policy.shape
+    entropy = -np.sum(policy * np.log(np.clip(policy, 1e-300, None)), -1) / np.log(A)
+    uncertainty = sd.mean(-1)
+    fig, axes = plt.subplots(1, 3, figsize=(16, 5.2))
+    if coords is None or coords.shape[1] != 2:
+        im = axes[0].imshow(policy.T, aspect="auto", cmap="viridis", interpolation="nearest")
+        axes[0].set(xlabel="state", ylabel="action", title="predictive policy π̂(a|s)")
+        fig.colorbar(im, ax=axes[0])
+        im = axes[1].imshow(sd.T, aspect="auto", cmap="magma", interpolation="nearest")
+        axes[1].set(xlabel="state", ylabel="action", title="posterior sd of π(a|s)")
+        fig.colorbar(im, ax=axes[1])
+        axes[2].bar(np.arange(S), visits)
+        axes[2].set(xlabel="state", ylabel="visits", title="visits in the data")
+        return fig
+    x, y = coords[:, 0], coords[:, 1]
+    spacing = np.min(np.diff(np.unique(x))) if len(np.unique(x)) > 1 else 1.0
+    size = (300.0 / max(np.ptp(x) / spacing + 1, 1)) ** 2
+    panels = [
+        (entropy, "viridis", "π̂ arrows over normalised entropy", (0, 1)),
+        (uncertainty, "magma", "posterior sd of π(a|s), mean over a", None),
+        (visits, "Greys", "visits in the data", None),
+    ]
+    for ax, (values, cmap, title, lim) in zip(axes, panels, strict=True):
+        sc = ax.scatter(x, y, c=values, cmap=cmap, marker="s", s=size, linewidths=0,
+                        vmin=None if lim is None else lim[0], vmax=None if lim is None else lim[1])
+        fig.colorbar(sc, ax=ax, shrink=0.85)
+        ax.set_aspect("equal")
+        ax.set_title(title)
+    if displacement is not None:
+        move = np.einsum("sa,sad->sd", policy, displacement)
+        longest = max(float(np.linalg.norm(move, axis=1).max()), 1e-12)
+        axes[0].quiver(x, y, move[:, 0], move[:, 1], color="white", angles="xy",
+                       scale_units="xy", scale=longest / (0.9 * spacing), width=0.004)
+    visited = visits > 0
+    axes[1].scatter(x[visited], y[visited], s=4, c="cyan", label="visited")
+    axes[1].legend(loc="upper right", fontsize=7)
+    return fig
+
+
+def _table_html(rows: list[dict[str, Any]]) -> str:
+    head = "<tr><th>quantity</th><th>mean</th><th>sd</th><th>R-hat</th><th>ESS bulk</th>" \
+           "<th>ESS tail</th><th>flags</th></tr>"
+    body = []
+    for r in rows:
+        cls = ' class="flag"' if r["flags"] else ""
+        body.append(
+            f"<tr{cls}><td>{html.escape(r['name'])}</td><td>{r['mean']:.4g}</td>"
+            f"<td>{r['sd']:.3g}</td><td>{r['r_hat']:.4f}</td><td>{r['ess_bulk']:.0f}</td>"
+            f"<td>{r['ess_tail']:.0f}</td><td>{html.escape('; '.join(r['flags']) or 'ok')}</td></tr>"
+        )
+    return f"<table>{head}{''.join(body)}</table>"
+
+
+_CSS = """
+body { font-family: system-ui, sans-serif; margin: 2em auto; max-width: 1200px; color: #222; }
+table { border-collapse: collapse; margin: 1em 0; }
+td, th { border: 1px solid #bbb; padding: 4px 10px; text-align: right; }
+th { background: #eee; } tr.flag td { background: #fde2e2; }
+img { max-width: 100%; } .meta td { text-align: left; }
+"""
+
+
+def render_report(idata, *, title: str = "behaviorzoo posterior report") -> str:
+    """The report as one HTML string (all figures embedded as PNG data URIs)."""
+    posterior = idata.posterior
+    cd = idata.constant_data
+    attrs = dict(posterior.attrs)
+    policy, sd = predictive_policy(idata, return_sd=True)
+    S = policy.shape[0]
+    coords = np.asarray(cd["coords"].values) if "coords" in cd else None
+    disp = np.asarray(cd["action_displacement"].values) if "action_displacement" in cd else None
+    visits = _visits(idata, S)
+    rows = diagnostics.summary_table(idata)
+    meta = {
+        "model": attrs.get("model", "?"),
+        "kernel": attrs.get("kernel", "?"),
+        "chains": posterior.sizes["chain"],
+        "draws per chain": posterior.sizes["draw"],
+        "warm-up": attrs.get("num_warmup", "?"),
+        "seed": attrs.get("seed", "?"),
+        "states x actions": f"{S} x {policy.shape[1]}",
+        "trajectories": idata.observed_data["states"].shape[0],
+        "latent actions": int(np.asarray(cd["latent_mask"].values).sum()),
+        "model arguments": attrs.get("model_kwargs", ""),
+    }
+    parts = [
+        f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>",
+        f"<style>{_CSS}</style></head><body><h1>{html.escape(title)}</h1>",
+        "<table class='meta'>",
+        *(f"<tr><th>{html.escape(k)}</th><td>{html.escape(str(v))}</td></tr>" for k, v in meta.items()),
+        "</table><h2>Convergence (label-invariant quantities)</h2>",
+        _table_html(rows),
+        f"<p>Flags: R-hat &gt; {diagnostics.RHAT_THRESHOLD}, or bulk/tail ESS below "
+        f"{diagnostics.MIN_ESS_PER_CHAIN} per chain.</p>",
+        "<h2>Posterior predictive policy</h2>",
+        f"<img alt='policy' src='data:image/png;base64,{_png(policy_figure(policy, sd, coords, disp, visits))}'>",
+        "<h2>Traces and ranks</h2>",
+    ]
+    for group, name in diagnostics.label_invariant_variables(idata):
+        parts.append(f"<h3>{html.escape(name)}</h3>")
+        parts.append(f"<img alt='trace {name}' src='data:image/png;base64,{_png(diagnostics.plot_trace(idata, name, group))}'>")
+        if posterior.sizes["chain"] > 1:
+            parts.append(f"<img alt='rank {name}' src='data:image/png;base64,{_png(diagnostics.plot_rank(idata, name, group))}'>")
+    parts.append("</body></html>")
+    return "\n".join(parts)
+
+
+def write_report(idata, path: str | os.PathLike, **kwargs) -> None:
+    """Render and write the report atomically."""
+    text = render_report(idata, **kwargs)
+    with atomic_path(path) as tmp:
+        tmp.write_text(text, encoding="utf-8")
