@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from functools import partial
 
 import jax
 import jax.numpy as jnp
@@ -102,17 +103,25 @@ def random_mdp(
         raise ValueError(
             f"num_successors: expected 1 <= lo <= hi <= num_states={num_states}, got ({lo}, {hi})"
         )
-    k_perm, k_count, k_w = jax.random.split(rng_key, 3)
-    S, A = num_states, num_actions
-    keys = jax.random.split(k_perm, S * A)
-    succ = jax.vmap(lambda k: jax.random.permutation(k, S)[:hi])(keys).reshape(S, A, hi)
-    counts = jax.random.randint(k_count, (S, A), lo, hi + 1)
-    gamma = jax.random.gamma(k_w, 1.0, (S, A, hi))
-    active = jnp.arange(hi)[None, None, :] < counts[..., None]
-    w = jnp.where(active, gamma, 0.0)
+    succ, w = _random_successors(rng_key, num_states, num_actions, lo, hi)
     probs = np.asarray(w / w.sum(-1, keepdims=True), dtype=np.float64)
     probs = probs / probs.sum(-1, keepdims=True)
     return MDP(successors=np.asarray(succ), probs=probs)
+
+
+@partial(jax.jit, static_argnums=(1, 2, 3, 4))
+def _random_successors(rng_key, S, A, lo, hi):
+    k_perm, k_shift, k_count, k_w = jax.random.split(rng_key, 4)
+    # Distinct successors without a permutation of all S states: sorted draws u_1 <= ... <=
+    # u_hi from [0, S - hi] give distinct u_k + k; a random rotation makes every state an
+    # equally likely successor in every slot.
+    u = jnp.sort(jax.random.randint(k_perm, (S, A, hi), 0, S - hi + 1), axis=-1)
+    shift = jax.random.randint(k_shift, (S, A, 1), 0, S)
+    succ = (u + jnp.arange(hi) + shift) % S
+    counts = jax.random.randint(k_count, (S, A), lo, hi + 1)
+    gamma = jax.random.exponential(k_w, (S, A, hi))  # Gamma(1) draws: Dirichlet(1) weights
+    active = jnp.arange(hi)[None, None, :] < counts[..., None]
+    return succ, jnp.where(active, gamma, 0.0)
 
 
 def _unit_directions(num_actions: int) -> np.ndarray:

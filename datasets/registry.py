@@ -42,12 +42,12 @@ class _Spec(NamedTuple):
 
 _SPECS: dict[str, _Spec] = {
     "circular-grid": _Spec(
-        "Finite circular task (21x21 grid, 8 actions, sigma=1; MODELS.md 6.2): 20 state "
+        "Finite circular task (21x21 grid, 8 actions, sigma=1; MODELS.md 6.2): 100 state "
         "trajectories of length 10 from the stochastic circling expert (kappa=2); actions latent.",
         env.circular_task_grid,
         env.circular_grid_expert,
         seed=0,
-        num_trajectories=20,
+        num_trajectories=100,
         length=10,
         keep_actions=False,
     ),

@@ -101,8 +101,6 @@ def action_problem(model, model_args, model_kwargs) -> tuple[gibbs.ActionProblem
     observed_actions = jnp.zeros(num_steps, jnp.int32)
     for name in observed_names:
         s = tr[name]
-        if not jnp.array_equal(jnp.asarray(s["infer"]["parent_index"]), parent_index):
-            raise ValueError(f"model: observed site {name!r} must share the latent site's parents")
         m = _site_mask(s)
         observed_mask = observed_mask | m
         observed_actions = jnp.where(m, s["value"], observed_actions).astype(jnp.int32)

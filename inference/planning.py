@@ -61,7 +61,7 @@ def _reward_sa(mdp: MDP, reward: jax.Array) -> jax.Array:
     S, A = mdp.num_states, mdp.num_actions
     if reward.shape == (S,):
         return reward[:, None]
-    if reward.shape == (S, A):
+    if reward.shape in ((S, A), (S, 1)):
         return reward
     raise ValueError(f"reward: expected shape [{S}] or [{S}, {A}], got {reward.shape}")
 
@@ -106,6 +106,15 @@ def value_iteration(
       [0.5, 1.0, 2.0]
     """
     _check_discount(discount)
+    _reward_sa(mdp, reward)
+    return _value_iteration(
+        mdp, reward, discount, initial_values, num_iterations=num_iterations, tol=tol,
+        max_iterations=int(max_iterations),
+    )
+
+
+@partial(jax.jit, static_argnames=("num_iterations", "tol", "max_iterations"))
+def _value_iteration(mdp, reward, discount, initial_values, *, num_iterations, tol, max_iterations):
     r = _reward_sa(mdp, reward)
     v0 = jnp.zeros(mdp.num_states, r.dtype) if initial_values is None else initial_values
 
@@ -163,13 +172,21 @@ def soft_value_iteration(
     if num_iterations is None:
         num_iterations = default_num_iterations(discount, tol)
     _check_discount(discount)
+    _reward_sa(mdp, reward)
+    return _soft_value_iteration(
+        mdp, reward, discount, temperature, initial_values, num_iterations=int(num_iterations)
+    )
+
+
+@partial(jax.jit, static_argnames=("num_iterations",))
+def _soft_value_iteration(mdp, reward, discount, temperature, initial_values, *, num_iterations):
     r = _reward_sa(mdp, reward)
     v0 = jnp.zeros(mdp.num_states, r.dtype) if initial_values is None else initial_values
 
     def body(_, v):
         return _soft_max(q_from_values(mdp, r, v, discount), temperature)
 
-    v = lax.fori_loop(0, int(num_iterations), body, v0)
+    v = lax.fori_loop(0, num_iterations, body, v0)
     return v, q_from_values(mdp, r, v, discount)
 
 
@@ -262,16 +279,25 @@ def policy_evaluation(
       ``(V^π [S], Q^π [S, A])``.
     """
     _check_discount(discount)
+    _reward_sa(mdp, reward)
+    if mdp.is_sparse or num_iterations is not None:
+        n = default_num_iterations(discount, tol) if num_iterations is None else num_iterations
+    else:
+        n = None
+    return _policy_evaluation(mdp, policy, reward, discount, num_iterations=n)
+
+
+@partial(jax.jit, static_argnames=("num_iterations",))
+def _policy_evaluation(mdp, policy, reward, discount, *, num_iterations):
     r = _reward_sa(mdp, reward)
     r_sa = jnp.broadcast_to(r, (mdp.num_states, mdp.num_actions))
     r_pi = jnp.sum(policy * r_sa, axis=-1)
-    if mdp.is_sparse or num_iterations is not None:
-        n = default_num_iterations(discount, tol) if num_iterations is None else num_iterations
+    if num_iterations is not None:
 
         def body(_, v):
             return r_pi + discount * jnp.sum(policy * mdp.expected_next(v), axis=-1)
 
-        v = lax.fori_loop(0, int(n), body, jnp.zeros_like(r_pi))
+        v = lax.fori_loop(0, int(num_iterations), body, jnp.zeros_like(r_pi))
     else:
         eye = jnp.eye(mdp.num_states, dtype=r_pi.dtype)
         v = jnp.linalg.solve(eye - discount * _policy_matrix(mdp, policy), r_pi)
@@ -301,10 +327,16 @@ def state_occupancy(
     """
     if int(horizon) < 1:
         raise ValueError(f"horizon: expected an integer >= 1, got {horizon}")
+    policy = jnp.asarray(policy)
+    if policy.ndim == 3 and policy.shape[0] != int(horizon):
+        raise ValueError(f"policy: expected {horizon} time steps, got {policy.shape[0]}")
     d0 = mdp.initial if initial is None else jnp.asarray(initial)
-    policies = policy if policy.ndim == 3 else jnp.broadcast_to(policy, (int(horizon),) + policy.shape)
-    if policies.shape[0] != int(horizon):
-        raise ValueError(f"policy: expected {horizon} time steps, got {policies.shape[0]}")
+    return _state_occupancy(mdp, policy, d0, discount, horizon=int(horizon))
+
+
+@partial(jax.jit, static_argnames=("horizon",))
+def _state_occupancy(mdp, policy, d0, discount, *, horizon):
+    policies = policy if policy.ndim == 3 else jnp.broadcast_to(policy, (horizon,) + policy.shape)
 
     def step(carry, pi_t):
         d, weight = carry
@@ -319,10 +351,13 @@ def _subgoal_q(mdp, goals, discount, temperature, *, soft, num_iterations, tol):
     def one(goal):
         reward = jax.nn.one_hot(goal, mdp.num_states, dtype=mdp.initial.dtype)
         if soft:
-            return soft_value_iteration(
-                mdp, reward, discount, temperature=temperature, num_iterations=num_iterations
+            return _soft_value_iteration(
+                mdp, reward, discount, temperature, None, num_iterations=num_iterations
             )[1]
-        return value_iteration(mdp, reward, discount, num_iterations=num_iterations, tol=tol)[1]
+        return _value_iteration(
+            mdp, reward, discount, None, num_iterations=num_iterations, tol=tol,
+            max_iterations=100_000,
+        )[1]
 
     return jax.vmap(one)(goals)
 
@@ -395,12 +430,19 @@ def hitting_time_distance(
     expected times: their iterates keep growing, and entries still changing by more than
     ``tol`` after ``max_iterations`` are also set to ``inf``.
     """
+    return _hitting_time(mdp, symmetric=symmetric, tol=tol, max_iterations=int(max_iterations))
+
+
+@partial(jax.jit, static_argnames=("symmetric", "tol", "max_iterations"))
+def _hitting_time(mdp, *, symmetric, tol, max_iterations):
     S = mdp.num_states
     reach = _reachability(mdp)
     dtype = mdp.initial.dtype
-    # Unreachable targets carry a large finite cost while iterating (inf * 0 would make NaN
-    # in the dense contraction); any action risking them is then never the minimiser.
-    big = jnp.asarray(1e6 * S, dtype)
+    # Unreachable targets carry a huge finite cost while iterating (inf * 0 would make NaN in
+    # the dense contraction); a value that picked up any share of it (above `suspect`, far
+    # beyond any real expected time) means the target can be missed for good.
+    big = jnp.asarray(1e30, dtype)
+    suspect = 1e15
     not_self = ~jnp.eye(S, dtype=bool)
 
     def backup(m):
@@ -421,5 +463,5 @@ def hitting_time_distance(
     m0 = jnp.zeros((S, S), dtype)
     _, m, _ = lax.while_loop(cond, body, (0, m0, jnp.asarray(jnp.inf, dtype)))
     still_moving = jnp.abs(backup(m) - m) >= tol
-    m = jnp.where(reach & ~still_moving & (m < big), m, jnp.inf)
+    m = jnp.where(reach & ~still_moving & (m < suspect), m, jnp.inf)
     return 0.5 * (m + m.T) if symmetric else m

@@ -47,8 +47,10 @@ def _visits(idata, num_states: int) -> np.ndarray:
 def policy_figure(policy: np.ndarray, sd: np.ndarray, coords, displacement, visits):
     """Arrow field of the expected move under ``policy`` over an entropy map; uncertainty map.
 
-    The arrow at state ``s`` is ``Σ_a π(a|s) E[x(s') − x(s) | s, a]``: the mean displacement
-    the policy produces through the known dynamics (so it works for any action set).
+    The arrow at state ``s`` is ``Σ_a (π(a|s) − 1/A) E[x(s') − x(s) | s, a]``: the mean
+    displacement the policy produces through the known dynamics, less the drift that every
+    action shares (e.g. walls pushing inwards), so a uniform policy draws no arrow.  It works
+    for any action set.
     """
     plt = _pyplot()
     S, A = policy.shape
@@ -69,7 +71,7 @@ def policy_figure(policy: np.ndarray, sd: np.ndarray, coords, displacement, visi
     spacing = np.min(np.diff(np.unique(x))) if len(np.unique(x)) > 1 else 1.0
     size = (300.0 / max(np.ptp(x) / spacing + 1, 1)) ** 2
     panels = [
-        (entropy, "viridis", "π̂ arrows over normalised entropy", (0, 1)),
+        (entropy, "viridis", "π̂ (mean move) over normalised entropy", None),
         (uncertainty, "magma", "posterior sd of π(a|s), mean over a", None),
         (visits, "Greys", "visits in the data", None),
     ]
@@ -80,10 +82,11 @@ def policy_figure(policy: np.ndarray, sd: np.ndarray, coords, displacement, visi
         ax.set_aspect("equal")
         ax.set_title(title)
     if displacement is not None:
-        move = np.einsum("sa,sad->sd", policy, displacement)
+        move = np.einsum("sa,sad->sd", policy - 1.0 / A, displacement)
         longest = max(float(np.linalg.norm(move, axis=1).max()), 1e-12)
-        axes[0].quiver(x, y, move[:, 0], move[:, 1], color="white", angles="xy",
-                       scale_units="xy", scale=longest / (0.9 * spacing), width=0.004)
+        axes[0].quiver(x, y, move[:, 0], move[:, 1], color="black", angles="xy",
+                       scale_units="xy", scale=longest / (0.9 * spacing), width=0.005,
+                       pivot="middle")
     visited = visits > 0
     axes[1].scatter(x[visited], y[visited], s=4, c="cyan", label="visited")
     axes[1].legend(loc="upper right", fontsize=7)
