@@ -30,7 +30,9 @@ def _sample_next_finite(mdp: MDP, rng_key, state, action):
     if mdp.is_sparse:
         k = jax.random.categorical(rng_key, jnp.log(mdp.probs[state, action]))
         return mdp.successors[state, action, k]
-    return jax.random.categorical(rng_key, jnp.log(mdp.transitions[state, action]))
+    return jax.random.categorical(rng_key, jnp.log(mdp.transitions[state, action])).astype(
+        jnp.int32
+    )
 
 
 def sample_trajectories(
@@ -86,11 +88,11 @@ def sample_trajectories(
             return mdp.sample_next(key, s, a)
     else:
         if initial is None:
-            s0 = jax.random.categorical(k_init, jnp.log(mdp.initial), shape=(N,))
+            s0 = jax.random.categorical(k_init, jnp.log(mdp.initial), shape=(N,)).astype(jnp.int32)
         else:
             init = jnp.asarray(initial)
             if init.shape == (mdp.num_states,) and jnp.issubdtype(init.dtype, jnp.floating):
-                s0 = jax.random.categorical(k_init, jnp.log(init), shape=(N,))
+                s0 = jax.random.categorical(k_init, jnp.log(init), shape=(N,)).astype(jnp.int32)
             elif init.shape == (N,):
                 s0 = init.astype(jnp.int32)
                 if int(s0.min()) < 0 or int(s0.max()) >= mdp.num_states:

@@ -1,0 +1,140 @@
+"""Loaders and writers round-trip; bad files get clear errors; writes are atomic."""
+
+import jax
+import numpy as np
+import pytest
+
+from behaviorzoo.datasets import (
+    MISSING_ACTION,
+    Trajectories,
+    atomic_path,
+    circular_task_continuous,
+    circular_continuous_expert,
+    dataset_names,
+    gridworld,
+    load_dataset,
+    load_mdp,
+    load_trajectories,
+    random_mdp,
+    save_mdp,
+    save_trajectories,
+)
+from behaviorzoo.datasets import registry
+
+
+def _equal(a: Trajectories, b: Trajectories):
+    np.testing.assert_array_equal(a.mask, b.mask)
+    np.testing.assert_allclose(a.states, b.states, rtol=1e-6)
+    if a.actions is None:
+        assert b.actions is None
+    else:
+        np.testing.assert_array_equal(a.actions, b.actions)
+
+
+@pytest.mark.parametrize("suffix", [".npz", ".csv"])
+def test_roundtrip_finite_ragged_with_missing_actions(tmp_path, suffix):
+    demos = Trajectories.from_sequences([[0, 1, 2, 3], [5, 4]], [[1, MISSING_ACTION, 0, 2], [3, 3]])
+    save_trajectories(tmp_path / f"d{suffix}", demos)
+    _equal(demos, load_trajectories(tmp_path / f"d{suffix}"))
+    no_actions = demos.replace(actions=None)
+    save_trajectories(tmp_path / f"e{suffix}", no_actions)
+    _equal(no_actions, load_trajectories(tmp_path / f"e{suffix}"))
+
+
+@pytest.mark.parametrize("suffix", [".npz", ".csv"])
+def test_roundtrip_continuous(tmp_path, suffix):
+    env = circular_task_continuous()
+    demos = sample_trajectories_cont(env)
+    save_trajectories(tmp_path / f"c{suffix}", demos)
+    _equal(demos, load_trajectories(tmp_path / f"c{suffix}"))
+
+
+def sample_trajectories_cont(env):
+    from behaviorzoo.datasets import sample_trajectories
+
+    return sample_trajectories(jax.random.PRNGKey(0), env, circular_continuous_expert(env), 3, 4)
+
+
+def test_csv_any_row_order_and_ids(tmp_path):
+    p = tmp_path / "d.csv"
+    p.write_text("t,trajectory,state,action\n1,b,4,0\n0,b,3,1\n0,a,7,2\n2,b,5,1\n")
+    demos = load_trajectories(p)
+    np.testing.assert_array_equal(demos.states, [[3, 4, 5], [7, 0, 0]])  # order of appearance
+    np.testing.assert_array_equal(demos.mask, [[1, 1, 1], [1, 0, 0]])
+    np.testing.assert_array_equal(demos.actions[0], [1, 0, 1])
+    p.write_text("trajectory,t,x,y\n0,0,0.5,1.5\n0,1,1.0,2.0\n")
+    assert load_trajectories(p).states.shape == (1, 2, 2)
+
+
+@pytest.mark.parametrize(
+    "text, match",
+    [
+        ("trajectroy,t,state\n0,0,1\n", r"missing column\(s\) \['trajectory'\]"),
+        ("trajectory,time,state\n0,0,1\n", r"missing column\(s\) \['t'\]"),
+        ("trajectory,t,action\n0,0,1\n", "no state column"),
+        ("trajectory,t,state,x\n0,0,1,2\n", r"unexpected column\(s\) \['x'\]"),
+        ("trajectory,t,state\n0,0,1.5\n", "integer"),
+        ("trajectory,t,state\n0,0,abc\n", r"line 2, column 'state'"),
+        ("trajectory,t,state\n0,0,1\n0,0,2\n", "repeats a time index"),
+        ("trajectory,t,state\n", "empty"),
+        ("", "empty"),
+    ],
+)
+def test_csv_errors(tmp_path, text, match):
+    p = tmp_path / "bad.csv"
+    p.write_text(text)
+    with pytest.raises(ValueError, match=match):
+        load_trajectories(p)
+
+
+def test_npz_errors(tmp_path):
+    np.savez(tmp_path / "a.npz", state=np.zeros((2, 2), int))
+    with pytest.raises(ValueError, match="'states'"):
+        load_trajectories(tmp_path / "a.npz")
+    with pytest.raises(ValueError, match="no such file"):
+        load_trajectories(tmp_path / "missing.npz")
+    (tmp_path / "x.txt").write_text("")
+    with pytest.raises(ValueError, match=".npz or .csv"):
+        load_trajectories(tmp_path / "x.txt")
+
+
+def test_mdp_roundtrip(tmp_path):
+    for mdp in (gridworld(3, 2, slip=0.1), random_mdp(jax.random.PRNGKey(0), 6, 2, 2)):
+        save_mdp(tmp_path / "m.npz", mdp)
+        back = load_mdp(tmp_path / "m.npz")
+        np.testing.assert_allclose(back.to_dense(), mdp.to_dense())
+        assert (back.coords is None) == (mdp.coords is None)
+    dense = np.full((2, 1, 2), 0.5)
+    np.savez(tmp_path / "d.npz", transitions=dense)
+    assert load_mdp(tmp_path / "d.npz").num_states == 2
+    np.savez(tmp_path / "bad.npz", transitions=np.full((2, 1, 2), 0.4))
+    with pytest.raises(ValueError, match="sum to 1"):
+        load_mdp(tmp_path / "bad.npz")
+    np.savez(tmp_path / "none.npz", probs=dense)
+    with pytest.raises(ValueError, match="'transitions'"):
+        load_mdp(tmp_path / "none.npz")
+
+
+def test_atomic_path_leaves_nothing_on_failure(tmp_path):
+    target = tmp_path / "out" / "file.txt"
+    with pytest.raises(RuntimeError):
+        with atomic_path(target) as tmp:
+            tmp.write_text("partial")
+            raise RuntimeError("interrupted")
+    assert not target.exists()
+    assert list((tmp_path / "out").iterdir()) == []
+    with atomic_path(target) as tmp:
+        tmp.write_text("done")
+    assert target.read_text() == "done"
+
+
+def test_bundled_datasets_are_deterministic(tmp_path):
+    # The shipped files were simulated in JAX's default single precision.
+    with jax.enable_x64(False):
+        registry.regenerate(tmp_path)
+    for name in dataset_names():
+        ds = load_dataset(name)
+        fresh = load_trajectories(tmp_path / f"{name.replace('-', '_')}.npz")
+        _equal(ds.demos, fresh)
+    with pytest.raises(ValueError, match="unknown name"):
+        load_dataset("nope")
