@@ -18,6 +18,8 @@ import numpy as np
 MISSING_ACTION = -1
 
 _ROW_SUM_TOL = 1e-5
+#: Sparse backups unroll over successor slots up to this many (beyond, one big gather).
+_UNROLL_SUCCESSORS = 16
 
 
 def _is_concrete(x: Any) -> bool:
@@ -169,10 +171,20 @@ class MDP(_Validated):
         return out.at[s_idx, a_idx, self.successors].add(self.probs)
 
     def expected_next(self, values: jax.Array) -> jax.Array:
-        """``E[values[s'] | s, a]`` for every ``(s, a)``: ``[S, A, ...]`` from ``values [S, ...]``."""
+        """``E[values[s'] | s, a]`` for every ``(s, a)``: ``[S, A, ...]`` from ``[S, ...]``."""
         if self.is_sparse:
+            trailing = (1,) * (values.ndim - 1)
+            K = self.num_successors
+            if K <= _UNROLL_SUCCESSORS:
+                # One gather per successor slot: XLA's CPU gather is ~2.5x faster on [S, A]
+                # index arrays than on the full [S, A, K] block (benchmarks/planning.py).
+                total = 0.0
+                for k in range(K):
+                    w = self.probs[:, :, k].reshape(self.probs.shape[:2] + trailing)
+                    total = total + w * values[self.successors[:, :, k]]
+                return total
             gathered = values[self.successors]  # [S, A, K, ...]
-            weights = self.probs.reshape(self.probs.shape + (1,) * (values.ndim - 1))
+            weights = self.probs.reshape(self.probs.shape + trailing)
             return jnp.sum(weights * gathered, axis=2)
         return jnp.tensordot(self.transitions, values, axes=([2], [0]))
 
@@ -267,7 +279,9 @@ class Trajectories(_Validated):
             raise ValueError("mask: the dataset is empty (no valid step)")
         # Valid steps must be a prefix of each row: ragged trajectories are right-padded.
         if np.any(mask[:, 1:] & ~mask[:, :-1]):
-            raise ValueError("mask: valid steps of each trajectory must form a prefix (right padding)")
+            raise ValueError(
+                "mask: valid steps of each trajectory must form a prefix (right padding)"
+            )
         continuous = states.ndim == 3
         if continuous:
             if not np.issubdtype(states.dtype, np.floating):

@@ -96,9 +96,7 @@ def random_mdp(
     lo, hi = (num_successors, num_successors) if np.isscalar(num_successors) else num_successors
     lo, hi = int(lo), int(hi)
     if num_states < 1 or num_actions < 1:
-        raise ValueError(
-            f"num_states, num_actions: expected >= 1, got {num_states}, {num_actions}"
-        )
+        raise ValueError(f"num_states, num_actions: expected >= 1, got {num_states}, {num_actions}")
     if not 1 <= lo <= hi <= num_states:
         raise ValueError(
             f"num_successors: expected 1 <= lo <= hi <= num_states={num_states}, got ({lo}, {hi})"

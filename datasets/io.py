@@ -23,7 +23,9 @@ def atomic_path(path: str | os.PathLike):
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp" + path.suffix, dir=path.parent)
+    fd, tmp = tempfile.mkstemp(
+        prefix=f".{path.name}.", suffix=".tmp" + path.suffix, dir=path.parent
+    )
     os.close(fd)
     umask = os.umask(0)
     os.umask(umask)
@@ -67,7 +69,11 @@ def save_trajectories(path: str | os.PathLike, demos: Trajectories) -> None:
         w.writerow(header)
         for n, t in zip(*np.nonzero(mask), strict=True):
             row = [int(n), int(t)]
-            row += [repr(float(v)) for v in states[n, t]] if demos.is_continuous else [int(states[n, t])]
+            row += (
+                [repr(float(v)) for v in states[n, t]]
+                if demos.is_continuous
+                else [int(states[n, t])]
+            )
             if actions is not None:
                 row.append(int(actions[n, t]))
             w.writerow(row)
@@ -189,7 +195,7 @@ def _load_csv(path: Path) -> Trajectories:
 
 
 def save_mdp(path: str | os.PathLike, mdp: MDP) -> None:
-    """Write ``mdp`` to ``.npz`` (``transitions`` or ``successors``/``probs``, ``initial``, ``coords``)."""
+    """Write ``mdp`` to ``.npz``: ``transitions`` or ``successors``/``probs``, ``initial``, ``coords``."""
     arrays = {"initial": np.asarray(mdp.initial)}
     if mdp.is_sparse:
         arrays.update(successors=np.asarray(mdp.successors), probs=np.asarray(mdp.probs))
@@ -212,7 +218,9 @@ def load_mdp(path: str | os.PathLike) -> MDP:
         files = set(z.files)
         known = {"transitions", "successors", "probs", "initial", "coords"}
         if files - known:
-            raise ValueError(f"{path.name}: unexpected arrays {sorted(files - known)}; expected {sorted(known)}")
+            raise ValueError(
+                f"{path.name}: unexpected arrays {sorted(files - known)}; expected {sorted(known)}"
+            )
         if "transitions" not in files and not {"successors", "probs"} <= files:
             raise ValueError(
                 f"{path.name}: expected 'transitions' [S, A, S] or 'successors' and 'probs' "

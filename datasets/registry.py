@@ -82,7 +82,9 @@ def describe_datasets() -> dict[str, str]:
 
 
 def _file(name: str) -> Path:
-    return Path(str(resources.files("behaviorzoo.datasets") / "data" / f"{name.replace('-', '_')}.npz"))
+    return Path(
+        str(resources.files("behaviorzoo.datasets") / "data" / f"{name.replace('-', '_')}.npz")
+    )
 
 
 def _simulate(name: str) -> Trajectories:

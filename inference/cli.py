@@ -62,9 +62,13 @@ def _load_data(data: str, mdp_arg: str | None):
         elif Path(mdp_arg).exists():
             mdp = load_mdp(mdp_arg)
         else:
-            raise ValueError(f"--mdp: {mdp_arg!r} is neither a bundled dataset nor an existing file")
+            raise ValueError(
+                f"--mdp: {mdp_arg!r} is neither a bundled dataset nor an existing file"
+            )
     if mdp is None:
-        raise ValueError("--mdp: a data file needs its MDP (an .npz file or a bundled dataset name)")
+        raise ValueError(
+            "--mdp: a data file needs its MDP (an .npz file or a bundled dataset name)"
+        )
     return demos, mdp
 
 

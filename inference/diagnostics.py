@@ -8,16 +8,14 @@ later models the number of tables).
 from __future__ import annotations
 
 import os
-from typing import Any
-
 import warnings
+from typing import Any
 
 with warnings.catch_warnings():
     # ArviZ 0.23 announces its 1.0 refactor on import; the API used here is stable in 0.23.x.
     warnings.simplefilter("ignore", FutureWarning)
     import arviz as az
 import numpy as np
-
 from behaviorzoo.datasets.io import atomic_path
 
 #: R-hat above this is flagged (Vehtari et al. 2021).
@@ -63,6 +61,8 @@ def to_inference_data(
         dims=dims,
         attrs=attrs,
     )
+    # Group attributes survive a netCDF round trip in every ArviZ 0.23 release.
+    idata.posterior.attrs.update(attrs)
     return idata
 
 
@@ -79,7 +79,9 @@ def load_posterior(path: str | os.PathLike):
     try:
         idata = az.from_netcdf(str(path))
     except Exception as err:
-        raise ValueError(f"posterior: {str(path)!r} is not a readable netCDF posterior ({err})") from err
+        raise ValueError(
+            f"posterior: {str(path)!r} is not a readable netCDF posterior ({err})"
+        ) from err
     if "posterior" not in idata.groups():
         raise ValueError(f"posterior: {str(path)!r} has no 'posterior' group")
     return idata
@@ -137,16 +139,32 @@ def summary_table(idata) -> list[dict[str, Any]]:
     return rows
 
 
+def _quiet():
+    # ArviZ 0.23's matplotlib backend triggers a deprecation warning of matplotlib 3.11.
+    ctx = warnings.catch_warnings()
+    ctx.__enter__()
+    warnings.filterwarnings("ignore", message="Passing a dict or None as alias_mapping")
+    return ctx
+
+
 def plot_trace(idata, var_name: str, group: str = "sample_stats"):
     """Trace and density plot (an ``arviz.plot_trace`` figure)."""
     data = getattr(idata, group)[var_name].to_dataset()
-    axes = az.plot_trace(data, var_names=[var_name], compact=True, show=False)
+    ctx = _quiet()
+    try:
+        axes = az.plot_trace(data, var_names=[var_name], compact=True, show=False)
+    finally:
+        ctx.__exit__(None, None, None)
     return axes.ravel()[0].figure
 
 
 def plot_rank(idata, var_name: str, group: str = "sample_stats"):
     """Rank plot across chains (an ``arviz.plot_rank`` figure)."""
     data = getattr(idata, group)[var_name].to_dataset()
-    ax = az.plot_rank(data, var_names=[var_name], show=False)
+    ctx = _quiet()
+    try:
+        ax = az.plot_rank(data, var_names=[var_name], show=False)
+    finally:
+        ctx.__exit__(None, None, None)
     ax = np.atleast_1d(ax).ravel()[0]
     return ax.figure

@@ -160,17 +160,23 @@ class CollapsedActionGibbs(MCMCKernel):
     def init(self, rng_key, num_warmup, init_params, model_args, model_kwargs):
         problem, info = action_problem(self._model, model_args, model_kwargs)
         self.site_name = info.site
-        k_init, k_next = jax.random.split(rng_key)
-        if init_params is not None and info.site in init_params:
-            actions = jnp.where(problem.latent, init_params[info.site], info.observed_actions)
-        else:
-            actions = gibbs.initial_actions(k_init, problem, info.observed_actions)
-        st = gibbs.init(problem, actions)
-        return CollapsedActionMCMCState(
-            {info.site: st.actions}, st.counts, st.log_joint, jnp.array(0), problem, k_next
-        )
 
-    def sample(self, state, model_args, model_kwargs):
+        def one(key):
+            k_init, k_next = jax.random.split(key)
+            if init_params is not None and info.site in init_params:
+                actions = jnp.where(problem.latent, init_params[info.site], info.observed_actions)
+            else:
+                actions = gibbs.initial_actions(k_init, problem, info.observed_actions)
+            st = gibbs.init(problem, actions)
+            return CollapsedActionMCMCState(
+                {info.site: st.actions}, st.counts, st.log_joint, jnp.array(0), problem, k_next
+            )
+
+        # numpyro's "vectorized" chain method passes a batch of keys [C, 2].
+        self._vectorized = jnp.ndim(rng_key) > 1
+        return jax.vmap(one)(rng_key) if self._vectorized else one(rng_key)
+
+    def _sample_one(self, state):
         key, sub = jax.random.split(state.rng_key)
         (actions,) = state.z.values()
         inner = gibbs.ActionGibbsState(actions, state.counts, state.log_joint)
@@ -184,11 +190,19 @@ class CollapsedActionGibbs(MCMCKernel):
             key,
         )
 
+    def sample(self, state, model_args, model_kwargs):
+        if getattr(self, "_vectorized", False):
+            return jax.vmap(self._sample_one)(state)
+        return self._sample_one(state)
+
     def postprocess_fn(self, model_args, model_kwargs):
         return lambda z: z
 
     def get_diagnostics_str(self, state):
-        return f"log joint {float(state.log_joint):.1f}, changed {int(state.num_changed)}"
+        return (
+            f"log joint {float(jnp.mean(state.log_joint)):.1f}, "
+            f"changed {float(jnp.mean(state.num_changed)):.0f}"
+        )
 
 
 def kernel_for(model, model_args, model_kwargs) -> tuple[MCMCKernel, tuple[str, ...]]:

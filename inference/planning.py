@@ -21,9 +21,8 @@ from functools import partial
 
 import jax
 import jax.numpy as jnp
-from jax import lax
-
 from behaviorzoo.datasets.core import MDP
+from jax import lax
 
 __all__ = [
     "boltzmann_policy",
@@ -108,7 +107,12 @@ def value_iteration(
     _check_discount(discount)
     _reward_sa(mdp, reward)
     return _value_iteration(
-        mdp, reward, discount, initial_values, num_iterations=num_iterations, tol=tol,
+        mdp,
+        reward,
+        discount,
+        initial_values,
+        num_iterations=num_iterations,
+        tol=tol,
         max_iterations=int(max_iterations),
     )
 
@@ -355,7 +359,12 @@ def _subgoal_q(mdp, goals, discount, temperature, *, soft, num_iterations, tol):
                 mdp, reward, discount, temperature, None, num_iterations=num_iterations
             )[1]
         return _value_iteration(
-            mdp, reward, discount, None, num_iterations=num_iterations, tol=tol,
+            mdp,
+            reward,
+            discount,
+            None,
+            num_iterations=num_iterations,
+            tol=tol,
             max_iterations=100_000,
         )[1]
 

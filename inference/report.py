@@ -12,7 +12,6 @@ import os
 from typing import Any
 
 import numpy as np
-
 from behaviorzoo.datasets.io import atomic_path
 
 from . import diagnostics
@@ -33,6 +32,10 @@ def _png(fig) -> str:
     fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
     _pyplot().close(fig)
     return base64.b64encode(buf.getvalue()).decode("ascii")
+
+
+def _img(alt: str, fig) -> str:
+    return f"<img alt='{html.escape(alt)}' src='data:image/png;base64,{_png(fig)}'>"
 
 
 def _visits(idata, num_states: int) -> np.ndarray:
@@ -76,17 +79,35 @@ def policy_figure(policy: np.ndarray, sd: np.ndarray, coords, displacement, visi
         (visits, "Greys", "visits in the data", None),
     ]
     for ax, (values, cmap, title, lim) in zip(axes, panels, strict=True):
-        sc = ax.scatter(x, y, c=values, cmap=cmap, marker="s", s=size, linewidths=0,
-                        vmin=None if lim is None else lim[0], vmax=None if lim is None else lim[1])
+        sc = ax.scatter(
+            x,
+            y,
+            c=values,
+            cmap=cmap,
+            marker="s",
+            s=size,
+            linewidths=0,
+            vmin=None if lim is None else lim[0],
+            vmax=None if lim is None else lim[1],
+        )
         fig.colorbar(sc, ax=ax, shrink=0.85)
         ax.set_aspect("equal")
         ax.set_title(title)
     if displacement is not None:
         move = np.einsum("sa,sad->sd", policy - 1.0 / A, displacement)
         longest = max(float(np.linalg.norm(move, axis=1).max()), 1e-12)
-        axes[0].quiver(x, y, move[:, 0], move[:, 1], color="black", angles="xy",
-                       scale_units="xy", scale=longest / (0.9 * spacing), width=0.005,
-                       pivot="middle")
+        axes[0].quiver(
+            x,
+            y,
+            move[:, 0],
+            move[:, 1],
+            color="black",
+            angles="xy",
+            scale_units="xy",
+            scale=longest / (0.9 * spacing),
+            width=0.005,
+            pivot="middle",
+        )
     visited = visits > 0
     axes[1].scatter(x[visited], y[visited], s=4, c="cyan", label="visited")
     axes[1].legend(loc="upper right", fontsize=7)
@@ -94,15 +115,18 @@ def policy_figure(policy: np.ndarray, sd: np.ndarray, coords, displacement, visi
 
 
 def _table_html(rows: list[dict[str, Any]]) -> str:
-    head = "<tr><th>quantity</th><th>mean</th><th>sd</th><th>R-hat</th><th>ESS bulk</th>" \
-           "<th>ESS tail</th><th>flags</th></tr>"
+    head = (
+        "<tr><th>quantity</th><th>mean</th><th>sd</th><th>R-hat</th><th>ESS bulk</th>"
+        "<th>ESS tail</th><th>flags</th></tr>"
+    )
     body = []
     for r in rows:
         cls = ' class="flag"' if r["flags"] else ""
         body.append(
             f"<tr{cls}><td>{html.escape(r['name'])}</td><td>{r['mean']:.4g}</td>"
             f"<td>{r['sd']:.3g}</td><td>{r['r_hat']:.4f}</td><td>{r['ess_bulk']:.0f}</td>"
-            f"<td>{r['ess_tail']:.0f}</td><td>{html.escape('; '.join(r['flags']) or 'ok')}</td></tr>"
+            f"<td>{r['ess_tail']:.0f}</td>"
+            f"<td>{html.escape('; '.join(r['flags']) or 'ok')}</td></tr>"
         )
     return f"<table>{head}{''.join(body)}</table>"
 
@@ -143,20 +167,23 @@ def render_report(idata, *, title: str = "behaviorzoo posterior report") -> str:
         f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>",
         f"<style>{_CSS}</style></head><body><h1>{html.escape(title)}</h1>",
         "<table class='meta'>",
-        *(f"<tr><th>{html.escape(k)}</th><td>{html.escape(str(v))}</td></tr>" for k, v in meta.items()),
+        *(
+            f"<tr><th>{html.escape(k)}</th><td>{html.escape(str(v))}</td></tr>"
+            for k, v in meta.items()
+        ),
         "</table><h2>Convergence (label-invariant quantities)</h2>",
         _table_html(rows),
         f"<p>Flags: R-hat &gt; {diagnostics.RHAT_THRESHOLD}, or bulk/tail ESS below "
         f"{diagnostics.MIN_ESS_PER_CHAIN} per chain.</p>",
         "<h2>Posterior predictive policy</h2>",
-        f"<img alt='policy' src='data:image/png;base64,{_png(policy_figure(policy, sd, coords, disp, visits))}'>",
+        _img("policy", policy_figure(policy, sd, coords, disp, visits)),
         "<h2>Traces and ranks</h2>",
     ]
     for group, name in diagnostics.label_invariant_variables(idata):
         parts.append(f"<h3>{html.escape(name)}</h3>")
-        parts.append(f"<img alt='trace {name}' src='data:image/png;base64,{_png(diagnostics.plot_trace(idata, name, group))}'>")
+        parts.append(_img(f"trace {name}", diagnostics.plot_trace(idata, name, group)))
         if posterior.sizes["chain"] > 1:
-            parts.append(f"<img alt='rank {name}' src='data:image/png;base64,{_png(diagnostics.plot_rank(idata, name, group))}'>")
+            parts.append(_img(f"rank {name}", diagnostics.plot_rank(idata, name, group)))
     parts.append("</body></html>")
     return "\n".join(parts)
 

@@ -8,10 +8,9 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
+from behaviorzoo.datasets.core import MDP, Trajectories
 from jax import lax
 from numpyro.infer import MCMC
-
-from behaviorzoo.datasets.core import MDP, Trajectories
 
 from . import diagnostics, gibbs
 from .mcmc import kernel_for, model_constant_data
@@ -106,7 +105,9 @@ def fit(
     posterior = {k: np.asarray(v) for k, v in mcmc.get_samples(group_by_chain=True).items()}
     extras = mcmc.get_extra_fields(group_by_chain=True)
     sample_stats = {k: np.asarray(v) for k, v in extras.items()}
-    constant = {k: np.asarray(v) for k, v in model_constant_data(kernel, args, model_kwargs).items()}
+    constant = {
+        k: np.asarray(v) for k, v in model_constant_data(kernel, args, model_kwargs).items()
+    }
     # Label-invariant per-draw summary for convergence checks.
     posterior["policy_entropy"] = np.asarray(
         _draw_statistics(posterior["actions"], constant)["entropy"]
@@ -145,8 +146,10 @@ def _observed_data(data: Trajectories) -> dict[str, np.ndarray]:
 
 
 def _problem_from_constants(constant) -> gibbs.ActionProblem:
-    c = {k: jnp.asarray(np.asarray(constant[k])) for k in
-         ("parent_index", "latent_mask", "counted_mask", "concentration")}
+    c = {
+        k: jnp.asarray(np.asarray(constant[k]))
+        for k in ("parent_index", "latent_mask", "counted_mask", "concentration")
+    }
     log_lik = jnp.zeros((c["parent_index"].shape[0], c["concentration"].shape[1]))
     return gibbs.ActionProblem(
         c["parent_index"], log_lik, c["latent_mask"], c["counted_mask"], c["concentration"]
@@ -164,9 +167,12 @@ def _draw_statistics(actions: np.ndarray, constant) -> dict[str, jax.Array]:
     lead = actions.shape[:-1]
     flat = jnp.asarray(actions.reshape((-1, actions.shape[-1])), jnp.int32)
     visited = jnp.asarray(np.asarray(constant["counted_mask"]))
-    row_visited = jax.ops.segment_max(
-        visited.astype(jnp.int32), problem.parent_index, problem.concentration.shape[0]
-    ) > 0
+    row_visited = (
+        jax.ops.segment_max(
+            visited.astype(jnp.int32), problem.parent_index, problem.concentration.shape[0]
+        )
+        > 0
+    )
 
     def body(carry, a):
         s1, s2, var = carry

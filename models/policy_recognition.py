@@ -22,7 +22,6 @@ from typing import NamedTuple
 import jax.numpy as jnp
 import numpyro
 import numpyro.distributions as dist
-
 from behaviorzoo.datasets.core import MDP, MISSING_ACTION, Trajectories, _is_concrete
 
 from .distributions import TransitionDistribution

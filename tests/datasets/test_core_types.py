@@ -4,20 +4,23 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-
 from behaviorzoo.datasets import MDP, MISSING_ACTION, Trajectories, gridworld
 
 
 def test_mdp_dense_and_sparse_agree():
     sparse = gridworld(3, 2, actions=5, slip=0.3)
     dense = MDP(transitions=np.asarray(sparse.to_dense()), coords=sparse.coords)
-    assert (dense.num_states, dense.num_actions) == (sparse.num_states, sparse.num_actions) == (6, 5)
+    assert (
+        (dense.num_states, dense.num_actions) == (sparse.num_states, sparse.num_actions) == (6, 5)
+    )
     assert sparse.is_sparse and not dense.is_sparse
     s, a, n = jnp.array([0, 4, 5]), jnp.array([1, 2, 4]), jnp.array([1, 1, 5])
     np.testing.assert_allclose(sparse.transition_prob(s, a, n), dense.transition_prob(s, a, n))
     v = jnp.arange(6.0)
     np.testing.assert_allclose(sparse.expected_next(v), dense.expected_next(v), atol=1e-12)
-    np.testing.assert_allclose(sparse.action_displacement(), dense.action_displacement(), atol=1e-12)
+    np.testing.assert_allclose(
+        sparse.action_displacement(), dense.action_displacement(), atol=1e-12
+    )
 
 
 def test_mdp_is_a_pytree_and_unflattening_skips_validation():
@@ -38,7 +41,10 @@ def test_mdp_is_a_pytree_and_unflattening_skips_validation():
         ({"transitions": np.array([[[0.5, 0.4]], [[0.0, 1.0]]])}, "sum to 1"),
         ({"transitions": np.array([[[1.5, -0.5]], [[0.0, 1.0]]])}, "non-negative"),
         ({"transitions": np.array([[[np.nan, 1.0]], [[0.0, 1.0]]])}, "NaN"),
-        ({"successors": np.array([[[0, 2]], [[1, 1]]]), "probs": np.full((2, 1, 2), 0.5)}, r"\[0, 2\)"),
+        (
+            {"successors": np.array([[[0, 2]], [[1, 1]]]), "probs": np.full((2, 1, 2), 0.5)},
+            r"\[0, 2\)",
+        ),
         ({"successors": np.zeros((2, 1, 2), int), "probs": np.ones((2, 1, 3))}, "equal shapes"),
         ({"successors": np.zeros((2, 1, 1), int)}, "both"),
         ({"transitions": np.eye(2)[:, None, :], "initial": [0.2, 0.2]}, "initial"),

@@ -4,8 +4,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from stats_helpers import chi_square_pvalue
-
 from behaviorzoo.datasets import (
     circular_continuous_expert,
     circular_grid_expert,
@@ -15,6 +13,7 @@ from behaviorzoo.datasets import (
     random_mdp,
     sample_trajectories,
 )
+from stats_helpers import chi_square_pvalue
 
 
 def test_gridworld_moves_walls_and_slip():
@@ -87,8 +86,9 @@ def test_sample_trajectories_frequencies_follow_policy_and_dynamics():
     assert chi_square_pvalue(nxt, T[s, 1]) > 1e-3
     same = sample_trajectories(jax.random.PRNGKey(0), mdp, jnp.asarray(policy), 400, 12)
     np.testing.assert_array_equal(same.states, demos.states)
-    fixed = sample_trajectories(jax.random.PRNGKey(1), mdp, jnp.asarray(policy), 3, 2,
-                                initial=jnp.array([0, 4, 8]))
+    fixed = sample_trajectories(
+        jax.random.PRNGKey(1), mdp, jnp.asarray(policy), 3, 2, initial=jnp.array([0, 4, 8])
+    )
     np.testing.assert_array_equal(fixed.states[:, 0], [0, 4, 8])
 
 
@@ -118,5 +118,6 @@ def test_sample_trajectories_bad_input():
     with pytest.raises(ValueError, match="num_trajectories"):
         sample_trajectories(jax.random.PRNGKey(0), mdp, jnp.ones((4, 4)) / 4, 0, 3)
     with pytest.raises(ValueError, match="initial"):
-        sample_trajectories(jax.random.PRNGKey(0), mdp, jnp.ones((4, 4)) / 4, 2, 3,
-                            initial=jnp.array([0, 9]))
+        sample_trajectories(
+            jax.random.PRNGKey(0), mdp, jnp.ones((4, 4)) / 4, 2, 3, initial=jnp.array([0, 9])
+        )

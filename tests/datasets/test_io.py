@@ -3,23 +3,22 @@
 import jax
 import numpy as np
 import pytest
-
 from behaviorzoo.datasets import (
     MISSING_ACTION,
     Trajectories,
     atomic_path,
-    circular_task_continuous,
     circular_continuous_expert,
+    circular_task_continuous,
     dataset_names,
     gridworld,
     load_dataset,
     load_mdp,
     load_trajectories,
     random_mdp,
+    registry,
     save_mdp,
     save_trajectories,
 )
-from behaviorzoo.datasets import registry
 
 
 def _equal(a: Trajectories, b: Trajectories):

@@ -6,15 +6,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from numpyro.infer.util import log_density
-from scipy.special import gammaln
-from scipy.stats import dirichlet
-from stats_helpers import chi_square_pvalue
-
 from behaviorzoo.datasets import MDP, MISSING_ACTION, Trajectories
 from behaviorzoo.inference import gibbs
 from behaviorzoo.inference.mcmc import action_problem
 from behaviorzoo.models.policy_recognition import static_model
+from numpyro.infer.util import log_density
+from scipy.special import gammaln
+from scipy.stats import dirichlet
+from stats_helpers import chi_square_pvalue
 
 FALSE_ALARM = 1e-3
 
@@ -128,10 +127,15 @@ def test_single_long_chain_marginals_within_monte_carlo_error():
     problem, info = action_problem(static_model, (demos,), {"mdp": mdp, "alpha": 1.0})
     keys, probs = exact_posterior(mdp, demos, 1.0)
     latent_idx = np.flatnonzero(np.asarray(problem.latent))
-    exact_marg = np.array([sum(p for k, p in zip(keys, probs, strict=True) if k[j] == 1)
-                           for j in range(len(latent_idx))])
-    st = gibbs.init(problem, gibbs.initial_actions(jax.random.PRNGKey(1), problem,
-                                                   info.observed_actions))
+    exact_marg = np.array(
+        [
+            sum(p for k, p in zip(keys, probs, strict=True) if k[j] == 1)
+            for j in range(len(latent_idx))
+        ]
+    )
+    st = gibbs.init(
+        problem, gibbs.initial_actions(jax.random.PRNGKey(1), problem, info.observed_actions)
+    )
     step = jax.jit(gibbs.step)
 
     def body(st, k):
@@ -160,11 +164,16 @@ def test_model_log_density_equals_collapsed_log_joint():
     rng = np.random.default_rng(0)
     for _ in range(3):
         theta = rng.dirichlet(np.ones(2), size=3)
-        actions = np.where(np.asarray(info.observed_mask), np.asarray(info.observed_actions),
-                           rng.integers(0, 2, size=problem.latent.shape[0]))
+        actions = np.where(
+            np.asarray(info.observed_mask),
+            np.asarray(info.observed_actions),
+            rng.integers(0, 2, size=problem.latent.shape[0]),
+        )
         joint, _ = log_density(
-            static_model, (demos,), kwargs, {"policy": jnp.asarray(theta),
-                                            "actions": jnp.asarray(actions)}
+            static_model,
+            (demos,),
+            kwargs,
+            {"policy": jnp.asarray(theta), "actions": jnp.asarray(actions)},
         )
         counts = np.asarray(gibbs.action_counts(problem, jnp.asarray(actions)))
         # p(θ, a, s') = p(a, s') p(θ | a): the collapsed joint is what is left.
@@ -176,8 +185,9 @@ def test_model_log_density_equals_collapsed_log_joint():
 def test_jitted_and_unjitted_sweeps_agree_and_trace_once():
     mdp = tiny_mdp()
     problem, info = action_problem(static_model, (tiny_demos(),), {"mdp": mdp})
-    st = gibbs.init(problem, gibbs.initial_actions(jax.random.PRNGKey(0), problem,
-                                                   info.observed_actions))
+    st = gibbs.init(
+        problem, gibbs.initial_actions(jax.random.PRNGKey(0), problem, info.observed_actions)
+    )
     key = jax.random.PRNGKey(5)
     jitted = jax.jit(gibbs.step)
     a, _ = jitted(key, st, problem)
@@ -254,8 +264,9 @@ def test_geweke_joint_distribution():
 
     n = 20_000
     g_prior = np.asarray(stats(*jax.vmap(prior_draw)(jax.random.split(jax.random.PRNGKey(0), n))))
-    g_succ = np.asarray(stats(*jax.jit(jax.vmap(successive))(
-        jax.random.split(jax.random.PRNGKey(1), n))))
+    g_succ = np.asarray(
+        stats(*jax.jit(jax.vmap(successive))(jax.random.split(jax.random.PRNGKey(1), n)))
+    )
     z = (g_succ.mean(0) - g_prior.mean(0)) / np.sqrt(
         g_succ.var(0, ddof=1) / n + g_prior.var(0, ddof=1) / n
     )

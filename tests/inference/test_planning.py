@@ -4,7 +4,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-
 from behaviorzoo.datasets import MDP, gridworld, random_mdp
 from behaviorzoo.inference import planning
 
@@ -92,7 +91,8 @@ def test_sparse_to_dense_equals_gridworld_dense():
     dense = MDP(transitions=np.asarray(mdp.to_dense()))
     R = jnp.linspace(-1, 1, 12)
     np.testing.assert_allclose(
-        planning.value_iteration(mdp, R, 0.9)[1], planning.value_iteration(dense, R, 0.9)[1],
+        planning.value_iteration(mdp, R, 0.9)[1],
+        planning.value_iteration(dense, R, 0.9)[1],
         atol=1e-9,
     )
 
@@ -127,10 +127,16 @@ def test_gradient_of_soft_value_iteration_matches_finite_differences(rng):
     np.testing.assert_allclose(grad, fd, rtol=1e-6, atol=1e-7)
     # The same for a state-action reward and for the temperature.
     R_sa = jnp.asarray(rng.normal(size=(6, 3)))
-    g_sa = jax.grad(lambda r: planning.soft_value_iteration(mdp, r, 0.85, num_iterations=100)[0].sum())(R_sa)
+    g_sa = jax.grad(
+        lambda r: planning.soft_value_iteration(mdp, r, 0.85, num_iterations=100)[0].sum()
+    )(R_sa)
     fd_00 = (
-        planning.soft_value_iteration(mdp, R_sa.at[0, 0].add(eps), 0.85, num_iterations=100)[0].sum()
-        - planning.soft_value_iteration(mdp, R_sa.at[0, 0].add(-eps), 0.85, num_iterations=100)[0].sum()
+        planning.soft_value_iteration(mdp, R_sa.at[0, 0].add(eps), 0.85, num_iterations=100)[
+            0
+        ].sum()
+        - planning.soft_value_iteration(mdp, R_sa.at[0, 0].add(-eps), 0.85, num_iterations=100)[
+            0
+        ].sum()
     ) / (2 * eps)
     np.testing.assert_allclose(g_sa[0, 0], fd_00, rtol=1e-6)
 

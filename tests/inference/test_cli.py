@@ -1,0 +1,157 @@
+"""The command line, end to end (subprocess, default precision) and its error handling."""
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+from behaviorzoo.datasets import (
+    Trajectories,
+    gridworld,
+    sample_trajectories,
+    save_mdp,
+    save_trajectories,
+)
+from behaviorzoo.inference import cli
+
+BIN = Path(sys.executable).with_name("behaviorzoo")
+
+
+def run_cli(*args, cwd=None):
+    env = dict(os.environ)
+    env.pop("JAX_ENABLE_X64", None)
+    return subprocess.run(
+        [str(BIN), *args], capture_output=True, text=True, cwd=cwd, env=env, timeout=600
+    )
+
+
+def test_fit_and_report_end_to_end(tmp_path):
+    out = tmp_path / "fit"
+    res = run_cli(
+        "fit",
+        "static",
+        "--data",
+        "circular-grid",
+        "--chains",
+        "2",
+        "--samples",
+        "60",
+        "--warmup",
+        "20",
+        "--seed",
+        "0",
+        "--out",
+        str(out),
+        "--set",
+        "alpha=0.5",
+    )
+    assert res.returncode == 0, res.stderr
+    assert (out / "posterior.nc").stat().st_size > 0
+    html = (out / "report.html").read_text()
+    assert "<table>" in html and "data:image/png;base64," in html
+    assert "Running chain" in res.stderr or "sample:" in res.stderr  # the progress bar
+    res = run_cli("report", str(out / "posterior.nc"), "--out", str(tmp_path / "rep"))
+    assert res.returncode == 0, res.stderr
+    assert (tmp_path / "rep" / "report.html").exists()
+
+
+def test_fit_user_files_in_process(tmp_path, capsys):
+    mdp = gridworld(3, 3, actions=4, slip=0.1)
+    demos = sample_trajectories(jax.random.PRNGKey(0), mdp, np.full((9, 4), 0.25), 4, 5)
+    save_trajectories(tmp_path / "d.csv", demos.replace(actions=None))
+    save_mdp(tmp_path / "m.npz", mdp)
+    code = cli.main(
+        [
+            "fit",
+            "static",
+            "--data",
+            str(tmp_path / "d.csv"),
+            "--mdp",
+            str(tmp_path / "m.npz"),
+            "--chains",
+            "1",
+            "--samples",
+            "30",
+            "--warmup",
+            "5",
+            "--out",
+            str(tmp_path / "o"),
+            "--no-progress",
+        ]
+    )
+    assert code == 0
+    assert sorted(p.name for p in (tmp_path / "o").iterdir()) == ["posterior.nc", "report.html"]
+    code = cli.main(["list"])
+    listing = capsys.readouterr().out
+    assert code == 0 and "static" in listing and "circular-grid" in listing
+
+
+def _bad_inputs(tmp_path):
+    mdp = gridworld(2, 2)
+    save_mdp(tmp_path / "m.npz", mdp)
+    (tmp_path / "misspelled.csv").write_text("trajectory,time,state\n0,0,1\n0,1,2\n")
+    save_trajectories(tmp_path / "range.npz", Trajectories(states=[[0, 7]]))
+    save_trajectories(tmp_path / "cont.npz", Trajectories(states=np.zeros((1, 2, 2))))
+    T = np.full((2, 1, 2), 0.4)
+    np.savez(tmp_path / "badmdp.npz", transitions=T)
+    save_trajectories(tmp_path / "ok.npz", Trajectories(states=[[0, 1]]))
+    return [
+        (
+            ["--data", str(tmp_path / "misspelled.csv"), "--mdp", str(tmp_path / "m.npz")],
+            "missing column(s) ['t']",
+        ),
+        (
+            ["--data", str(tmp_path / "range.npz"), "--mdp", str(tmp_path / "m.npz")],
+            "demos.states: expected indices in [0, 4), found 7",
+        ),
+        (
+            ["--data", str(tmp_path / "cont.npz"), "--mdp", str(tmp_path / "m.npz")],
+            "continuous-state",
+        ),
+        (["--data", str(tmp_path / "ok.npz"), "--mdp", str(tmp_path / "badmdp.npz")], "sum to 1"),
+        (["--data", str(tmp_path / "ok.npz")], "--mdp"),
+        (["--data", "no-such-dataset"], "neither a bundled dataset"),
+        (["--data", "circular-grid", "--samples", "0"], "num_samples"),
+        (["--data", "circular-grid", "--set", "beta=1"], "beta: not an argument"),
+    ]
+
+
+def test_bad_input_exits_nonzero_without_output(tmp_path, capsys):
+    for extra, message in _bad_inputs(tmp_path):
+        out = tmp_path / "out"
+        code = cli.main(["fit", "static", *extra, "--out", str(out), "--no-progress"])
+        err = capsys.readouterr().err
+        assert code == 2, extra
+        assert message in err and "Traceback" not in err, err
+        assert not out.exists()
+    assert cli.main(["fit", "nosuchmodel", "--data", "circular-grid", "--out", str(out)]) == 2
+    assert "unknown model" in capsys.readouterr().err
+    assert cli.main(["report", str(tmp_path / "none.nc"), "--out", str(out)]) == 2
+    assert not out.exists()
+
+
+def test_cli_error_in_subprocess_prints_no_traceback(tmp_path):
+    (tmp_path / "bad.csv").write_text("trajectroy,t,state\n0,0,1\n")
+    res = run_cli(
+        "fit",
+        "static",
+        "--data",
+        str(tmp_path / "bad.csv"),
+        "--mdp",
+        "circular-grid",
+        "--out",
+        str(tmp_path / "o"),
+    )
+    assert res.returncode == 2
+    assert "missing column(s) ['trajectory']" in res.stderr and "Traceback" not in res.stderr
+    assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize("argv", [["fit"], ["nonsense"]])
+def test_usage_errors(argv):
+    with pytest.raises(SystemExit) as exc:
+        cli.main(argv)
+    assert exc.value.code == 2

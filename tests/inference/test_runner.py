@@ -1,0 +1,220 @@
+"""fit -> InferenceData -> predictive_policy, reports, and their contracts."""
+
+import jax
+import numpy as np
+import pytest
+from behaviorzoo.datasets import MISSING_ACTION, Trajectories, gridworld, sample_trajectories
+from behaviorzoo.inference import (
+    CollapsedActionGibbs,
+    fit,
+    load_posterior,
+    predictive_policy,
+    save_posterior,
+    summary_table,
+)
+from behaviorzoo.inference.report import render_report, write_report
+from behaviorzoo.models import policy_recognition
+from numpyro.infer import MCMC
+
+
+@pytest.fixture(scope="module")
+def small_problem():
+    mdp = gridworld(4, 4, actions=4, slip=0.1)
+    policy = np.tile([0.55, 0.25, 0.1, 0.1], (16, 1))
+    demos = sample_trajectories(jax.random.PRNGKey(0), mdp, policy, 6, 6)
+    return mdp, demos, policy
+
+
+@pytest.fixture(scope="module")
+def small_fit(small_problem):
+    mdp, demos, _ = small_problem
+    return fit(
+        policy_recognition.static_model,
+        demos.replace(actions=None),
+        mdp=mdp,
+        num_samples=300,
+        num_warmup=50,
+        num_chains=2,
+        seed=3,
+        progress_bar=False,
+    )
+
+
+def test_fit_returns_inference_data_with_groups(small_fit, small_problem):
+    mdp, demos, _ = small_problem
+    idata = small_fit
+    for group in ("posterior", "sample_stats", "observed_data", "constant_data"):
+        assert group in idata.groups()
+    assert idata.posterior["actions"].shape == (2, 300, demos.states.size)
+    assert idata.sample_stats["log_joint"].shape == (2, 300)
+    assert idata.constant_data["num_states"].values.item() == 16
+    assert idata.constant_data["coords"].shape == (16, 2)
+    assert np.all(np.isfinite(idata.sample_stats["log_joint"].values))
+    assert idata.posterior.attrs["model"] == "static_model"
+
+
+def test_same_seed_same_result(small_problem, small_fit):
+    mdp, demos, _ = small_problem
+    again = fit(
+        policy_recognition.static_model,
+        demos.replace(actions=None),
+        mdp=mdp,
+        num_samples=300,
+        num_warmup=50,
+        num_chains=2,
+        seed=3,
+        progress_bar=False,
+    )
+    np.testing.assert_array_equal(again.posterior["actions"], small_fit.posterior["actions"])
+    other = fit(
+        policy_recognition.static_model,
+        demos.replace(actions=None),
+        mdp=mdp,
+        num_samples=300,
+        num_warmup=50,
+        num_chains=2,
+        seed=4,
+        progress_bar=False,
+    )
+    assert not np.array_equal(other.posterior["actions"], small_fit.posterior["actions"])
+
+
+def test_predictive_policy_shape_and_unvisited_states(small_fit, small_problem):
+    mdp, demos, _ = small_problem
+    pi, sd = predictive_policy(small_fit, return_sd=True)
+    assert pi.shape == (16, 4) and sd.shape == (16, 4)
+    np.testing.assert_allclose(pi.sum(-1), 1.0, rtol=1e-6)
+    steps = policy_recognition.demo_steps(demos.replace(actions=None))
+    informative = np.zeros(16, bool)
+    informative[np.asarray(steps.state)[np.asarray(steps.latent)]] = True
+    # With no informative step a state keeps its prior: uniform mean, Dirichlet(1) sd.
+    for s in np.flatnonzero(~informative):
+        np.testing.assert_allclose(pi[s], 0.25)
+        np.testing.assert_allclose(sd[s], np.sqrt(0.25 * 0.75 / 5))
+
+
+def test_observed_actions_give_the_exact_dirichlet_posterior(small_problem):
+    mdp, demos, _ = small_problem
+    idata = fit(
+        policy_recognition.static_model,
+        demos,
+        mdp=mdp,
+        alpha=0.5,
+        num_samples=20,
+        num_warmup=0,
+        num_chains=1,
+        seed=0,
+        progress_bar=False,
+    )
+    counts = np.zeros((16, 4))
+    np.add.at(counts, (np.asarray(demos.states).ravel(), np.asarray(demos.actions).ravel()), 1)
+    want = (counts + 0.5) / (counts + 0.5).sum(-1, keepdims=True)
+    np.testing.assert_allclose(predictive_policy(idata), want, rtol=1e-6)
+    # Nothing latent: the chain never moves.
+    assert int(idata.sample_stats["num_changed"].values.sum()) == 0
+
+
+def test_partly_missing_actions(small_problem):
+    mdp, demos, _ = small_problem
+    acts = np.asarray(demos.actions).copy()
+    acts[:, ::2] = MISSING_ACTION
+    partial = Trajectories(states=demos.states, actions=acts)
+    idata = fit(
+        policy_recognition.static_model,
+        partial,
+        mdp=mdp,
+        num_samples=50,
+        num_warmup=10,
+        num_chains=1,
+        seed=0,
+        progress_bar=False,
+    )
+    draws = idata.posterior["actions"].values.reshape(50, -1)
+    observed = acts.ravel() != MISSING_ACTION
+    assert np.all(draws[:, observed] == acts.ravel()[observed])
+
+
+def test_summary_table_and_report(small_fit, tmp_path):
+    rows = summary_table(small_fit)
+    names = [r["name"] for r in rows]
+    assert names == ["log_joint", "policy_entropy"]
+    for r in rows:
+        assert np.isfinite(r["r_hat"]) and r["ess_bulk"] > 0
+    text = render_report(small_fit)
+    assert text.startswith("<!doctype html>") and text.count("data:image/png;base64,") >= 5
+    assert "R-hat" in text
+    write_report(small_fit, tmp_path / "r" / "report.html")
+    assert (tmp_path / "r" / "report.html").read_text() == text
+
+
+def test_report_flags_unconverged_chains(small_fit):
+    idata = small_fit.copy()
+    lj = idata.sample_stats["log_joint"].values.copy()
+    lj[1] += 50.0  # the second chain sits elsewhere
+    idata.sample_stats["log_joint"].values[:] = lj
+    row = summary_table(idata)[0]
+    assert row["r_hat"] > 1.01 and any("R-hat" in f for f in row["flags"])
+    assert 'class="flag"' in render_report(idata)
+
+
+def test_netcdf_roundtrip_is_atomic(small_fit, tmp_path, monkeypatch):
+    path = tmp_path / "posterior.nc"
+    save_posterior(small_fit, path)
+    back = load_posterior(path)
+    np.testing.assert_array_equal(back.posterior["actions"], small_fit.posterior["actions"])
+    np.testing.assert_allclose(predictive_policy(back), predictive_policy(small_fit))
+    # An interrupted write leaves the previous file intact and no temporary behind.
+    import arviz
+
+    def boom(self, filename, *args, **kwargs):
+        open(filename, "wb").write(b"partial")
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(arviz.InferenceData, "to_netcdf", boom)
+    with pytest.raises(KeyboardInterrupt):
+        save_posterior(small_fit, path)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["posterior.nc"]
+    np.testing.assert_array_equal(
+        load_posterior(path).posterior["actions"], small_fit.posterior["actions"]
+    )
+
+
+def test_kernel_works_with_plain_numpyro_mcmc_and_arviz(small_problem):
+    import arviz
+
+    mdp, demos, _ = small_problem
+    mcmc = MCMC(
+        CollapsedActionGibbs(policy_recognition.static_model),
+        num_warmup=10,
+        num_samples=30,
+        num_chains=2,
+        chain_method="vectorized",
+        progress_bar=False,
+    )
+    mcmc.run(
+        jax.random.PRNGKey(0), demos.replace(actions=None), mdp=mdp, extra_fields=("log_joint",)
+    )
+    assert mcmc.get_samples()["actions"].shape == (60, demos.states.size)
+    idata = arviz.from_numpyro(mcmc, log_likelihood=False)
+    assert idata.posterior["actions"].shape[:2] == (2, 30)
+
+
+def test_fit_bad_arguments(small_problem):
+    mdp, demos, _ = small_problem
+    model = policy_recognition.static_model
+    with pytest.raises(ValueError, match="num_samples"):
+        fit(model, demos, mdp=mdp, num_samples=0)
+    with pytest.raises(ValueError, match="num_chains"):
+        fit(model, demos, mdp=mdp, num_chains=1.5)
+    with pytest.raises(ValueError, match="betta: not an argument"):
+        fit(model, demos, mdp=mdp, betta=2.0)
+    with pytest.raises(ValueError, match="alpha"):
+        fit(model, demos, mdp=mdp, alpha=-1.0)
+    with pytest.raises(ValueError, match="data: expected a Trajectories"):
+        fit(model, np.zeros((2, 3)), mdp=mdp)
+    with pytest.raises(ValueError, match="demos.states"):
+        fit(model, Trajectories(states=[[0, 99]]), mdp=mdp)
+    with pytest.raises(ValueError, match="mdp: expected a finite MDP"):
+        fit(model, demos, mdp="grid")
+    with pytest.raises(ValueError, match="continuous-state"):
+        fit(model, Trajectories(states=np.zeros((1, 3, 2))), mdp=mdp)
