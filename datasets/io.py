@@ -195,7 +195,7 @@ def _load_csv(path: Path) -> Trajectories:
 
 
 def save_mdp(path: str | os.PathLike, mdp: MDP) -> None:
-    """Write ``mdp`` to ``.npz``: ``transitions`` or ``successors``/``probs``, ``initial``, ``coords``."""
+    """Write ``mdp`` to ``.npz`` (dense or sparse transitions, ``initial``, ``coords``)."""
     arrays = {"initial": np.asarray(mdp.initial)}
     if mdp.is_sparse:
         arrays.update(successors=np.asarray(mdp.successors), probs=np.asarray(mdp.probs))
