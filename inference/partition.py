@@ -1,0 +1,236 @@
+"""One collapsed partition sampler for every CRP-style prior (DESIGN.md, "the one mechanism").
+
+Customers carry additive sufficient statistics ``stats [M, D]``; a table's evidence is
+``log_evidence_fn(table_stats [..., D]) -> [...]`` (vectorised over leading axes), with the
+table's parameters integrated out.  Merging tables adds statistics; splitting subtracts.
+Tables live in ``T`` fixed slots (``T = M`` for the CRP and the ddCRP, ``T = K`` for the
+finite priors); an empty slot has size 0.  Everything runs inside ``lax.scan``.
+
+Updates (one systematic sweep over the customers each):
+
+* labels (finite Dirichlet, Potts, CRP -- Neal 2000, algorithm 3):
+  ``p(z_i = k | ·) ∝ prior_k · exp(E(T_k + x_i) − E(T_k))``, with ``prior_k`` =
+  ``m_k + γ/K`` (finite), ``exp(J · #{j ~ i : z_j = k})`` (Potts), ``m_k`` or ``η`` for the
+  first empty slot (CRP);
+* links (distance-dependent CRP -- Blei & Frazier 2011): remove ``c_i`` (i's table may split
+  into the customers whose links lead to ``i`` and the rest, found by pointer doubling on the
+  link graph), then ``p(c_i = j | ·) ∝ w_ij · exp(Δ_j)`` with
+  ``Δ_j = E(T_i ∪ T_j) − E(T_i) − E(T_j)`` if ``j`` sits at another table, else 0.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+from jax.scipy.special import gammaln
+
+LABELS_FINITE = "finite"
+LABELS_POTTS = "potts"
+LABELS_CRP = "crp"
+LINKS_DDCRP = "ddcrp"
+KINDS = (LABELS_FINITE, LABELS_POTTS, LABELS_CRP, LINKS_DDCRP)
+
+
+class PartitionPrior(NamedTuple):
+    """Array form of a partition prior (``kind`` is static, the rest are arrays).
+
+    * finite: ``weight`` = γ/K;  * CRP: ``weight`` = η;  * Potts: ``weight`` = J and
+      ``candidates [M, D]`` the neighbour lists;  * ddCRP: ``candidates [M, Kn]`` candidate
+      links (-1 padding) with ``candidate_log_weights [M, Kn]``.
+    """
+
+    weight: jax.Array
+    candidates: jax.Array
+    candidate_log_weights: jax.Array
+
+
+class PartitionState(NamedTuple):
+    labels: jax.Array  # [M] table slot of every customer
+    links: jax.Array  # [M] ddCRP links (i itself for the label priors)
+    table_stats: jax.Array  # [T, D]
+    table_sizes: jax.Array  # [T]
+    table_log_evidence: jax.Array  # [T]
+
+
+class PartitionInfo(NamedTuple):
+    num_tables: jax.Array
+
+
+def dirichlet_multinomial_evidence(alpha: jax.Array) -> Callable[[jax.Array], jax.Array]:
+    """``E(n) = log B(α + n) − log B(α)`` for count vectors ``n [..., A]``."""
+    alpha = jnp.asarray(alpha)
+
+    def log_beta(x):
+        return jnp.sum(gammaln(x), -1) - gammaln(jnp.sum(x, -1))
+
+    def log_evidence_fn(counts):
+        return log_beta(alpha + counts) - log_beta(alpha)
+
+    return log_evidence_fn
+
+
+def init(
+    labels: jax.Array, links: jax.Array, stats: jax.Array, num_slots: int, log_evidence_fn
+) -> PartitionState:
+    labels = jnp.asarray(labels, jnp.int32)
+    table_stats = jax.ops.segment_sum(stats, labels, num_slots)
+    sizes = jax.ops.segment_sum(jnp.ones_like(labels), labels, num_slots)
+    return PartitionState(
+        labels, jnp.asarray(links, jnp.int32), table_stats, sizes, log_evidence_fn(table_stats)
+    )
+
+
+def refresh(state: PartitionState, stats: jax.Array, log_evidence_fn) -> PartitionState:
+    """Recompute the table statistics after the customers' statistics changed."""
+    return init(state.labels, state.links, stats, state.table_sizes.shape[0], log_evidence_fn)
+
+
+def _label_prior_logits(kind, prior: PartitionPrior, i, labels, sizes):
+    T = sizes.shape[0]
+    if kind == LABELS_FINITE:
+        return jnp.log(sizes + prior.weight)
+    if kind == LABELS_POTTS:
+        nb = prior.candidates[i]
+        votes = jnp.sum(jax.nn.one_hot(jnp.where(nb >= 0, labels[jnp.clip(nb, 0)], -1), T), 0)
+        return prior.weight * votes
+    # CRP: occupied tables by size, the first empty slot by η, other empty slots never.
+    occupied = sizes > 0
+    first_empty = jnp.argmin(occupied)
+    logits = jnp.where(occupied, jnp.log(jnp.maximum(sizes, 1)), -jnp.inf)
+    return logits.at[first_empty].set(jnp.log(prior.weight))
+
+
+def _label_sweep(kind, rng_key, state, stats, prior, log_evidence_fn):
+    M = stats.shape[0]
+    T = state.table_sizes.shape[0]
+    gumbel = jax.random.gumbel(rng_key, (M, T), stats.dtype)
+
+    def update(carry, inp):
+        labels, ts, sizes, tev = carry
+        i, g = inp
+        x, k_old = stats[i], labels[i]
+        ts = ts.at[k_old].add(-x)
+        sizes = sizes.at[k_old].add(-1)
+        tev = tev.at[k_old].set(log_evidence_fn(ts[k_old]))
+        ev_with = log_evidence_fn(ts + x)  # [T]
+        logits = _label_prior_logits(kind, prior, i, labels, sizes) + ev_with - tev
+        k = jnp.argmax(logits + g).astype(jnp.int32)
+        ts = ts.at[k].add(x)
+        sizes = sizes.at[k].add(1)
+        tev = tev.at[k].set(ev_with[k])
+        return (labels.at[i].set(k), ts, sizes, tev), None
+
+    carry = (state.labels, state.table_stats, state.table_sizes, state.table_log_evidence)
+    (labels, ts, sizes, tev), _ = lax.scan(update, carry, (jnp.arange(M), gumbel))
+    return PartitionState(labels, state.links, ts, sizes, tev)
+
+
+def _doubling_steps(M: int) -> int:
+    return max(1, int(np.ceil(np.log2(max(M, 2)))) + 1)
+
+
+def _link_sweep(rng_key, state, stats, prior, log_evidence_fn):
+    M = stats.shape[0]
+    steps = _doubling_steps(M)
+    cand, cand_lw = prior.candidates, prior.candidate_log_weights
+    gumbel = jax.random.gumbel(rng_key, cand.shape, stats.dtype)
+    idx = jnp.arange(M)
+    ev_empty = log_evidence_fn(jnp.zeros_like(stats[0]))
+
+    def update(carry, inp):
+        labels, links, ts, sizes, tev = carry
+        i, g = inp
+        links = links.at[i].set(i)
+        # Customers whose links lead to i now form i's table (pointer doubling).
+        side, ptr = idx == i, links
+
+        def hop(_, c):
+            h, p = c
+            return h | h[p], p[p]
+
+        side, _ = lax.fori_loop(0, steps, hop, (side, ptr))
+        lab = labels[i]
+        rest = (labels == lab) & ~side
+        split = jnp.any(rest)
+        new_slot = jnp.argmin(sizes > 0).astype(labels.dtype)
+        side_stats = jnp.sum(jnp.where(side[:, None], stats, 0), 0)
+        side_size = jnp.sum(side).astype(sizes.dtype)
+        # Apply the split (a no-op when nothing splits off).
+        target = jnp.where(split, new_slot, lab).astype(labels.dtype)
+        labels = jnp.where(side, target, labels)
+        ts = ts.at[lab].add(jnp.where(split, -side_stats, 0))
+        ts = ts.at[target].set(jnp.where(split, side_stats, ts[target]))
+        sizes = sizes.at[lab].add(jnp.where(split, -side_size, 0))
+        sizes = sizes.at[target].set(jnp.where(split, side_size, sizes[target]))
+        tev = tev.at[lab].set(log_evidence_fn(ts[lab]))
+        tev = tev.at[target].set(log_evidence_fn(ts[target]))
+        # Link proposal weights.
+        lab_i = labels[i]
+        c_i, valid = cand[i], cand[i] >= 0
+        t_j = labels[jnp.clip(c_i, 0)]
+        merged = log_evidence_fn(ts[lab_i] + ts[t_j])
+        delta = jnp.where(t_j == lab_i, 0.0, merged - tev[lab_i] - tev[t_j])
+        logits = jnp.where(valid, cand_lw[i] + delta, -jnp.inf)
+        pick = jnp.argmax(logits + g)
+        j, t_new = c_i[pick], t_j[pick]
+        links = links.at[i].set(j)
+        merge = t_new != lab_i
+        labels = jnp.where(merge & (labels == lab_i), t_new, labels)
+        ts = ts.at[t_new].add(jnp.where(merge, ts[lab_i], 0))
+        ts = ts.at[lab_i].set(jnp.where(merge, 0, ts[lab_i]))
+        sizes = sizes.at[t_new].add(jnp.where(merge, sizes[lab_i], 0))
+        sizes = sizes.at[lab_i].set(jnp.where(merge, 0, sizes[lab_i]))
+        tev = tev.at[t_new].set(jnp.where(merge, merged[pick], tev[t_new]))
+        tev = tev.at[lab_i].set(jnp.where(merge, ev_empty, tev[lab_i]))
+        return (labels, links, ts, sizes, tev), None
+
+    carry = (state.labels, state.links, state.table_stats, state.table_sizes,
+             state.table_log_evidence)
+    (labels, links, ts, sizes, tev), _ = lax.scan(update, carry, (idx, gumbel))
+    return PartitionState(labels, links, ts, sizes, tev)
+
+
+def step(
+    kind: str,
+    rng_key: jax.Array,
+    state: PartitionState,
+    stats: jax.Array,
+    prior: PartitionPrior,
+    log_evidence_fn,
+) -> tuple[PartitionState, PartitionInfo]:
+    """One sweep of the partition block (``kind`` is static: one of :data:`KINDS`)."""
+    if kind == LINKS_DDCRP:
+        new = _link_sweep(rng_key, state, stats, prior, log_evidence_fn)
+    elif kind in (LABELS_FINITE, LABELS_POTTS, LABELS_CRP):
+        new = _label_sweep(kind, rng_key, state, stats, prior, log_evidence_fn)
+    else:
+        raise ValueError(f"kind: expected one of {KINDS}, got {kind!r}")
+    return new, PartitionInfo(jnp.sum(new.table_sizes > 0))
+
+
+def log_prior(kind: str, state: PartitionState, prior: PartitionPrior) -> jax.Array:
+    """Log prior probability of the current partition (Potts: up to a constant)."""
+    sizes = state.table_sizes.astype(prior.candidate_log_weights.dtype)
+    M = state.labels.shape[0]
+    if kind == LABELS_FINITE:
+        K = sizes.shape[0]
+        g = prior.weight * K
+        return gammaln(g) - gammaln(g + M) + jnp.sum(gammaln(sizes + prior.weight)
+                                                     - gammaln(prior.weight))
+    if kind == LABELS_POTTS:
+        nb = prior.candidates
+        zj = jnp.where(nb >= 0, state.labels[jnp.clip(nb, 0)], -1)
+        return 0.5 * prior.weight * jnp.sum(zj == state.labels[:, None])
+    if kind == LABELS_CRP:
+        occ = sizes > 0
+        eta = prior.weight
+        return (jnp.sum(occ) * jnp.log(eta) + gammaln(eta) - gammaln(eta + M)
+                + jnp.sum(jnp.where(occ, gammaln(jnp.maximum(sizes, 1)), 0.0)))
+    lw = prior.candidate_log_weights
+    chosen = jnp.sum(jnp.where(prior.candidates == state.links[:, None], lw, 0.0), -1)
+    return jnp.sum(chosen - jax.nn.logsumexp(lw, axis=-1))

@@ -1,0 +1,227 @@
+"""The generic partition sampler against exact posteriors by enumeration, for every prior."""
+
+import itertools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.special import gammaln, logsumexp
+from stats_helpers import chi_square_pvalue
+
+from behaviorzoo.inference import partition as part
+from behaviorzoo.models import priors
+
+FALSE_ALARM = 1e-3
+ALPHA = np.array([0.6, 0.9, 0.5])
+# Five customers with action counts (the statistic of policy recognition).
+STATS = np.array([[3, 0, 1], [2, 1, 0], [0, 3, 1], [0, 2, 2], [1, 1, 1]], float)
+M = STATS.shape[0]
+
+
+def log_ev(counts):
+    def lb(x):
+        return gammaln(x).sum(-1) - gammaln(x.sum(-1))
+
+    return lb(ALPHA + counts) - lb(ALPHA)
+
+
+def set_partitions(n):
+    """All set partitions of range(n) as canonical label tuples."""
+    out = []
+
+    def rec(i, labels, k):
+        if i == n:
+            out.append(tuple(labels))
+            return
+        for j in range(k + 1):
+            rec(i + 1, labels + [j], max(k, j + 1))
+
+    rec(0, [], 0)
+    return out
+
+
+def canon(z):
+    seen, out = {}, []
+    for v in z:
+        seen.setdefault(int(v), len(seen))
+        out.append(seen[int(v)])
+    return tuple(out)
+
+
+def partition_evidence(z):
+    z = np.asarray(z)
+    return sum(log_ev(STATS[z == k].sum(0)) for k in np.unique(z))
+
+
+def components(links):
+    n = len(links)
+    parent = list(range(n))
+
+    def find(a):
+        while parent[a] != a:
+            a = parent[a]
+        return a
+
+    for i, j in enumerate(links):
+        parent[find(i)] = find(int(j))
+    return canon([find(i) for i in range(n)])
+
+
+def run_chains(kind, prior_arrays, num_slots, init_labels, init_links, num_chains=5000,
+               sweeps=15, seed=0):
+    stats = jnp.asarray(STATS)
+    ev = part.dirichlet_multinomial_evidence(jnp.asarray(ALPHA))
+
+    def one(key):
+        st = part.init(init_labels, init_links, stats, num_slots, ev)
+
+        def body(st, k):
+            return part.step(kind, k, st, stats, prior_arrays, ev)[0], None
+
+        st, _ = jax.lax.scan(body, st, jax.random.split(key, sweeps))
+        return st.labels, st.links, st
+
+    keys = jax.random.split(jax.random.PRNGKey(seed), num_chains)
+    labels, links, states = jax.jit(jax.vmap(one))(keys)
+    return np.asarray(labels), np.asarray(links), states
+
+
+def check(draw_keys, exact):
+    keys = list(exact)
+    probs = np.array([exact[k] for k in keys])
+    index = {k: i for i, k in enumerate(keys)}
+    counts = np.zeros(len(keys))
+    for k in draw_keys:
+        counts[index[k]] += 1
+    p = chi_square_pvalue(counts, probs)
+    assert p > FALSE_ALARM, p
+
+
+def normalise(logp):
+    keys = list(logp)
+    v = np.array([logp[k] for k in keys])
+    return dict(zip(keys, np.exp(v - logsumexp(v)), strict=True))
+
+
+def test_crp_matches_enumeration():
+    eta = 0.8
+    exact = {}
+    for z in set_partitions(M):
+        sizes = np.bincount(z)
+        lp = len(sizes) * np.log(eta) + gammaln(eta) - gammaln(eta + M) + gammaln(sizes).sum()
+        exact[z] = lp + partition_evidence(z)
+    prior = part.PartitionPrior(jnp.asarray(eta), jnp.zeros((M, 1), jnp.int32), jnp.zeros((M, 1)))
+    labels, _, states = run_chains(part.LABELS_CRP, prior, M, jnp.arange(M), jnp.arange(M))
+    check([canon(z) for z in labels], normalise(exact))
+    # The prior's own log_prob agrees with the sampler's log prior and the enumeration.
+    crp = priors.ChineseRestaurantProcess(M, eta)
+    z = (0, 0, 1, 2, 1)
+    sizes = np.bincount(z)
+    want = len(sizes) * np.log(eta) + gammaln(eta) - gammaln(eta + M) + gammaln(sizes).sum()
+    assert float(crp.log_prob(jnp.array(z))) == pytest.approx(want)
+    st = part.init(jnp.array(z), jnp.arange(M), jnp.asarray(STATS), M,
+                   part.dirichlet_multinomial_evidence(jnp.asarray(ALPHA)))
+    assert float(part.log_prior(part.LABELS_CRP, st, prior)) == pytest.approx(want)
+
+
+@pytest.mark.parametrize("K", [2, 3])
+def test_finite_dirichlet_matches_enumeration(K):
+    gamma = 1.5
+    exact = {}
+    for z in itertools.product(range(K), repeat=M):
+        m = np.bincount(z, minlength=K)
+        lp = gammaln(gamma) - gammaln(gamma + M) + np.sum(gammaln(m + gamma / K) - gammaln(gamma / K))
+        exact[z] = lp + partition_evidence(z)
+    prior = part.PartitionPrior(jnp.asarray(gamma / K), jnp.zeros((M, 1), jnp.int32),
+                                jnp.zeros((M, 1)))
+    labels, _, _ = run_chains(part.LABELS_FINITE, prior, K, jnp.zeros(M, jnp.int32), jnp.arange(M))
+    check([tuple(int(v) for v in z) for z in labels], normalise(exact))
+    fdp = priors.FiniteDirichletPartition(M, K, gamma)
+    z = np.array([0, 1, 1, 0, 0]) % K
+    assert float(fdp.log_prob(jnp.asarray(z))) == pytest.approx(exact[tuple(z)] - partition_evidence(z))
+
+
+def test_potts_matches_enumeration():
+    K, J = 2, 0.7
+    nb = priors.grid_neighbours(np.array([[0, 0], [1, 0], [2, 0], [0, 1], [1, 1]], float))
+    edges = {(i, j) for i in range(M) for j in nb[i] if j >= 0 and i < j}
+    exact = {}
+    for z in itertools.product(range(K), repeat=M):
+        exact[z] = J * sum(z[i] == z[j] for i, j in edges) + partition_evidence(z)
+    prior = part.PartitionPrior(jnp.asarray(J), jnp.asarray(nb), jnp.zeros(nb.shape))
+    labels, _, _ = run_chains(part.LABELS_POTTS, prior, K, jnp.zeros(M, jnp.int32), jnp.arange(M))
+    check([tuple(int(v) for v in z) for z in labels], normalise(exact))
+    potts = priors.PottsPartition(K, J, nb)
+    z = jnp.array([0, 0, 1, 1, 0])
+    assert float(potts.log_prob(z)) == pytest.approx(
+        J * sum(int(z[i] == z[j]) for i, j in edges))
+
+
+@pytest.mark.parametrize("decay", [priors.ExponentialDecay(1.5), priors.WindowDecay(1.0),
+                                   priors.LogisticDecay(1.0, 0.5)], ids=repr)
+def test_ddcrp_matches_enumeration_over_link_vectors(decay):
+    coords = np.array([[0, 0], [1, 0], [2, 0], [0, 1], [1, 1]], float)
+    dist = np.sqrt(((coords[:, None] - coords[None]) ** 2).sum(-1))
+    ddcrp = priors.DistanceDependentCRP(0.9, decay, dist)
+    logw = np.asarray(ddcrp.log_weights)
+    exact = {}
+    for links in itertools.product(range(M), repeat=M):
+        lw = sum(logw[i, j] for i, j in enumerate(links))
+        if not np.isfinite(lw):
+            continue
+        z = components(links)
+        lp = lw - logsumexp(logw, axis=1).sum() + partition_evidence(z)
+        exact[z] = np.logaddexp(exact.get(z, -np.inf), lp)
+    # Dense candidate lists (every customer) and sparse ones (finite weights only).
+    dense = part.PartitionPrior(jnp.asarray(0.0), jnp.tile(jnp.arange(M), (M, 1)), jnp.asarray(logw))
+    idx, w = ddcrp.neighbour_lists()
+    sparse = part.PartitionPrior(jnp.asarray(0.0), jnp.asarray(idx), jnp.asarray(w))
+    for prior in (dense, sparse):
+        labels, links, _ = run_chains(part.LINKS_DDCRP, prior, M, jnp.arange(M), jnp.arange(M))
+        # Labels stay consistent with the links (tables = components of the link graph).
+        for lab, lk in zip(labels[:200], links[:200], strict=True):
+            assert canon(lab) == components(lk)
+        check([canon(z) for z in labels], normalise(exact))
+    st = part.init(jnp.array([0, 0, 2, 0, 2]), jnp.array([1, 0, 4, 0, 2]), jnp.asarray(STATS), M,
+                   part.dirichlet_multinomial_evidence(jnp.asarray(ALPHA)))
+    want = float(ddcrp.log_prob(jnp.array([1, 0, 4, 0, 2])))
+    if np.isfinite(want):
+        assert float(part.log_prior(part.LINKS_DDCRP, st, dense)) == pytest.approx(want)
+
+
+def test_link_components_and_canonical_labels():
+    links = jnp.array([1, 2, 0, 3, 3, 4, 7, 6])
+    z = np.asarray(priors.link_components(links))
+    assert canon(z) == (0, 0, 0, 1, 1, 1, 2, 2)
+    np.testing.assert_array_equal(priors.canonical_labels(jnp.array([4, 4, 1, 9, 1]), 10),
+                                  [0, 0, 1, 2, 1])
+    np.testing.assert_array_equal(priors.canonical_labels(jnp.array([3, 0, 3, 1])), [0, 1, 0, 2])
+    assert int(priors.num_tables(jnp.array([4, 4, 1, 9, 1]), 10)) == 3
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        lk = rng.integers(0, 12, 12)
+        assert canon(np.asarray(priors.link_components(jnp.asarray(lk)))) == components(lk)
+
+
+@pytest.mark.parametrize(
+    "make, match",
+    [
+        (lambda: priors.ExponentialDecay(0.0), "scale"),
+        (lambda: priors.WindowDecay(-1), "width"),
+        (lambda: priors.LogisticDecay(1.0, 0.0), "width"),
+        (lambda: priors.DistanceDependentCRP(1.0, priors.ExponentialDecay(1), np.ones((3, 2))),
+         "distances"),
+        (lambda: priors.DistanceDependentCRP(1.0, priors.ExponentialDecay(1), -np.ones((2, 2))),
+         "non-negative"),
+        (lambda: priors.DistanceDependentCRP(0.0, priors.ExponentialDecay(1), np.ones((2, 2))),
+         "self_weight"),
+        (lambda: priors.DistanceDependentCRP(1.0, "exp", np.ones((2, 2))), "decay"),
+        (lambda: priors.FiniteDirichletPartition(4, 0), "num_clusters"),
+        (lambda: priors.ChineseRestaurantProcess(4, -1.0), "concentration"),
+        (lambda: priors.PottsPartition(2, -1.0, np.zeros((3, 1), int)), "coupling"),
+    ],
+)
+def test_prior_bad_arguments(make, match):
+    with pytest.raises(ValueError, match=match):
+        make()
