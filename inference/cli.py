@@ -130,7 +130,7 @@ def cmd_report(args) -> None:
 
 
 def cmd_demo(args) -> None:
-    args.model, args.data, args.mdp, args.set = "static", "circular-grid", None, []
+    args.model, args.data, args.mdp, args.set = "ddcrp", "circular-grid", None, []
     cmd_fit(args)
 
 
@@ -159,7 +159,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("posterior")
     r.add_argument("--out", required=True)
     r.set_defaults(fn=cmd_report)
-    d = sub.add_parser("demo", help="fit the static model on the bundled circular-grid data")
+    d = sub.add_parser("demo", help="fit the ddCRP model on the bundled circular-grid data")
     sampling(d, out_default="out/demo")
     d.set_defaults(fn=cmd_demo)
     return p

@@ -27,7 +27,10 @@ _DIMS = {
     "actions": ["step"],
     "states": ["trajectory", "time"],
     "mask": ["trajectory", "time"],
-    "parent_index": ["step"],
+    "customer_index": ["step"],
+    "partition": ["customer"],
+    "links": ["customer"],
+    "customer_coords": ["customer", "coord"],
     "latent_mask": ["step"],
     "counted_mask": ["step"],
     "observed_actions": ["step"],
@@ -112,6 +115,20 @@ def summary_table(idata) -> list[dict[str, Any]]:
     for group, name in label_invariant_variables(idata):
         values = getattr(idata, group)[name].values
         finite = np.all(np.isfinite(values))
+        if finite and np.ptp(values) == 0:
+            rows.append(
+                {
+                    "name": name,
+                    "mean": float(values.flat[0]),
+                    "sd": 0.0,
+                    "r_hat": float("nan"),
+                    "ess_bulk": float("nan"),
+                    "ess_tail": float("nan"),
+                    "flags": [],
+                    "note": "constant",
+                }
+            )
+            continue
         if num_chains > 1 and finite:
             r_hat = float(az.rhat(values))
         else:

@@ -18,7 +18,7 @@ import numpyro.distributions as dist
 from numpyro import handlers
 from numpyro.infer.mcmc import MCMCKernel
 
-from . import gibbs
+from . import gibbs, partition
 
 DIRICHLET_CATEGORICAL = "dirichlet-categorical"
 
@@ -67,6 +67,8 @@ class ActionModelInfo(NamedTuple):
     parent: str  # name of the Dirichlet site integrated out
     observed_actions: jax.Array  # [N] observed values (0 where latent)
     observed_mask: jax.Array  # [N]
+    customer: jax.Array  # [N] customer of every step
+    partition: str | None  # name of the partition site (None: one row per customer)
 
 
 def action_problem(model, model_args, model_kwargs) -> tuple[gibbs.ActionProblem, ActionModelInfo]:
@@ -91,7 +93,10 @@ def action_problem(model, model_args, model_kwargs) -> tuple[gibbs.ActionProblem
         parent["fn"].concentration, parent["fn"].batch_shape + parent["fn"].event_shape
     )
     num_actions = concentration.shape[-1]
-    parent_index = jnp.asarray(site["infer"]["parent_index"], jnp.int32)
+    customer = jnp.asarray(site["infer"]["customer"], jnp.int32)
+    partition_site = site["infer"].get("partition")
+    # With a partition the row of a step is its customer's table, re-read every sweep.
+    parent_index = customer
     (num_steps,) = site["fn"].batch_shape
     latent = _site_mask(site)
     plate_names = {f.name for f in site["cond_indep_stack"]}
@@ -126,7 +131,10 @@ def action_problem(model, model_args, model_kwargs) -> tuple[gibbs.ActionProblem
         counted=latent | observed_mask,
         concentration=concentration,
     )
-    return problem, ActionModelInfo(latent_name, parent_name, observed_actions, observed_mask)
+    info = ActionModelInfo(
+        latent_name, parent_name, observed_actions, observed_mask, customer, partition_site
+    )
+    return problem, info
 
 
 class CollapsedActionMCMCState(NamedTuple):
@@ -205,9 +213,199 @@ class CollapsedActionGibbs(MCMCKernel):
         )
 
 
+def partition_prior_arrays(fn) -> tuple[str, partition.PartitionPrior, int]:
+    """The sampler kind, the array form and the table capacity of a partition prior.
+
+    Priors are recognised by duck typing on their class name (inference never imports
+    ``models``): ``FiniteDirichletPartition``, ``PottsPartition``,
+    ``ChineseRestaurantProcess`` and ``DistanceDependentCRP``.
+    """
+    name = type(fn).__name__
+    M = fn.num_customers
+    none_idx = jnp.zeros((M, 1), jnp.int32)
+    none_w = jnp.zeros((M, 1))
+    if name == "FiniteDirichletPartition":
+        w = jnp.asarray(fn.concentration / fn.num_clusters)
+        return partition.LABELS_FINITE, partition.PartitionPrior(w, none_idx, none_w), fn.num_slots
+    if name == "PottsPartition":
+        prior = partition.PartitionPrior(jnp.asarray(fn.coupling), fn.neighbours, none_w)
+        return partition.LABELS_POTTS, prior, fn.num_slots
+    if name == "ChineseRestaurantProcess":
+        prior = partition.PartitionPrior(jnp.asarray(fn.concentration), none_idx, none_w)
+        return partition.LABELS_CRP, prior, M
+    if name == "DistanceDependentCRP":
+        if fn.decay.support is not None:
+            idx, w = fn.neighbour_lists()  # sparse candidates: finite-support decay
+            prior = partition.PartitionPrior(jnp.asarray(0.0), jnp.asarray(idx), jnp.asarray(w))
+        else:
+            prior = partition.PartitionPrior(
+                jnp.asarray(0.0), jnp.tile(jnp.arange(M, dtype=jnp.int32), (M, 1)), fn.log_weights
+            )
+        return partition.LINKS_DDCRP, prior, M
+    raise ValueError(
+        f"model: the partition prior {name} has no sampler; expected FiniteDirichletPartition, "
+        "PottsPartition, ChineseRestaurantProcess or DistanceDependentCRP"
+    )
+
+
+class PartitionMCMCState(NamedTuple):
+    z: dict  # actions, partition (canonical labels), num_tables, links
+    partition: partition.PartitionState
+    log_joint: jax.Array
+    num_changed: jax.Array
+    num_tables: jax.Array
+    problem: gibbs.ActionProblem
+    prior: partition.PartitionPrior
+    customer: jax.Array
+    rng_key: jax.Array
+
+
+class PartitionActionGibbs(MCMCKernel):
+    """``numpyro.infer.MCMC`` kernel: a collapsed partition block and a latent-action block.
+
+    Each iteration: (1) customers' action counts from the current actions; one sweep of the
+    partition sampler of :mod:`behaviorzoo.inference.partition` for the model's prior;
+    (2) one collapsed sweep over the latent actions with each step's policy row set to its
+    customer's table.  The local policies are integrated out throughout.
+    """
+
+    sample_field = "z"
+
+    def __init__(self, model):
+        self._model = model
+        self.kind = None
+        self.num_slots = None
+        self.site_names = None
+
+    @property
+    def model(self):
+        return self._model
+
+    def _setup(self, model_args, model_kwargs):
+        problem, info = action_problem(self._model, model_args, model_kwargs)
+        tr = trace_model(self._model, model_args, model_kwargs)
+        fn = tr[info.partition]["fn"]
+        kind, prior, num_slots = partition_prior_arrays(fn)
+        conc = problem.concentration
+        self.kind, self.num_slots = kind, num_slots
+        self.site_names = (info.site, info.partition)
+        self.num_customers = fn.num_customers
+        self.prior_spec = {"prior": type(fn).__name__}
+        if kind == partition.LINKS_DDCRP:
+            self.prior_spec.update(decay=fn.decay.spec(), self_weight=fn.self_weight)
+        return problem, info, prior, conc
+
+    def _evidence(self, problem):
+        return partition.dirichlet_multinomial_evidence(problem.concentration[0])
+
+    def _customer_stats(self, problem, customer, actions):
+        A = problem.concentration.shape[1]
+        onehot = jax.nn.one_hot(actions, A, dtype=problem.concentration.dtype)
+        return jax.ops.segment_sum(onehot * problem.counted[:, None], customer, self.num_customers)
+
+    def _output(self, pst, actions):
+        out = {
+            self.site_names[0]: actions,
+            "partition": _canonical(pst.labels, self.num_slots),
+            "num_tables": jnp.sum(pst.table_sizes > 0),
+        }
+        if self.kind == partition.LINKS_DDCRP:
+            out["links"] = pst.links
+        return out
+
+    def init(self, rng_key, num_warmup, init_params, model_args, model_kwargs):
+        problem, info, prior, _ = self._setup(model_args, model_kwargs)
+        M, T = self.num_customers, self.num_slots
+        ev = self._evidence(problem)
+
+        def one(key):
+            k_a, k_z, k_next = jax.random.split(key, 3)
+            actions = gibbs.initial_actions(k_a, problem, info.observed_actions)
+            if self.kind == partition.LABELS_FINITE or self.kind == partition.LABELS_POTTS:
+                labels = jax.random.randint(k_z, (M,), 0, T).astype(jnp.int32)
+            else:
+                labels = jnp.arange(M, dtype=jnp.int32)  # every customer alone
+            stats = self._customer_stats(problem, info.customer, actions)
+            pst = partition.init(labels, jnp.arange(M, dtype=jnp.int32), stats, T, ev)
+            aprob = problem._replace(parent_index=labels[info.customer])
+            lj = gibbs.collapsed_log_joint(aprob, actions) + partition.log_prior(
+                self.kind, pst, prior
+            )
+            return PartitionMCMCState(
+                self._output(pst, actions),
+                pst,
+                lj,
+                jnp.array(0),
+                jnp.sum(pst.table_sizes > 0),
+                problem,
+                prior,
+                info.customer,
+                k_next,
+            )
+
+        self._vectorized = jnp.ndim(rng_key) > 1
+        return jax.vmap(one)(rng_key) if self._vectorized else one(rng_key)
+
+    def _sample_one(self, state):
+        key, k_z, k_a = jax.random.split(state.rng_key, 3)
+        problem, ev = state.problem, self._evidence(state.problem)
+        actions = state.z[self.site_names[0]]
+        stats = self._customer_stats(problem, state.customer, actions)
+        pst = partition.refresh(state.partition, stats, ev)
+        pst, pinfo = partition.step(self.kind, k_z, pst, stats, state.prior, ev)
+        aprob = problem._replace(parent_index=pst.labels[state.customer])
+        ast, ainfo = gibbs.step(k_a, gibbs.init(aprob, actions), aprob)
+        log_joint = ast.log_joint + partition.log_prior(self.kind, pst, state.prior)
+        return PartitionMCMCState(
+            self._output(pst, ast.actions),
+            pst,
+            log_joint,
+            ainfo.num_changed,
+            pinfo.num_tables,
+            problem,
+            state.prior,
+            state.customer,
+            key,
+        )
+
+    def sample(self, state, model_args, model_kwargs):
+        if getattr(self, "_vectorized", False):
+            return jax.vmap(self._sample_one)(state)
+        return self._sample_one(state)
+
+    def postprocess_fn(self, model_args, model_kwargs):
+        return lambda z: z
+
+    def get_diagnostics_str(self, state):
+        return (
+            f"log joint {float(jnp.mean(state.log_joint)):.1f}, "
+            f"tables {float(jnp.mean(state.num_tables)):.1f}"
+        )
+
+
+def _canonical(labels, num_slots):
+    M = labels.shape[0]
+    first = jnp.full(num_slots, M).at[labels].min(jnp.arange(M))
+    is_first = first[labels] == jnp.arange(M)
+    rank = jnp.cumsum(is_first) - 1
+    return rank[first[labels]].astype(jnp.int32)
+
+
+def _has_partition(model, model_args, model_kwargs) -> bool:
+    tr = trace_model(model, model_args, model_kwargs)
+    return any(
+        s["type"] == "sample"
+        and s["infer"].get("collapsed") == DIRICHLET_CATEGORICAL
+        and s["infer"].get("partition") is not None
+        for s in tr.values()
+    )
+
+
 def kernel_for(model, model_args, model_kwargs) -> tuple[MCMCKernel, tuple[str, ...]]:
     """The kernel that belongs to ``model`` (read from its trace) and its extra fields."""
     if has_collapsed_actions(model, model_args, model_kwargs):
+        if _has_partition(model, model_args, model_kwargs):
+            return PartitionActionGibbs(model), ("log_joint", "num_changed")
         return CollapsedActionGibbs(model), ("log_joint", "num_changed")
     raise ValueError(
         f"model: {getattr(model, '__name__', model)!r} declares no site that a behaviorzoo "
@@ -217,13 +415,14 @@ def kernel_for(model, model_args, model_kwargs) -> tuple[MCMCKernel, tuple[str, 
 
 def model_constant_data(kernel: MCMCKernel, model_args, model_kwargs) -> dict[str, Any]:
     """Arrays describing the sampled problem, for ``constant_data`` and predictions."""
-    if isinstance(kernel, CollapsedActionGibbs):
+    if isinstance(kernel, CollapsedActionGibbs | PartitionActionGibbs):
         problem, info = action_problem(kernel.model, model_args, model_kwargs)
-        return {
-            "parent_index": problem.parent_index,
+        out = {
+            "customer_index": info.customer,
             "latent_mask": problem.latent,
             "counted_mask": problem.counted,
             "observed_actions": info.observed_actions,
             "concentration": problem.concentration,
         }
+        return out
     raise ValueError(f"kernel: unknown kernel {type(kernel).__name__}")

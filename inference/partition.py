@@ -189,8 +189,13 @@ def _link_sweep(rng_key, state, stats, prior, log_evidence_fn):
         tev = tev.at[lab_i].set(jnp.where(merge, ev_empty, tev[lab_i]))
         return (labels, links, ts, sizes, tev), None
 
-    carry = (state.labels, state.links, state.table_stats, state.table_sizes,
-             state.table_log_evidence)
+    carry = (
+        state.labels,
+        state.links,
+        state.table_stats,
+        state.table_sizes,
+        state.table_log_evidence,
+    )
     (labels, links, ts, sizes, tev), _ = lax.scan(update, carry, (idx, gumbel))
     return PartitionState(labels, links, ts, sizes, tev)
 
@@ -220,8 +225,11 @@ def log_prior(kind: str, state: PartitionState, prior: PartitionPrior) -> jax.Ar
     if kind == LABELS_FINITE:
         K = sizes.shape[0]
         g = prior.weight * K
-        return gammaln(g) - gammaln(g + M) + jnp.sum(gammaln(sizes + prior.weight)
-                                                     - gammaln(prior.weight))
+        return (
+            gammaln(g)
+            - gammaln(g + M)
+            + jnp.sum(gammaln(sizes + prior.weight) - gammaln(prior.weight))
+        )
     if kind == LABELS_POTTS:
         nb = prior.candidates
         zj = jnp.where(nb >= 0, state.labels[jnp.clip(nb, 0)], -1)
@@ -229,8 +237,12 @@ def log_prior(kind: str, state: PartitionState, prior: PartitionPrior) -> jax.Ar
     if kind == LABELS_CRP:
         occ = sizes > 0
         eta = prior.weight
-        return (jnp.sum(occ) * jnp.log(eta) + gammaln(eta) - gammaln(eta + M)
-                + jnp.sum(jnp.where(occ, gammaln(jnp.maximum(sizes, 1)), 0.0)))
+        return (
+            jnp.sum(occ) * jnp.log(eta)
+            + gammaln(eta)
+            - gammaln(eta + M)
+            + jnp.sum(jnp.where(occ, gammaln(jnp.maximum(sizes, 1)), 0.0))
+        )
     lw = prior.candidate_log_weights
     chosen = jnp.sum(jnp.where(prior.candidates == state.links[:, None], lw, 0.0), -1)
     return jnp.sum(chosen - jax.nn.logsumexp(lw, axis=-1))

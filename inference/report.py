@@ -15,7 +15,7 @@ import numpy as np
 from behaviorzoo.datasets.io import atomic_path
 
 from . import diagnostics
-from .runner import predictive_policy
+from .runner import coclustering, predictive_policy, representative_partition
 
 
 def _pyplot():
@@ -114,6 +114,48 @@ def policy_figure(policy: np.ndarray, sd: np.ndarray, coords, displacement, visi
     return fig
 
 
+def partition_figure(idata, coords):
+    """Partition map (best draw), boundary probability, co-clustering, number of tables."""
+    plt = _pyplot()
+    z = representative_partition(idata)
+    co = coclustering(idata)
+    M = len(z)
+    fig, axes = plt.subplots(1, 4, figsize=(21, 5))
+    grid = coords is not None and coords.shape[0] == M and coords.shape[1] == 2
+    if grid:
+        x, y = coords[:, 0], coords[:, 1]
+        spacing = np.min(np.diff(np.unique(x))) if len(np.unique(x)) > 1 else 1.0
+        size = (260.0 / max(np.ptp(x) / spacing + 1, 1)) ** 2
+        # Shuffle colours so that neighbouring tables differ.
+        colours = np.random.default_rng(0).permutation(max(z.max() + 1, 1))[z]
+        axes[0].scatter(x, y, c=colours, cmap="tab20", marker="s", s=size, linewidths=0)
+        axes[0].set_aspect("equal")
+        d = np.sqrt(((coords[:, None] - coords[None]) ** 2).sum(-1))
+        adj = (d <= spacing * 1.01) & ~np.eye(M, dtype=bool)
+        boundary = np.where(adj, 1 - co, 0).sum(1) / np.maximum(adj.sum(1), 1)
+        sc = axes[1].scatter(
+            x, y, c=boundary, cmap="magma", marker="s", s=size, linewidths=0, vmin=0, vmax=1
+        )
+        fig.colorbar(sc, ax=axes[1], shrink=0.85)
+        axes[1].set_aspect("equal")
+    else:
+        axes[0].plot(z, ".")
+        axes[0].set(xlabel="customer", ylabel="table")
+        axes[1].axis("off")
+    axes[0].set_title(f"partition of the best draw ({z.max() + 1} tables)")
+    axes[1].set_title("P(a neighbour sits at another table)")
+    order = np.argsort(z, kind="stable")
+    im = axes[2].imshow(
+        co[np.ix_(order, order)], cmap="Blues", vmin=0, vmax=1, interpolation="nearest"
+    )
+    fig.colorbar(im, ax=axes[2], shrink=0.85)
+    axes[2].set_title("co-clustering P(z_i = z_j), sorted by the best draw")
+    nt = idata.posterior["num_tables"].values.ravel()
+    axes[3].hist(nt, bins=np.arange(nt.min(), nt.max() + 2) - 0.5, color="0.4")
+    axes[3].set(title="posterior of the number of tables", xlabel="tables")
+    return fig
+
+
 def _table_html(rows: list[dict[str, Any]]) -> str:
     head = (
         "<tr><th>quantity</th><th>mean</th><th>sd</th><th>R-hat</th><th>ESS bulk</th>"
@@ -126,7 +168,7 @@ def _table_html(rows: list[dict[str, Any]]) -> str:
             f"<tr{cls}><td>{html.escape(r['name'])}</td><td>{r['mean']:.4g}</td>"
             f"<td>{r['sd']:.3g}</td><td>{r['r_hat']:.4f}</td><td>{r['ess_bulk']:.0f}</td>"
             f"<td>{r['ess_tail']:.0f}</td>"
-            f"<td>{html.escape('; '.join(r['flags']) or 'ok')}</td></tr>"
+            f"<td>{html.escape('; '.join(r['flags']) or r.get('note', 'ok'))}</td></tr>"
         )
     return f"<table>{head}{''.join(body)}</table>"
 
@@ -177,8 +219,13 @@ def render_report(idata, *, title: str = "behaviorzoo posterior report") -> str:
         f"{diagnostics.MIN_ESS_PER_CHAIN} per chain.</p>",
         "<h2>Posterior predictive policy</h2>",
         _img("policy", policy_figure(policy, sd, coords, disp, visits)),
-        "<h2>Traces and ranks</h2>",
     ]
+    if "partition" in posterior:
+        parts += [
+            "<h2>Partition (the learned state representation)</h2>",
+            _img("partition", partition_figure(idata, coords)),
+        ]
+    parts.append("<h2>Traces and ranks</h2>")
     for group, name in diagnostics.label_invariant_variables(idata):
         parts.append(f"<h3>{html.escape(name)}</h3>")
         parts.append(_img(f"trace {name}", diagnostics.plot_trace(idata, name, group)))

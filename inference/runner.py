@@ -110,8 +110,22 @@ def fit(
     }
     # Label-invariant per-draw summary for convergence checks.
     posterior["policy_entropy"] = np.asarray(
-        _draw_statistics(posterior["actions"], constant)["entropy"]
+        _draw_statistics(posterior["actions"], constant, posterior.get("partition"))["entropy"]
     )
+    if hasattr(kernel, "prior_spec"):
+        import json
+
+        attrs_spec = json.dumps(kernel.prior_spec)
+    else:
+        attrs_spec = "{}"
+    if data.is_continuous:
+        flat = np.asarray(data.states).reshape(-1, data.states.shape[-1])
+        counted = np.asarray(constant["counted_mask"])
+        cust = np.asarray(constant["customer_index"])
+        num_customers = int(posterior["partition"].shape[-1]) if "partition" in posterior else 0
+        coords = np.zeros((num_customers, flat.shape[1]), flat.dtype)
+        coords[cust[counted]] = flat[counted]
+        constant["customer_coords"] = coords
     mdp = model_kwargs.get("mdp")
     if isinstance(mdp, MDP):
         constant["num_states"] = np.asarray(mdp.num_states)
@@ -125,6 +139,7 @@ def fit(
         "seed": int(seed),
         "num_warmup": num_warmup,
         "thinning": thinning,
+        "prior_spec": attrs_spec,
         "model_kwargs": repr(
             {k: v for k, v in model_kwargs.items() if isinstance(v, int | float | str)}
         ),
@@ -148,65 +163,163 @@ def _observed_data(data: Trajectories) -> dict[str, np.ndarray]:
 def _problem_from_constants(constant) -> gibbs.ActionProblem:
     c = {
         k: jnp.asarray(np.asarray(constant[k]))
-        for k in ("parent_index", "latent_mask", "counted_mask", "concentration")
+        for k in ("customer_index", "latent_mask", "counted_mask", "concentration")
     }
-    log_lik = jnp.zeros((c["parent_index"].shape[0], c["concentration"].shape[1]))
+    log_lik = jnp.zeros((c["customer_index"].shape[0], c["concentration"].shape[1]))
     return gibbs.ActionProblem(
-        c["parent_index"], log_lik, c["latent_mask"], c["counted_mask"], c["concentration"]
+        c["customer_index"], log_lik, c["latent_mask"], c["counted_mask"], c["concentration"]
     )
 
 
-def _draw_statistics(actions: np.ndarray, constant) -> dict[str, jax.Array]:
-    """Per-draw mean policy entropy and running moments of the policy over draws.
+def _draw_statistics(actions: np.ndarray, constant, partition=None) -> dict[str, jax.Array]:
+    """Per-draw mean policy entropy and moments of every customer's policy over draws.
 
-    For each draw ``a``, ``θ | a ~ Π_p Dir(α_p + φ_p(a))``; the predictive mean is the
-    average of ``E[θ | a]`` and the posterior variance follows from the law of total
-    variance: ``Var θ = E[Var(θ | a)] + Var(E[θ | a])``.
+    For each draw (actions ``a`` and, for partition models, tables ``z``),
+    ``θ_k | a, z ~ Dir(α + φ_k)`` for every table ``k``; a customer's policy is its table's.
+    The predictive mean averages ``E[θ_{z(i)} | a, z]`` over draws and the posterior variance
+    follows from the law of total variance, ``Var θ = E[Var(θ | a, z)] + Var(E[θ | a, z])``.
+    Without a partition every customer is its own row.
     """
     problem = _problem_from_constants(constant)
     lead = actions.shape[:-1]
     flat = jnp.asarray(actions.reshape((-1, actions.shape[-1])), jnp.int32)
-    visited = jnp.asarray(np.asarray(constant["counted_mask"]))
-    row_visited = (
-        jax.ops.segment_max(
-            visited.astype(jnp.int32), problem.parent_index, problem.concentration.shape[0]
-        )
-        > 0
-    )
+    customer = problem.parent_index
+    num_rows = problem.concentration.shape[0]
+    if partition is None:
+        num_customers = num_rows
+        z_flat = jnp.broadcast_to(jnp.arange(num_rows), (flat.shape[0], num_rows))
+    else:
+        num_customers = partition.shape[-1]
+        z_flat = jnp.asarray(partition.reshape((-1, num_customers)), jnp.int32)
+    visited = jax.ops.segment_max(problem.counted.astype(jnp.int32), customer, num_customers) > 0
 
-    def body(carry, a):
+    def body(carry, inp):
         s1, s2, var = carry
-        counts = gibbs.action_counts(problem, a)
+        a, z = inp
+        counts = gibbs.action_counts(problem._replace(parent_index=z[customer]), a)
         post = counts + problem.concentration
         total = jnp.sum(post, -1, keepdims=True)
-        mean = post / total
+        mean_rows = post / total
+        mean = mean_rows[z]  # [customers, A]
         ent = -jnp.sum(mean * jnp.log(mean), -1)
-        ent = jnp.sum(jnp.where(row_visited, ent, 0.0)) / jnp.maximum(row_visited.sum(), 1)
-        dir_var = mean * (1 - mean) / (total + 1)
+        ent = jnp.sum(jnp.where(visited, ent, 0.0)) / jnp.maximum(visited.sum(), 1)
+        dir_var = mean * (1 - mean) / (total[z] + 1)
         return (s1 + mean, s2 + mean**2, var + dir_var), ent
 
-    zeros = jnp.zeros_like(problem.concentration)
-    (s1, s2, var), ent = lax.scan(body, (zeros, zeros, zeros), flat)
+    zeros = jnp.zeros((num_customers, problem.concentration.shape[1]), problem.concentration.dtype)
+    (s1, s2, var), ent = lax.scan(body, (zeros, zeros, zeros), (flat, z_flat))
     n = flat.shape[0]
     mean = s1 / n
     total_var = var / n + jnp.maximum(s2 / n - mean**2, 0.0)
     return {"entropy": ent.reshape(lead), "mean": mean, "sd": jnp.sqrt(total_var)}
 
 
-def predictive_policy(idata, *, return_sd: bool = False):
-    """Posterior predictive policy ``π̂(a|s)`` ``[S, A]`` from an ``InferenceData``.
+def _partition_draws(idata):
+    return idata.posterior["partition"].values if "partition" in idata.posterior else None
 
-    For the static model (thesis §4.1),
-    ``π̂(a|s) = E[(φ_{s,a} + α) / (n_s + Σ_a α)]`` over the posterior draws of the latent
-    actions (Rao-Blackwellised: the Dirichlet draws are integrated out exactly); at an
-    unvisited state it is the prior mean ``α / Σα``.
+
+def predictive_policy(idata, *, query_points=None, return_sd: bool = False):
+    """Posterior predictive policy ``π̂(a|s)`` from an ``InferenceData``.
+
+    * Finite MDPs: ``[S, A]``.  For the static model (thesis §4.1),
+      ``π̂(a|s) = E[(φ_{s,a} + α) / (n_s + Σ_a α)]``; for the partition models the counts
+      are those of the state's table.  Rao-Blackwellised over the draws (the Dirichlet
+      policies are integrated out exactly); an unvisited state of the static model keeps
+      the prior mean ``α / Σα``.
+    * Continuous ddCRP: ``[M, A]`` at the data points, or, with ``query_points [Q, d]``, the
+      ddCRP predictive (MODELS.md 5.2): a virtual customer at ``s*`` links to data point
+      ``j`` with weight ``f(d(s*, s_j))`` or to itself with weight ``η`` (then the policy is
+      uniform), and the linked table's posterior-mean policy is averaged over draws.
 
     Args:
       idata: the result of :func:`fit` (or one loaded with ``load_posterior``).
+      query_points: ``[Q, d]`` points (continuous ddCRP only).
       return_sd: also return the posterior standard deviation of ``π(a|s)``.
     """
     if "actions" not in idata.posterior:
         raise ValueError("idata: expected a posterior with an 'actions' variable (from fit)")
-    stats = _draw_statistics(idata.posterior["actions"].values, idata.constant_data)
+    cd = idata.constant_data
+    partition = _partition_draws(idata)
+    if query_points is not None:
+        return _ddcrp_query_policy(idata, np.asarray(query_points), return_sd)
+    stats = _draw_statistics(idata.posterior["actions"].values, cd, partition)
     mean = np.asarray(stats["mean"])
     return (mean, np.asarray(stats["sd"])) if return_sd else mean
+
+
+def _ddcrp_query_policy(idata, query_points, return_sd):
+    import json
+
+    from .decay import decay_from_spec
+
+    cd = idata.constant_data
+    spec = json.loads(idata.posterior.attrs.get("prior_spec", "{}"))
+    if spec.get("prior") != "DistanceDependentCRP" or "customer_coords" not in cd:
+        raise ValueError(
+            "query_points: predictions at new points need a continuous ddCRP posterior "
+            f"(got prior {spec.get('prior')!r})"
+        )
+    coords = np.asarray(cd["customer_coords"].values)
+    if query_points.ndim != 2 or query_points.shape[1] != coords.shape[1]:
+        raise ValueError(
+            f"query_points: expected shape [Q, {coords.shape[1]}], got {query_points.shape}"
+        )
+    decay = decay_from_spec(spec["decay"])
+    eta = float(spec["self_weight"])
+    d = np.sqrt(((query_points[:, None, :] - coords[None, :, :]) ** 2).sum(-1))
+    log_w = np.concatenate(
+        [
+            np.full((len(query_points), 1), np.log(eta)),
+            np.asarray(decay.log_weight(jnp.asarray(d))),
+        ],
+        axis=1,
+    )
+    w = np.exp(log_w - log_w.max(1, keepdims=True))
+    w /= w.sum(1, keepdims=True)  # [Q, 1 + M]: self, then data points
+    partition = _partition_draws(idata)
+    actions = idata.posterior["actions"].values
+    problem = _problem_from_constants(cd)
+    A = problem.concentration.shape[1]
+    flat_a = jnp.asarray(actions.reshape((-1, actions.shape[-1])), jnp.int32)
+    flat_z = jnp.asarray(partition.reshape((-1, partition.shape[-1])), jnp.int32)
+    wj = jnp.asarray(w)
+
+    def body(carry, inp):
+        s1, s2 = carry
+        a, z = inp
+        counts = gibbs.action_counts(problem._replace(parent_index=z[problem.parent_index]), a)
+        post = counts + problem.concentration
+        at_points = (post / post.sum(-1, keepdims=True))[z]  # [M, A]
+        pred = wj[:, :1] / A + wj[:, 1:] @ at_points
+        return (s1 + pred, s2 + pred**2), None
+
+    zeros = jnp.zeros((len(query_points), A))
+    (s1, s2), _ = lax.scan(body, (zeros, zeros), (flat_a, flat_z))
+    n = flat_a.shape[0]
+    mean = np.asarray(s1 / n)
+    sd = np.sqrt(np.maximum(np.asarray(s2 / n) - mean**2, 0.0))
+    return (mean, sd) if return_sd else mean
+
+
+def coclustering(idata) -> np.ndarray:
+    """Posterior co-clustering matrix ``P(z_i = z_j | data)`` ``[M, M]`` (label-invariant)."""
+    if "partition" not in idata.posterior:
+        raise ValueError("idata: the posterior has no 'partition' (not a partition model)")
+    z = jnp.asarray(idata.posterior["partition"].values)
+    z = z.reshape((-1, z.shape[-1]))
+
+    def body(acc, zi):
+        return acc + (zi[:, None] == zi[None, :]), None
+
+    M = z.shape[1]
+    acc, _ = lax.scan(body, jnp.zeros((M, M), jnp.float32), z)
+    return np.asarray(acc / z.shape[0])
+
+
+def representative_partition(idata) -> np.ndarray:
+    """The sampled partition with the highest log joint (canonical labels) ``[M]``."""
+    if "partition" not in idata.posterior:
+        raise ValueError("idata: the posterior has no 'partition' (not a partition model)")
+    lj = idata.sample_stats["log_joint"].values.reshape(-1)
+    z = idata.posterior["partition"].values.reshape((lj.shape[0], -1))
+    return z[int(np.argmax(lj))]

@@ -92,14 +92,23 @@ def _check_inputs(demos, mdp, alpha) -> None:
         raise ValueError(f"alpha: expected a Dirichlet concentration > 0, got {alpha}")
 
 
-def _action_sites(policy_rows, steps: Steps, parent: str) -> jnp.ndarray:
-    """The latent and observed action sites of a Dirichlet-categorical policy; returns a_t."""
+def _action_sites(
+    policy_rows, steps: Steps, parent: str, customer, partition: str | None = None
+) -> jnp.ndarray:
+    """The latent and observed action sites of a Dirichlet-categorical policy; returns a_t.
+
+    ``customer [N]`` names the customer (a state, or a data point) of every step; with a
+    ``partition`` site, the step's policy row is that customer's table, otherwise the
+    customer's own row.
+    """
     probs = policy_rows
     infer = {
         "collapsed": COLLAPSED_DIRICHLET_CATEGORICAL,
         "parent": parent,
-        "parent_index": steps.state,
+        "customer": jnp.asarray(customer, jnp.int32),
     }
+    if partition is not None:
+        infer["partition"] = partition
     latent = numpyro.sample(
         "actions", dist.Categorical(probs=probs).mask(steps.latent), infer=dict(infer)
     )
@@ -142,9 +151,197 @@ def static_model(demos: Trajectories, *, mdp: MDP, alpha=1.0):
     with numpyro.plate("states", S):
         policy = numpyro.sample("policy", dist.Dirichlet(concentration))
     with numpyro.plate("steps", steps.state.shape[0]):
-        action = _action_sites(policy[steps.state], steps, parent="policy")
+        action = _action_sites(policy[steps.state], steps, "policy", steps.state)
         numpyro.sample(
             "next_state",
             TransitionDistribution(mdp, steps.state, action).mask(steps.has_next),
             obs=steps.next_state,
+        )
+
+
+def _finite_policy_model(demos, mdp, alpha, prior, site: str, labels_fn):
+    """Shared story of the finite-state partition models.
+
+    ``c ~ prior`` (labels, or ddCRP links turned into labels by ``labels_fn``); a Dirichlet
+    policy per table; every state's actions follow its table's policy.
+    """
+    S, A = mdp.num_states, mdp.num_actions
+    steps = demo_steps(demos)
+    value = numpyro.sample(site, prior)
+    labels = labels_fn(value)
+    concentration = jnp.broadcast_to(jnp.asarray(alpha, mdp.initial.dtype), (prior.num_slots, A))
+    with numpyro.plate("tables", prior.num_slots):
+        policy = numpyro.sample("policy", dist.Dirichlet(concentration))
+    with numpyro.plate("steps", steps.state.shape[0]):
+        rows = policy[labels[steps.state]]
+        action = _action_sites(rows, steps, "policy", steps.state, partition=site)
+        numpyro.sample(
+            "next_state",
+            TransitionDistribution(mdp, steps.state, action).mask(steps.has_next),
+            obs=steps.next_state,
+        )
+
+
+def clustering_model(
+    demos: Trajectories,
+    *,
+    mdp: MDP,
+    num_clusters: int,
+    alpha=1.0,
+    concentration: float = 1.0,
+    partition_prior=None,
+):
+    """Policy recognition by clustering states (thesis ch. 4.2).
+
+    ``z ~ partition_prior`` over the states (default: a finite mixture with weights
+    ``Dir(γ/K)``, ``γ = concentration``, integrated out); ``θ_k ~ Dir(α)`` per cluster;
+    ``a_t ~ Cat(θ_{z(s_t)})``.  The learned partition is the state representation.
+
+    Args:
+      num_clusters: ``K >= 1``.
+      partition_prior: a ``priors.FiniteDirichletPartition`` or ``priors.PottsPartition``
+        over the ``S`` states with ``K`` clusters (e.g. Potts on the grid graph,
+        ``priors.PottsPartition(K, J, priors.grid_neighbours(mdp.coords))``).
+    """
+    _check_inputs(demos, mdp, alpha)
+    from . import priors
+
+    if partition_prior is None:
+        partition_prior = priors.FiniteDirichletPartition(
+            mdp.num_states, num_clusters, concentration
+        )
+    if not isinstance(partition_prior, priors.FiniteDirichletPartition | priors.PottsPartition):
+        raise ValueError(
+            "partition_prior: expected priors.FiniteDirichletPartition or priors.PottsPartition, "
+            f"got {type(partition_prior).__name__}"
+        )
+    if partition_prior.num_customers != mdp.num_states or partition_prior.num_slots != num_clusters:
+        raise ValueError(
+            f"partition_prior: expected {mdp.num_states} customers and {num_clusters} clusters, "
+            f"got {partition_prior.num_customers} and {partition_prior.num_slots}"
+        )
+    _finite_policy_model(demos, mdp, alpha, partition_prior, "partition", lambda z: z)
+
+
+def dpmm_model(demos: Trajectories, *, mdp: MDP, alpha=1.0, concentration: float = 1.0):
+    """Dirichlet-process mixture of local policies (thesis ch. 5.1).
+
+    ``z ~ CRP(η)`` over the states (``η = concentration``), ``θ_k ~ Dir(α)`` per table: it
+    learns how many local policies there are, but the CRP is exchangeable, so at unvisited
+    states the prediction is the same global mixture everywhere.
+    """
+    _check_inputs(demos, mdp, alpha)
+    from . import priors
+
+    prior = priors.ChineseRestaurantProcess(mdp.num_states, concentration)
+    _finite_policy_model(demos, mdp, alpha, prior, "partition", lambda z: z)
+
+
+def ddcrp_model(
+    demos: Trajectories,
+    *,
+    mdp,
+    alpha=1.0,
+    self_weight: float = 1.0,
+    decay=None,
+    distances=None,
+):
+    """Policy recognition with the distance-dependent CRP (thesis ch. 5.2).
+
+    Customer ``i`` links to ``j`` with probability ``∝ f(d_ij)`` (``∝ η`` to itself); tables
+    are the connected components of the links; ``θ_k ~ Dir(α)`` per table.  On a finite MDP
+    the customers are *all* states (visited or not: their links carry information to
+    unvisited states); on a continuous space (``mdp`` a ``GaussianMotion``) they are the data
+    points with an observed successor, in (trajectory, t) order.
+
+    Args:
+      alpha: Dirichlet concentration of the local policies.
+      self_weight: ``η > 0``.
+      decay: ``priors.ExponentialDecay(scale)`` (default scale 1.5 state spacings),
+        ``priors.WindowDecay(width)`` or ``priors.LogisticDecay(midpoint, width)``.
+      distances: ``[M, M]`` customer distances (default: Euclidean on ``mdp.coords``, or on
+        the data points for a continuous space).
+    """
+    from behaviorzoo.datasets.environments import GaussianMotion
+
+    from . import priors
+
+    decay = priors.ExponentialDecay(1.5) if decay is None else decay
+    if isinstance(mdp, GaussianMotion):
+        _continuous_ddcrp(demos, mdp, alpha, self_weight, decay, distances)
+        return
+    _check_inputs(demos, mdp, alpha)
+    if distances is None:
+        if mdp.coords is None:
+            raise ValueError("distances: the MDP has no coords; pass a [S, S] distance matrix")
+        distances = priors.euclidean_distances(mdp.coords)
+    distances = priors.check_distances(distances, mdp.num_states)
+    prior = priors.DistanceDependentCRP(self_weight, decay, distances)
+    _finite_policy_model(demos, mdp, alpha, prior, "links", priors.link_components)
+
+
+def continuous_customers(demos: Trajectories) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """Flat step indices of the data points with a successor, and each step's customer."""
+    import numpy as np
+
+    N, T = demos.mask.shape
+    mask = np.asarray(demos.mask)
+    has_next = np.concatenate([mask[:, 1:], np.zeros((N, 1), bool)], axis=1).reshape(-1)
+    points = np.flatnonzero(has_next)
+    customer = np.zeros(N * T, np.int32)
+    customer[points] = np.arange(len(points))
+    return jnp.asarray(points, jnp.int32), jnp.asarray(customer)
+
+
+def _continuous_ddcrp(demos, env, alpha, self_weight, decay, distances):
+    from . import priors
+
+    if not isinstance(demos, Trajectories) or not demos.is_continuous:
+        raise ValueError(
+            "demos: a continuous space (GaussianMotion) needs [N, T, d] coordinate "
+            "trajectories, got finite-state trajectories"
+        )
+    if demos.states.shape[2] != env.dim:
+        raise ValueError(
+            f"demos.states: expected {env.dim}-D points, got {demos.states.shape[2]}-D"
+        )
+    a = jnp.asarray(alpha)
+    if bool(jnp.any(a <= 0)):
+        raise ValueError(f"alpha: expected a Dirichlet concentration > 0, got {alpha}")
+    N, T, d = demos.states.shape
+    A = env.num_actions
+    points, customer = continuous_customers(demos)
+    flat = demos.states.reshape(N * T, d)
+    nxt = jnp.concatenate([demos.states[:, 1:], jnp.zeros((N, 1, d), flat.dtype)], 1)
+    nxt = nxt.reshape(N * T, d)
+    informative = jnp.zeros(N * T, bool).at[points].set(True)
+    M = int(points.shape[0])
+    if M == 0:
+        raise ValueError("demos: no step has a successor, so there is nothing to learn from")
+    if distances is None:
+        distances = priors.euclidean_distances(flat[points])
+    distances = priors.check_distances(distances, M)
+    prior = priors.DistanceDependentCRP(self_weight, decay, distances)
+    links = numpyro.sample("links", prior)
+    labels = priors.link_components(links)
+    concentration = jnp.broadcast_to(jnp.asarray(alpha, flat.dtype), (M, A))
+    with numpyro.plate("tables", M):
+        policy = numpyro.sample("policy", dist.Dirichlet(concentration))
+    steps = Steps(
+        state=customer,
+        next_state=jnp.zeros(N * T, jnp.int32),
+        has_next=informative,
+        observed=jnp.zeros(N * T, bool),
+        observed_action=jnp.zeros(N * T, jnp.int32),
+        latent=informative,
+        trajectory=jnp.repeat(jnp.arange(N), T),
+        time=jnp.tile(jnp.arange(T), N),
+    )
+    with numpyro.plate("steps", N * T):
+        rows = policy[labels[customer]]
+        action = _action_sites(rows, steps, "policy", customer, partition="links")
+        numpyro.sample(
+            "next_state",
+            dist.Normal(env.mean(flat, action), env.noise_std).to_event(1).mask(informative),
+            obs=nxt,
         )

@@ -18,76 +18,17 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
+from behaviorzoo.datasets.core import _is_concrete
+from behaviorzoo.inference.decay import (
+    Decay,
+    _positive,
+)
 from jax import lax
 from jax.scipy.special import gammaln
 from numpyro.distributions import Distribution, constraints
 
-from behaviorzoo.datasets.core import _is_concrete
-
 #: Padding entry of a neighbour list.
 NO_NEIGHBOUR = -1
-
-
-def _positive(name: str, value) -> float:
-    v = np.asarray(value)
-    if v.ndim != 0 or not np.isfinite(v) or v <= 0:
-        raise ValueError(f"{name}: expected a finite number > 0, got {value!r}")
-    return float(v)
-
-
-# -- decay functions -----------------------------------------------------------------------
-class Decay:
-    """A ddCRP decay function ``f(d) >= 0`` of a distance; ``log_weight(d) = log f(d)``."""
-
-    #: Finite support radius (customers farther apart never link), or None.
-    support: float | None = None
-
-    def log_weight(self, distances: jax.Array) -> jax.Array:
-        raise NotImplementedError
-
-
-class ExponentialDecay(Decay):
-    """``f(d) = exp(−d / scale)``."""
-
-    def __init__(self, scale: float):
-        self.scale = _positive("scale", scale)
-
-    def log_weight(self, distances):
-        return -jnp.asarray(distances) / self.scale
-
-    def __repr__(self):
-        return f"ExponentialDecay(scale={self.scale})"
-
-
-class WindowDecay(Decay):
-    """``f(d) = 1[d <= width]``: customers link only within the window (sparse links)."""
-
-    def __init__(self, width: float):
-        self.width = _positive("width", width)
-        self.support = self.width
-
-    def log_weight(self, distances):
-        return jnp.where(jnp.asarray(distances) <= self.width, 0.0, -jnp.inf)
-
-    def __repr__(self):
-        return f"WindowDecay(width={self.width})"
-
-
-class LogisticDecay(Decay):
-    """``f(d) = 1 / (1 + exp((d − midpoint) / width))``."""
-
-    def __init__(self, midpoint: float, width: float):
-        m = np.asarray(midpoint)
-        if m.ndim != 0 or not np.isfinite(m):
-            raise ValueError(f"midpoint: expected a finite number, got {midpoint!r}")
-        self.midpoint = float(m)
-        self.width = _positive("width", width)
-
-    def log_weight(self, distances):
-        return -jax.nn.softplus((jnp.asarray(distances) - self.midpoint) / self.width)
-
-    def __repr__(self):
-        return f"LogisticDecay(midpoint={self.midpoint}, width={self.width})"
 
 
 def check_distances(distances, num_customers: int, name: str = "distances") -> jax.Array:
@@ -209,9 +150,7 @@ class FiniteDirichletPartition(_PartitionPrior):
     def log_prob(self, value):
         K, g, M = self.num_clusters, self.concentration, self.num_customers
         m = jnp.sum(jax.nn.one_hot(value, K), axis=-2)
-        return (
-            gammaln(g) - gammaln(g + M) + jnp.sum(gammaln(m + g / K) - gammaln(g / K), -1)
-        )
+        return gammaln(g) - gammaln(g + M) + jnp.sum(gammaln(m + g / K) - gammaln(g / K), -1)
 
 
 class PottsPartition(_PartitionPrior):
@@ -262,9 +201,7 @@ class PottsPartition(_PartitionPrior):
             def site(z, inp):
                 i, g = inp
                 nb = self.neighbours[i]
-                same = jnp.sum(
-                    jax.nn.one_hot(jnp.where(nb >= 0, z[nb], -1), self.num_clusters), 0
-                )
+                same = jnp.sum(jax.nn.one_hot(jnp.where(nb >= 0, z[nb], -1), self.num_clusters), 0)
                 return z.at[i].set(jnp.argmax(self.coupling * same + g)), None
 
             def sweep(z, k):

@@ -6,11 +6,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from scipy.special import gammaln, logsumexp
-from stats_helpers import chi_square_pvalue
-
 from behaviorzoo.inference import partition as part
 from behaviorzoo.models import priors
+from scipy.special import gammaln, logsumexp
+from stats_helpers import chi_square_pvalue
 
 FALSE_ALARM = 1e-3
 ALPHA = np.array([0.6, 0.9, 0.5])
@@ -68,8 +67,9 @@ def components(links):
     return canon([find(i) for i in range(n)])
 
 
-def run_chains(kind, prior_arrays, num_slots, init_labels, init_links, num_chains=5000,
-               sweeps=15, seed=0):
+def run_chains(
+    kind, prior_arrays, num_slots, init_labels, init_links, num_chains=5000, sweeps=15, seed=0
+):
     stats = jnp.asarray(STATS)
     ev = part.dirichlet_multinomial_evidence(jnp.asarray(ALPHA))
 
@@ -120,8 +120,13 @@ def test_crp_matches_enumeration():
     sizes = np.bincount(z)
     want = len(sizes) * np.log(eta) + gammaln(eta) - gammaln(eta + M) + gammaln(sizes).sum()
     assert float(crp.log_prob(jnp.array(z))) == pytest.approx(want)
-    st = part.init(jnp.array(z), jnp.arange(M), jnp.asarray(STATS), M,
-                   part.dirichlet_multinomial_evidence(jnp.asarray(ALPHA)))
+    st = part.init(
+        jnp.array(z),
+        jnp.arange(M),
+        jnp.asarray(STATS),
+        M,
+        part.dirichlet_multinomial_evidence(jnp.asarray(ALPHA)),
+    )
     assert float(part.log_prior(part.LABELS_CRP, st, prior)) == pytest.approx(want)
 
 
@@ -131,15 +136,22 @@ def test_finite_dirichlet_matches_enumeration(K):
     exact = {}
     for z in itertools.product(range(K), repeat=M):
         m = np.bincount(z, minlength=K)
-        lp = gammaln(gamma) - gammaln(gamma + M) + np.sum(gammaln(m + gamma / K) - gammaln(gamma / K))
+        lp = (
+            gammaln(gamma)
+            - gammaln(gamma + M)
+            + np.sum(gammaln(m + gamma / K) - gammaln(gamma / K))
+        )
         exact[z] = lp + partition_evidence(z)
-    prior = part.PartitionPrior(jnp.asarray(gamma / K), jnp.zeros((M, 1), jnp.int32),
-                                jnp.zeros((M, 1)))
+    prior = part.PartitionPrior(
+        jnp.asarray(gamma / K), jnp.zeros((M, 1), jnp.int32), jnp.zeros((M, 1))
+    )
     labels, _, _ = run_chains(part.LABELS_FINITE, prior, K, jnp.zeros(M, jnp.int32), jnp.arange(M))
     check([tuple(int(v) for v in z) for z in labels], normalise(exact))
     fdp = priors.FiniteDirichletPartition(M, K, gamma)
     z = np.array([0, 1, 1, 0, 0]) % K
-    assert float(fdp.log_prob(jnp.asarray(z))) == pytest.approx(exact[tuple(z)] - partition_evidence(z))
+    assert float(fdp.log_prob(jnp.asarray(z))) == pytest.approx(
+        exact[tuple(z)] - partition_evidence(z)
+    )
 
 
 def test_potts_matches_enumeration():
@@ -154,12 +166,14 @@ def test_potts_matches_enumeration():
     check([tuple(int(v) for v in z) for z in labels], normalise(exact))
     potts = priors.PottsPartition(K, J, nb)
     z = jnp.array([0, 0, 1, 1, 0])
-    assert float(potts.log_prob(z)) == pytest.approx(
-        J * sum(int(z[i] == z[j]) for i, j in edges))
+    assert float(potts.log_prob(z)) == pytest.approx(J * sum(int(z[i] == z[j]) for i, j in edges))
 
 
-@pytest.mark.parametrize("decay", [priors.ExponentialDecay(1.5), priors.WindowDecay(1.0),
-                                   priors.LogisticDecay(1.0, 0.5)], ids=repr)
+@pytest.mark.parametrize(
+    "decay",
+    [priors.ExponentialDecay(1.5), priors.WindowDecay(1.0), priors.LogisticDecay(1.0, 0.5)],
+    ids=repr,
+)
 def test_ddcrp_matches_enumeration_over_link_vectors(decay):
     coords = np.array([[0, 0], [1, 0], [2, 0], [0, 1], [1, 1]], float)
     dist = np.sqrt(((coords[:, None] - coords[None]) ** 2).sum(-1))
@@ -174,7 +188,9 @@ def test_ddcrp_matches_enumeration_over_link_vectors(decay):
         lp = lw - logsumexp(logw, axis=1).sum() + partition_evidence(z)
         exact[z] = np.logaddexp(exact.get(z, -np.inf), lp)
     # Dense candidate lists (every customer) and sparse ones (finite weights only).
-    dense = part.PartitionPrior(jnp.asarray(0.0), jnp.tile(jnp.arange(M), (M, 1)), jnp.asarray(logw))
+    dense = part.PartitionPrior(
+        jnp.asarray(0.0), jnp.tile(jnp.arange(M), (M, 1)), jnp.asarray(logw)
+    )
     idx, w = ddcrp.neighbour_lists()
     sparse = part.PartitionPrior(jnp.asarray(0.0), jnp.asarray(idx), jnp.asarray(w))
     for prior in (dense, sparse):
@@ -183,8 +199,13 @@ def test_ddcrp_matches_enumeration_over_link_vectors(decay):
         for lab, lk in zip(labels[:200], links[:200], strict=True):
             assert canon(lab) == components(lk)
         check([canon(z) for z in labels], normalise(exact))
-    st = part.init(jnp.array([0, 0, 2, 0, 2]), jnp.array([1, 0, 4, 0, 2]), jnp.asarray(STATS), M,
-                   part.dirichlet_multinomial_evidence(jnp.asarray(ALPHA)))
+    st = part.init(
+        jnp.array([0, 0, 2, 0, 2]),
+        jnp.array([1, 0, 4, 0, 2]),
+        jnp.asarray(STATS),
+        M,
+        part.dirichlet_multinomial_evidence(jnp.asarray(ALPHA)),
+    )
     want = float(ddcrp.log_prob(jnp.array([1, 0, 4, 0, 2])))
     if np.isfinite(want):
         assert float(part.log_prior(part.LINKS_DDCRP, st, dense)) == pytest.approx(want)
@@ -194,8 +215,9 @@ def test_link_components_and_canonical_labels():
     links = jnp.array([1, 2, 0, 3, 3, 4, 7, 6])
     z = np.asarray(priors.link_components(links))
     assert canon(z) == (0, 0, 0, 1, 1, 1, 2, 2)
-    np.testing.assert_array_equal(priors.canonical_labels(jnp.array([4, 4, 1, 9, 1]), 10),
-                                  [0, 0, 1, 2, 1])
+    np.testing.assert_array_equal(
+        priors.canonical_labels(jnp.array([4, 4, 1, 9, 1]), 10), [0, 0, 1, 2, 1]
+    )
     np.testing.assert_array_equal(priors.canonical_labels(jnp.array([3, 0, 3, 1])), [0, 1, 0, 2])
     assert int(priors.num_tables(jnp.array([4, 4, 1, 9, 1]), 10)) == 3
     rng = np.random.default_rng(0)
@@ -210,12 +232,18 @@ def test_link_components_and_canonical_labels():
         (lambda: priors.ExponentialDecay(0.0), "scale"),
         (lambda: priors.WindowDecay(-1), "width"),
         (lambda: priors.LogisticDecay(1.0, 0.0), "width"),
-        (lambda: priors.DistanceDependentCRP(1.0, priors.ExponentialDecay(1), np.ones((3, 2))),
-         "distances"),
-        (lambda: priors.DistanceDependentCRP(1.0, priors.ExponentialDecay(1), -np.ones((2, 2))),
-         "non-negative"),
-        (lambda: priors.DistanceDependentCRP(0.0, priors.ExponentialDecay(1), np.ones((2, 2))),
-         "self_weight"),
+        (
+            lambda: priors.DistanceDependentCRP(1.0, priors.ExponentialDecay(1), np.ones((3, 2))),
+            "distances",
+        ),
+        (
+            lambda: priors.DistanceDependentCRP(1.0, priors.ExponentialDecay(1), -np.ones((2, 2))),
+            "non-negative",
+        ),
+        (
+            lambda: priors.DistanceDependentCRP(0.0, priors.ExponentialDecay(1), np.ones((2, 2))),
+            "self_weight",
+        ),
         (lambda: priors.DistanceDependentCRP(1.0, "exp", np.ones((2, 2))), "decay"),
         (lambda: priors.FiniteDirichletPartition(4, 0), "num_clusters"),
         (lambda: priors.ChineseRestaurantProcess(4, -1.0), "concentration"),
