@@ -165,7 +165,7 @@ def _finite_policy_model(demos, mdp, alpha, prior, site: str, labels_fn):
     ``c ~ prior`` (labels, or ddCRP links turned into labels by ``labels_fn``); a Dirichlet
     policy per table; every state's actions follow its table's policy.
     """
-    S, A = mdp.num_states, mdp.num_actions
+    A = mdp.num_actions
     steps = demo_steps(demos)
     value = numpyro.sample(site, prior)
     labels = labels_fn(value)
