@@ -23,6 +23,7 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
+
 from behaviorzoo.datasets import MDP, circular_task_grid, random_mdp
 from behaviorzoo.inference import planning
 

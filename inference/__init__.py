@@ -4,13 +4,16 @@ This package never imports :mod:`behaviorzoo.models`: models are found through t
 ``behaviorzoo.models`` entry-point group (:mod:`behaviorzoo.inference.registry`).
 """
 
-from . import gibbs, planning
+from . import gibbs, partition, planning
 from .diagnostics import load_posterior, save_posterior, summary_table
 from .mcmc import CollapsedActionGibbs, kernel_for
-from .runner import fit, predictive_policy
+from .runner import coclustering, fit, predictive_policy, representative_partition
 
 __all__ = [
     "CollapsedActionGibbs",
+    "coclustering",
+    "partition",
+    "representative_partition",
     "fit",
     "gibbs",
     "kernel_for",

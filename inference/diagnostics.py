@@ -16,6 +16,7 @@ with warnings.catch_warnings():
     warnings.simplefilter("ignore", FutureWarning)
     import arviz as az
 import numpy as np
+
 from behaviorzoo.datasets.io import atomic_path
 
 #: R-hat above this is flagged (Vehtari et al. 2021).

@@ -21,8 +21,9 @@ from functools import partial
 
 import jax
 import jax.numpy as jnp
-from behaviorzoo.datasets.core import MDP
 from jax import lax
+
+from behaviorzoo.datasets.core import MDP
 
 __all__ = [
     "boltzmann_policy",

@@ -12,6 +12,7 @@ import os
 from typing import Any
 
 import numpy as np
+
 from behaviorzoo.datasets.io import atomic_path
 
 from . import diagnostics

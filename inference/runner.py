@@ -8,9 +8,10 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
-from behaviorzoo.datasets.core import MDP, Trajectories
 from jax import lax
 from numpyro.infer import MCMC
+
+from behaviorzoo.datasets.core import MDP, Trajectories
 
 from . import diagnostics, gibbs
 from .mcmc import kernel_for, model_constant_data

@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-from behaviorzoo.datasets.core import MDP
 from numpyro.distributions import Distribution, constraints
 from numpyro.distributions.util import promote_shapes
+
+from behaviorzoo.datasets.core import MDP
 
 
 class TransitionDistribution(Distribution):

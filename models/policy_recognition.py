@@ -22,6 +22,7 @@ from typing import NamedTuple
 import jax.numpy as jnp
 import numpyro
 import numpyro.distributions as dist
+
 from behaviorzoo.datasets.core import MDP, MISSING_ACTION, Trajectories, _is_concrete
 
 from .distributions import TransitionDistribution

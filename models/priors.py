@@ -18,14 +18,38 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
-from behaviorzoo.datasets.core import _is_concrete
-from behaviorzoo.inference.decay import (
-    Decay,
-    _positive,
-)
 from jax import lax
 from jax.scipy.special import gammaln
 from numpyro.distributions import Distribution, constraints
+
+from behaviorzoo.datasets.core import _is_concrete
+from behaviorzoo.inference.decay import (
+    Decay,
+    ExponentialDecay,
+    LogisticDecay,
+    WindowDecay,
+    _positive,
+    decay_from_spec,
+)
+
+__all__ = [
+    "NO_NEIGHBOUR",
+    "ChineseRestaurantProcess",
+    "Decay",
+    "DistanceDependentCRP",
+    "ExponentialDecay",
+    "FiniteDirichletPartition",
+    "LogisticDecay",
+    "PottsPartition",
+    "WindowDecay",
+    "canonical_labels",
+    "check_distances",
+    "decay_from_spec",
+    "euclidean_distances",
+    "grid_neighbours",
+    "link_components",
+    "num_tables",
+]
 
 #: Padding entry of a neighbour list.
 NO_NEIGHBOUR = -1

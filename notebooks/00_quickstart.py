@@ -26,6 +26,7 @@ import os
 
 import jax
 import numpy as np
+
 from behaviorzoo.datasets import (
     circular_grid_expert,
     circular_task_grid,

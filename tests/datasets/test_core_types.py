@@ -4,6 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+
 from behaviorzoo.datasets import MDP, MISSING_ACTION, Trajectories, gridworld
 
 

@@ -4,6 +4,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from stats_helpers import chi_square_pvalue
+
 from behaviorzoo.datasets import (
     circular_continuous_expert,
     circular_grid_expert,
@@ -13,7 +15,6 @@ from behaviorzoo.datasets import (
     random_mdp,
     sample_trajectories,
 )
-from stats_helpers import chi_square_pvalue
 
 
 def test_gridworld_moves_walls_and_slip():

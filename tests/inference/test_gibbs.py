@@ -6,14 +6,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from behaviorzoo.datasets import MDP, MISSING_ACTION, Trajectories
-from behaviorzoo.inference import gibbs
-from behaviorzoo.inference.mcmc import action_problem
-from behaviorzoo.models.policy_recognition import static_model
 from numpyro.infer.util import log_density
 from scipy.special import gammaln
 from scipy.stats import dirichlet
 from stats_helpers import chi_square_pvalue
+
+from behaviorzoo.datasets import MDP, MISSING_ACTION, Trajectories
+from behaviorzoo.inference import gibbs
+from behaviorzoo.inference.mcmc import action_problem
+from behaviorzoo.models.policy_recognition import static_model
 
 FALSE_ALARM = 1e-3
 

@@ -6,10 +6,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from behaviorzoo.inference import partition as part
-from behaviorzoo.models import priors
 from scipy.special import gammaln, logsumexp
 from stats_helpers import chi_square_pvalue
+
+from behaviorzoo.inference import partition as part
+from behaviorzoo.models import priors
 
 FALSE_ALARM = 1e-3
 ALPHA = np.array([0.6, 0.9, 0.5])

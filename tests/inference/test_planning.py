@@ -4,6 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+
 from behaviorzoo.datasets import MDP, gridworld, random_mdp
 from behaviorzoo.inference import planning
 

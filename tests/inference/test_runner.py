@@ -3,6 +3,8 @@
 import jax
 import numpy as np
 import pytest
+from numpyro.infer import MCMC
+
 from behaviorzoo.datasets import MISSING_ACTION, Trajectories, gridworld, sample_trajectories
 from behaviorzoo.inference import (
     CollapsedActionGibbs,
@@ -14,7 +16,6 @@ from behaviorzoo.inference import (
 )
 from behaviorzoo.inference.report import render_report, write_report
 from behaviorzoo.models import policy_recognition
-from numpyro.infer import MCMC
 
 
 @pytest.fixture(scope="module")
