@@ -23,6 +23,7 @@ test: $(STAMP)
 # processors; they are unset for the benchmark command alone (never for tests or CI).
 bench: $(STAMP)
 	env -u OPENBLAS_CORETYPE -u OPENBLAS_L2_SIZE $(BIN)/python benchmarks/planning.py
+	env -u OPENBLAS_CORETYPE -u OPENBLAS_L2_SIZE $(BIN)/python benchmarks/gibbs.py
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

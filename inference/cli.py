@@ -129,6 +129,18 @@ def cmd_report(args) -> None:
     print(f"wrote {path}")
 
 
+def cmd_reproduce(args) -> None:
+    from behaviorzoo.inference.experiments import EXPERIMENTS
+
+    if args.experiment not in EXPERIMENTS:
+        raise ValueError(
+            f"experiment: unknown experiment {args.experiment!r}; expected one of "
+            f"{sorted(EXPERIMENTS)}"
+        )
+    EXPERIMENTS[args.experiment](args.out, full=args.full, seed=args.seed)
+    print(f"wrote {Path(args.out) / 'results.csv'}, emd.png and report.html")
+
+
 def cmd_demo(args) -> None:
     args.model, args.data, args.mdp, args.set = "ddcrp", "circular-grid", None, []
     cmd_fit(args)
@@ -159,6 +171,12 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("posterior")
     r.add_argument("--out", required=True)
     r.set_defaults(fn=cmd_report)
+    e = sub.add_parser("reproduce", help="reproduce a thesis experiment (CSV, figure, report)")
+    e.add_argument("experiment", help="circular-grid")
+    e.add_argument("--out", required=True)
+    e.add_argument("--full", action="store_true", help="the thesis' full sizes (slow)")
+    e.add_argument("--seed", type=int, default=0)
+    e.set_defaults(fn=cmd_reproduce)
     d = sub.add_parser("demo", help="fit the ddCRP model on the bundled circular-grid data")
     sampling(d, out_default="out/demo")
     d.set_defaults(fn=cmd_demo)

@@ -186,3 +186,8 @@ def plot_rank(idata, var_name: str, group: str = "sample_stats"):
         ctx.__exit__(None, None, None)
     ax = np.atleast_1d(ax).ravel()[0]
     return ax.figure
+
+
+def effective_sample_size(values: np.ndarray) -> float:
+    """Bulk ESS of a ``[chain, draw]`` array (ArviZ's rank-normalised estimator)."""
+    return float(az.ess(np.asarray(values), method="bulk"))

@@ -1,0 +1,257 @@
+"""Collapsed Gibbs benchmark: ddCRP link sweeps, scaling, a NumPy reference, numpyro's sampler.
+
+Run with ``make bench`` (OPENBLAS_CORETYPE / OPENBLAS_L2_SIZE unset for this command only).
+Printed, all measured in this one run:
+
+* ddCRP sweeps per second for M = 441 (the circular grid), 2 000 and 10 000 customers on a
+  square grid, with exponential decay (dense candidate lists) and window decay (sparse,
+  the 8-neighbourhood), the log-log slope of the cost in M, compile time, and a check that
+  repeated sweeps do not recompile;
+* the speed-up over a plain NumPy/Python implementation of the same collapsed link sweep;
+* effective samples per second of the log joint: our collapsed partition+action kernel
+  against numpyro's ``DiscreteHMCGibbs`` (NUTS on the continuous sites, Gibbs on the
+  discrete ones) on the finite-K clustering model, written as the uncollapsed NumPyro program
+  a user would write for it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from scipy.special import gammaln
+
+from behaviorzoo.datasets import gridworld, sample_trajectories
+from behaviorzoo.inference import diagnostics, fit, partition
+from behaviorzoo.models import policy_recognition, priors
+
+A = 8
+ALPHA = 0.5
+
+
+def grid_customers(M):
+    side = int(np.ceil(np.sqrt(M)))
+    xy = np.stack(np.meshgrid(np.arange(side), np.arange(side)), -1).reshape(-1, 2)[:M]
+    return xy.astype(np.float32)
+
+
+def make_prior(coords, decay):
+    d = np.sqrt(((coords[:, None, :] - coords[None, :, :]) ** 2).sum(-1))
+    ddcrp = priors.DistanceDependentCRP(1.0, decay, d)
+    M = len(coords)
+    if decay.support is not None:
+        idx, w = ddcrp.neighbour_lists()
+        return partition.PartitionPrior(jnp.asarray(0.0), jnp.asarray(idx), jnp.asarray(w)), ddcrp
+    return (
+        partition.PartitionPrior(
+            jnp.asarray(0.0), jnp.tile(jnp.arange(M, dtype=jnp.int32), (M, 1)), ddcrp.log_weights
+        ),
+        ddcrp,
+    )
+
+
+def random_stats(M, seed=0):
+    rng = np.random.default_rng(seed)
+    return rng.multinomial(3, np.full(A, 1 / A), size=M).astype(np.float32)
+
+
+def jax_sweeper(prior, stats, num_sweeps):
+    ev = partition.dirichlet_multinomial_evidence(jnp.full(A, ALPHA))
+
+    @jax.jit
+    def run(key, st):
+        def body(st, k):
+            return partition.step(partition.LINKS_DDCRP, k, st, stats, prior, ev)[0], None
+
+        return jax.lax.scan(body, st, jax.random.split(key, num_sweeps))[0]
+
+    M = stats.shape[0]
+    st = partition.init(jnp.arange(M), jnp.arange(M), stats, M, ev)
+    return run, st
+
+
+def bench_ddcrp(M, decay, num_sweeps):
+    coords = grid_customers(M)
+    prior, _ = make_prior(coords, decay)
+    stats = jnp.asarray(random_stats(M))
+    run, st = jax_sweeper(prior, stats, num_sweeps)
+    t0 = time.perf_counter()
+    st = run(jax.random.PRNGKey(0), st)
+    jax.block_until_ready(st)
+    compile_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    for k in range(2):
+        st = run(jax.random.PRNGKey(k + 1), st)
+    jax.block_until_ready(st)
+    per_sweep = (time.perf_counter() - t0) / (2 * num_sweeps)
+    return per_sweep, compile_s - per_sweep * num_sweeps, run._cache_size(), st
+
+
+# -- a plain NumPy/Python reference of the same collapsed link sweep --------------------------
+def _log_ev(counts):
+    a = ALPHA + counts
+    return (gammaln(a).sum(-1) - gammaln(a.sum(-1))) - (A * gammaln(ALPHA) - gammaln(A * ALPHA))
+
+
+def numpy_ddcrp_sweep(rng, links, stats, cand, cand_lw):
+    M = len(links)
+    for i in range(M):
+        links[i] = i
+        # Tables = connected components of the undirected link graph (union-find).
+        parent = np.arange(M)
+
+        def find(a):
+            while parent[a] != a:
+                parent[a] = parent[parent[a]]
+                a = parent[a]
+            return a
+
+        for u in range(M):
+            ru, rv = find(u), find(links[u])
+            if ru != rv:
+                parent[ru] = rv
+        labels = np.array([find(u) for u in range(M)])
+        table_stats = np.zeros((M, A))
+        np.add.at(table_stats, labels, stats)
+        ev = _log_ev(table_stats)
+        c = cand[i][cand[i] >= 0]
+        lw = cand_lw[i][cand[i] >= 0]
+        t_i, t_j = labels[i], labels[c]
+        merged = _log_ev(table_stats[t_i] + table_stats[t_j])
+        delta = np.where(t_j == t_i, 0.0, merged - ev[t_i] - ev[t_j])
+        logits = lw + delta
+        p = np.exp(logits - logits.max())
+        links[i] = c[rng.choice(len(c), p=p / p.sum())]
+    return links
+
+
+def bench_numpy_reference(M, decay):
+    coords = grid_customers(M)
+    prior, _ = make_prior(coords, decay)
+    stats = random_stats(M)
+    rng = np.random.default_rng(0)
+    links = np.arange(M)
+    t0 = time.perf_counter()
+    numpy_ddcrp_sweep(
+        rng, links, stats, np.asarray(prior.candidates), np.asarray(prior.candidate_log_weights)
+    )
+    return time.perf_counter() - t0
+
+
+# -- against numpyro's DiscreteHMCGibbs on the finite clustering model --------------------------
+def uncollapsed_clustering_model(states, next_states, mdp, num_clusters, alpha, gamma):
+    import numpyro
+    import numpyro.distributions as dist
+
+    from behaviorzoo.models.distributions import TransitionDistribution
+
+    S, Am = mdp.num_states, mdp.num_actions
+    w = numpyro.sample("weights", dist.Dirichlet(jnp.full(num_clusters, gamma / num_clusters)))
+    with numpyro.plate("tables", num_clusters):
+        theta = numpyro.sample("policy", dist.Dirichlet(jnp.full(Am, alpha)))
+    with numpyro.plate("states", S):
+        z = numpyro.sample("z", dist.Categorical(w))
+    with numpyro.plate("steps", states.shape[0]):
+        a = numpyro.sample("a", dist.Categorical(theta[z[states]]))
+        numpyro.sample("next", TransitionDistribution(mdp, states, a), obs=next_states)
+
+
+def bench_vs_discrete_hmc_gibbs(num_samples):
+    from numpyro.infer import MCMC, NUTS, DiscreteHMCGibbs
+
+    mdp = gridworld(5, 5, actions=4, slip=0.1)
+    rng = np.random.default_rng(0)
+    policy = np.where(
+        np.asarray(mdp.coords)[:, :1] < 2.5, [[0.7, 0.1, 0.1, 0.1]], [[0.1, 0.1, 0.1, 0.7]]
+    )
+    demos = sample_trajectories(jax.random.PRNGKey(0), mdp, jnp.asarray(policy), 10, 10)
+    demos = demos.replace(actions=None)
+    K = 3
+    t0 = time.perf_counter()
+    idata = fit(
+        policy_recognition.clustering_model,
+        demos,
+        mdp=mdp,
+        num_clusters=K,
+        alpha=1.0,
+        num_samples=num_samples,
+        num_warmup=num_samples // 4,
+        num_chains=2,
+        seed=0,
+        progress_bar=False,
+    )
+    t_ours = time.perf_counter() - t0
+    ess_ours = diagnostics.effective_sample_size(idata.sample_stats["log_joint"].values)
+    steps = policy_recognition.demo_steps(demos)
+    sel = np.flatnonzero(np.asarray(steps.latent))
+    states = jnp.asarray(np.asarray(steps.state)[sel])
+    nxt = jnp.asarray(np.asarray(steps.next_state)[sel])
+    del rng
+    n_ref = max(num_samples // 4, 100)
+    kernel = DiscreteHMCGibbs(NUTS(uncollapsed_clustering_model))
+    mcmc = MCMC(
+        kernel,
+        num_warmup=n_ref // 2,
+        num_samples=n_ref,
+        num_chains=2,
+        chain_method="sequential",
+        progress_bar=False,
+    )
+    t0 = time.perf_counter()
+    args = (states, nxt, mdp, K, 1.0, 1.0)
+    mcmc.run(jax.random.PRNGKey(0), *args)
+    t_ref = time.perf_counter() - t0
+    # Its log joint: the model's full log density at every draw (a label-invariant scalar).
+    from numpyro.infer.util import log_density
+
+    samples = mcmc.get_samples(group_by_chain=True)
+    flat = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), samples)
+    lj = jax.vmap(lambda p: log_density(uncollapsed_clustering_model, args, {}, p)[0])(flat)
+    ess_ref = diagnostics.effective_sample_size(np.asarray(lj).reshape(2, -1))
+    print("\n[finite-K clustering, 5x5 grid, K = 3, 100 steps; 2 chains]")
+    print(
+        f"  ours (collapsed)       {num_samples} draws/chain in {t_ours:6.1f} s, "
+        f"ESS(log joint) {ess_ours:7.0f} -> {ess_ours / t_ours:8.1f} ESS/s"
+    )
+    print(
+        f"  DiscreteHMCGibbs(NUTS) {n_ref} draws/chain in {t_ref:6.1f} s, "
+        f"ESS(log joint) {ess_ref:7.0f} -> {ess_ref / t_ref:8.1f} ESS/s"
+    )
+    print(
+        f"  ratio                  {(ess_ours / t_ours) / (ess_ref / t_ref):8.1f}x   "
+        "(target >= 10; both times include compilation)"
+    )
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--quick", action="store_true", help="smaller sizes (a smoke run)")
+    args = p.parse_args()
+    sizes = (441, 2000) if args.quick else (441, 2000, 10_000)
+    print(f"jax {jax.__version__}, {jax.local_device_count()} device(s), float32")
+    for decay in (priors.WindowDecay(1.5), priors.ExponentialDecay(1.5)):
+        print(f"\n[ddCRP link sweeps, {decay}, A = {A} actions, stats of 3 actions per customer]")
+        times = []
+        for M in sizes:
+            sweeps = 3 if M >= 10_000 else 5
+            per, compile_s, cache, _ = bench_ddcrp(M, decay, sweeps)
+            times.append(per)
+            print(
+                f"  M = {M:6d}: {1 / per:9.2f} sweeps/s ({per * 1e3:9.1f} ms/sweep), "
+                f"compile {compile_s:5.1f} s, compiled versions after 3 calls: {cache}"
+            )
+        slope = np.polyfit(np.log(sizes), np.log(times), 1)[0]
+        print(f"  log-log slope of the sweep cost in M: {slope:.2f}")
+        t_np = bench_numpy_reference(441, decay)
+        print(
+            f"  NumPy/Python reference, M = 441: {t_np:.2f} s/sweep -> speed-up "
+            f"{t_np / times[0]:.0f}x   (target >= 20)"
+        )
+    bench_vs_discrete_hmc_gibbs(400 if args.quick else 2000)
+
+
+if __name__ == "__main__":
+    main()

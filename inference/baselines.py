@@ -1,0 +1,310 @@
+"""The baselines of thesis ch. 3 and ch. 6: ML-/MAP-EM policy recognition and two IRL methods.
+
+* :func:`em_policy` -- a *deterministic* policy ``μ: S → A`` from (noisy) state observations
+  by expectation maximisation in the HMM with transition matrix ``P_μ(i, j) = T(j | i, μ(i))``
+  (MODELS.md ch. 3): forward-backward E-step, per-state M-step
+  ``μ(i) = argmax_a Σ_t Σ_j ξ_t(i, j) log T(j | i, a)``, optionally with a Potts smoothness
+  prior solved by ICM sweeps (MAP-EM); restarts from random policies, best likelihood kept.
+* :func:`maxent_irl` -- maximum-entropy IRL (Ziebart et al. 2008) with a linear state reward
+  ``R(s) = w·φ(s)``; the expert acts by the soft-optimal policy
+  ``π(a|s) = exp((Q(s, a) − V(s)) / τ)`` of soft value iteration, and ``w`` maximises the
+  likelihood of the observed state transitions with the actions summed out,
+  ``Π_t Σ_a π(a|s_t) T(s_{t+1}|s_t, a)``, by Adam (optax) through the differentiable planner.
+* :func:`max_margin_irl` -- apprenticeship learning by the projection method (Abbeel & Ng
+  2004): feature expectations ``μ = E[Σ_t γ^t φ(s_t)]`` of the expert are matched by greedy
+  policies of rewards ``w·φ``.
+
+All take :class:`~behaviorzoo.datasets.Trajectories` on a finite :class:`MDP` and return a
+stochastic policy ``[S, A]`` (deterministic ones as one-hot rows) plus diagnostics.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from jax import lax
+
+from behaviorzoo.datasets.core import MDP, Trajectories
+
+from . import planning
+
+
+class EMResult(NamedTuple):
+    policy: jax.Array  # [S, A] one-hot rows of the deterministic policy μ
+    actions: jax.Array  # [S] μ
+    log_likelihood: jax.Array  # of the best restart
+    history: jax.Array  # [num_restarts, num_iterations] log-likelihood per iteration
+
+
+def _transition_pairs(demos: Trajectories):
+    mask = np.asarray(demos.mask)
+    states = np.asarray(demos.states)
+    valid = mask[:, :-1] & mask[:, 1:]
+    return jnp.asarray(states[:, :-1]), jnp.asarray(states[:, 1:]), jnp.asarray(valid)
+
+
+def _check(demos, mdp):
+    if not isinstance(mdp, MDP):
+        raise ValueError(f"mdp: expected a finite MDP, got {type(mdp).__name__}")
+    if not isinstance(demos, Trajectories):
+        raise ValueError(f"demos: expected Trajectories, got {type(demos).__name__}")
+    demos.validate_for(mdp)
+
+
+def expected_transitions(P, emission, initial, mask):
+    """Expected transition counts ``Σ_t ξ_t(i, j)`` of one HMM sequence (forward-backward).
+
+    ``ξ_t(i, j) = p(s_t = i, s_{t+1} = j | y) ∝ α_t(i) P(i, j) O(y_{t+1} | j) β_{t+1}(j)``.
+    The sum over t is formed as ``P ⊙ (Σ_t α̃_t ⊗ b̃_t)`` -- one outer-product sum instead of
+    ``T`` matrices of size ``S × S``.
+
+    Args:
+      P: ``[S, S]`` transition matrix; emission: ``[T, S]`` likelihoods ``O(y_t | s)``;
+      initial: ``[S]``; mask: ``[T]`` valid steps (a prefix).
+
+    Returns:
+      ``(counts [S, S], log_likelihood)``.
+    """
+
+    def fwd(carry, inp):
+        alpha, ll = carry
+        e, m = inp
+        a = (alpha @ P) * e
+        c = jnp.sum(a)
+        a_new = jnp.where(m, a / jnp.where(m, c, 1.0), alpha)
+        return (a_new, ll + jnp.where(m, jnp.log(c), 0.0)), a_new
+
+    a0 = initial * emission[0]
+    c0 = jnp.sum(a0)
+    (_, ll), alphas = lax.scan(fwd, (a0 / c0, jnp.log(c0)), (emission[1:], mask[1:]))
+    alphas = jnp.concatenate([(a0 / c0)[None], alphas], 0)  # [T, S]
+
+    def bwd(beta, inp):
+        e, m = inp
+        b = P @ (e * beta)
+        b = b / jnp.sum(b)
+        b_new = jnp.where(m, b, beta)
+        return b_new, b_new
+
+    S = P.shape[0]
+    _, betas = lax.scan(bwd, jnp.ones(S), (emission[1:], mask[1:]), reverse=True)
+    betas = jnp.concatenate([betas, jnp.ones((1, S))], 0)
+    left = alphas[:-1]  # α_t
+    right = emission[1:] * betas[1:]  # O(y_{t+1} | j) β_{t+1}(j)
+    norm = jnp.einsum("ti,ij,tj->t", left, P, right)
+    weight = jnp.where(mask[1:], 1.0 / jnp.where(mask[1:], norm, 1.0), 0.0)
+    counts = P * ((left * weight[:, None]).T @ right)
+    return counts, ll
+
+
+def em_policy(
+    rng_key: jax.Array,
+    demos: Trajectories,
+    mdp: MDP,
+    *,
+    observation: jax.Array | None = None,
+    coupling: float = 0.0,
+    neighbours: jax.Array | None = None,
+    action_prior: jax.Array | None = None,
+    num_restarts: int = 5,
+    num_iterations: int = 30,
+    icm_sweeps: int = 10,
+) -> EMResult:
+    """ML-EM (``coupling = 0``) or MAP-EM with a Potts prior (``coupling > 0``), thesis ch. 3.
+
+    Args:
+      rng_key: PRNG key for the random initial policies of the restarts.
+      demos: observed trajectories; ``demos.states`` are observations ``y_t``.
+      mdp: the known transition model.
+      observation: ``[S, Y]`` observation model ``O(y | s)`` (default: identity, the states
+        are observed and the E-step is exact counting).
+      coupling: Potts strength ``J >= 0`` of ``p(μ) ∝ exp(J Σ_{i~j} 1[μ(i) = μ(j)])``.
+      neighbours: ``[S, D]`` padded neighbour lists (-1) for the Potts prior.
+      action_prior: ``[A]`` prior probabilities ``ρ(a)`` added to the M-step (optional).
+    """
+    _check(demos, mdp)
+    if coupling < 0:
+        raise ValueError(f"coupling: expected >= 0, got {coupling}")
+    if coupling > 0 and neighbours is None:
+        raise ValueError("neighbours: a Potts prior (coupling > 0) needs neighbour lists")
+    T = mdp.to_dense()
+    S, A = mdp.num_states, mdp.num_actions
+    O = jnp.eye(S, dtype=T.dtype) if observation is None else jnp.asarray(observation, T.dtype)
+    if O.shape[0] != S:
+        raise ValueError(f"observation: expected shape [{S}, Y], got {O.shape}")
+    y = jnp.asarray(demos.states)
+    mask = jnp.asarray(demos.mask)
+    emission = O[:, y].transpose(1, 2, 0)  # [N, T, S]
+    logT = jnp.log(jnp.maximum(T, jnp.finfo(T.dtype).tiny))
+    log_rho = jnp.zeros(A) if action_prior is None else jnp.log(jnp.asarray(action_prior))
+    nb = jnp.zeros((S, 1), jnp.int32) - 1 if neighbours is None else jnp.asarray(neighbours)
+
+    def e_step(mu):
+        P = T[jnp.arange(S), mu]  # [S, S]
+        xi, ll = jax.vmap(lambda e, m: expected_transitions(P, e, mdp.initial, m))(emission, mask)
+        return jnp.sum(xi, axis=0), jnp.sum(ll)
+
+    def m_step(xi, mu):
+        score = jnp.einsum("ij,iaj->ia", xi, logT) + log_rho  # [S, A]
+        mu = jnp.argmax(score, -1) if coupling == 0 else mu
+
+        def icm(mu, _):
+            def site(mu, i):
+                votes = jnp.sum(
+                    jax.nn.one_hot(jnp.where(nb[i] >= 0, mu[jnp.clip(nb[i], 0)], -1), A), 0
+                )
+                return mu.at[i].set(jnp.argmax(score[i] + coupling * votes)), None
+
+            return lax.scan(site, mu, jnp.arange(S))[0], None
+
+        if coupling > 0:
+            mu = lax.scan(icm, mu, None, length=icm_sweeps)[0]
+        return mu
+
+    @jax.jit
+    def run(key):
+        mu0 = jax.random.randint(key, (S,), 0, A)
+
+        def it(mu, _):
+            xi, ll = e_step(mu)
+            return m_step(xi, mu), ll
+
+        mu, lls = lax.scan(it, mu0, None, length=num_iterations)
+        return mu, e_step(mu)[1], lls
+
+    mus, lls, hist = jax.vmap(run)(jax.random.split(rng_key, num_restarts))
+    best = int(jnp.argmax(lls))
+    mu = mus[best]
+    return EMResult(jax.nn.one_hot(mu, A), mu, lls[best], hist)
+
+
+class IRLResult(NamedTuple):
+    policy: jax.Array  # [S, A]
+    reward: jax.Array  # [S]
+    weights: jax.Array  # [F]
+    history: jax.Array  # objective per iteration
+
+
+def maxent_irl(
+    demos: Trajectories,
+    mdp: MDP,
+    *,
+    features: jax.Array | None = None,
+    discount: float = 0.9,
+    temperature: float = 1.0,
+    learning_rate: float = 0.1,
+    num_steps: int = 300,
+    l2: float = 1e-3,
+) -> IRLResult:
+    """Maximum-entropy IRL with a linear state reward, fitted by optax Adam.
+
+    Objective (to maximise): ``Σ_t log Σ_a π_w(a | s_t) T(s_{t+1} | s_t, a) − l2 ‖w‖²``, with
+    ``π_w`` the soft-optimal policy of ``R = φ w`` (discounted soft value iteration).
+
+    Args:
+      features: ``[S, F]`` state features (default: one-hot, a free reward per state).
+    """
+    _check(demos, mdp)
+    S = mdp.num_states
+    phi = jnp.eye(S) if features is None else jnp.asarray(features)
+    if phi.shape[0] != S:
+        raise ValueError(f"features: expected shape [{S}, F], got {phi.shape}")
+    s, s_next, valid = _transition_pairs(demos)
+    num_iter = planning.default_num_iterations(discount, 1e-6)
+
+    def policy_of(w):
+        _, Q = planning.soft_value_iteration(
+            mdp, phi @ w, discount, temperature=temperature, num_iterations=num_iter
+        )
+        return jax.nn.softmax(Q / temperature, axis=-1)
+
+    def loss(w):
+        pi = policy_of(w)
+        lik = jnp.sum(
+            pi[s]
+            * mdp.transition_prob(s[..., None], jnp.arange(mdp.num_actions), s_next[..., None]),
+            -1,
+        )
+        return -jnp.sum(jnp.where(valid, jnp.log(lik), 0.0)) / jnp.sum(valid) + l2 * jnp.sum(w**2)
+
+    opt = optax.adam(learning_rate)
+    w0 = jnp.zeros(phi.shape[1])
+
+    @jax.jit
+    def train(w):
+        def step(carry, _):
+            w, st = carry
+            value, g = jax.value_and_grad(loss)(w)
+            upd, st = opt.update(g, st, w)
+            return (optax.apply_updates(w, upd), st), value
+
+        (w, _), hist = lax.scan(step, (w, opt.init(w)), None, length=num_steps)
+        return w, hist
+
+    w, hist = train(w0)
+    return IRLResult(policy_of(w), phi @ w, w, hist)
+
+
+def max_margin_irl(
+    demos: Trajectories,
+    mdp: MDP,
+    *,
+    features: jax.Array | None = None,
+    discount: float = 0.9,
+    num_iterations: int = 30,
+    tol: float = 1e-4,
+) -> IRLResult:
+    """Apprenticeship learning via the projection method (Abbeel & Ng 2004).
+
+    ``μ_E = (1/N) Σ_n Σ_t γ^t φ(s_{n,t})``; start from a random greedy policy; repeat:
+    project ``μ_E`` onto the line through the previous projection ``μ̄`` and the newest
+    policy's feature expectation, set ``w = μ_E − μ̄``, and add the greedy (hard-VI) policy of
+    ``R = φ w``.  Feature expectations of a policy are discounted state occupancies from the
+    demonstrations' empirical start distribution over their horizon.
+
+    Returns the greedy policy of the final ``w`` (ties split uniformly).
+    """
+    _check(demos, mdp)
+    S, A = mdp.num_states, mdp.num_actions
+    phi = jnp.eye(S) if features is None else jnp.asarray(features)
+    states, mask = np.asarray(demos.states), np.asarray(demos.mask)
+    H = states.shape[1]
+    disc = discount ** np.arange(H)
+    mu_E = np.zeros(phi.shape[1])
+    for n in range(states.shape[0]):
+        mu_E += (np.asarray(phi)[states[n]] * (disc * mask[n])[:, None]).sum(0)
+    mu_E /= states.shape[0]
+    start = np.bincount(states[:, 0], minlength=S) / states.shape[0]
+
+    def greedy(w):
+        _, Q = planning.value_iteration(mdp, phi @ w, discount)
+        best = Q >= Q.max(-1, keepdims=True) - 1e-9
+        return best / best.sum(-1, keepdims=True)
+
+    def feature_expectation(pi):
+        occ = planning.state_occupancy(mdp, pi, H, initial=jnp.asarray(start), discount=discount)
+        return np.asarray(occ @ phi)
+
+    pi = jnp.full((S, A), 1.0 / A)
+    mu_bar = feature_expectation(pi)
+    hist = []
+    w = mu_E - mu_bar
+    for _ in range(num_iterations):
+        margin = float(np.linalg.norm(w))
+        hist.append(margin)
+        if margin < tol:
+            break
+        pi = greedy(jnp.asarray(w))
+        mu = feature_expectation(pi)
+        d = mu - mu_bar
+        denom = float(d @ d)
+        if denom > 0:
+            mu_bar = mu_bar + (d @ (mu_E - mu_bar)) / denom * d
+        w = mu_E - mu_bar
+    return IRLResult(
+        greedy(jnp.asarray(w)), phi @ jnp.asarray(w), jnp.asarray(w), jnp.asarray(hist)
+    )

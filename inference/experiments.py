@@ -1,0 +1,193 @@
+"""Thesis experiments, one function (and one ``behaviorzoo reproduce`` command) each.
+
+Models are looked up by short name through the model registry (``inference`` never imports
+``models``).  Every experiment is deterministic given its seed, writes ``results.csv``, a
+figure and a self-contained HTML report, and has a quick default and a ``full`` setting.
+"""
+
+from __future__ import annotations
+
+import csv
+import html
+import io
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from behaviorzoo.datasets import circular_grid_expert, circular_task_grid, sample_trajectories
+from behaviorzoo.datasets.io import atomic_path
+
+from . import baselines, report
+from .metrics import circular_emd
+from .registry import get_model
+from .runner import fit, predictive_policy
+
+GRID_METHODS = ("static", "clustering", "dpmm", "ddcrp", "map_em", "maxent_irl", "max_margin_irl")
+
+
+def _mean_se(values):
+    v = np.asarray(values, float)
+    se = v.std(ddof=1) / np.sqrt(len(v)) if len(v) > 1 else float("nan")
+    return float(v.mean()), float(se)
+
+
+def _grid_policy(method, key, demos, mdp, sampling):
+    """Predicted policy ``[S, A]`` of one method (and the posterior, for Bayesian ones)."""
+    if method in ("static", "clustering", "dpmm", "ddcrp"):
+        extra = {"num_clusters": 8} if method == "clustering" else {}
+        seed = int(jax.random.randint(key, (), 0, 2**30))
+        idata = fit(
+            get_model(method), demos, mdp=mdp, seed=seed, progress_bar=False, **sampling, **extra
+        )
+        return predictive_policy(idata), idata
+    if method == "map_em":
+        nb = _grid_neighbours(mdp)
+        return baselines.em_policy(key, demos, mdp, coupling=1.0, neighbours=nb).policy, None
+    if method == "maxent_irl":
+        return baselines.maxent_irl(demos, mdp).policy, None
+    if method == "max_margin_irl":
+        return baselines.max_margin_irl(demos, mdp).policy, None
+    raise ValueError(f"method: unknown method {method!r}; expected one of {GRID_METHODS}")
+
+
+def _grid_neighbours(mdp):
+    c = np.asarray(mdp.coords)
+    d = np.abs(c[:, None, :] - c[None, :, :]).sum(-1)
+    adj = d == 1
+    out = np.full((len(c), 4), -1, np.int32)
+    for i in range(len(c)):
+        nb = np.flatnonzero(adj[i])
+        out[i, : len(nb)] = nb
+    return out
+
+
+def reproduce_circular_grid(
+    out: str | Path,
+    *,
+    full: bool = False,
+    seed: int = 0,
+    methods=GRID_METHODS,
+    log: Callable[[str], None] = print,
+) -> list[dict]:
+    """Thesis ch. 6.2: EMD of predicted local policies on the finite circular task.
+
+    For every number of trajectories (quick: 2, 20; full: 1, 2, 5, 10, 20, 50, 100) and
+    repetition (quick: 2, full: 10), state trajectories of length 10 are drawn from the
+    circling expert (actions latent); each method predicts ``π̂ [S, A]``; the metric is the
+    earth mover's distance to the expert (ground distance: angle between directions),
+    averaged over all 441 states.  Writes ``results.csv`` (``method, num_trajectories,
+    emd_mean, emd_se, num_repetitions``), ``emd.png`` and ``report.html``.
+    """
+    out = Path(out)
+    sizes = (1, 2, 5, 10, 20, 50, 100) if full else (2, 20)
+    reps = 10 if full else 2
+    sampling = (
+        {"num_samples": 1000, "num_warmup": 200, "num_chains": 2}
+        if full
+        else {"num_samples": 150, "num_warmup": 50, "num_chains": 1}
+    )
+    mdp = circular_task_grid()
+    expert = np.asarray(circular_grid_expert(mdp))
+    scores = {(m, n): [] for m in methods for n in sizes}
+    example = {}
+    root = jax.random.PRNGKey(seed)
+    for n in sizes:
+        for r in range(reps):
+            k_data, k_fit = jax.random.split(jax.random.fold_in(jax.random.fold_in(root, n), r))
+            demos = sample_trajectories(k_data, mdp, expert, n, 10).replace(actions=None)
+            for m in methods:
+                t0 = time.perf_counter()
+                pi, idata = _grid_policy(m, k_fit, demos, mdp, sampling)
+                emd = float(circular_emd(pi, expert).mean())
+                scores[(m, n)].append(emd)
+                log(f"  n={n:3d} rep={r} {m:<15} EMD {emd:.3f}  ({time.perf_counter() - t0:.1f} s)")
+                if r == 0 and n == sizes[-1] and idata is not None:
+                    example[m] = idata
+    rows = []
+    for m in methods:
+        for n in sizes:
+            mean, se = _mean_se(scores[(m, n)])
+            rows.append(
+                {
+                    "method": m,
+                    "num_trajectories": n,
+                    "emd_mean": mean,
+                    "emd_se": se,
+                    "num_repetitions": reps,
+                }
+            )
+    _write_grid_outputs(out, rows, example, mdp, full)
+    return rows
+
+
+def _write_grid_outputs(out: Path, rows, example, mdp, full):
+    plt = report._pyplot()
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    for m in dict.fromkeys(r["method"] for r in rows):
+        sel = [r for r in rows if r["method"] == m]
+        ax.errorbar(
+            [r["num_trajectories"] for r in sel],
+            [r["emd_mean"] for r in sel],
+            yerr=[0 if np.isnan(r["emd_se"]) else r["emd_se"] for r in sel],
+            marker="o",
+            capsize=3,
+            label=m,
+        )
+    ax.set(
+        xscale="log",
+        xlabel="number of trajectories",
+        ylabel="mean EMD to the expert (rad)",
+        title="finite circular task (thesis ch. 6.2)",
+    )
+    ax.legend(fontsize=8)
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    png = buf.getvalue()
+    text = io.StringIO()
+    w = csv.DictWriter(text, fieldnames=list(rows[0]))
+    w.writeheader()
+    w.writerows(rows)
+    table = "".join(
+        f"<tr><td>{html.escape(r['method'])}</td><td>{r['num_trajectories']}</td>"
+        f"<td>{r['emd_mean']:.3f}</td><td>{r['emd_se']:.3f}</td></tr>"
+        for r in rows
+    )
+    import base64
+
+    parts = [
+        "<!doctype html><html><head><meta charset='utf-8'><title>circular grid</title>",
+        f"<style>{report._CSS}</style></head><body>",
+        "<h1>Finite circular task: EMD against the number of trajectories</h1>",
+        f"<p>{'full' if full else 'quick'} setting; mean ± s.e. over repetitions.</p>",
+        "<img src='data:image/png;base64," + base64.b64encode(png).decode() + "'>",
+        "<table><tr><th>method</th><th>trajectories</th><th>EMD mean</th><th>s.e.</th></tr>",
+        table,
+        "</table>",
+    ]
+    for m, idata in example.items():
+        pi, sd = predictive_policy(idata, return_sd=True)
+        coords = np.asarray(mdp.coords)
+        visits = report._visits(idata, mdp.num_states)
+        parts.append(f"<h2>{html.escape(m)}: example posterior (largest data set)</h2>")
+        parts.append(
+            report._img(
+                m,
+                report.policy_figure(pi, sd, coords, np.asarray(mdp.action_displacement()), visits),
+            )
+        )
+        if "partition" in idata.posterior:
+            parts.append(report._img(m + " partition", report.partition_figure(idata, coords)))
+    parts.append("</body></html>")
+    with atomic_path(out / "results.csv") as tmp:
+        tmp.write_text(text.getvalue())
+    with atomic_path(out / "emd.png") as tmp:
+        tmp.write_bytes(png)
+    with atomic_path(out / "report.html") as tmp:
+        tmp.write_text("\n".join(parts), encoding="utf-8")
+
+
+EXPERIMENTS = {"circular-grid": reproduce_circular_grid}
