@@ -96,24 +96,24 @@ def _log_ev(counts):
     return (gammaln(a).sum(-1) - gammaln(a.sum(-1))) - (A * gammaln(ALPHA) - gammaln(A * ALPHA))
 
 
+def _find(parent, a):
+    while parent[a] != a:
+        parent[a] = parent[parent[a]]  # path halving
+        a = parent[a]
+    return a
+
+
 def numpy_ddcrp_sweep(rng, links, stats, cand, cand_lw):
     M = len(links)
     for i in range(M):
         links[i] = i
         # Tables = connected components of the undirected link graph (union-find).
         parent = np.arange(M)
-
-        def find(a):
-            while parent[a] != a:
-                parent[a] = parent[parent[a]]
-                a = parent[a]
-            return a
-
         for u in range(M):
-            ru, rv = find(u), find(links[u])
+            ru, rv = _find(parent, u), _find(parent, links[u])
             if ru != rv:
                 parent[ru] = rv
-        labels = np.array([find(u) for u in range(M)])
+        labels = np.array([_find(parent, u) for u in range(M)])
         table_stats = np.zeros((M, A))
         np.add.at(table_stats, labels, stats)
         ev = _log_ev(table_stats)
