@@ -236,7 +236,7 @@ def main():
         print(f"\n[ddCRP link sweeps, {decay}, A = {A} actions, stats of 3 actions per customer]")
         times = []
         for M in sizes:
-            sweeps = 3 if M >= 10_000 else 5
+            sweeps = 1 if M >= 10_000 else 5
             per, compile_s, cache, _ = bench_ddcrp(M, decay, sweeps)
             times.append(per)
             print(

@@ -144,7 +144,9 @@ def em_policy(
     nb = jnp.zeros((S, 1), jnp.int32) - 1 if neighbours is None else jnp.asarray(neighbours)
 
     def e_step(mu):
-        P = T[jnp.arange(S), mu]  # [S, S]
+        # A floor keeps transitions that μ deems impossible (deterministic dynamics, a random
+        # start) from zeroing the likelihood; it perturbs P by at most 1e-6.
+        P = (1 - 1e-6) * T[jnp.arange(S), mu] + 1e-6 / S  # [S, S]
         xi, ll = jax.vmap(lambda e, m: expected_transitions(P, e, mdp.initial, m))(emission, mask)
         return jnp.sum(xi, axis=0), jnp.sum(ll)
 
@@ -266,7 +268,8 @@ def max_margin_irl(
     ``R = φ w``.  Feature expectations of a policy are discounted state occupancies from the
     demonstrations' empirical start distribution over their horizon.
 
-    Returns the greedy policy of the final ``w`` (ties split uniformly).
+    Returns the visited greedy policy (ties split uniformly) whose feature expectations are
+    closest to the expert's, with its reward.
     """
     _check(demos, mdp)
     S, A = mdp.num_states, mdp.num_actions
@@ -293,6 +296,7 @@ def max_margin_irl(
     mu_bar = feature_expectation(pi)
     hist = []
     w = mu_E - mu_bar
+    best = (np.inf, pi, w)
     for _ in range(num_iterations):
         margin = float(np.linalg.norm(w))
         hist.append(margin)
@@ -300,11 +304,15 @@ def max_margin_irl(
             break
         pi = greedy(jnp.asarray(w))
         mu = feature_expectation(pi)
+        gap = float(np.linalg.norm(mu_E - mu))
+        if gap < best[0]:
+            best = (gap, pi, w)
         d = mu - mu_bar
         denom = float(d @ d)
         if denom > 0:
             mu_bar = mu_bar + (d @ (mu_E - mu_bar)) / denom * d
         w = mu_E - mu_bar
-    return IRLResult(
-        greedy(jnp.asarray(w)), phi @ jnp.asarray(w), jnp.asarray(w), jnp.asarray(hist)
-    )
+    # The policy whose feature expectations come closest to the expert's (Abbeel & Ng pick
+    # among the visited policies; the final w itself can be ~0 and carry no policy).
+    _, pi, w = best
+    return IRLResult(pi, phi @ jnp.asarray(w), jnp.asarray(w), jnp.asarray(hist))

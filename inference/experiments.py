@@ -70,6 +70,9 @@ def reproduce_circular_grid(
     full: bool = False,
     seed: int = 0,
     methods=GRID_METHODS,
+    sizes=None,
+    repetitions: int | None = None,
+    sampling: dict | None = None,
     log: Callable[[str], None] = print,
 ) -> list[dict]:
     """Thesis ch. 6.2: EMD of predicted local policies on the finite circular task.
@@ -80,15 +83,23 @@ def reproduce_circular_grid(
     earth mover's distance to the expert (ground distance: angle between directions),
     averaged over all 441 states.  Writes ``results.csv`` (``method, num_trajectories,
     emd_mean, emd_se, num_repetitions``), ``emd.png`` and ``report.html``.
+
+    ``methods``, ``sizes``, ``repetitions`` and ``sampling`` (``fit`` settings) override the
+    defaults, e.g. for a smoke run.
     """
     out = Path(out)
-    sizes = (1, 2, 5, 10, 20, 50, 100) if full else (2, 20)
-    reps = 10 if full else 2
-    sampling = (
-        {"num_samples": 1000, "num_warmup": 200, "num_chains": 2}
-        if full
-        else {"num_samples": 150, "num_warmup": 50, "num_chains": 1}
-    )
+    unknown = sorted(set(methods) - set(GRID_METHODS))
+    if unknown:
+        raise ValueError(f"methods: unknown {unknown}; expected some of {list(GRID_METHODS)}")
+    if sizes is None:
+        sizes = (1, 2, 5, 10, 20, 50, 100) if full else (2, 20)
+    reps = repetitions if repetitions is not None else (10 if full else 2)
+    if sampling is None:
+        sampling = (
+            {"num_samples": 1000, "num_warmup": 200, "num_chains": 2}
+            if full
+            else {"num_samples": 150, "num_warmup": 50, "num_chains": 1}
+        )
     mdp = circular_task_grid()
     expert = np.asarray(circular_grid_expert(mdp))
     scores = {(m, n): [] for m in methods for n in sizes}
