@@ -146,7 +146,30 @@ class CollapsedActionMCMCState(NamedTuple):
     rng_key: jax.Array
 
 
-class CollapsedActionGibbs(MCMCKernel):
+class _VectorisableKernel(MCMCKernel):
+    """Shared adapter plumbing: batched keys for numpyro's ``"vectorized"`` chain method."""
+
+    sample_field = "z"
+
+    @property
+    def model(self):
+        return self._model
+
+    def _init_chains(self, rng_key, one):
+        # numpyro's "vectorized" chain method passes a batch of keys [C, 2].
+        self._vectorized = jnp.ndim(rng_key) > 1
+        return jax.vmap(one)(rng_key) if self._vectorized else one(rng_key)
+
+    def sample(self, state, model_args, model_kwargs):
+        if getattr(self, "_vectorized", False):
+            return jax.vmap(self._sample_one)(state)
+        return self._sample_one(state)
+
+    def postprocess_fn(self, model_args, model_kwargs):
+        return lambda z: z
+
+
+class CollapsedActionGibbs(_VectorisableKernel):
     """``numpyro.infer.MCMC`` kernel: collapsed Gibbs over a model's latent actions.
 
     Example:
@@ -155,15 +178,9 @@ class CollapsedActionGibbs(MCMCKernel):
       >>> # mcmc.run(jax.random.PRNGKey(0), demos, mdp=mdp, extra_fields=("log_joint",))
     """
 
-    sample_field = "z"
-
     def __init__(self, model):
         self._model = model
         self.site_name = "actions"
-
-    @property
-    def model(self):
-        return self._model
 
     def init(self, rng_key, num_warmup, init_params, model_args, model_kwargs):
         problem, info = action_problem(self._model, model_args, model_kwargs)
@@ -180,9 +197,7 @@ class CollapsedActionGibbs(MCMCKernel):
                 {info.site: st.actions}, st.counts, st.log_joint, jnp.array(0), problem, k_next
             )
 
-        # numpyro's "vectorized" chain method passes a batch of keys [C, 2].
-        self._vectorized = jnp.ndim(rng_key) > 1
-        return jax.vmap(one)(rng_key) if self._vectorized else one(rng_key)
+        return self._init_chains(rng_key, one)
 
     def _sample_one(self, state):
         key, sub = jax.random.split(state.rng_key)
@@ -197,14 +212,6 @@ class CollapsedActionGibbs(MCMCKernel):
             state.problem,
             key,
         )
-
-    def sample(self, state, model_args, model_kwargs):
-        if getattr(self, "_vectorized", False):
-            return jax.vmap(self._sample_one)(state)
-        return self._sample_one(state)
-
-    def postprocess_fn(self, model_args, model_kwargs):
-        return lambda z: z
 
     def get_diagnostics_str(self, state):
         return (
@@ -260,7 +267,7 @@ class PartitionMCMCState(NamedTuple):
     rng_key: jax.Array
 
 
-class PartitionActionGibbs(MCMCKernel):
+class PartitionActionGibbs(_VectorisableKernel):
     """``numpyro.infer.MCMC`` kernel: a collapsed partition block and a latent-action block.
 
     Each iteration: (1) customers' action counts from the current actions; one sweep of the
@@ -269,17 +276,11 @@ class PartitionActionGibbs(MCMCKernel):
     customer's table.  The local policies are integrated out throughout.
     """
 
-    sample_field = "z"
-
     def __init__(self, model):
         self._model = model
         self.kind = None
         self.num_slots = None
         self.site_names = None
-
-    @property
-    def model(self):
-        return self._model
 
     def _setup(self, model_args, model_kwargs):
         problem, info = action_problem(self._model, model_args, model_kwargs)
@@ -343,8 +344,7 @@ class PartitionActionGibbs(MCMCKernel):
                 k_next,
             )
 
-        self._vectorized = jnp.ndim(rng_key) > 1
-        return jax.vmap(one)(rng_key) if self._vectorized else one(rng_key)
+        return self._init_chains(rng_key, one)
 
     def _sample_one(self, state):
         key, k_z, k_a = jax.random.split(state.rng_key, 3)
@@ -367,14 +367,6 @@ class PartitionActionGibbs(MCMCKernel):
             state.customer,
             key,
         )
-
-    def sample(self, state, model_args, model_kwargs):
-        if getattr(self, "_vectorized", False):
-            return jax.vmap(self._sample_one)(state)
-        return self._sample_one(state)
-
-    def postprocess_fn(self, model_args, model_kwargs):
-        return lambda z: z
 
     def get_diagnostics_str(self, state):
         return (

@@ -139,7 +139,19 @@ class _PartitionPrior(Distribution):
         return self.num_customers
 
 
-class FiniteDirichletPartition(_PartitionPrior):
+class _LabelPrior(_PartitionPrior):
+    """Priors over cluster labels ``z [M]`` in ``{0..K-1}``."""
+
+    @property
+    def num_slots(self):
+        return self.num_clusters
+
+    @constraints.dependent_property(is_discrete=True, event_dim=1)
+    def support(self):
+        return constraints.integer_interval(0, self.num_clusters - 1)
+
+
+class FiniteDirichletPartition(_LabelPrior):
     """Finite mixture labels: weights ``w ~ Dir(γ/K · 1_K)`` integrated out, ``z_i ~ Cat(w)``.
 
     ``p(z) = Γ(γ) / Γ(γ + M) · Π_k Γ(m_k + γ/K) / Γ(γ/K)``; collapsed conditional
@@ -155,14 +167,6 @@ class FiniteDirichletPartition(_PartitionPrior):
         self.concentration = _positive("concentration", concentration)
         super().__init__(num_customers)
 
-    @property
-    def num_slots(self):
-        return self.num_clusters
-
-    @constraints.dependent_property(is_discrete=True, event_dim=1)
-    def support(self):
-        return constraints.integer_interval(0, self.num_clusters - 1)
-
     def sample(self, key, sample_shape=()):
         k1, k2 = jax.random.split(key)
         K, g = self.num_clusters, self.concentration
@@ -177,7 +181,7 @@ class FiniteDirichletPartition(_PartitionPrior):
         return gammaln(g) - gammaln(g + M) + jnp.sum(gammaln(m + g / K) - gammaln(g / K), -1)
 
 
-class PottsPartition(_PartitionPrior):
+class PottsPartition(_LabelPrior):
     """Potts / MRF labels on a graph: ``p(z) ∝ exp(J Σ_{(i,j)∈E} 1[z_i = z_j])``.
 
     Args:
@@ -207,14 +211,6 @@ class PottsPartition(_PartitionPrior):
         self.num_clusters = int(num_clusters)
         self.coupling = float(c)
         super().__init__(int(nb.shape[0]))
-
-    @property
-    def num_slots(self):
-        return self.num_clusters
-
-    @constraints.dependent_property(is_discrete=True, event_dim=1)
-    def support(self):
-        return constraints.integer_interval(0, self.num_clusters - 1)
 
     def sample(self, key, sample_shape=()):
         # Exact sampling is intractable: 50 single-site Gibbs sweeps from uniform labels.
