@@ -58,13 +58,13 @@ def random_stats(M, seed=0):
     return rng.multinomial(3, np.full(A, 1 / A), size=M).astype(np.float32)
 
 
-def jax_sweeper(prior, stats, num_sweeps):
+def jax_sweeper(prior, stats, num_sweeps, kind):
     ev = partition.dirichlet_multinomial_evidence(jnp.full(A, ALPHA))
 
     @jax.jit
     def run(key, st):
         def body(st, k):
-            return partition.step(partition.LINKS_DDCRP, k, st, stats, prior, ev)[0], None
+            return partition.step(kind, k, st, stats, prior, ev)[0], None
 
         return jax.lax.scan(body, st, jax.random.split(key, num_sweeps))[0]
 
@@ -77,7 +77,13 @@ def bench_ddcrp(M, decay, num_sweeps):
     coords = grid_customers(M)
     prior, _ = make_prior(coords, decay)
     stats = jnp.asarray(random_stats(M))
-    run, st = jax_sweeper(prior, stats, num_sweeps)
+    # The same choice as the fitting kernel: local link updates for sparse symmetric lists.
+    kind = (
+        partition.LINKS_DDCRP_LOCAL
+        if decay.support is not None and partition.symmetric_candidates(prior.candidates)
+        else partition.LINKS_DDCRP
+    )
+    run, st = jax_sweeper(prior, stats, num_sweeps, kind)
     t0 = time.perf_counter()
     st = run(jax.random.PRNGKey(0), st)
     jax.block_until_ready(st)

@@ -244,6 +244,9 @@ def partition_prior_arrays(fn) -> tuple[str, partition.PartitionPrior, int]:
         if fn.decay.support is not None:
             idx, w = fn.neighbour_lists()  # sparse candidates: finite-support decay
             prior = partition.PartitionPrior(jnp.asarray(0.0), jnp.asarray(idx), jnp.asarray(w))
+            if partition.symmetric_candidates(idx):
+                # In-links are then among a customer's own candidates: local link updates.
+                return partition.LINKS_DDCRP_LOCAL, prior, M
         else:
             prior = partition.PartitionPrior(
                 jnp.asarray(0.0), jnp.tile(jnp.arange(M, dtype=jnp.int32), (M, 1)), fn.log_weights
@@ -292,7 +295,7 @@ class PartitionActionGibbs(_VectorisableKernel):
         self.site_names = (info.site, info.partition)
         self.num_customers = fn.num_customers
         self.prior_spec = {"prior": type(fn).__name__}
-        if kind == partition.LINKS_DDCRP:
+        if kind in (partition.LINKS_DDCRP, partition.LINKS_DDCRP_LOCAL):
             self.prior_spec.update(decay=fn.decay.spec(), self_weight=fn.self_weight)
         return problem, info, prior, conc
 
@@ -310,7 +313,7 @@ class PartitionActionGibbs(_VectorisableKernel):
             "partition": _canonical(pst.labels, self.num_slots),
             "num_tables": jnp.sum(pst.table_sizes > 0),
         }
-        if self.kind == partition.LINKS_DDCRP:
+        if self.kind in (partition.LINKS_DDCRP, partition.LINKS_DDCRP_LOCAL):
             out["links"] = pst.links
         return out
 

@@ -33,7 +33,9 @@ LABELS_FINITE = "finite"
 LABELS_POTTS = "potts"
 LABELS_CRP = "crp"
 LINKS_DDCRP = "ddcrp"
-KINDS = (LABELS_FINITE, LABELS_POTTS, LABELS_CRP, LINKS_DDCRP)
+#: ddCRP link updates by a traversal of in-links (needs symmetric candidate lists).
+LINKS_DDCRP_LOCAL = "ddcrp-local"
+KINDS = (LABELS_FINITE, LABELS_POTTS, LABELS_CRP, LINKS_DDCRP, LINKS_DDCRP_LOCAL)
 
 
 class PartitionPrior(NamedTuple):
@@ -200,6 +202,125 @@ def _link_sweep(rng_key, state, stats, prior, log_evidence_fn):
     return PartitionState(labels, links, ts, sizes, tev)
 
 
+def _relabel(labels, queue, count, value):
+    """``labels[queue[:count]] = value`` in ``count`` scalar steps (no pass over all of M)."""
+
+    def body(k, lab):
+        return lab.at[queue[k]].set(value)
+
+    return lax.fori_loop(0, count, body, labels)
+
+
+def _link_sweep_local(rng_key, state, stats, prior, log_evidence_fn):
+    """The ddCRP link sweep with work proportional to table sizes, not to M.
+
+    When customer ``i``'s link is removed, its table becomes the set of customers whose links
+    lead to ``i``; with symmetric candidate lists (``j`` may link to ``i`` iff ``i`` may link
+    to ``j``, as for a symmetric distance and any decay) every in-link of ``v`` comes from
+    ``v``'s own candidates, so a breadth-first traversal over in-links finds that set while
+    touching only its members and their candidates.  The table splits iff the old link
+    target is outside it.  Free table slots are kept on a stack; relabelling visits only the
+    traversed customers.  Exactly the same conditional distribution as ``_link_sweep``.
+    """
+    M = stats.shape[0]
+    cand, cand_lw = prior.candidates, prior.candidate_log_weights
+    gumbel = jax.random.gumbel(rng_key, cand.shape, stats.dtype)
+    ev_empty = log_evidence_fn(jnp.zeros_like(stats[0]))
+    i32 = state.labels.dtype
+    empty = state.table_sizes == 0
+    free = jnp.argsort(~empty, stable=True).astype(i32)  # empty slots first
+    num_free = jnp.sum(empty).astype(i32)
+    stamp = jnp.full(M, -1, i32)
+    queue = jnp.zeros(M, i32)
+
+    def update(carry, inp):
+        labels, links, ts, sizes, tev, free, num_free, stamp, queue = carry
+        i, g = inp
+        c_old = links[i]
+        links = links.at[i].set(i)
+        queue = queue.at[0].set(i)
+        stamp = stamp.at[i].set(i)
+
+        def cond(c):
+            return c[0] < c[1]
+
+        def body(c):
+            head, tail, queue, stamp, side_stats = c
+            v = queue[head]
+            u = cand[v]
+            uu = jnp.clip(u, 0)
+            ok = (u >= 0) & (links[uu] == v) & (uu != v) & (stamp[uu] != i)
+            pos = jnp.where(ok, tail + jnp.cumsum(ok) - 1, M)
+            queue = queue.at[pos].set(uu, mode="drop")
+            stamp = stamp.at[jnp.where(ok, uu, M)].set(i, mode="drop")
+            side_stats = side_stats + jnp.sum(jnp.where(ok[:, None], stats[uu], 0), 0)
+            return head + 1, tail + jnp.sum(ok).astype(i32), queue, stamp, side_stats
+
+        init = (jnp.asarray(0, i32), jnp.asarray(1, i32), queue, stamp, stats[i])
+        _, side_size, queue, stamp, side_stats = lax.while_loop(cond, body, init)
+        lab = labels[i]
+        split = stamp[c_old] != i
+        target = jnp.where(split, free[jnp.maximum(num_free - 1, 0)], lab).astype(i32)
+        num_free = num_free - split.astype(i32)
+        labels = lax.cond(
+            split, lambda lb: _relabel(lb, queue, side_size, target), lambda lb: lb, labels
+        )
+        size_side = side_size.astype(sizes.dtype)
+        ts = ts.at[lab].add(jnp.where(split, -side_stats, 0))
+        ts = ts.at[target].set(jnp.where(split, side_stats, ts[target]))
+        sizes = sizes.at[lab].add(jnp.where(split, -size_side, 0))
+        sizes = sizes.at[target].set(jnp.where(split, size_side, sizes[target]))
+        tev = tev.at[lab].set(log_evidence_fn(ts[lab]))
+        tev = tev.at[target].set(log_evidence_fn(ts[target]))
+        # Link proposal over i's candidates.
+        c_i, valid = cand[i], cand[i] >= 0
+        t_j = labels[jnp.clip(c_i, 0)]
+        merged = log_evidence_fn(ts[target] + ts[t_j])
+        delta = jnp.where(t_j == target, 0.0, merged - tev[target] - tev[t_j])
+        logits = jnp.where(valid, cand_lw[i] + delta, -jnp.inf)
+        pick = jnp.argmax(logits + g)
+        j, t_new = c_i[pick], t_j[pick]
+        links = links.at[i].set(j)
+        merge = t_new != target
+        labels = lax.cond(
+            merge, lambda lb: _relabel(lb, queue, side_size, t_new), lambda lb: lb, labels
+        )
+        ts = ts.at[t_new].add(jnp.where(merge, ts[target], 0))
+        ts = ts.at[target].set(jnp.where(merge, 0, ts[target]))
+        sizes = sizes.at[t_new].add(jnp.where(merge, sizes[target], 0))
+        sizes = sizes.at[target].set(jnp.where(merge, 0, sizes[target]))
+        tev = tev.at[t_new].set(jnp.where(merge, merged[pick], tev[t_new]))
+        tev = tev.at[target].set(jnp.where(merge, ev_empty, tev[target]))
+        free = free.at[num_free].set(jnp.where(merge, target, free[num_free]), mode="drop")
+        num_free = num_free + merge.astype(i32)
+        return (labels, links, ts, sizes, tev, free, num_free, stamp, queue), None
+
+    carry = (
+        state.labels,
+        state.links,
+        state.table_stats,
+        state.table_sizes,
+        state.table_log_evidence,
+        free,
+        num_free,
+        stamp,
+        queue,
+    )
+    (labels, links, ts, sizes, tev, *_), _ = lax.scan(update, carry, (jnp.arange(M), gumbel))
+    return PartitionState(labels, links, ts, sizes, tev)
+
+
+def symmetric_candidates(candidates) -> bool:
+    """True if ``j`` is a candidate of ``i`` exactly when ``i`` is one of ``j`` (NumPy check)."""
+    c = np.asarray(candidates)
+    M = c.shape[0]
+    rows = np.repeat(np.arange(M), c.shape[1])
+    cols = c.ravel()
+    keep = cols >= 0
+    pairs = set(zip(rows[keep].tolist(), cols[keep].tolist(), strict=True))
+    return all((j, i) in pairs for i, j in pairs)
+
+
 def step(
     kind: str,
     rng_key: jax.Array,
@@ -211,6 +332,8 @@ def step(
     """One sweep of the partition block (``kind`` is static: one of :data:`KINDS`)."""
     if kind == LINKS_DDCRP:
         new = _link_sweep(rng_key, state, stats, prior, log_evidence_fn)
+    elif kind == LINKS_DDCRP_LOCAL:
+        new = _link_sweep_local(rng_key, state, stats, prior, log_evidence_fn)
     elif kind in (LABELS_FINITE, LABELS_POTTS, LABELS_CRP):
         new = _label_sweep(kind, rng_key, state, stats, prior, log_evidence_fn)
     else:
@@ -243,6 +366,6 @@ def log_prior(kind: str, state: PartitionState, prior: PartitionPrior) -> jax.Ar
             - gammaln(eta + M)
             + jnp.sum(jnp.where(occ, gammaln(jnp.maximum(sizes, 1)), 0.0))
         )
-    lw = prior.candidate_log_weights
+    lw = prior.candidate_log_weights  # ddCRP (either sweep)
     chosen = jnp.sum(jnp.where(prior.candidates == state.links[:, None], lw, 0.0), -1)
     return jnp.sum(chosen - jax.nn.logsumexp(lw, axis=-1))

@@ -194,8 +194,18 @@ def test_ddcrp_matches_enumeration_over_link_vectors(decay):
     )
     idx, w = ddcrp.neighbour_lists()
     sparse = part.PartitionPrior(jnp.asarray(0.0), jnp.asarray(idx), jnp.asarray(w))
-    for prior in (dense, sparse):
-        labels, links, _ = run_chains(part.LINKS_DDCRP, prior, M, jnp.arange(M), jnp.arange(M))
+    assert part.symmetric_candidates(idx)
+    for kind, prior in [
+        (part.LINKS_DDCRP, dense),
+        (part.LINKS_DDCRP, sparse),
+        (part.LINKS_DDCRP_LOCAL, dense),
+        (part.LINKS_DDCRP_LOCAL, sparse),
+    ]:
+        labels, links, states = run_chains(kind, prior, M, jnp.arange(M), jnp.arange(M))
+        # Table statistics stay consistent with the labels.
+        sizes = np.asarray(states.table_sizes)
+        for c in range(5):
+            np.testing.assert_array_equal(np.bincount(labels[c], minlength=M), sizes[c])
         # Labels stay consistent with the links (tables = components of the link graph).
         for lab, lk in zip(labels[:200], links[:200], strict=True):
             assert canon(lab) == components(lk)
