@@ -25,7 +25,7 @@ import numpy as np
 from scipy.special import gammaln
 
 from behaviorzoo.datasets import gridworld, sample_trajectories
-from behaviorzoo.inference import diagnostics, fit, partition
+from behaviorzoo.inference import diagnostics, partition
 from behaviorzoo.models import policy_recognition, priors
 
 A = 8
@@ -176,21 +176,28 @@ def bench_vs_discrete_hmc_gibbs(num_samples):
     demos = sample_trajectories(jax.random.PRNGKey(0), mdp, jnp.asarray(policy), 10, 10)
     demos = demos.replace(actions=None)
     K = 3
-    t0 = time.perf_counter()
-    idata = fit(
-        policy_recognition.clustering_model,
-        demos,
-        mdp=mdp,
-        num_clusters=K,
-        alpha=1.0,
-        num_samples=num_samples,
+    from numpyro.infer import MCMC as _MCMC
+
+    from behaviorzoo.inference.mcmc import kernel_for
+
+    kw = {"mdp": mdp, "num_clusters": K, "alpha": 1.0}
+    ours, fields = kernel_for(policy_recognition.clustering_model, (demos,), kw)
+    m_ours = _MCMC(
+        ours,
         num_warmup=num_samples // 4,
+        num_samples=num_samples,
         num_chains=2,
-        seed=0,
+        chain_method="sequential",
         progress_bar=False,
     )
+    t0 = time.perf_counter()
+    m_ours.run(jax.random.PRNGKey(0), demos, extra_fields=fields, **kw)
+    t_ours_cold = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    m_ours.run(jax.random.PRNGKey(1), demos, extra_fields=fields, **kw)  # compiled already
     t_ours = time.perf_counter() - t0
-    ess_ours = diagnostics.effective_sample_size(idata.sample_stats["log_joint"].values)
+    lj_ours = np.asarray(m_ours.get_extra_fields(group_by_chain=True)["log_joint"])
+    ess_ours = diagnostics.effective_sample_size(lj_ours)
     steps = policy_recognition.demo_steps(demos)
     sel = np.flatnonzero(np.asarray(steps.latent))
     states = jnp.asarray(np.asarray(steps.state)[sel])
@@ -206,9 +213,12 @@ def bench_vs_discrete_hmc_gibbs(num_samples):
         chain_method="sequential",
         progress_bar=False,
     )
-    t0 = time.perf_counter()
     args = (states, nxt, mdp, K, 1.0, 1.0)
+    t0 = time.perf_counter()
     mcmc.run(jax.random.PRNGKey(0), *args)
+    t_ref_cold = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    mcmc.run(jax.random.PRNGKey(1), *args)  # compiled already
     t_ref = time.perf_counter() - t0
     # Its log joint: the model's full log density at every draw (a label-invariant scalar).
     from numpyro.infer.util import log_density
@@ -217,18 +227,21 @@ def bench_vs_discrete_hmc_gibbs(num_samples):
     flat = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), samples)
     lj = jax.vmap(lambda p: log_density(uncollapsed_clustering_model, args, {}, p)[0])(flat)
     ess_ref = diagnostics.effective_sample_size(np.asarray(lj).reshape(2, -1))
-    print("\n[finite-K clustering, 5x5 grid, K = 3, 100 steps; 2 chains]")
+    print("\n[finite-K clustering, 5x5 grid, K = 3, 100 steps; 2 chains; compiled runs]")
     print(
-        f"  ours (collapsed)       {num_samples} draws/chain in {t_ours:6.1f} s, "
-        f"ESS(log joint) {ess_ours:7.0f} -> {ess_ours / t_ours:8.1f} ESS/s"
+        f"  ours (collapsed)       {num_samples} draws/chain in {t_ours:6.1f} s "
+        f"(first run, with compilation: {t_ours_cold:.1f} s), ESS(log joint) "
+        f"{ess_ours:7.0f} -> {ess_ours / t_ours:8.1f} ESS/s"
     )
     print(
-        f"  DiscreteHMCGibbs(NUTS) {n_ref} draws/chain in {t_ref:6.1f} s, "
-        f"ESS(log joint) {ess_ref:7.0f} -> {ess_ref / t_ref:8.1f} ESS/s"
+        f"  DiscreteHMCGibbs(NUTS) {n_ref} draws/chain in {t_ref:6.1f} s "
+        f"(first run, with compilation: {t_ref_cold:.1f} s), ESS(log joint) "
+        f"{ess_ref:7.0f} -> {ess_ref / t_ref:8.1f} ESS/s"
     )
+    cold = (ess_ours / t_ours_cold) / (ess_ref / t_ref_cold)
     print(
         f"  ratio                  {(ess_ours / t_ours) / (ess_ref / t_ref):8.1f}x   "
-        "(target >= 10; both times include compilation)"
+        f"(target >= 10; {cold:.1f}x if compilation is counted)"
     )
 
 

@@ -172,7 +172,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--out", required=True)
     r.set_defaults(fn=cmd_report)
     e = sub.add_parser("reproduce", help="reproduce a thesis experiment (CSV, figure, report)")
-    e.add_argument("experiment", help="circular-grid")
+    e.add_argument("experiment", help="circular-grid or circular-continuous")
     e.add_argument("--out", required=True)
     e.add_argument("--full", action="store_true", help="the thesis' full sizes (slow)")
     e.add_argument("--seed", type=int, default=0)

@@ -34,6 +34,20 @@ def _mean_se(values):
     return float(v.mean()), float(se)
 
 
+def _settings(full, sizes, repetitions, sampling):
+    """Quick or full sizes, repetitions and ``fit`` settings, with overrides."""
+    if sizes is None:
+        sizes = (1, 2, 5, 10, 20, 50, 100) if full else (2, 20)
+    reps = repetitions if repetitions is not None else (10 if full else 2)
+    if sampling is None:
+        sampling = (
+            {"num_samples": 1000, "num_warmup": 200, "num_chains": 2}
+            if full
+            else {"num_samples": 150, "num_warmup": 50, "num_chains": 1}
+        )
+    return sizes, reps, sampling
+
+
 def _grid_policy(method, key, demos, mdp, sampling):
     """Predicted policy ``[S, A]`` of one method (and the posterior, for Bayesian ones)."""
     if method in ("static", "clustering", "dpmm", "ddcrp"):
@@ -91,28 +105,34 @@ def reproduce_circular_grid(
     unknown = sorted(set(methods) - set(GRID_METHODS))
     if unknown:
         raise ValueError(f"methods: unknown {unknown}; expected some of {list(GRID_METHODS)}")
-    if sizes is None:
-        sizes = (1, 2, 5, 10, 20, 50, 100) if full else (2, 20)
-    reps = repetitions if repetitions is not None else (10 if full else 2)
-    if sampling is None:
-        sampling = (
-            {"num_samples": 1000, "num_warmup": 200, "num_chains": 2}
-            if full
-            else {"num_samples": 150, "num_warmup": 50, "num_chains": 1}
-        )
+    sizes, reps, sampling = _settings(full, sizes, repetitions, sampling)
     mdp = circular_task_grid()
     expert = np.asarray(circular_grid_expert(mdp))
+
+    def make_demos(key, n):
+        return sample_trajectories(key, mdp, expert, n, 10).replace(actions=None)
+
+    def predict(m, key, demos):
+        return _grid_policy(m, key, demos, mdp, sampling)
+
+    rows, example = _emd_sweep(methods, sizes, reps, seed, make_demos, predict, expert, log)
+    _write_outputs(out, rows, example, mdp, full, "finite circular task (thesis ch. 6.2)")
+    return rows
+
+
+def _emd_sweep(methods, sizes, reps, seed, make_demos, predict, truth, log):
+    """Mean EMD of each method's predicted policy to ``truth`` over sizes and repetitions."""
     scores = {(m, n): [] for m in methods for n in sizes}
     example = {}
     root = jax.random.PRNGKey(seed)
     for n in sizes:
         for r in range(reps):
             k_data, k_fit = jax.random.split(jax.random.fold_in(jax.random.fold_in(root, n), r))
-            demos = sample_trajectories(k_data, mdp, expert, n, 10).replace(actions=None)
+            demos = make_demos(k_data, n)
             for m in methods:
                 t0 = time.perf_counter()
-                pi, idata = _grid_policy(m, k_fit, demos, mdp, sampling)
-                emd = float(circular_emd(pi, expert).mean())
+                pi, idata = predict(m, k_fit, demos)
+                emd = float(circular_emd(pi, truth).mean())
                 scores[(m, n)].append(emd)
                 log(f"  n={n:3d} rep={r} {m:<15} EMD {emd:.3f}  ({time.perf_counter() - t0:.1f} s)")
                 if r == 0 and n == sizes[-1] and idata is not None:
@@ -130,11 +150,76 @@ def reproduce_circular_grid(
                     "num_repetitions": reps,
                 }
             )
-    _write_grid_outputs(out, rows, example, mdp, full)
+    return rows, example
+
+
+CONTINUOUS_METHODS = ("static", "clustering", "dpmm", "ddcrp")
+
+
+def reproduce_circular_continuous(
+    out: str | Path,
+    *,
+    full: bool = False,
+    seed: int = 0,
+    methods=CONTINUOUS_METHODS,
+    sizes=None,
+    repetitions: int | None = None,
+    sampling: dict | None = None,
+    log: Callable[[str], None] = print,
+) -> list[dict]:
+    """Thesis ch. 6.1: EMD of predicted local policies on the continuous circular task.
+
+    Trajectories of length 10 in ``R²`` (16 directions, σ = 0.3, uniform starts in
+    ``[-10, 10]²``, actions latent).  The static model runs on a discretisation (the 21 × 21
+    unit grid with the same Gaussian motion); the finite mixture (K = 8), the DPMM and the
+    ddCRP (exponential decay, scale 2) treat every data point as a customer and predict at new
+    points by their predictive rules.  Metric: mean EMD to the expert over the 441 grid
+    points.  Same outputs and overrides as :func:`reproduce_circular_grid`.
+    """
+    from behaviorzoo.datasets import circular_continuous_expert, circular_task_continuous
+    from behaviorzoo.inference.decay import ExponentialDecay
+
+    out = Path(out)
+    unknown = sorted(set(methods) - set(CONTINUOUS_METHODS))
+    if unknown:
+        raise ValueError(f"methods: unknown {unknown}; expected some of {list(CONTINUOUS_METHODS)}")
+    sizes, reps, sampling = _settings(full, sizes, repetitions, sampling)
+    env = circular_task_continuous()
+    expert_fn = circular_continuous_expert(env)
+    grid = circular_task_grid(radius=10, noise_std=env.noise_std, num_actions=env.num_actions)
+    test_points = np.asarray(grid.coords)
+    truth = np.asarray(expert_fn(test_points))
+
+    def make_demos(key, n):
+        return sample_trajectories(key, env, expert_fn, n, 10).replace(actions=None)
+
+    def to_cells(demos):
+        from behaviorzoo.datasets import Trajectories
+
+        xy = np.clip(np.rint(np.asarray(demos.states)), -10, 10).astype(int) + 10
+        return Trajectories(states=xy[..., 0] + 21 * xy[..., 1], mask=demos.mask)
+
+    def predict(m, key, demos):
+        seed_ = int(jax.random.randint(key, (), 0, 2**30))
+        common = {"seed": seed_, "progress_bar": False, **sampling}
+        if m == "static":
+            idata = fit(get_model("static"), to_cells(demos), mdp=grid, **common)
+            return predictive_policy(idata), idata
+        extra = {
+            "clustering": {"num_clusters": 8},
+            "dpmm": {},
+            "ddcrp": {"decay": ExponentialDecay(2.0)},
+        }[m]
+        idata = fit(get_model(m), demos, mdp=env, **common, **extra)
+        return predictive_policy(idata, query_points=test_points), idata
+
+    rows, example = _emd_sweep(methods, sizes, reps, seed, make_demos, predict, truth, log)
+    example = {k: v for k, v in example.items() if k == "static"}  # grid maps only
+    _write_outputs(out, rows, example, grid, full, "continuous circular task (thesis ch. 6.1)")
     return rows
 
 
-def _write_grid_outputs(out: Path, rows, example, mdp, full):
+def _write_outputs(out: Path, rows, example, mdp, full, title):
     plt = report._pyplot()
     fig, ax = plt.subplots(figsize=(7, 4.5))
     for m in dict.fromkeys(r["method"] for r in rows):
@@ -151,7 +236,7 @@ def _write_grid_outputs(out: Path, rows, example, mdp, full):
         xscale="log",
         xlabel="number of trajectories",
         ylabel="mean EMD to the expert (rad)",
-        title="finite circular task (thesis ch. 6.2)",
+        title=title,
     )
     ax.legend(fontsize=8)
     buf = io.BytesIO()
@@ -172,7 +257,7 @@ def _write_grid_outputs(out: Path, rows, example, mdp, full):
     parts = [
         "<!doctype html><html><head><meta charset='utf-8'><title>circular grid</title>",
         f"<style>{report._CSS}</style></head><body>",
-        "<h1>Finite circular task: EMD against the number of trajectories</h1>",
+        f"<h1>{html.escape(title)}: EMD against the number of trajectories</h1>",
         f"<p>{'full' if full else 'quick'} setting; mean ± s.e. over repetitions.</p>",
         "<img src='data:image/png;base64," + base64.b64encode(png).decode() + "'>",
         "<table><tr><th>method</th><th>trajectories</th><th>EMD mean</th><th>s.e.</th></tr>",
@@ -201,4 +286,7 @@ def _write_grid_outputs(out: Path, rows, example, mdp, full):
         tmp.write_text("\n".join(parts), encoding="utf-8")
 
 
-EXPERIMENTS = {"circular-grid": reproduce_circular_grid}
+EXPERIMENTS = {
+    "circular-grid": reproduce_circular_grid,
+    "circular-continuous": reproduce_circular_continuous,
+}

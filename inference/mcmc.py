@@ -297,6 +297,8 @@ class PartitionActionGibbs(_VectorisableKernel):
         self.prior_spec = {"prior": type(fn).__name__}
         if kind in (partition.LINKS_DDCRP, partition.LINKS_DDCRP_LOCAL):
             self.prior_spec.update(decay=fn.decay.spec(), self_weight=fn.self_weight)
+        elif kind in (partition.LABELS_CRP, partition.LABELS_FINITE):
+            self.prior_spec.update(concentration=fn.concentration, num_slots=num_slots)
         return problem, info, prior, conc
 
     def _evidence(self, problem):

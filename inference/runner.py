@@ -242,59 +242,82 @@ def predictive_policy(idata, *, query_points=None, return_sd: bool = False):
     cd = idata.constant_data
     partition = _partition_draws(idata)
     if query_points is not None:
-        return _ddcrp_query_policy(idata, np.asarray(query_points), return_sd)
+        return _query_policy(idata, np.asarray(query_points), return_sd)
     stats = _draw_statistics(idata.posterior["actions"].values, cd, partition)
     mean = np.asarray(stats["mean"])
     return (mean, np.asarray(stats["sd"])) if return_sd else mean
 
 
-def _ddcrp_query_policy(idata, query_points, return_sd):
+def _query_policy(idata, query_points, return_sd):
+    """Predictive policy at new points of a continuous partition model (see predictive_policy).
+
+    ddCRP: the virtual customer links to data point ``j`` w.p. ``∝ f(d(s*, s_j))`` or to
+    itself w.p. ``∝ η`` (prior-mean policy).  CRP: it joins table ``k`` w.p.
+    ``m_k / (M + η)`` or a new table w.p. ``η / (M + η)`` -- the same everywhere.  Finite
+    mixture: cluster ``k`` w.p. ``(m_k + γ/K) / (M + γ)``.
+    """
     import json
 
     from .decay import decay_from_spec
 
     cd = idata.constant_data
     spec = json.loads(idata.posterior.attrs.get("prior_spec", "{}"))
-    if spec.get("prior") != "DistanceDependentCRP" or "customer_coords" not in cd:
+    kind = spec.get("prior")
+    if "customer_coords" not in cd or kind not in (
+        "DistanceDependentCRP",
+        "ChineseRestaurantProcess",
+        "FiniteDirichletPartition",
+    ):
         raise ValueError(
-            "query_points: predictions at new points need a continuous ddCRP posterior "
-            f"(got prior {spec.get('prior')!r})"
+            "query_points: predictions at new points need a posterior of a partition model on "
+            f"a continuous space (got prior {kind!r})"
         )
     coords = np.asarray(cd["customer_coords"].values)
     if query_points.ndim != 2 or query_points.shape[1] != coords.shape[1]:
         raise ValueError(
             f"query_points: expected shape [Q, {coords.shape[1]}], got {query_points.shape}"
         )
-    decay = decay_from_spec(spec["decay"])
-    eta = float(spec["self_weight"])
-    d = np.sqrt(((query_points[:, None, :] - coords[None, :, :]) ** 2).sum(-1))
-    log_w = np.concatenate(
-        [
-            np.full((len(query_points), 1), np.log(eta)),
-            np.asarray(decay.log_weight(jnp.asarray(d))),
-        ],
-        axis=1,
-    )
-    w = np.exp(log_w - log_w.max(1, keepdims=True))
-    w /= w.sum(1, keepdims=True)  # [Q, 1 + M]: self, then data points
+    Q, M = len(query_points), len(coords)
+    if kind == "DistanceDependentCRP":
+        decay = decay_from_spec(spec["decay"])
+        d = np.sqrt(((query_points[:, None, :] - coords[None, :, :]) ** 2).sum(-1))
+        log_w = np.concatenate(
+            [
+                np.full((Q, 1), np.log(float(spec["self_weight"]))),
+                np.asarray(decay.log_weight(jnp.asarray(d))),
+            ],
+            axis=1,
+        )
+        w = np.exp(log_w - log_w.max(1, keepdims=True))
+        w /= w.sum(1, keepdims=True)  # [Q, 1 + M]: self, then data points
     partition = _partition_draws(idata)
     actions = idata.posterior["actions"].values
     problem = _problem_from_constants(cd)
-    A = problem.concentration.shape[1]
+    T, A = problem.concentration.shape
+    prior_mean = problem.concentration[0] / jnp.sum(problem.concentration[0])
     flat_a = jnp.asarray(actions.reshape((-1, actions.shape[-1])), jnp.int32)
     flat_z = jnp.asarray(partition.reshape((-1, partition.shape[-1])), jnp.int32)
-    wj = jnp.asarray(w)
+    conc = float(spec.get("concentration", 1.0))
 
     def body(carry, inp):
         s1, s2 = carry
         a, z = inp
         counts = gibbs.action_counts(problem._replace(parent_index=z[problem.parent_index]), a)
         post = counts + problem.concentration
-        at_points = (post / post.sum(-1, keepdims=True))[z]  # [M, A]
-        pred = wj[:, :1] / A + wj[:, 1:] @ at_points
+        rows = post / post.sum(-1, keepdims=True)  # [T, A]
+        if kind == "DistanceDependentCRP":
+            wj = jnp.asarray(w)
+            pred = wj[:, :1] * prior_mean + wj[:, 1:] @ rows[z]
+        else:
+            sizes = jax.ops.segment_sum(jnp.ones(M), z, T)
+            if kind == "ChineseRestaurantProcess":
+                pred_one = (sizes @ rows + conc * prior_mean) / (M + conc)
+            else:  # finite mixture with weights Dir(γ/K)
+                pred_one = ((sizes + conc / T) @ rows) / (M + conc)
+            pred = jnp.broadcast_to(pred_one, (Q, A))
         return (s1 + pred, s2 + pred**2), None
 
-    zeros = jnp.zeros((len(query_points), A))
+    zeros = jnp.zeros((Q, A))
     (s1, s2), _ = lax.scan(body, (zeros, zeros), (flat_a, flat_z))
     n = flat_a.shape[0]
     mean = np.asarray(s1 / n)

@@ -204,9 +204,25 @@ def clustering_model(
         over the ``S`` states with ``K`` clusters (e.g. Potts on the grid graph,
         ``priors.PottsPartition(K, J, priors.grid_neighbours(mdp.coords))``).
     """
-    _check_inputs(demos, mdp, alpha)
+    from behaviorzoo.datasets.environments import GaussianMotion
+
     from . import priors
 
+    if isinstance(mdp, GaussianMotion):
+        if partition_prior is not None:
+            raise ValueError(
+                "partition_prior: only the default prior is supported on a continuous space"
+            )
+        _continuous_partition_model(
+            demos,
+            mdp,
+            alpha,
+            lambda M: priors.FiniteDirichletPartition(M, num_clusters, concentration),
+            "partition",
+            lambda z: z,
+        )
+        return
+    _check_inputs(demos, mdp, alpha)
     if partition_prior is None:
         partition_prior = priors.FiniteDirichletPartition(
             mdp.num_states, num_clusters, concentration
@@ -231,9 +247,21 @@ def dpmm_model(demos: Trajectories, *, mdp: MDP, alpha=1.0, concentration: float
     learns how many local policies there are, but the CRP is exchangeable, so at unvisited
     states the prediction is the same global mixture everywhere.
     """
-    _check_inputs(demos, mdp, alpha)
+    from behaviorzoo.datasets.environments import GaussianMotion
+
     from . import priors
 
+    if isinstance(mdp, GaussianMotion):
+        _continuous_partition_model(
+            demos,
+            mdp,
+            alpha,
+            lambda M: priors.ChineseRestaurantProcess(M, concentration),
+            "partition",
+            lambda z: z,
+        )
+        return
+    _check_inputs(demos, mdp, alpha)
     prior = priors.ChineseRestaurantProcess(mdp.num_states, concentration)
     _finite_policy_model(demos, mdp, alpha, prior, "partition", lambda z: z)
 
@@ -269,7 +297,14 @@ def ddcrp_model(
 
     decay = priors.ExponentialDecay(1.5) if decay is None else decay
     if isinstance(mdp, GaussianMotion):
-        _continuous_ddcrp(demos, mdp, alpha, self_weight, decay, distances)
+
+        def make_prior(M, points):
+            d = priors.euclidean_distances(points) if distances is None else distances
+            return priors.DistanceDependentCRP(self_weight, decay, priors.check_distances(d, M))
+
+        _continuous_partition_model(
+            demos, mdp, alpha, make_prior, "links", priors.link_components, with_points=True
+        )
         return
     _check_inputs(demos, mdp, alpha)
     if distances is None:
@@ -294,9 +329,8 @@ def continuous_customers(demos: Trajectories) -> tuple[jnp.ndarray, jnp.ndarray]
     return jnp.asarray(points, jnp.int32), jnp.asarray(customer)
 
 
-def _continuous_ddcrp(demos, env, alpha, self_weight, decay, distances):
-    from . import priors
-
+def _continuous_partition_model(demos, env, alpha, make_prior, site, labels_fn, with_points=False):
+    """Partition models on a continuous space: the customers are the data points."""
     if not isinstance(demos, Trajectories) or not demos.is_continuous:
         raise ValueError(
             "demos: a continuous space (GaussianMotion) needs [N, T, d] coordinate "
@@ -319,14 +353,11 @@ def _continuous_ddcrp(demos, env, alpha, self_weight, decay, distances):
     M = int(points.shape[0])
     if M == 0:
         raise ValueError("demos: no step has a successor, so there is nothing to learn from")
-    if distances is None:
-        distances = priors.euclidean_distances(flat[points])
-    distances = priors.check_distances(distances, M)
-    prior = priors.DistanceDependentCRP(self_weight, decay, distances)
-    links = numpyro.sample("links", prior)
-    labels = priors.link_components(links)
-    concentration = jnp.broadcast_to(jnp.asarray(alpha, flat.dtype), (M, A))
-    with numpyro.plate("tables", M):
+    prior = make_prior(M, flat[points]) if with_points else make_prior(M)
+    value = numpyro.sample(site, prior)
+    labels = labels_fn(value)
+    concentration = jnp.broadcast_to(jnp.asarray(alpha, flat.dtype), (prior.num_slots, A))
+    with numpyro.plate("tables", prior.num_slots):
         policy = numpyro.sample("policy", dist.Dirichlet(concentration))
     steps = Steps(
         state=customer,
@@ -340,7 +371,7 @@ def _continuous_ddcrp(demos, env, alpha, self_weight, decay, distances):
     )
     with numpyro.plate("steps", N * T):
         rows = policy[labels[customer]]
-        action = _action_sites(rows, steps, "policy", customer, partition="links")
+        action = _action_sites(rows, steps, "policy", customer, partition=site)
         numpyro.sample(
             "next_state",
             dist.Normal(env.mean(flat, action), env.noise_std).to_event(1).mask(informative),

@@ -5,7 +5,10 @@ import csv
 import pytest
 
 from behaviorzoo.inference import cli
-from behaviorzoo.inference.experiments import reproduce_circular_grid
+from behaviorzoo.inference.experiments import (
+    reproduce_circular_continuous,
+    reproduce_circular_grid,
+)
 
 
 def test_reproduce_circular_grid_smoke(tmp_path):
@@ -25,6 +28,19 @@ def test_reproduce_circular_grid_smoke(tmp_path):
         assert 0.0 <= r["emd_mean"] <= 3.1416
     html = (tmp_path / "report.html").read_text()
     assert html.count("data:image/png;base64,") >= 3 and (tmp_path / "emd.png").exists()
+
+
+def test_reproduce_circular_continuous_smoke(tmp_path):
+    rows = reproduce_circular_continuous(
+        tmp_path,
+        sizes=(2,),
+        repetitions=2,
+        sampling={"num_samples": 20, "num_warmup": 5, "num_chains": 1},
+        log=lambda s: None,
+    )
+    assert {r["method"] for r in rows} == {"static", "clustering", "dpmm", "ddcrp"}
+    assert all(0.0 <= r["emd_mean"] <= 3.1416 for r in rows)
+    assert (tmp_path / "results.csv").exists() and (tmp_path / "report.html").exists()
 
 
 def test_reproduce_bad_arguments(tmp_path, capsys):
