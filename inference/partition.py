@@ -136,10 +136,44 @@ def _doubling_steps(M: int) -> int:
     return max(1, int(np.ceil(np.log2(max(M, 2)))) + 1)
 
 
+def _split_off(ts, sizes, tev, lab, target, split, side_stats, side_size, log_evidence_fn):
+    """Move ``side_stats`` / ``side_size`` from table ``lab`` to ``target`` when ``split``."""
+    side_size = side_size.astype(sizes.dtype)
+    ts = ts.at[lab].add(jnp.where(split, -side_stats, 0))
+    ts = ts.at[target].set(jnp.where(split, side_stats, ts[target]))
+    sizes = sizes.at[lab].add(jnp.where(split, -side_size, 0))
+    sizes = sizes.at[target].set(jnp.where(split, side_size, sizes[target]))
+    tev = tev.at[lab].set(log_evidence_fn(ts[lab]))
+    tev = tev.at[target].set(log_evidence_fn(ts[target]))
+    return ts, sizes, tev
+
+
+def _propose_link(i, g, labels, ts, tev, lab_i, prior, log_evidence_fn):
+    """Draw ``c_i`` among i's candidates: ``log w_ij + Δ_j`` (Δ = 0 within i's own table)."""
+    c_i = prior.candidates[i]
+    t_j = labels[jnp.clip(c_i, 0)]
+    merged = log_evidence_fn(ts[lab_i] + ts[t_j])
+    delta = jnp.where(t_j == lab_i, 0.0, merged - tev[lab_i] - tev[t_j])
+    logits = jnp.where(c_i >= 0, prior.candidate_log_weights[i] + delta, -jnp.inf)
+    pick = jnp.argmax(logits + g)
+    return c_i[pick], t_j[pick], merged[pick]
+
+
+def _merge_into(ts, sizes, tev, t_new, lab_i, merge, merged_ev, ev_empty):
+    """Join table ``lab_i`` into ``t_new`` when ``merge`` (statistics add up)."""
+    ts = ts.at[t_new].add(jnp.where(merge, ts[lab_i], 0))
+    ts = ts.at[lab_i].set(jnp.where(merge, 0, ts[lab_i]))
+    sizes = sizes.at[t_new].add(jnp.where(merge, sizes[lab_i], 0))
+    sizes = sizes.at[lab_i].set(jnp.where(merge, 0, sizes[lab_i]))
+    tev = tev.at[t_new].set(jnp.where(merge, merged_ev, tev[t_new]))
+    tev = tev.at[lab_i].set(jnp.where(merge, ev_empty, tev[lab_i]))
+    return ts, sizes, tev
+
+
 def _link_sweep(rng_key, state, stats, prior, log_evidence_fn):
     M = stats.shape[0]
     steps = _doubling_steps(M)
-    cand, cand_lw = prior.candidates, prior.candidate_log_weights
+    cand = prior.candidates
     gumbel = jax.random.gumbel(rng_key, cand.shape, stats.dtype)
     idx = jnp.arange(M)
     ev_empty = log_evidence_fn(jnp.zeros_like(stats[0]))
@@ -161,34 +195,18 @@ def _link_sweep(rng_key, state, stats, prior, log_evidence_fn):
         split = jnp.any(rest)
         new_slot = jnp.argmin(sizes > 0).astype(labels.dtype)
         side_stats = jnp.sum(jnp.where(side[:, None], stats, 0), 0)
-        side_size = jnp.sum(side).astype(sizes.dtype)
+        side_size = jnp.sum(side)
         # Apply the split (a no-op when nothing splits off).
         target = jnp.where(split, new_slot, lab).astype(labels.dtype)
         labels = jnp.where(side, target, labels)
-        ts = ts.at[lab].add(jnp.where(split, -side_stats, 0))
-        ts = ts.at[target].set(jnp.where(split, side_stats, ts[target]))
-        sizes = sizes.at[lab].add(jnp.where(split, -side_size, 0))
-        sizes = sizes.at[target].set(jnp.where(split, side_size, sizes[target]))
-        tev = tev.at[lab].set(log_evidence_fn(ts[lab]))
-        tev = tev.at[target].set(log_evidence_fn(ts[target]))
-        # Link proposal weights.
-        lab_i = labels[i]
-        c_i, valid = cand[i], cand[i] >= 0
-        t_j = labels[jnp.clip(c_i, 0)]
-        merged = log_evidence_fn(ts[lab_i] + ts[t_j])
-        delta = jnp.where(t_j == lab_i, 0.0, merged - tev[lab_i] - tev[t_j])
-        logits = jnp.where(valid, cand_lw[i] + delta, -jnp.inf)
-        pick = jnp.argmax(logits + g)
-        j, t_new = c_i[pick], t_j[pick]
+        ts, sizes, tev = _split_off(
+            ts, sizes, tev, lab, target, split, side_stats, side_size, log_evidence_fn
+        )
+        j, t_new, merged_ev = _propose_link(i, g, labels, ts, tev, target, prior, log_evidence_fn)
         links = links.at[i].set(j)
-        merge = t_new != lab_i
-        labels = jnp.where(merge & (labels == lab_i), t_new, labels)
-        ts = ts.at[t_new].add(jnp.where(merge, ts[lab_i], 0))
-        ts = ts.at[lab_i].set(jnp.where(merge, 0, ts[lab_i]))
-        sizes = sizes.at[t_new].add(jnp.where(merge, sizes[lab_i], 0))
-        sizes = sizes.at[lab_i].set(jnp.where(merge, 0, sizes[lab_i]))
-        tev = tev.at[t_new].set(jnp.where(merge, merged[pick], tev[t_new]))
-        tev = tev.at[lab_i].set(jnp.where(merge, ev_empty, tev[lab_i]))
+        merge = t_new != target
+        labels = jnp.where(merge & (labels == target), t_new, labels)
+        ts, sizes, tev = _merge_into(ts, sizes, tev, t_new, target, merge, merged_ev, ev_empty)
         return (labels, links, ts, sizes, tev), None
 
     carry = (
@@ -223,7 +241,7 @@ def _link_sweep_local(rng_key, state, stats, prior, log_evidence_fn):
     traversed customers.  Exactly the same conditional distribution as ``_link_sweep``.
     """
     M = stats.shape[0]
-    cand, cand_lw = prior.candidates, prior.candidate_log_weights
+    cand = prior.candidates
     gumbel = jax.random.gumbel(rng_key, cand.shape, stats.dtype)
     ev_empty = log_evidence_fn(jnp.zeros_like(stats[0]))
     i32 = state.labels.dtype
@@ -265,32 +283,16 @@ def _link_sweep_local(rng_key, state, stats, prior, log_evidence_fn):
         labels = lax.cond(
             split, lambda lb: _relabel(lb, queue, side_size, target), lambda lb: lb, labels
         )
-        size_side = side_size.astype(sizes.dtype)
-        ts = ts.at[lab].add(jnp.where(split, -side_stats, 0))
-        ts = ts.at[target].set(jnp.where(split, side_stats, ts[target]))
-        sizes = sizes.at[lab].add(jnp.where(split, -size_side, 0))
-        sizes = sizes.at[target].set(jnp.where(split, size_side, sizes[target]))
-        tev = tev.at[lab].set(log_evidence_fn(ts[lab]))
-        tev = tev.at[target].set(log_evidence_fn(ts[target]))
-        # Link proposal over i's candidates.
-        c_i, valid = cand[i], cand[i] >= 0
-        t_j = labels[jnp.clip(c_i, 0)]
-        merged = log_evidence_fn(ts[target] + ts[t_j])
-        delta = jnp.where(t_j == target, 0.0, merged - tev[target] - tev[t_j])
-        logits = jnp.where(valid, cand_lw[i] + delta, -jnp.inf)
-        pick = jnp.argmax(logits + g)
-        j, t_new = c_i[pick], t_j[pick]
+        ts, sizes, tev = _split_off(
+            ts, sizes, tev, lab, target, split, side_stats, side_size, log_evidence_fn
+        )
+        j, t_new, merged_ev = _propose_link(i, g, labels, ts, tev, target, prior, log_evidence_fn)
         links = links.at[i].set(j)
         merge = t_new != target
         labels = lax.cond(
             merge, lambda lb: _relabel(lb, queue, side_size, t_new), lambda lb: lb, labels
         )
-        ts = ts.at[t_new].add(jnp.where(merge, ts[target], 0))
-        ts = ts.at[target].set(jnp.where(merge, 0, ts[target]))
-        sizes = sizes.at[t_new].add(jnp.where(merge, sizes[target], 0))
-        sizes = sizes.at[target].set(jnp.where(merge, 0, sizes[target]))
-        tev = tev.at[t_new].set(jnp.where(merge, merged[pick], tev[t_new]))
-        tev = tev.at[target].set(jnp.where(merge, ev_empty, tev[target]))
+        ts, sizes, tev = _merge_into(ts, sizes, tev, t_new, target, merge, merged_ev, ev_empty)
         free = free.at[num_free].set(jnp.where(merge, target, free[num_free]), mode="drop")
         num_free = num_free + merge.astype(i32)
         return (labels, links, ts, sizes, tev, free, num_free, stamp, queue), None
