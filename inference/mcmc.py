@@ -14,6 +14,7 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import numpyro.distributions as dist
 from numpyro import handlers
 from numpyro.infer.mcmc import MCMCKernel
@@ -284,13 +285,18 @@ class PartitionActionGibbs(_VectorisableKernel):
         self.kind = None
         self.num_slots = None
         self.site_names = None
+        self._prior = None
 
-    def _setup(self, model_args, model_kwargs):
-        problem, info = action_problem(self._model, model_args, model_kwargs)
+    def prepare(self, model_args, model_kwargs) -> None:
+        """Read the partition prior from the model's trace, outside any JAX transformation.
+
+        Sparse candidate lists have data-dependent sizes, so they are built here with NumPy
+        once; ``init`` (which numpyro may call under ``pmap``) then only reuses them.
+        """
         tr = trace_model(self._model, model_args, model_kwargs)
+        _, info = action_problem(self._model, model_args, model_kwargs)
         fn = tr[info.partition]["fn"]
         kind, prior, num_slots = partition_prior_arrays(fn)
-        conc = problem.concentration
         self.kind, self.num_slots = kind, num_slots
         self.site_names = (info.site, info.partition)
         self.num_customers = fn.num_customers
@@ -299,7 +305,14 @@ class PartitionActionGibbs(_VectorisableKernel):
             self.prior_spec.update(decay=fn.decay.spec(), self_weight=fn.self_weight)
         elif kind in (partition.LABELS_CRP, partition.LABELS_FINITE):
             self.prior_spec.update(concentration=fn.concentration, num_slots=num_slots)
-        return problem, info, prior, conc
+        self._prior = jax.tree.map(np.asarray, prior)
+
+    def _setup(self, model_args, model_kwargs):
+        if getattr(self, "_prior", None) is None:
+            self.prepare(model_args, model_kwargs)
+        problem, info = action_problem(self._model, model_args, model_kwargs)
+        prior = jax.tree.map(jnp.asarray, self._prior)
+        return problem, info, prior, problem.concentration
 
     def _evidence(self, problem):
         return partition.dirichlet_multinomial_evidence(problem.concentration[0])

@@ -93,6 +93,8 @@ def fit(
         )
     args = (data,)
     kernel, extra_fields = kernel_for(model, args, model_kwargs)
+    if hasattr(kernel, "prepare"):
+        kernel.prepare(args, model_kwargs)  # static set-up, before MCMC may pmap the chains
     mcmc = MCMC(
         kernel,
         num_warmup=num_warmup,

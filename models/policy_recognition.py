@@ -341,7 +341,7 @@ def _continuous_partition_model(demos, env, alpha, make_prior, site, labels_fn, 
             f"demos.states: expected {env.dim}-D points, got {demos.states.shape[2]}-D"
         )
     a = jnp.asarray(alpha)
-    if bool(jnp.any(a <= 0)):
+    if _is_concrete(a) and bool(jnp.any(a <= 0)):
         raise ValueError(f"alpha: expected a Dirichlet concentration > 0, got {alpha}")
     N, T, d = demos.states.shape
     A = env.num_actions

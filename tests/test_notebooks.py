@@ -15,7 +15,14 @@ NOTEBOOKS = sorted((Path(__file__).parents[1] / "notebooks").glob("*.py"))
 def test_notebook_runs(path, tmp_path):
     nb = jupytext.read(path)
     assert any(cell.cell_type == "markdown" for cell in nb.cells)
-    env = dict(os.environ, BEHAVIORZOO_TOY="1", BEHAVIORZOO_OUT=str(tmp_path), MPLBACKEND="Agg")
+    # Two host devices: fit then runs the chains in parallel (pmap), as the CLI does.
+    env = dict(
+        os.environ,
+        BEHAVIORZOO_TOY="1",
+        BEHAVIORZOO_OUT=str(tmp_path),
+        MPLBACKEND="Agg",
+        XLA_FLAGS="--xla_force_host_platform_device_count=2",
+    )
     res = subprocess.run(
         [sys.executable, str(path)], capture_output=True, text=True, env=env, timeout=900
     )
