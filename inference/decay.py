@@ -11,7 +11,9 @@ import jax.numpy as jnp
 import numpy as np
 
 
-def _positive(name: str, value) -> float:
+def _positive(name: str, value):
+    if isinstance(value, jax.core.Tracer):  # a sampled hyperparameter inside a trace
+        return value
     v = np.asarray(value)
     if v.ndim != 0 or not np.isfinite(v) or v <= 0:
         raise ValueError(f"{name}: expected a finite number > 0, got {value!r}")

@@ -20,6 +20,7 @@ from numpyro import handlers
 from numpyro.infer.mcmc import MCMCKernel
 
 from . import gibbs, partition
+from .slice import slice_step_positive
 
 DIRICHLET_CATEGORICAL = "dirichlet-categorical"
 
@@ -260,7 +261,7 @@ def partition_prior_arrays(fn) -> tuple[str, partition.PartitionPrior, int]:
 
 
 class PartitionMCMCState(NamedTuple):
-    z: dict  # actions, partition (canonical labels), num_tables, links
+    z: dict  # actions, partition (canonical labels), num_tables, links, hyperparameters
     partition: partition.PartitionState
     log_joint: jax.Array
     num_changed: jax.Array
@@ -286,6 +287,8 @@ class PartitionActionGibbs(_VectorisableKernel):
         self.num_slots = None
         self.site_names = None
         self._prior = None
+        self.hypers = {}
+        self._hyper_init = {}
 
     def prepare(self, model_args, model_kwargs) -> None:
         """Read the partition prior from the model's trace, outside any JAX transformation.
@@ -306,6 +309,19 @@ class PartitionActionGibbs(_VectorisableKernel):
         elif kind in (partition.LABELS_CRP, partition.LABELS_FINITE):
             self.prior_spec.update(concentration=fn.concentration, num_slots=num_slots)
         self._prior = jax.tree.map(np.asarray, prior)
+        # Latent hyperparameters (sites marked infer={"hyper": name}) and their priors.
+        self.hypers = {
+            name: site["fn"]
+            for name, site in tr.items()
+            if site["type"] == "sample" and site["infer"].get("hyper") and not site["is_observed"]
+        }
+        unknown = set(self.hypers) - {"alpha", "self_weight"}
+        if unknown or (
+            "self_weight" in self.hypers
+            and kind not in (partition.LINKS_DDCRP, partition.LINKS_DDCRP_LOCAL)
+        ):
+            raise ValueError(f"model: no sampler for the hyperparameters {sorted(self.hypers)}")
+        self._hyper_init = {name: float(tr[name]["value"]) for name in self.hypers}
 
     def _setup(self, model_args, model_kwargs):
         if getattr(self, "_prior", None) is None:
@@ -322,20 +338,74 @@ class PartitionActionGibbs(_VectorisableKernel):
         onehot = jax.nn.one_hot(actions, A, dtype=problem.concentration.dtype)
         return jax.ops.segment_sum(onehot * problem.counted[:, None], customer, self.num_customers)
 
-    def _output(self, pst, actions):
+    def _output(self, pst, actions, hypers):
         out = {
             self.site_names[0]: actions,
             "partition": _canonical(pst.labels, self.num_slots),
             "num_tables": jnp.sum(pst.table_sizes > 0),
+            **hypers,
         }
         if self.kind in (partition.LINKS_DDCRP, partition.LINKS_DDCRP_LOCAL):
             out["links"] = pst.links
         return out
 
+    def _with_hypers(self, problem, prior, hypers):
+        """The problem and prior arrays at the current values of sampled hyperparameters."""
+        if "alpha" in hypers:
+            conc = jnp.full_like(problem.concentration, hypers["alpha"])
+            problem = problem._replace(concentration=conc)
+        if "self_weight" in hypers:
+            is_self = prior.candidates == jnp.arange(prior.candidates.shape[0])[:, None]
+            lw = jnp.where(is_self, jnp.log(hypers["self_weight"]), prior.candidate_log_weights)
+            prior = prior._replace(candidate_log_weights=lw)
+        return problem, prior
+
+    def _update_hypers(self, key, hypers, pst, problem, prior, customer, actions):
+        """Slice-sampling blocks: ``η | links`` and ``α | table action counts``."""
+        new = dict(hypers)
+        k_eta, k_alpha = jax.random.split(key)
+        if "self_weight" in hypers:
+            fn = self.hypers["self_weight"]
+            cand = prior.candidates
+            M = cand.shape[0]
+            is_self = cand == jnp.arange(M)[:, None]
+            others = jnp.where(is_self | (cand < 0), -jnp.inf, prior.candidate_log_weights)
+            log_rest = jax.nn.logsumexp(others, axis=1)
+            num_self = jnp.sum(pst.links == jnp.arange(M))
+
+            def log_eta(eta):
+                return (
+                    fn.log_prob(eta)
+                    + num_self * jnp.log(eta)
+                    - jnp.sum(jnp.logaddexp(jnp.log(eta), log_rest))
+                )
+
+            new["self_weight"] = slice_step_positive(k_eta, hypers["self_weight"], log_eta)
+        if "alpha" in hypers:
+            fn = self.hypers["alpha"]
+            counts = gibbs.action_counts(
+                problem._replace(parent_index=pst.labels[customer]), actions
+            )
+
+            def log_alpha(a):
+                return fn.log_prob(a) + gibbs.log_dirichlet_multinomial(
+                    counts, jnp.full_like(counts, a)
+                )
+
+            new["alpha"] = slice_step_positive(k_alpha, hypers["alpha"], log_alpha)
+        return new
+
+    def _log_joint(self, problem, prior, pst, customer, actions, hypers):
+        problem, prior = self._with_hypers(problem, prior, hypers)
+        aprob = problem._replace(parent_index=pst.labels[customer])
+        lj = gibbs.collapsed_log_joint(aprob, actions) + partition.log_prior(self.kind, pst, prior)
+        for name, value in hypers.items():
+            lj = lj + self.hypers[name].log_prob(value)
+        return lj
+
     def init(self, rng_key, num_warmup, init_params, model_args, model_kwargs):
         problem, info, prior, _ = self._setup(model_args, model_kwargs)
         M, T = self.num_customers, self.num_slots
-        ev = self._evidence(problem)
 
         def one(key):
             k_a, k_z, k_next = jax.random.split(key, 3)
@@ -344,14 +414,17 @@ class PartitionActionGibbs(_VectorisableKernel):
                 labels = jax.random.randint(k_z, (M,), 0, T).astype(jnp.int32)
             else:
                 labels = jnp.arange(M, dtype=jnp.int32)  # every customer alone
+            hypers = {
+                k: jnp.asarray(v, problem.concentration.dtype) for k, v in self._hyper_init.items()
+            }
+            hprob, _ = self._with_hypers(problem, prior, hypers)
             stats = self._customer_stats(problem, info.customer, actions)
-            pst = partition.init(labels, jnp.arange(M, dtype=jnp.int32), stats, T, ev)
-            aprob = problem._replace(parent_index=labels[info.customer])
-            lj = gibbs.collapsed_log_joint(aprob, actions) + partition.log_prior(
-                self.kind, pst, prior
+            pst = partition.init(
+                labels, jnp.arange(M, dtype=jnp.int32), stats, T, self._evidence(hprob)
             )
+            lj = self._log_joint(problem, prior, pst, info.customer, actions, hypers)
             return PartitionMCMCState(
-                self._output(pst, actions),
+                self._output(pst, actions, hypers),
                 pst,
                 lj,
                 jnp.array(0),
@@ -365,22 +438,30 @@ class PartitionActionGibbs(_VectorisableKernel):
         return self._init_chains(rng_key, one)
 
     def _sample_one(self, state):
-        key, k_z, k_a = jax.random.split(state.rng_key, 3)
-        problem, ev = state.problem, self._evidence(state.problem)
+        key, k_z, k_a, k_h = jax.random.split(state.rng_key, 4)
+        hypers = {name: state.z[name] for name in self.hypers}
+        problem, prior = self._with_hypers(state.problem, state.prior, hypers)
+        ev = self._evidence(problem)
         actions = state.z[self.site_names[0]]
         stats = self._customer_stats(problem, state.customer, actions)
         pst = partition.refresh(state.partition, stats, ev)
-        pst, pinfo = partition.step(self.kind, k_z, pst, stats, state.prior, ev)
+        pst, pinfo = partition.step(self.kind, k_z, pst, stats, prior, ev)
         aprob = problem._replace(parent_index=pst.labels[state.customer])
         ast, ainfo = gibbs.step(k_a, gibbs.init(aprob, actions), aprob)
-        log_joint = ast.log_joint + partition.log_prior(self.kind, pst, state.prior)
+        if hypers:
+            hypers = self._update_hypers(
+                k_h, hypers, pst, problem, prior, state.customer, ast.actions
+            )
+        log_joint = self._log_joint(
+            state.problem, state.prior, pst, state.customer, ast.actions, hypers
+        )
         return PartitionMCMCState(
-            self._output(pst, ast.actions),
+            self._output(pst, ast.actions, hypers),
             pst,
             log_joint,
             ainfo.num_changed,
             pinfo.num_tables,
-            problem,
+            state.problem,
             state.prior,
             state.customer,
             key,

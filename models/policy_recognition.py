@@ -78,6 +78,29 @@ def demo_steps(demos: Trajectories) -> Steps:
     )
 
 
+HYPER = "hyper"
+
+
+def _hyper(name: str, value):
+    """A fixed hyperparameter, or a latent one if ``value`` is a (positive) Distribution."""
+    if isinstance(value, dist.Distribution):
+        return numpyro.sample(name, value, infer={HYPER: name})
+    return value
+
+
+def _check_hyper(name: str, value) -> bool:
+    if isinstance(value, dist.Distribution):
+        if value.batch_shape != () or value.event_shape != ():
+            raise ValueError(f"{name}: expected a scalar prior distribution, got {value}")
+        if value.support is not dist.constraints.positive:
+            raise ValueError(
+                f"{name}: expected a prior on (0, inf) such as dist.Gamma(1, 1), got support "
+                f"{value.support}"
+            )
+        return True
+    return False
+
+
 def _check_inputs(demos, mdp, alpha) -> None:
     if not isinstance(demos, Trajectories):
         raise ValueError(f"demos: expected a Trajectories object, got {type(demos).__name__}")
@@ -86,6 +109,8 @@ def _check_inputs(demos, mdp, alpha) -> None:
             f"mdp: expected a finite MDP (behaviorzoo.datasets.MDP), got {type(mdp).__name__}"
         )
     demos.validate_for(mdp)
+    if _check_hyper("alpha", alpha):
+        return
     a = jnp.asarray(alpha)
     if a.ndim > 1 or (a.ndim == 1 and a.shape[0] != mdp.num_actions):
         raise ValueError(f"alpha: expected a scalar or [{mdp.num_actions}], got shape {a.shape}")
@@ -145,6 +170,8 @@ def static_model(demos: Trajectories, *, mdp: MDP, alpha=1.0):
       >>> tr["policy"]["value"].shape
       (4, 4)
     """
+    if isinstance(alpha, dist.Distribution):
+        raise ValueError("alpha: the static model takes a fixed concentration (a number > 0)")
     _check_inputs(demos, mdp, alpha)
     S, A = mdp.num_states, mdp.num_actions
     steps = demo_steps(demos)
@@ -168,6 +195,7 @@ def _finite_policy_model(demos, mdp, alpha, prior, site: str, labels_fn):
     """
     A = mdp.num_actions
     steps = demo_steps(demos)
+    alpha = _hyper("alpha", alpha)
     value = numpyro.sample(site, prior)
     labels = labels_fn(value)
     concentration = jnp.broadcast_to(jnp.asarray(alpha, mdp.initial.dtype), (prior.num_slots, A))
@@ -284,8 +312,9 @@ def ddcrp_model(
     points with an observed successor, in (trajectory, t) order.
 
     Args:
-      alpha: Dirichlet concentration of the local policies.
-      self_weight: ``η > 0``.
+      alpha: Dirichlet concentration of the local policies, or a prior on it (e.g.
+        ``dist.Gamma(1, 1)``): it is then sampled by a slice-sampling block.
+      self_weight: ``η > 0``, or a prior on it (sampled by its own slice-sampling block).
       decay: ``priors.ExponentialDecay(scale)`` (default scale 1.5 state spacings),
         ``priors.WindowDecay(width)`` or ``priors.LogisticDecay(midpoint, width)``.
       distances: ``[M, M]`` customer distances (default: Euclidean on ``mdp.coords``, or on
@@ -312,7 +341,8 @@ def ddcrp_model(
             raise ValueError("distances: the MDP has no coords; pass a [S, S] distance matrix")
         distances = priors.euclidean_distances(mdp.coords)
     distances = priors.check_distances(distances, mdp.num_states)
-    prior = priors.DistanceDependentCRP(self_weight, decay, distances)
+    _check_hyper("self_weight", self_weight)
+    prior = priors.DistanceDependentCRP(_hyper("self_weight", self_weight), decay, distances)
     _finite_policy_model(demos, mdp, alpha, prior, "links", priors.link_components)
 
 

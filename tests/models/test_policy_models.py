@@ -276,6 +276,12 @@ def test_bad_input():
         fit(pr.dpmm_model, Trajectories(states=np.zeros((1, 3, 2))), mdp=mdp)
     with pytest.raises(ValueError, match="coordinate trajectories"):
         fit(pr.ddcrp_model, demos, mdp=circular_task_continuous())
+    import numpyro.distributions as dist
+
+    with pytest.raises(ValueError, match=r"self_weight: expected a prior on \(0, inf\)"):
+        fit(pr.ddcrp_model, demos, mdp=mdp, self_weight=dist.Normal(0.0, 1.0))
+    with pytest.raises(ValueError, match="alpha: the static model"):
+        fit(pr.static_model, demos, mdp=mdp, alpha=dist.Gamma(1.0, 1.0))
     with pytest.raises(ValueError, match="partition_prior"):
         fit(
             pr.clustering_model,
@@ -284,3 +290,90 @@ def test_bad_input():
             num_clusters=2,
             partition_prior=priors.ChineseRestaurantProcess(3),
         )
+
+
+@pytest.mark.parametrize("hyper", ["self_weight", "alpha"])
+def test_hyperprior_blocks_match_quadrature(hyper):
+    """Gamma priors on η or α: the joint of (partition, actions) and E[hyper] against
+    enumeration with the hyperparameter integrated out by quadrature."""
+    import numpyro.distributions as dist
+    from scipy.stats import gamma as gamma_dist
+    from scipy.stats import norm
+
+    mdp, demos = tiny()
+    decay = priors.ExponentialDecay(1.2)
+    grid = np.exp(np.linspace(np.log(1e-3), np.log(60.0), 600))
+    dlog = np.log(grid[1]) - np.log(grid[0])
+    log_prior_h = gamma_dist.logpdf(grid, 2.0, scale=0.5) + np.log(grid) + np.log(dlog)
+    joint, hyper_mean = {}, {}
+    for h, lph in zip(grid, log_prior_h, strict=True):
+        eta, alpha = (h, ALPHA) if hyper == "self_weight" else (0.9, h)
+        keys, probs_h = _exact_with(mdp, demos, eta, alpha, decay)
+        for k, lp in keys.items():
+            joint[k] = np.logaddexp(joint.get(k, -np.inf), lp + lph)
+            hyper_mean[k] = np.logaddexp(hyper_mean.get(k, -np.inf), lp + lph + np.log(h))
+    ks = list(joint)
+    lz = logsumexp([joint[k] for k in ks])
+    probs = np.array([np.exp(joint[k] - lz) for k in ks])
+    mean_h = np.exp(logsumexp([hyper_mean[k] for k in ks]) - lz)
+    kwargs = {"decay": decay}
+    if hyper == "self_weight":
+        kwargs.update(self_weight=dist.Gamma(2.0, 2.0), alpha=ALPHA)
+    else:
+        kwargs.update(self_weight=0.9, alpha=dist.Gamma(2.0, 2.0))
+    idata = fit(
+        pr.ddcrp_model,
+        demos,
+        mdp=mdp,
+        num_samples=1,
+        num_warmup=40,
+        num_chains=4000,
+        chain_method="vectorized",
+        seed=2,
+        progress_bar=False,
+        **kwargs,
+    )
+    z = idata.posterior["partition"].values[:, 0]
+    a = idata.posterior["actions"].values[:, 0]
+    latent = np.asarray(idata.constant_data["latent_mask"].values).astype(bool)
+    index = {k: i for i, k in enumerate(ks)}
+    counts = np.zeros(len(ks))
+    for zi, ai in zip(z, a[:, latent], strict=True):
+        counts[index[(canon(zi), tuple(int(v) for v in ai))]] += 1
+    assert chi_square_pvalue(counts, probs) > FALSE_ALARM
+    h = idata.posterior[hyper].values.ravel()
+    zscore = (h.mean() - mean_h) / (h.std() / np.sqrt(len(h)))
+    assert abs(zscore) < norm.isf(FALSE_ALARM / 2), (h.mean(), mean_h)
+
+
+def _exact_with(mdp, demos, eta, alpha, decay):
+    """Unnormalised log p(partition, actions | η, α) for every (canonical partition, actions)."""
+    T = np.asarray(mdp.transitions)
+    steps = [(0, 1), (1, 2), (2, 1), (1, 0)]
+    d = np.asarray(priors.euclidean_distances(mdp.coords))
+    lw = np.array(decay.log_weight(d))
+    np.fill_diagonal(lw, np.log(eta))
+    norm_ = logsumexp(lw, axis=1).sum()
+
+    def lb(x):
+        return gammaln(x).sum(-1) - gammaln(x.sum(-1))
+
+    prior = {}
+    for links in itertools.product(range(3), repeat=3):
+        parent = list(range(3))
+        for i, j in enumerate(links):
+            parent[_find(parent, i)] = _find(parent, j)
+        z = canon([_find(parent, i) for i in range(3)])
+        lp = sum(lw[i, j] for i, j in enumerate(links)) - norm_
+        prior[z] = np.logaddexp(prior.get(z, -np.inf), lp)
+    out = {}
+    for z, lpz in prior.items():
+        for acts in itertools.product(range(2), repeat=4):
+            lp = lpz
+            counts = {}
+            for (s, n), a in zip(steps, acts, strict=True):
+                lp += np.log(T[s, a, n])
+                counts.setdefault(z[s], np.zeros(2))[a] += 1
+            lp += sum(lb(alpha + c) - lb(np.full(2, alpha)) for c in counts.values())
+            out[(z, acts)] = lp
+    return out, None
