@@ -264,3 +264,83 @@ def test_link_components_and_canonical_labels():
 def test_prior_bad_arguments(make, match):
     with pytest.raises(ValueError, match=match):
         make()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("kind", [part.LABELS_CRP, part.LINKS_DDCRP, part.LINKS_DDCRP_LOCAL])
+def test_geweke_partition_sampler(kind):
+    """Geweke (2004) joint test: successive-conditional draws of (partition, customer counts)
+    -- counts from the model given the tables, then one partition sweep given the counts --
+    must match draws from the prior and the model.  Independent simulator chains, final states."""
+    from scipy.stats import norm
+
+    n_per = 3  # actions per customer
+    coords = np.array([[0, 0], [1, 0], [2, 0], [0, 1], [1, 1]], float)
+    dist_ = np.sqrt(((coords[:, None] - coords[None]) ** 2).sum(-1))
+    alpha = jnp.asarray(ALPHA)
+    ev = part.dirichlet_multinomial_evidence(alpha)
+    if kind == part.LABELS_CRP:
+        crp = priors.ChineseRestaurantProcess(M, 0.8)
+        prior = part.PartitionPrior(
+            jnp.asarray(0.8), jnp.zeros((M, 1), jnp.int32), jnp.zeros((M, 1))
+        )
+
+        def prior_partition(key):
+            z = crp.sample(key)
+            return z.astype(jnp.int32), jnp.arange(M, dtype=jnp.int32)
+    else:
+        ddcrp = priors.DistanceDependentCRP(0.9, priors.WindowDecay(1.0), dist_)
+        idx, w = ddcrp.neighbour_lists()
+        prior = part.PartitionPrior(jnp.asarray(0.0), jnp.asarray(idx), jnp.asarray(w))
+
+        def prior_partition(key):
+            links = ddcrp.sample(key).astype(jnp.int32)
+            return priors.link_components(links).astype(jnp.int32), links
+
+    def counts_given(key, z):
+        k1, k2 = jax.random.split(key)
+        theta = jax.random.dirichlet(k1, alpha, (M,))  # one row per table slot
+        keys = jax.random.split(k2, M)
+        draw = jax.vmap(
+            lambda k, p: jnp.sum(
+                jax.nn.one_hot(jax.random.categorical(k, jnp.log(p), shape=(n_per,)), 3), 0
+            )
+        )
+        return draw(keys, theta[z])
+
+    def stats_of(z, counts):
+        same01 = (z[..., 0] == z[..., 1]).astype(float)
+        same24 = (z[..., 2] == z[..., 4]).astype(float)
+        tables = jax.vmap(priors.num_tables)(z).astype(float)
+        return jnp.stack([same01, same24, tables, counts[..., 0, 0], counts[..., 2, 1]], -1)
+
+    def marginal(key):
+        k1, k2 = jax.random.split(key)
+        z, _ = prior_partition(k1)
+        return z, counts_given(k2, z)
+
+    def successive(key):
+        k0, k1 = jax.random.split(key)
+        z, links = prior_partition(k0)
+        st = part.init(z, links, jnp.zeros((M, 3)), M, ev)
+
+        def body(st, k):
+            ka, kb = jax.random.split(k)
+            counts = counts_given(ka, st.labels)
+            st = part.refresh(st, counts, ev)
+            return part.step(kind, kb, st, counts, prior, ev)[0], counts
+
+        st, counts = jax.lax.scan(body, st, jax.random.split(k1, 25))
+        return st.labels, counts[-1]
+
+    n = 10_000
+    g_prior = np.asarray(
+        stats_of(*jax.jit(jax.vmap(marginal))(jax.random.split(jax.random.PRNGKey(0), n)))
+    )
+    g_succ = np.asarray(
+        stats_of(*jax.jit(jax.vmap(successive))(jax.random.split(jax.random.PRNGKey(1), n)))
+    )
+    z = (g_succ.mean(0) - g_prior.mean(0)) / np.sqrt(
+        g_succ.var(0, ddof=1) / n + g_prior.var(0, ddof=1) / n
+    )
+    assert np.all(np.abs(z) < norm.isf(FALSE_ALARM / (2 * z.size))), z
