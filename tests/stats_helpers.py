@@ -31,3 +31,24 @@ def chi_square_pvalue(observed: np.ndarray, expected_probs: np.ndarray) -> float
         return 1.0
     stat = np.sum((pooled_o - pooled_e) ** 2 / pooled_e)
     return float(stats.chi2.sf(stat, len(pooled_e) - 1))
+
+
+def set_partitions(n):
+    """All set partitions of range(n) as canonical label tuples."""
+    out = []
+
+    def rec(i, labels, k):
+        if i == n:
+            out.append(tuple(labels))
+            return
+        for j in range(k + 1):
+            rec(i + 1, labels + [j], max(k, j + 1))
+
+    rec(0, [], 0)
+    return out
+
+
+def canon(z):
+    """Labels relabelled by first occurrence, as a tuple."""
+    seen = {}
+    return tuple(seen.setdefault(int(v), len(seen)) for v in z)

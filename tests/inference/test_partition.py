@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from scipy.special import gammaln, logsumexp
-from stats_helpers import chi_square_pvalue
+from stats_helpers import canon, chi_square_pvalue, set_partitions
 
 from behaviorzoo.inference import partition as part
 from behaviorzoo.models import priors
@@ -24,29 +24,6 @@ def log_ev(counts):
         return gammaln(x).sum(-1) - gammaln(x.sum(-1))
 
     return lb(ALPHA + counts) - lb(ALPHA)
-
-
-def set_partitions(n):
-    """All set partitions of range(n) as canonical label tuples."""
-    out = []
-
-    def rec(i, labels, k):
-        if i == n:
-            out.append(tuple(labels))
-            return
-        for j in range(k + 1):
-            rec(i + 1, labels + [j], max(k, j + 1))
-
-    rec(0, [], 0)
-    return out
-
-
-def canon(z):
-    seen, out = {}, []
-    for v in z:
-        seen.setdefault(int(v), len(seen))
-        out.append(seen[int(v)])
-    return tuple(out)
 
 
 def partition_evidence(z):

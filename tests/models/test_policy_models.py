@@ -10,7 +10,7 @@ import pytest
 from numpyro.infer.util import log_density
 from scipy.special import gammaln, logsumexp
 from scipy.stats import dirichlet
-from stats_helpers import chi_square_pvalue
+from stats_helpers import canon, chi_square_pvalue, set_partitions
 
 from behaviorzoo.datasets import MDP, Trajectories, circular_task_continuous, sample_trajectories
 from behaviorzoo.datasets import circular_continuous_expert as cont_expert
@@ -29,25 +29,6 @@ def tiny():
     mdp = MDP(transitions=T, coords=np.array([[0.0, 0.0], [1.0, 0.0], [2.0, 0.0]]))
     demos = Trajectories(states=np.array([[0, 1, 2], [2, 1, 0]]))  # 4 latent actions
     return mdp, demos
-
-
-def canon(z):
-    seen = {}
-    return tuple(seen.setdefault(int(v), len(seen)) for v in z)
-
-
-def set_partitions(n):
-    out = []
-
-    def rec(i, labels, k):
-        if i == n:
-            out.append(tuple(labels))
-            return
-        for j in range(k + 1):
-            rec(i + 1, labels + [j], max(k, j + 1))
-
-    rec(0, [], 0)
-    return out
 
 
 def exact_joint(mdp, demos, log_prior_of):
