@@ -191,6 +191,15 @@ class IRLResult(NamedTuple):
     history: jax.Array  # objective per iteration
 
 
+def _features(mdp: MDP, features) -> jax.Array:
+    """State features ``[S, F]`` (default one-hot: a free reward per state)."""
+    S = mdp.num_states
+    phi = jnp.eye(S) if features is None else jnp.asarray(features)
+    if phi.ndim != 2 or phi.shape[0] != S:
+        raise ValueError(f"features: expected shape [{S}, F], got {phi.shape}")
+    return phi
+
+
 def maxent_irl(
     demos: Trajectories,
     mdp: MDP,
@@ -211,10 +220,7 @@ def maxent_irl(
       features: ``[S, F]`` state features (default: one-hot, a free reward per state).
     """
     _check(demos, mdp)
-    S = mdp.num_states
-    phi = jnp.eye(S) if features is None else jnp.asarray(features)
-    if phi.shape[0] != S:
-        raise ValueError(f"features: expected shape [{S}, F], got {phi.shape}")
+    phi = _features(mdp, features)
     s, s_next, valid = _transition_pairs(demos)
     num_iter = planning.default_num_iterations(discount, 1e-6)
 
@@ -273,7 +279,7 @@ def max_margin_irl(
     """
     _check(demos, mdp)
     S, A = mdp.num_states, mdp.num_actions
-    phi = jnp.eye(S) if features is None else jnp.asarray(features)
+    phi = _features(mdp, features)
     states, mask = np.asarray(demos.states), np.asarray(demos.mask)
     H = states.shape[1]
     disc = discount ** np.arange(H)

@@ -341,7 +341,7 @@ class PartitionActionGibbs(_VectorisableKernel):
     def _output(self, pst, actions, hypers):
         out = {
             self.site_names[0]: actions,
-            "partition": _canonical(pst.labels, self.num_slots),
+            "partition": partition.canonical_labels(pst.labels, self.num_slots),
             "num_tables": jnp.sum(pst.table_sizes > 0),
             **hypers,
         }
@@ -472,14 +472,6 @@ class PartitionActionGibbs(_VectorisableKernel):
             f"log joint {float(jnp.mean(state.log_joint)):.1f}, "
             f"tables {float(jnp.mean(state.num_tables)):.1f}"
         )
-
-
-def _canonical(labels, num_slots):
-    M = labels.shape[0]
-    first = jnp.full(num_slots, M).at[labels].min(jnp.arange(M))
-    is_first = first[labels] == jnp.arange(M)
-    rank = jnp.cumsum(is_first) - 1
-    return rank[first[labels]].astype(jnp.int32)
 
 
 def _has_partition(model, model_args, model_kwargs) -> bool:

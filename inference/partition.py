@@ -76,6 +76,16 @@ def dirichlet_multinomial_evidence(alpha: jax.Array) -> Callable[[jax.Array], ja
     return log_evidence_fn
 
 
+def canonical_labels(z: jax.Array, num_slots: int | None = None) -> jax.Array:
+    """Relabel ``z [M]`` (labels in ``[0, num_slots)``, default ``M``) by first occurrence."""
+    M = z.shape[0]
+    T = M if num_slots is None else int(num_slots)
+    first = jnp.full(T, M).at[z].min(jnp.arange(M))  # first customer of each label
+    is_first = first[z] == jnp.arange(M)
+    rank = jnp.cumsum(is_first) - 1  # rank of customer i among first occurrences
+    return rank[first[z]].astype(jnp.int32)
+
+
 def init(
     labels: jax.Array, links: jax.Array, stats: jax.Array, num_slots: int, log_evidence_fn
 ) -> PartitionState:
@@ -209,14 +219,7 @@ def _link_sweep(rng_key, state, stats, prior, log_evidence_fn):
         ts, sizes, tev = _merge_into(ts, sizes, tev, t_new, target, merge, merged_ev, ev_empty)
         return (labels, links, ts, sizes, tev), None
 
-    carry = (
-        state.labels,
-        state.links,
-        state.table_stats,
-        state.table_sizes,
-        state.table_log_evidence,
-    )
-    (labels, links, ts, sizes, tev), _ = lax.scan(update, carry, (idx, gumbel))
+    (labels, links, ts, sizes, tev), _ = lax.scan(update, tuple(state), (idx, gumbel))
     return PartitionState(labels, links, ts, sizes, tev)
 
 
@@ -297,17 +300,7 @@ def _link_sweep_local(rng_key, state, stats, prior, log_evidence_fn):
         num_free = num_free + merge.astype(i32)
         return (labels, links, ts, sizes, tev, free, num_free, stamp, queue), None
 
-    carry = (
-        state.labels,
-        state.links,
-        state.table_stats,
-        state.table_sizes,
-        state.table_log_evidence,
-        free,
-        num_free,
-        stamp,
-        queue,
-    )
+    carry = (*state, free, num_free, stamp, queue)
     (labels, links, ts, sizes, tev, *_), _ = lax.scan(update, carry, (jnp.arange(M), gumbel))
     return PartitionState(labels, links, ts, sizes, tev)
 

@@ -31,6 +31,7 @@ from behaviorzoo.inference.decay import (
     _positive,
     decay_from_spec,
 )
+from behaviorzoo.inference.partition import canonical_labels
 
 __all__ = [
     "NO_NEIGHBOUR",
@@ -106,16 +107,6 @@ def link_components(links: jax.Array) -> jax.Array:
     cyc_min, _ = lax.fori_loop(0, steps, body, (cyc_min, p))
     # cyc_min[v] is the minimum over v's forward orbit (which for a cycle node is its cycle).
     return cyc_min[on_cycle]
-
-
-def canonical_labels(z: jax.Array, num_slots: int | None = None) -> jax.Array:
-    """Relabel ``z [M]`` (labels in ``[0, num_slots)``, default ``M``) by first occurrence."""
-    M = z.shape[0]
-    T = M if num_slots is None else int(num_slots)
-    first = jnp.full(T, M).at[z].min(jnp.arange(M))  # first customer of each label
-    is_first = first[z] == jnp.arange(M)
-    rank = jnp.cumsum(is_first) - 1  # rank of customer i among first occurrences
-    return rank[first[z]].astype(jnp.int32)
 
 
 def num_tables(z: jax.Array, num_slots: int | None = None) -> jax.Array:
