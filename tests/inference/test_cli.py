@@ -24,6 +24,10 @@ BIN = Path(sys.executable).with_name("behaviorzoo")
 def run_cli(*args, cwd=None):
     env = dict(os.environ)
     env.pop("JAX_ENABLE_X64", None)
+    # numpyro hides its progress bar whenever CI or PYTEST_XDIST_WORKER is set; the end-to-end
+    # test checks that the CLI asks for it, so run the command as a user's shell would.
+    env.pop("CI", None)
+    env.pop("PYTEST_XDIST_WORKER", None)
     return subprocess.run(
         [str(BIN), *args], capture_output=True, text=True, cwd=cwd, env=env, timeout=600
     )
