@@ -37,7 +37,21 @@ _DIMS = {
     "observed_actions": ["step"],
     "concentration": ["policy_row", "action"],
     "coords": ["state", "coord"],
+    "subgoal": ["customer"],
+    "candidates": ["candidate"],
+    "step_state": ["step"],
+    "step_trajectory": ["step"],
+    "step_time": ["step"],
     "action_displacement": ["state", "action", "coord"],
+}
+
+
+_PREDICTIVE_DIMS = {
+    "policy": ["state", "action"],
+    "policy_sd": ["state", "action"],
+    "subgoal_posterior": ["customer", "candidate"],
+    "next_step_policy": ["trajectory", "state", "action"],
+    "current_policy": ["trajectory", "state", "action"],
 }
 
 
@@ -48,6 +62,7 @@ def to_inference_data(
     observed_data: dict[str, np.ndarray],
     constant_data: dict[str, np.ndarray],
     attrs: dict[str, Any],
+    predictive: dict[str, np.ndarray] | None = None,
 ):
     """Assemble an ``arviz.InferenceData`` (``[chain, draw, ...]`` arrays in the first two)."""
     dims = dict(_DIMS)
@@ -65,6 +80,17 @@ def to_inference_data(
         dims=dims,
         attrs=attrs,
     )
+    if predictive:
+        # Summaries over all draws (not per draw): a group of their own, "predictive".
+        import xarray as xr
+
+        idata.add_groups(
+            {
+                "predictive": xr.Dataset(
+                    {k: (_PREDICTIVE_DIMS[k], np.asarray(v)) for k, v in predictive.items()}
+                )
+            }
+        )
     # Group attributes survive a netCDF round trip in every ArviZ 0.23 release.
     idata.posterior.attrs.update(attrs)
     return idata

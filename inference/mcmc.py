@@ -243,8 +243,9 @@ def partition_prior_arrays(fn) -> tuple[str, partition.PartitionPrior, int]:
         prior = partition.PartitionPrior(jnp.asarray(fn.concentration), none_idx, none_w)
         return partition.LABELS_CRP, prior, M
     if name == "DistanceDependentCRP":
-        if fn.decay.support is not None:
-            idx, w = fn.neighbour_lists()  # sparse candidates: finite-support decay
+        finite = np.isfinite(np.asarray(fn.log_weights))
+        if fn.decay.support is not None or 2 * int(finite.sum(1).max()) <= M:
+            idx, w = fn.neighbour_lists()  # sparse: finite support, or most links forbidden
             prior = partition.PartitionPrior(jnp.asarray(0.0), jnp.asarray(idx), jnp.asarray(w))
             if partition.symmetric_candidates(idx):
                 # In-links are then among a customer's own candidates: local link updates.
@@ -486,6 +487,10 @@ def _has_partition(model, model_args, model_kwargs) -> bool:
 
 def kernel_for(model, model_args, model_kwargs) -> tuple[MCMCKernel, tuple[str, ...]]:
     """The kernel that belongs to ``model`` (read from its trace) and its extra fields."""
+    from .subgoal import SubgoalGibbs, has_subgoal_site
+
+    if has_subgoal_site(trace_model(model, model_args, model_kwargs)):
+        return SubgoalGibbs(model), ("log_joint",)
     if has_collapsed_actions(model, model_args, model_kwargs):
         if _has_partition(model, model_args, model_kwargs):
             return PartitionActionGibbs(model), ("log_joint", "num_changed")
@@ -498,6 +503,8 @@ def kernel_for(model, model_args, model_kwargs) -> tuple[MCMCKernel, tuple[str, 
 
 def model_constant_data(kernel: MCMCKernel, model_args, model_kwargs) -> dict[str, Any]:
     """Arrays describing the sampled problem, for ``constant_data`` and predictions."""
+    if hasattr(kernel, "constant_data"):
+        return kernel.constant_data()
     if isinstance(kernel, CollapsedActionGibbs | PartitionActionGibbs):
         problem, info = action_problem(kernel.model, model_args, model_kwargs)
         out = {

@@ -111,14 +111,20 @@ def fit(
     constant = {
         k: np.asarray(v) for k, v in model_constant_data(kernel, args, model_kwargs).items()
     }
-    # Label-invariant per-draw summary for convergence checks.
-    posterior["policy_entropy"] = np.asarray(
-        _draw_statistics(posterior["actions"], constant, posterior.get("partition"))["entropy"]
-    )
+    predictive = None
+    if hasattr(kernel, "predictions"):
+        predictive = kernel.predictions(posterior)  # Rao-Blackwellised, over all draws
+    else:
+        # Label-invariant per-draw summary for convergence checks.
+        posterior["policy_entropy"] = np.asarray(
+            _draw_statistics(posterior["actions"], constant, posterior.get("partition"))[
+                "entropy"
+            ]
+        )
     if hasattr(kernel, "prior_spec"):
         import json
 
-        attrs_spec = json.dumps(kernel.prior_spec)
+        attrs_spec = json.dumps(kernel.prior_spec, default=_plain)
     else:
         attrs_spec = "{}"
     if data.is_continuous:
@@ -153,7 +159,14 @@ def fit(
         observed_data=_observed_data(data),
         constant_data=constant,
         attrs=attrs,
+        predictive=predictive,
     )
+
+
+def _plain(x):
+    """JSON fallback for NumPy scalars and arrays in a prior description."""
+    a = np.asarray(x)
+    return a.item() if a.ndim == 0 else a.tolist()
 
 
 def _observed_data(data: Trajectories) -> dict[str, np.ndarray]:
@@ -221,7 +234,7 @@ def _partition_draws(idata):
     return idata.posterior["partition"].values if "partition" in idata.posterior else None
 
 
-def predictive_policy(idata, *, query_points=None, return_sd: bool = False):
+def predictive_policy(idata, *, query_points=None, trajectory=None, return_sd: bool = False):
     """Posterior predictive policy ``π̂(a|s)`` from an ``InferenceData``.
 
     * Finite MDPs: ``[S, A]``.  For the static model (thesis §4.1),
@@ -234,11 +247,20 @@ def predictive_policy(idata, *, query_points=None, return_sd: bool = False):
       ``j`` with weight ``f(d(s*, s_j))`` or to itself with weight ``η`` (then the policy is
       uniform), and the linked table's posterior-mean policy is averaged over draws.
 
+    * Subgoal models (Part II): ``[S, A]`` at every state, visited or not, computed at fit
+      time (group ``predictive``): ``mean over draws of Σ_g p(g | D_k(s)) p(a | s, g)``; for
+      ddBNIRL-T the next-step predictive after the end of ``trajectory`` (default: the last).
+
     Args:
       idata: the result of :func:`fit` (or one loaded with ``load_posterior``).
       query_points: ``[Q, d]`` points (continuous ddCRP only).
+      trajectory: ddBNIRL-T only: the trajectory whose next step is predicted.
       return_sd: also return the posterior standard deviation of ``π(a|s)``.
     """
+    if "predictive" in idata.groups():
+        return _stored_policy(idata, query_points, trajectory, return_sd)
+    if trajectory is not None:
+        raise ValueError("trajectory: only ddBNIRL-T posteriors predict per trajectory")
     if "actions" not in idata.posterior:
         raise ValueError("idata: expected a posterior with an 'actions' variable (from fit)")
     cd = idata.constant_data
@@ -248,6 +270,30 @@ def predictive_policy(idata, *, query_points=None, return_sd: bool = False):
     stats = _draw_statistics(idata.posterior["actions"].values, cd, partition)
     mean = np.asarray(stats["mean"])
     return (mean, np.asarray(stats["sd"])) if return_sd else mean
+
+
+def _stored_policy(idata, query_points, trajectory, return_sd):
+    """The predictive policy a subgoal model stored at fit time."""
+    if query_points is not None:
+        raise ValueError("query_points: subgoal models predict at every state of the MDP already")
+    pred = idata.predictive
+    if trajectory is None:
+        mean, sd = pred["policy"].values, pred["policy_sd"].values
+    else:
+        if "next_step_policy" not in pred:
+            raise ValueError("trajectory: only ddBNIRL-T posteriors predict per trajectory")
+        R = pred["next_step_policy"].shape[0]
+        if isinstance(trajectory, bool) or not isinstance(trajectory, int | np.integer):
+            raise ValueError(f"trajectory: expected an integer in [0, {R}), got {trajectory!r}")
+        if not -R <= trajectory < R:
+            raise ValueError(f"trajectory: expected an integer in [0, {R}), got {trajectory}")
+        mean = pred["next_step_policy"].values[trajectory]
+        sd = None
+    if return_sd:
+        if sd is None:
+            raise ValueError("return_sd: the per-trajectory predictive stores no sd")
+        return mean, sd
+    return mean
 
 
 def _query_policy(idata, query_points, return_sd):

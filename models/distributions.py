@@ -40,3 +40,49 @@ class TransitionDistribution(Distribution):
 
     def log_prob(self, value):
         return jnp.log(self.mdp.transition_prob(self.state, self.action, value))
+
+
+class SubgoalPolicy(Distribution):
+    """``a ~ softmax(β · score_g(s, ·))``: the action of a step pursuing subgoal ``g``.
+
+    ``scores [G, S, A]`` holds one score table per candidate subgoal (the normalised ``Q•_g``
+    of thesis §10.1, or BNIRL's ``Q*_g``); ``state [N]`` and ``goal [N]`` (an index into the
+    candidates) are per step.  Besides ``log_prob``, the samplers use
+    :meth:`goal_log_prob`, the log-likelihood of every step under *every* candidate, and
+    :meth:`policy`, the policy field of every candidate over all states.
+    """
+
+    arg_constraints = {}
+    pytree_data_fields = ("scores", "beta", "state", "goal")
+
+    def __init__(self, scores, beta, state, goal, *, validate_args=None):
+        self.scores = jnp.asarray(scores)
+        self.beta = beta
+        self.state, self.goal = promote_shapes(jnp.asarray(state), jnp.asarray(goal))
+        batch_shape = jax.lax.broadcast_shapes(jnp.shape(self.state), jnp.shape(self.goal))
+        super().__init__(batch_shape=batch_shape, validate_args=validate_args)
+
+    @constraints.dependent_property(is_discrete=True, event_dim=0)
+    def support(self):
+        return constraints.integer_interval(0, self.scores.shape[-1] - 1)
+
+    def _logits(self):
+        return jax.nn.log_softmax(self.beta * self.scores[self.goal, self.state], axis=-1)
+
+    def sample(self, key, sample_shape=()):
+        return jax.random.categorical(key, self._logits(), shape=sample_shape + self.batch_shape)
+
+    def log_prob(self, value):
+        logits = jnp.broadcast_to(self._logits(), jnp.shape(value) + self.scores.shape[-1:])
+        return jnp.take_along_axis(logits, jnp.asarray(value)[..., None], -1)[..., 0]
+
+    def goal_log_prob(self, value, beta=None) -> jax.Array:
+        """``log p(a_n | s_n, g)`` for every step and every candidate: ``[N, G]``."""
+        beta = self.beta if beta is None else beta
+        per_goal = jax.nn.log_softmax(beta * self.scores[:, self.state], axis=-1)  # [G, N, A]
+        return jnp.take_along_axis(per_goal, jnp.asarray(value)[None, :, None], -1)[..., 0].T
+
+    def policy(self, beta=None) -> jax.Array:
+        """``p(a | s, g)`` for every candidate and state: ``[G, S, A]``."""
+        beta = self.beta if beta is None else beta
+        return jax.nn.softmax(beta * self.scores, axis=-1)

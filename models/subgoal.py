@@ -1,0 +1,406 @@
+"""Part II -- subgoal inverse reinforcement learning (intentional modeling).
+
+Šošić, Rueckert, Peters, Zoubir, Koeppl, JMLR 2018; Michini & How, ECML 2012 (BNIRL).
+
+The expert explains its behaviour locally: in each context it pursues one subgoal ``g`` from a
+candidate set ``G``.  Subgoal ``g`` induces the reward ``R_g(s) = 1[s = g]`` (collected at every
+visit) and the optimal Q-function ``Q_g`` of that subgoal MDP; all candidates are planned in
+one batched call, once per dataset (:func:`subgoal_scores` caches the result).  A step's action
+follows ``p(a | s, g) ∝ exp(β · score_g(s, a))`` with
+
+* ``likelihood="normalized"`` (default, thesis §10.1): ``score = Q•_g``, the per-state min-max
+  normalised Q; ``β = log β0`` means the best action is chosen β0 times as often as the worst
+  (β0 = 100 by default), and the likelihood is invariant to affine changes of the reward;
+* ``likelihood="bnirl"``: ``score = Q*_g`` (BNIRL's ``exp(α Q*)``, ``α = beta``).
+
+``q="hard"`` feeds the optimal Q, ``q="soft"`` the log-sum-exp Q of soft value iteration.
+
+The contexts are the tables of a partition prior whose customers are the observations (BNIRL),
+the states (ddBNIRL-S) or the time steps (ddBNIRL-T).  Each table carries one subgoal,
+``g_k ~ Uniform(G)``.  The models mark their action site with
+``infer={"collapsed": "subgoal", ...}``: the kernel integrates the table subgoals out
+(evidence ``logsumexp_g(log p(g) + Σ_members log p(a|s,g))``) and runs the generic partition
+sampler of Part I with that evidence; nothing here says how to sample.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+from collections import OrderedDict
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import numpyro
+import numpyro.distributions as dist
+
+from behaviorzoo.datasets.core import MDP, MISSING_ACTION, Trajectories
+from behaviorzoo.inference import planning
+
+from . import priors
+from .distributions import SubgoalPolicy
+from .policy_recognition import _hyper
+
+COLLAPSED_SUBGOAL = "subgoal"
+LIKELIHOODS = ("normalized", "bnirl")
+Q_KINDS = ("hard", "soft")
+#: Default rationality: the best action is chosen 100 times as often as the worst.
+DEFAULT_BETA = math.log(100.0)
+
+__all__ = [
+    "DEFAULT_BETA",
+    "ObservedSteps",
+    "bnirl_model",
+    "candidate_states",
+    "ddbnirl_s_model",
+    "ddbnirl_t_model",
+    "observed_steps",
+    "sequential_distances",
+    "subgoal_scores",
+]
+
+
+class ObservedSteps(NamedTuple):
+    """The demonstrated state-action pairs in (trajectory, t) order (NumPy arrays ``[N]``)."""
+
+    state: np.ndarray
+    action: np.ndarray
+    trajectory: np.ndarray
+    time: np.ndarray
+
+
+def observed_steps(demos: Trajectories, mdp: MDP) -> ObservedSteps:
+    """Flatten demonstrations into observed steps; every valid step must carry an action."""
+    if not isinstance(demos, Trajectories):
+        raise ValueError(f"demos: expected a Trajectories object, got {type(demos).__name__}")
+    if not isinstance(mdp, MDP):
+        raise ValueError(
+            f"mdp: expected a finite MDP (behaviorzoo.datasets.MDP), got {type(mdp).__name__}"
+        )
+    demos.validate_for(mdp)
+    if demos.actions is None:
+        raise ValueError(
+            "demos: subgoal models need state-action demonstrations, got states only "
+            "(Trajectories.actions is None)"
+        )
+    mask = np.asarray(demos.mask)
+    actions = np.asarray(demos.actions)
+    missing = mask & (actions == MISSING_ACTION)
+    if missing.any():
+        n, t = np.argwhere(missing)[0]
+        raise ValueError(
+            f"demos: subgoal models need the action of every step; {int(missing.sum())} "
+            f"step(s) have MISSING_ACTION, the first at trajectory {n}, t = {t}"
+        )
+    traj, time = np.nonzero(mask)  # row-major: (trajectory, t) order
+    if traj.size == 0:
+        raise ValueError("demos: expected at least one observed step")
+    states = np.asarray(demos.states)
+    return ObservedSteps(
+        states[traj, time].astype(np.int32),
+        actions[traj, time].astype(np.int32),
+        traj.astype(np.int32),
+        time.astype(np.int32),
+    )
+
+
+def candidate_states(candidates, mdp: MDP, steps: ObservedSteps) -> np.ndarray:
+    """The candidate subgoal set: ``None`` (all states), ``"visited"``, or state indices."""
+    S = mdp.num_states
+    if candidates is None or (isinstance(candidates, str) and candidates == "all"):
+        return np.arange(S, dtype=np.int32)
+    if isinstance(candidates, str):
+        if candidates != "visited":
+            raise ValueError(
+                f"candidates: expected None, 'all', 'visited' or state indices, got {candidates!r}"
+            )
+        return np.unique(steps.state).astype(np.int32)
+    c = np.asarray(candidates)
+    if c.ndim != 1 or c.size == 0 or not np.issubdtype(c.dtype, np.integer):
+        raise ValueError(
+            f"candidates: expected a non-empty 1-D array of state indices, got {c.dtype} "
+            f"array of shape {c.shape}"
+        )
+    if c.min() < 0 or c.max() >= S:
+        raise ValueError(
+            f"candidates: expected state indices in [0, {S}), got values in [{c.min()}, {c.max()}]"
+        )
+    if len(np.unique(c)) != len(c):
+        raise ValueError("candidates: expected distinct state indices")
+    return c.astype(np.int32)
+
+
+# -- the subgoal Q tables, computed once per dataset -------------------------------------------
+
+_CACHE: OrderedDict = OrderedDict()
+_CACHE_SIZE = 4
+
+
+def _mdp_fingerprint(mdp: MDP) -> str:
+    h = hashlib.sha1()
+    for leaf in jax.tree.leaves(mdp):
+        a = np.asarray(leaf)
+        h.update(str((a.shape, a.dtype)).encode())
+        h.update(np.ascontiguousarray(a).tobytes())
+    return h.hexdigest()
+
+
+def subgoal_scores(
+    mdp: MDP,
+    candidates: np.ndarray,
+    *,
+    discount: float = 0.9,
+    likelihood: str = "normalized",
+    q: str = "hard",
+    temperature: float = 1.0,
+) -> np.ndarray:
+    """Score tables ``[G, S, A]`` of the candidate subgoals (``Q•_g`` or ``Q*_g``).
+
+    One batched :func:`~behaviorzoo.inference.planning.subgoal_q_values` call; the result is
+    cached (keyed by the MDP's contents and the arguments), so tracing a model again -- as the
+    kernel and the predictions do -- plans nothing twice.  Only the scores are kept.
+    """
+    if likelihood not in LIKELIHOODS:
+        raise ValueError(f"likelihood: expected one of {LIKELIHOODS}, got {likelihood!r}")
+    if q not in Q_KINDS:
+        raise ValueError(f"q: expected one of {Q_KINDS}, got {q!r}")
+    d = np.asarray(discount)
+    if d.ndim != 0 or not 0.0 <= float(d) < 1.0:
+        raise ValueError(f"discount: expected a number in [0, 1), got {discount!r}")
+    key = (
+        _mdp_fingerprint(mdp),
+        np.asarray(candidates, np.int32).tobytes(),
+        float(discount),
+        likelihood,
+        q,
+        float(temperature),
+    )
+    if key in _CACHE:
+        _CACHE.move_to_end(key)
+        return _CACHE[key]
+    qv = planning.subgoal_q_values(
+        mdp, jnp.asarray(candidates), float(discount), soft=(q == "soft"), temperature=temperature
+    )
+    scores = planning.normalized_q(qv) if likelihood == "normalized" else qv
+    scores = np.asarray(scores)
+    if not np.all(np.isfinite(scores)):
+        raise ValueError("mdp: the subgoal Q-values are not finite (check the transition model)")
+    _CACHE[key] = scores
+    if len(_CACHE) > _CACHE_SIZE:
+        _CACHE.popitem(last=False)
+    return scores
+
+
+def _check_beta(beta) -> None:
+    if isinstance(beta, dist.Distribution):
+        if beta.batch_shape != () or beta.event_shape != ():
+            raise ValueError(f"beta: expected a scalar prior distribution, got {beta}")
+        if beta.support is not dist.constraints.positive:
+            raise ValueError(
+                f"beta: expected a prior on (0, inf) such as dist.Gamma(2, 0.5), got support "
+                f"{beta.support}"
+            )
+        return
+    b = np.asarray(beta)
+    if b.ndim != 0 or not np.isfinite(b) or b <= 0:
+        raise ValueError(f"beta: expected a finite number > 0 (or a prior on it), got {beta!r}")
+
+
+def _subgoal_story(steps, scores, beta, prior, site, labels_fn, customer, extra_infer=None):
+    """Partition → one subgoal per table → every step's action given its table's subgoal."""
+    G = scores.shape[0]
+    beta = _hyper("beta", beta)
+    value = numpyro.sample(site, prior)
+    labels = labels_fn(value)
+    with numpyro.plate("tables", prior.num_slots):
+        goals = numpyro.sample(
+            "subgoal", dist.Categorical(logits=jnp.zeros((prior.num_slots, G)))
+        )  # index into the candidate set, uniform prior
+    infer = {
+        "collapsed": COLLAPSED_SUBGOAL,
+        "partition": site,
+        "subgoal": "subgoal",
+        "customer": np.asarray(customer, np.int32),
+        **(extra_infer or {}),
+    }
+    with numpyro.plate("steps", steps.state.shape[0]):
+        numpyro.sample(
+            "actions",
+            SubgoalPolicy(scores, beta, steps.state, goals[labels[customer]]),
+            obs=steps.action,
+            infer=infer,
+        )
+
+
+def _setup(demos, mdp, discount, beta, candidates, likelihood, q, temperature):
+    steps = observed_steps(demos, mdp)
+    _check_beta(beta)
+    cand = candidate_states(candidates, mdp, steps)
+    scores = subgoal_scores(
+        mdp, cand, discount=discount, likelihood=likelihood, q=q, temperature=temperature
+    )
+    return steps, cand, scores
+
+
+def _ddcrp_infer(cand, likelihood, q, discount):
+    return {"candidates": cand, "likelihood": likelihood, "q": q, "discount": float(discount)}
+
+
+def bnirl_model(
+    demos: Trajectories,
+    *,
+    mdp: MDP,
+    discount: float = 0.9,
+    beta=DEFAULT_BETA,
+    concentration: float = 1.0,
+    candidates=None,
+    likelihood: str = "normalized",
+    q: str = "hard",
+    temperature: float = 1.0,
+):
+    """Bayesian nonparametric IRL (Michini & How 2012; thesis ch. 9).
+
+    ``z ~ CRP(η)`` over the *observations* (η = ``concentration``), ``g_k ~ Uniform(G)`` per
+    table, ``a_d ~ p(· | s_d, g_{z_d})``.  No spatial or temporal context: at an unvisited state
+    the prediction is the same mixture of subgoal policies everywhere.
+
+    Args:
+      demos: state-action demonstrations of ``mdp`` (every step needs its action).
+      discount: γ of the subgoal MDPs (default 0.9).
+      beta: rationality ``β > 0``, or a prior on it (then sampled by a slice-sampling block).
+      candidates: ``None`` (all states), ``"visited"`` (BNIRL's choice) or state indices.
+      likelihood: ``"normalized"`` (``exp(β Q•)``) or ``"bnirl"`` (``exp(β Q*)``).
+      q: ``"hard"`` (optimal Q) or ``"soft"`` (soft value iteration at ``temperature``).
+    """
+    steps, cand, scores = _setup(demos, mdp, discount, beta, candidates, likelihood, q, temperature)
+    N = steps.state.shape[0]
+    prior = priors.ChineseRestaurantProcess(N, concentration)
+    _subgoal_story(
+        steps,
+        scores,
+        beta,
+        prior,
+        "partition",
+        lambda z: z,
+        np.arange(N),
+        _ddcrp_infer(cand, likelihood, q, discount),
+    )
+
+
+def _state_distances(mdp: MDP, distances):
+    if distances is None or (isinstance(distances, str) and distances == "hitting-time"):
+        return planning.hitting_time_distance(mdp)
+    if isinstance(distances, str):
+        if distances not in ("grid", "euclidean"):
+            raise ValueError(
+                "distances: expected 'hitting-time', 'grid', or a [S, S] matrix, got "
+                f"{distances!r}"
+            )
+        if mdp.coords is None:
+            raise ValueError("distances: 'grid' needs an MDP with coords")
+        return priors.euclidean_distances(jnp.asarray(mdp.coords))
+    return distances
+
+
+def ddbnirl_s_model(
+    demos: Trajectories,
+    *,
+    mdp: MDP,
+    discount: float = 0.9,
+    beta=DEFAULT_BETA,
+    self_weight: float = 1.0,
+    decay=None,
+    distances=None,
+    candidates=None,
+    likelihood: str = "normalized",
+    q: str = "hard",
+    temperature: float = 1.0,
+):
+    """ddBNIRL-S: time-invariant intentions (thesis §10.2).
+
+    A ddCRP over **all states** (visited or not) -- ``p(c_i = j) ∝ f(Δ_ij)``, ``∝ η`` for
+    ``j = i`` -- whose tables share a subgoal; every observation inherits its state's table.
+    Nearby states (by the dynamics) tend to share a subgoal, which generalises the policy to
+    unvisited states.
+
+    Args:
+      self_weight: ``η > 0``.
+      decay: a ``priors`` decay (default ``ExponentialDecay(2.0)``).
+      distances: ``None``/``"hitting-time"`` (the symmetrised expected first-arrival time
+        under the fastest policy; unreachable pairs never link), ``"grid"`` (Euclidean on
+        ``mdp.coords``), or a ``[S, S]`` matrix.
+      Others as :func:`bnirl_model`.
+    """
+    steps, cand, scores = _setup(demos, mdp, discount, beta, candidates, likelihood, q, temperature)
+    decay = priors.ExponentialDecay(2.0) if decay is None else decay
+    d = priors.check_distances(_state_distances(mdp, distances), mdp.num_states)
+    prior = priors.DistanceDependentCRP(self_weight, decay, d)
+    _subgoal_story(
+        steps,
+        scores,
+        beta,
+        prior,
+        "links",
+        priors.link_components,
+        steps.state,
+        _ddcrp_infer(cand, likelihood, q, discount),
+    )
+
+
+def sequential_distances(trajectory: np.ndarray, time: np.ndarray) -> np.ndarray:
+    """``[N, N]`` time lags ``t_i − t_j`` for earlier steps ``j`` of the same trajectory, else ∞.
+
+    With these distances a ddCRP links every step only backwards in time within its own
+    trajectory (the sequential ddCRP of ddBNIRL-T); the diagonal is the self link.
+    """
+    trajectory = np.asarray(trajectory)
+    time = np.asarray(time)
+    lag = (time[:, None] - time[None, :]).astype(float)
+    allowed = (trajectory[:, None] == trajectory[None, :]) & (lag > 0)
+    out = np.where(allowed, lag, np.inf)
+    np.fill_diagonal(out, 0.0)
+    return out
+
+
+def ddbnirl_t_model(
+    demos: Trajectories,
+    *,
+    mdp: MDP,
+    discount: float = 0.9,
+    beta=DEFAULT_BETA,
+    self_weight: float = 1.0,
+    decay=None,
+    candidates=None,
+    likelihood: str = "normalized",
+    q: str = "hard",
+    temperature: float = 1.0,
+):
+    """ddBNIRL-T: time-varying intentions (thesis §10.3).
+
+    A sequential ddCRP over the **time steps**: step ``t`` links to an earlier step ``t' < t``
+    of its own trajectory with weight ``f(t − t')`` or to itself with weight ``η``; the tables
+    segment each trajectory into intentions.  ``WindowDecay(1)`` is a change-point model;
+    wider decays let the expert return to an earlier intention (loops, periodic tasks).
+
+    Args:
+      decay: a ``priors`` decay of the time lag (default ``ExponentialDecay(3.0)``).
+      Others as :func:`bnirl_model`.
+    """
+    steps, cand, scores = _setup(demos, mdp, discount, beta, candidates, likelihood, q, temperature)
+    decay = priors.ExponentialDecay(3.0) if decay is None else decay
+    d = sequential_distances(steps.trajectory, steps.time)
+    prior = priors.DistanceDependentCRP(self_weight, decay, d)
+    infer = _ddcrp_infer(cand, likelihood, q, discount)
+    infer.update(trajectory=steps.trajectory, time=steps.time)
+    _subgoal_story(
+        steps,
+        scores,
+        beta,
+        prior,
+        "links",
+        priors.link_components,
+        np.arange(steps.state.shape[0]),
+        infer,
+    )
