@@ -1,0 +1,367 @@
+"""Part II subgoal models through `fit`: the kernels against enumerated exact posteriors
+(partition and table subgoals jointly), the β block against quadrature, the model's log
+density against the kernel's collapsed joint, the subgoal tables against a NumPy planner,
+and bad input."""
+
+import itertools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import numpyro.distributions as dist
+import pytest
+from numpyro import handlers
+from numpyro.infer.util import log_density
+from scipy.special import gammaln, logsumexp
+from stats_helpers import canon, chi_square_pvalue, set_partitions
+
+from behaviorzoo.datasets import MDP, Trajectories, gridworld
+from behaviorzoo.inference import fit, partition, planning, predictive_policy
+from behaviorzoo.inference.mcmc import kernel_for
+from behaviorzoo.inference.subgoal import SubgoalGibbs, subgoal_evidence
+from behaviorzoo.models import priors
+from behaviorzoo.models import subgoal as sg
+
+FALSE_ALARM = 1e-3
+GAMMA = 0.8
+BETA = 2.0
+
+
+def tiny():
+    rng = np.random.default_rng(5)
+    T = rng.dirichlet(np.ones(3) * 0.6, size=(3, 2))
+    mdp = MDP(transitions=T, coords=np.array([[0.0, 0.0], [1.0, 0.0], [2.0, 0.0]]))
+    demos = Trajectories(
+        states=np.array([[0, 1, 2], [2, 1, 0]]),
+        actions=np.array([[0, 1, 1], [1, 0, 0]]),
+        mask=np.array([[True, True, False], [True, True, True]]),
+    )
+    return mdp, demos
+
+
+STEPS = [(0, 0, 0, 0), (1, 1, 0, 1), (2, 1, 1, 0), (1, 0, 1, 1), (0, 0, 1, 2)]  # s, a, traj, t
+
+
+def numpy_q(T, goal, gamma, iters=2000):
+    S, A, _ = T.shape
+    R = (np.arange(S) == goal).astype(float)
+    V = np.zeros(S)
+    for _ in range(iters):
+        Q = R[:, None] + gamma * T @ V
+        V = Q.max(1)
+    return Q
+
+
+def numpy_loglik(mdp, beta=BETA, likelihood="normalized", tables=None):
+    """``ℓ[n, g] = log p(a_n | s_n, g)`` for the STEPS, all three candidates (plain NumPy)."""
+    T = np.asarray(mdp.transitions)
+    out = np.zeros((len(STEPS), 3))
+    for g in range(3):
+        Q = numpy_q(T, g, GAMMA) if tables is None else tables[g]
+        if likelihood == "normalized":
+            lo, hi = Q.min(1, keepdims=True), Q.max(1, keepdims=True)
+            Q = np.where(hi - lo > 1e-9, (Q - lo) / np.maximum(hi - lo, 1e-300), 0.0)
+        lp = beta * Q - logsumexp(beta * Q, axis=1, keepdims=True)
+        for n, (s, a, _, _) in enumerate(STEPS):
+            out[n, g] = lp[s, a]
+    return out
+
+
+def crp_log_prior(z, eta):
+    sizes = np.bincount(z)
+    M = len(z)
+    return len(sizes) * np.log(eta) + gammaln(eta) - gammaln(eta + M) + gammaln(sizes).sum()
+
+
+def _find(parent, a):
+    while parent[a] != a:
+        a = parent[a]
+    return a
+
+
+def link_partitions(lw):
+    """Every link vector of a ddCRP with log weights ``lw [M, M]``: (canonical z, log prior)."""
+    M = lw.shape[0]
+    norm = logsumexp(lw, axis=1).sum()
+    choices = [np.flatnonzero(np.isfinite(lw[i])) for i in range(M)]
+    for links in itertools.product(*choices):
+        parent = list(range(M))
+        for i, j in enumerate(links):
+            parent[_find(parent, i)] = _find(parent, j)
+        yield (
+            canon([_find(parent, i) for i in range(M)]),
+            sum(lw[i, j] for i, j in enumerate(links)) - norm,
+        )
+
+
+def exact_joint(partitions, customer_loglik):
+    """``p(z, g | D)`` over canonical partitions and per-customer subgoal vectors (G = 3)."""
+    out = {}
+    for z, lp in partitions:
+        K = max(z) + 1
+        for goals in itertools.product(range(3), repeat=K):
+            v = lp + K * np.log(1 / 3)
+            for i, k in enumerate(z):
+                v += customer_loglik[i, goals[k]]
+            key = (z, tuple(goals[k] for k in z))
+            out[key] = np.logaddexp(out.get(key, -np.inf), v)
+    keys = list(out)
+    v = np.array([out[k] for k in keys])
+    return keys, np.exp(v - logsumexp(v))
+
+
+def merge_partitions(pairs):
+    acc = {}
+    for z, lp in pairs:
+        acc[z] = np.logaddexp(acc.get(z, -np.inf), lp)
+    return list(acc.items())
+
+
+ETA = 0.8
+DECAY = priors.ExponentialDecay(1.3)
+DIST_S = np.array([[0.0, 1.0, 2.5], [1.0, 0.0, 1.2], [2.5, 1.2, 0.0]])
+
+
+def bnirl_case(mdp):
+    ll = numpy_loglik(mdp)
+    parts = [(z, crp_log_prior(np.array(z), ETA)) for z in set_partitions(len(STEPS))]
+    return ll, parts
+
+
+def ddbnirl_s_case(mdp):
+    ll_steps = numpy_loglik(mdp)
+    ll = np.zeros((3, 3))
+    for n, (s, *_) in enumerate(STEPS):
+        ll[s] += ll_steps[n]
+    lw = np.array(DECAY.log_weight(DIST_S))
+    np.fill_diagonal(lw, np.log(ETA))
+    return ll, merge_partitions(link_partitions(lw))
+
+
+def ddbnirl_t_case(mdp):
+    ll = numpy_loglik(mdp)
+    traj = np.array([s[2] for s in STEPS])
+    time = np.array([s[3] for s in STEPS])
+    lag = time[:, None] - time[None, :]
+    ok = (traj[:, None] == traj[None, :]) & (lag > 0)
+    lw = np.where(ok, np.asarray(DECAY.log_weight(np.where(ok, lag, 0.0))), -np.inf)
+    np.fill_diagonal(lw, np.log(ETA))
+    return ll, merge_partitions(link_partitions(lw))
+
+
+CASES = {
+    "bnirl": (sg.bnirl_model, {"concentration": ETA}, bnirl_case),
+    "ddbnirl_s": (
+        sg.ddbnirl_s_model,
+        {"self_weight": ETA, "decay": DECAY, "distances": DIST_S},
+        ddbnirl_s_case,
+    ),
+    "ddbnirl_t": (sg.ddbnirl_t_model, {"self_weight": ETA, "decay": DECAY}, ddbnirl_t_case),
+}
+
+
+def _fit_many(model, demos, mdp, seed=2, **kwargs):
+    return fit(
+        model,
+        demos,
+        mdp=mdp,
+        discount=GAMMA,
+        num_samples=1,
+        num_warmup=20,
+        num_chains=4000,
+        chain_method="vectorized",
+        seed=seed,
+        progress_bar=False,
+        **kwargs,
+    )
+
+
+@pytest.mark.parametrize("name", list(CASES))
+def test_joint_posterior_over_partition_and_subgoals_matches_enumeration(name):
+    model, kwargs, case = CASES[name]
+    mdp, demos = tiny()
+    ll, parts = case(mdp)
+    keys, probs = exact_joint(parts, ll)
+    idata = _fit_many(model, demos, mdp, beta=BETA, **kwargs)
+    z = idata.posterior["partition"].values[:, 0]
+    goals = idata.posterior["subgoal"].values[:, 0]
+    index = {k: i for i, k in enumerate(keys)}
+    counts = np.zeros(len(keys))
+    for zi, gi in zip(z, goals, strict=True):
+        counts[index[(canon(zi), tuple(int(v) for v in gi))]] += 1
+    assert chi_square_pvalue(counts, probs) > FALSE_ALARM
+    # The Rao-Blackwellised subgoal posterior of every customer agrees with the exact one.
+    exact = np.zeros((len(ll), 3))
+    for (_, g), p in zip(keys, probs, strict=True):
+        exact[np.arange(len(ll)), list(g)] += p
+    got = idata.predictive["subgoal_posterior"].values
+    assert np.abs(got - exact).max() < 0.04
+
+
+def test_beta_block_matches_quadrature():
+    """β ~ Gamma(2, 1) under BNIRL: the sampled marginal of β against numerical quadrature."""
+    mdp, demos = tiny()
+    prior = dist.Gamma(2.0, 1.0)
+    grid = np.linspace(1e-3, 12.0, 1200)
+    tables = [numpy_q(np.asarray(mdp.transitions), g, GAMMA) for g in range(3)]
+    parts = [(np.array(z), crp_log_prior(np.array(z), ETA)) for z in set_partitions(len(STEPS))]
+    onehots = [np.eye(max(z) + 1)[z] for z, _ in parts]  # [N, K] memberships
+    log_post = np.zeros_like(grid)
+    for i, b in enumerate(grid):
+        ll = numpy_loglik(mdp, beta=b, tables=tables)
+        terms = [
+            lp + logsumexp(np.log(1 / 3) + oh.T @ ll, axis=1).sum()
+            for (_, lp), oh in zip(parts, onehots, strict=True)
+        ]
+        log_post[i] = float(prior.log_prob(b)) + logsumexp(terms)
+    w = np.exp(log_post - log_post.max())
+    cdf = np.cumsum(w) / w.sum()
+    idata = _fit_many(sg.bnirl_model, demos, mdp, beta=prior, concentration=ETA, seed=4)
+    draws = idata.posterior["beta"].values[:, 0]
+    edges = np.interp(np.linspace(0, 1, 11)[1:-1], cdf, grid)
+    counts = np.bincount(np.searchsorted(edges, draws), minlength=10)
+    assert chi_square_pvalue(counts, np.full(10, 0.1)) > FALSE_ALARM
+
+
+@pytest.mark.parametrize("name", ["bnirl", "ddbnirl_s", "ddbnirl_t"])
+def test_model_log_density_marginalised_over_subgoals_equals_kernel_joint(name):
+    model, kwargs, _ = CASES[name]
+    mdp, demos = tiny()
+    mkw = {"mdp": mdp, "discount": GAMMA, "beta": BETA, **kwargs}
+    kernel, _ = kernel_for(model, (demos,), mkw)
+    assert isinstance(kernel, SubgoalGibbs)
+    kernel.prepare((demos,), mkw)
+    # A partition with two tables: labels (BNIRL's CRP) or links (ddCRPs).
+    value = jnp.array(
+        {"bnirl": [0, 0, 1, 1, 1], "ddbnirl_s": [0, 0, 2], "ddbnirl_t": [0, 0, 2, 2, 3]}[name]
+    )
+    labels = value if name == "bnirl" else priors.link_components(value)
+    stats = kernel.customer_stats(None)
+    ev = subgoal_evidence(jnp.asarray(kernel.log_prior_g))
+    pst = partition.init(labels, value, stats, kernel.num_slots, ev)
+    prior = jax.tree.map(jnp.asarray, kernel._prior)
+    log_joint = kernel._log_joint(pst, prior, None)
+    site = kernel.partition_site
+    M = kernel.num_slots
+    occupied = np.flatnonzero(np.asarray(pst.table_sizes) > 0)
+    assert len(occupied) == 2
+    dens = []
+    for goals in itertools.product(range(3), repeat=len(occupied)):
+        g = np.zeros(M, np.int32)
+        g[occupied] = goals
+        lp, _ = log_density(model, (demos,), mkw, {site: value, "subgoal": jnp.asarray(g)})
+        dens.append(float(lp))
+    # An empty slot's subgoal is drawn from its prior and summed out: log 3 each.
+    marginal = logsumexp(dens) + (M - len(occupied)) * np.log(3)
+    np.testing.assert_allclose(marginal, float(log_joint), rtol=1e-6, atol=1e-8)
+
+
+def test_subgoal_scores_against_numpy_value_iteration():
+    mdp, _ = tiny()
+    for likelihood in ("normalized", "bnirl"):
+        got = sg.subgoal_scores(mdp, np.arange(3), discount=GAMMA, likelihood=likelihood)
+        for g in range(3):
+            Q = numpy_q(np.asarray(mdp.transitions), g, GAMMA)
+            if likelihood == "normalized":
+                lo, hi = Q.min(1, keepdims=True), Q.max(1, keepdims=True)
+                Q = (Q - lo) / (hi - lo)
+            np.testing.assert_allclose(got[g], Q, rtol=1e-5, atol=1e-6)
+
+
+def test_normalized_likelihood_is_affine_invariant_over_random_rewards():
+    """p(a|s) = softmax(β Q•) is unchanged by R → xR + y (x > 0), for random rewards."""
+    rng = np.random.default_rng(0)
+    mdp = gridworld(4, 3, actions=4, slip=0.2)
+    for _ in range(20):
+        r = rng.normal(size=mdp.num_states)
+        x, y = np.exp(rng.normal()), rng.normal() * 5
+        _, q1 = planning.value_iteration(mdp, jnp.asarray(r), 0.9)
+        _, q2 = planning.value_iteration(mdp, jnp.asarray(x * r + y), 0.9)
+        p1 = jax.nn.softmax(BETA * planning.normalized_q(q1), -1)
+        p2 = jax.nn.softmax(BETA * planning.normalized_q(q2), -1)
+        np.testing.assert_allclose(p1, p2, atol=1e-5)
+
+
+def test_predictive_policy_covers_unvisited_states_and_generalises_spatially():
+    """ddBNIRL-S predicts each region's subgoal policy at states no demonstration visited;
+    BNIRL (no spatial context) predicts one mixture there."""
+    mdp = gridworld(10, 1, actions=4)
+    scores = sg.subgoal_scores(mdp, np.arange(10), discount=0.9)
+    pol = np.asarray(jax.nn.softmax(sg.DEFAULT_BETA * scores, -1))
+    goal_of = np.array([0] * 5 + [9] * 5)  # west half heads west, east half east
+    rng = np.random.default_rng(1)
+    states = np.array([[1, 2, 7, 8]] * 8)  # states 3..6 are never visited
+    actions = np.array([[rng.choice(4, p=pol[goal_of[s], s]) for s in row] for row in states])
+    demos = Trajectories(states=states, actions=actions)
+    common = dict(mdp=mdp, num_samples=300, num_warmup=100, num_chains=2, progress_bar=False)
+    pi = predictive_policy(fit(sg.ddbnirl_s_model, demos, self_weight=0.1, **common))
+    pb = predictive_policy(fit(sg.bnirl_model, demos, **common))
+    assert pi.shape == pb.shape == (10, 4)
+    np.testing.assert_allclose(pi.sum(1), 1.0, atol=1e-6)
+    truth = pol[goal_of, np.arange(10)]
+
+    def error(p):  # total variation at the unvisited states next to the demonstrations
+        return 0.5 * np.abs(p - truth)[[3, 6]].sum(1).mean()
+
+    assert error(pi) < 0.3  # measured 0.20
+    assert error(pi) + 0.12 < error(pb)  # BNIRL measured 0.42
+
+
+# -- bad input ---------------------------------------------------------------------------------
+
+
+def test_bad_input_gives_clear_errors():
+    mdp, demos = tiny()
+    states_only = Trajectories(states=np.array([[0, 1, 2]]))
+    with pytest.raises(ValueError, match="demos: subgoal models need state-action"):
+        fit(sg.ddbnirl_s_model, states_only, mdp=mdp, num_samples=2, progress_bar=False)
+    partly = Trajectories(states=np.array([[0, 1, 2]]), actions=np.array([[0, -1, 1]]))
+    with pytest.raises(ValueError, match="MISSING_ACTION, the first at trajectory 0, t = 1"):
+        fit(sg.bnirl_model, partly, mdp=mdp, num_samples=2, progress_bar=False)
+    with pytest.raises(ValueError, match=r"candidates: expected state indices in \[0, 3\)"):
+        fit(sg.bnirl_model, demos, mdp=mdp, candidates=[0, 5], num_samples=2, progress_bar=False)
+    for beta in (0.0, -1.0, float("nan")):
+        with pytest.raises(ValueError, match="beta: expected a finite number > 0"):
+            fit(sg.ddbnirl_t_model, demos, mdp=mdp, beta=beta, num_samples=2, progress_bar=False)
+    with pytest.raises(ValueError, match="beta: expected a prior on"):
+        fit(sg.bnirl_model, demos, mdp=mdp, beta=dist.Normal(0, 1), num_samples=2)
+    with pytest.raises(ValueError, match="likelihood: expected one of"):
+        fit(sg.bnirl_model, demos, mdp=mdp, likelihood="boltzmann", num_samples=2)
+    with pytest.raises(ValueError, match="distances: expected 'hitting-time', 'grid'"):
+        fit(sg.ddbnirl_s_model, demos, mdp=mdp, distances="manhattan", num_samples=2)
+
+
+def test_unreachable_goal_gives_uniform_likelihood_not_nan():
+    """State 2 is a trap that cannot be left; goals 0 and 1 are unreachable from it."""
+    T = np.zeros((3, 2, 3))
+    T[0, 0, 1] = T[0, 1, 0] = 1.0
+    T[1, 0, 2] = T[1, 1, 0] = 1.0
+    T[2, :, 2] = 1.0
+    mdp = MDP(transitions=T)
+    demos = Trajectories(states=np.array([[0, 1, 2, 2]]), actions=np.array([[0, 0, 1, 0]]))
+    scores = sg.subgoal_scores(mdp, np.arange(3))
+    np.testing.assert_array_equal(scores[0, 2], scores[0, 2, 0])  # all actions tie at the trap
+    for model in (sg.bnirl_model, sg.ddbnirl_s_model, sg.ddbnirl_t_model):
+        idata = fit(model, demos, mdp=mdp, num_samples=20, num_warmup=5, progress_bar=False)
+        pi = predictive_policy(idata)
+        assert np.all(np.isfinite(pi)) and np.all(np.isfinite(idata.sample_stats.log_joint))
+        np.testing.assert_allclose(pi[2], 0.5, atol=1e-6)  # uniform at the trap
+    d = np.asarray(planning.hitting_time_distance(mdp))
+    assert np.isinf(d[2, 0]) and not np.isnan(d).any()
+
+
+def test_same_seed_same_result():
+    mdp, demos = tiny()
+    a = fit(sg.ddbnirl_t_model, demos, mdp=mdp, num_samples=30, seed=3, progress_bar=False)
+    b = fit(sg.ddbnirl_t_model, demos, mdp=mdp, num_samples=30, seed=3, progress_bar=False)
+    np.testing.assert_array_equal(a.posterior.partition.values, b.posterior.partition.values)
+    np.testing.assert_array_equal(a.predictive.policy.values, b.predictive.policy.values)
+
+
+def test_trace_marks_the_collapsed_site():
+    mdp, demos = tiny()
+    tr = handlers.trace(handlers.seed(sg.ddbnirl_s_model, 0)).get_trace(demos, mdp=mdp)
+    assert tr["actions"]["infer"]["collapsed"] == "subgoal"
+    assert tr["links"]["fn"].num_customers == 3  # customers are the states
+    tr = handlers.trace(handlers.seed(sg.ddbnirl_t_model, 0)).get_trace(demos, mdp=mdp)
+    assert tr["links"]["fn"].num_customers == 5  # customers are the observed steps
