@@ -24,6 +24,7 @@ test: $(STAMP)
 bench: $(STAMP)
 	env -u OPENBLAS_CORETYPE -u OPENBLAS_L2_SIZE $(BIN)/python benchmarks/planning.py
 	env -u OPENBLAS_CORETYPE -u OPENBLAS_L2_SIZE $(BIN)/python benchmarks/gibbs.py
+	$(BIN)/python benchmarks/subgoal.py
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

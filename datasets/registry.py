@@ -15,6 +15,7 @@ from typing import Any, NamedTuple
 import jax
 
 from . import environments as env
+from . import subgoal_tasks
 from .core import Trajectories
 from .io import load_trajectories, save_trajectories
 from .simulate import sample_trajectories
@@ -38,6 +39,8 @@ class _Spec(NamedTuple):
     num_trajectories: int
     length: int
     keep_actions: bool
+    #: Custom simulator ``(rng_key, env) -> Trajectories`` (e.g. a time-varying expert).
+    simulate: Callable[[Any, Any], Trajectories] | None = None
 
 
 _SPECS: dict[str, _Spec] = {
@@ -70,6 +73,29 @@ _SPECS: dict[str, _Spec] = {
         length=10,
         keep_actions=False,
     ),
+    "subgoal-grid": _Spec(
+        "Subgoal grid world (10x10, 4 actions, slip 0.1; MODELS.md ch. 11): three regions with "
+        "their own subgoal; 20 state-action trajectories of length 12.",
+        lambda: subgoal_tasks.subgoal_gridworld().mdp,
+        lambda mdp: subgoal_tasks.subgoal_gridworld().expert,
+        seed=3,
+        num_trajectories=20,
+        length=12,
+        keep_actions=True,
+    ),
+    "subgoal-loop": _Spec(
+        "Loop task (9x3 corridor walked back and forth between its ends; MODELS.md ch. 11): "
+        "every state is passed with two intentions; 8 state-action trajectories of length 20.",
+        lambda: subgoal_tasks.loop_task().mdp,
+        lambda mdp: None,
+        seed=4,
+        num_trajectories=8,
+        length=20,
+        keep_actions=True,
+        simulate=lambda key, mdp: subgoal_tasks.sample_intention_trajectories(
+            key, subgoal_tasks.loop_task(), 8, 20
+        )[0],
+    ),
 }
 
 
@@ -90,6 +116,8 @@ def _file(name: str) -> Path:
 def _simulate(name: str) -> Trajectories:
     spec = _SPECS[name]
     mdp = spec.make_env()
+    if spec.simulate is not None:
+        return spec.simulate(jax.random.PRNGKey(spec.seed), mdp)
     demos = sample_trajectories(
         jax.random.PRNGKey(spec.seed),
         mdp,

@@ -138,7 +138,7 @@ def cmd_reproduce(args) -> None:
             f"{sorted(EXPERIMENTS)}"
         )
     EXPERIMENTS[args.experiment](args.out, full=args.full, seed=args.seed)
-    print(f"wrote {Path(args.out) / 'results.csv'}, emd.png and report.html")
+    print(f"wrote {Path(args.out) / 'results.csv'} and report.html (with figures) in {args.out}")
 
 
 def cmd_demo(args) -> None:
@@ -172,7 +172,11 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--out", required=True)
     r.set_defaults(fn=cmd_report)
     e = sub.add_parser("reproduce", help="reproduce a thesis experiment (CSV, figure, report)")
-    e.add_argument("experiment", help="circular-grid or circular-continuous")
+    e.add_argument(
+        "experiment",
+        help="circular-grid, circular-continuous, subgoal-gridworld, subgoal-loop, "
+        "subgoal-random-mdp, subgoal-active or subgoal-robot",
+    )
     e.add_argument("--out", required=True)
     e.add_argument("--full", action="store_true", help="the thesis' full sizes (slow)")
     e.add_argument("--seed", type=int, default=0)

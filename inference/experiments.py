@@ -290,3 +290,7 @@ EXPERIMENTS = {
     "circular-grid": reproduce_circular_grid,
     "circular-continuous": reproduce_circular_continuous,
 }
+
+from .subgoal_experiments import EXPERIMENTS as _SUBGOAL_EXPERIMENTS  # noqa: E402
+
+EXPERIMENTS.update(_SUBGOAL_EXPERIMENTS)

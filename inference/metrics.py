@@ -30,3 +30,35 @@ def circular_emd(p, q) -> np.ndarray:
 def total_variation(p, q) -> np.ndarray:
     """``½ Σ_a |p(a) − q(a)|`` along the last axis."""
     return 0.5 * np.sum(np.abs(np.asarray(p) - np.asarray(q)), axis=-1)
+
+
+def policy_error(predicted, truth, states=None) -> float:
+    """Mean total variation between two policies ``[S, A]`` over ``states`` (default all).
+
+    Returns NaN for an empty ``states`` selection (e.g. no unvisited state is left).
+    """
+    tv = total_variation(predicted, truth)
+    if states is not None:
+        tv = tv[np.asarray(states)]
+    return float(tv.mean()) if tv.size else float("nan")
+
+
+def adjusted_rand_index(a, b) -> float:
+    """Adjusted Rand index between two labellings of the same items (Hubert & Arabie 1985)."""
+    a, b = np.asarray(a).ravel(), np.asarray(b).ravel()
+    if a.shape != b.shape:
+        raise ValueError(f"a, b: expected equal lengths, got {a.shape} and {b.shape}")
+    _, ai = np.unique(a, return_inverse=True)
+    _, bi = np.unique(b, return_inverse=True)
+    table = np.zeros((ai.max() + 1, bi.max() + 1))
+    np.add.at(table, (ai, bi), 1)
+
+    def pairs(x):
+        return (x * (x - 1) / 2).sum()
+
+    n = a.size
+    index = pairs(table)
+    ra, rb = pairs(table.sum(1)), pairs(table.sum(0))
+    expected = ra * rb / max(n * (n - 1) / 2, 1)
+    top = 0.5 * (ra + rb) - expected
+    return float((index - expected) / top) if top > 0 else 1.0

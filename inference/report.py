@@ -157,6 +157,88 @@ def partition_figure(idata, coords):
     return fig
 
 
+def _customers_are_states(idata) -> bool:
+    cd = idata.constant_data
+    if "step_state" not in cd:
+        return False
+    cust = np.asarray(cd["customer_index"].values)
+    return bool(np.array_equal(cust, np.asarray(cd["step_state"].values)))
+
+
+def _grid_scatter(ax, coords, values, cmap, **kw):
+    x, y = coords[:, 0], coords[:, 1]
+    spacing = np.min(np.diff(np.unique(x))) if len(np.unique(x)) > 1 else 1.0
+    size = (260.0 / max(np.ptp(x) / spacing + 1, 1)) ** 2
+    sc = ax.scatter(x, y, c=values, cmap=cmap, marker="s", s=size, linewidths=0, **kw)
+    ax.set_aspect("equal")
+    return sc
+
+
+def subgoal_figure(idata, coords):
+    """Subgoal posterior heat map, the best draw's table subgoals, and the segmentation.
+
+    * left: ``P(g)`` averaged over customers of ``p(g | D_{table})`` -- where the
+      demonstrations' subgoals are, with its uncertainty;
+    * middle: every table of the best draw (highest log joint) and its sampled subgoal (star);
+    * right (customers are time steps): each trajectory's steps coloured by the table
+      (intention) of the best draw -- the segmentation into intentions.
+    """
+    plt = _pyplot()
+    pred, cd = idata.predictive, idata.constant_data
+    post = np.asarray(pred["subgoal_posterior"].values)
+    cand = np.asarray(cd["candidates"].values)
+    S = pred["policy"].shape[0]
+    marginal = np.zeros(S)
+    marginal[cand] = post.mean(0)
+    lj = idata.sample_stats["log_joint"].values.reshape(-1)
+    best = int(np.argmax(lj))
+    z = idata.posterior["partition"].values.reshape((lj.shape[0], -1))[best]
+    goals = idata.posterior["subgoal"].values.reshape((lj.shape[0], -1))[best]
+    on_grid = coords is not None and coords.shape[1] == 2
+    by_state = _customers_are_states(idata)
+    fig, axes = plt.subplots(1, 3, figsize=(18, 5))
+    colours = np.random.default_rng(0).permutation(max(int(z.max()) + 1, 1))
+    if on_grid:
+        sc = _grid_scatter(axes[0], coords, marginal, "inferno", vmin=0)
+        fig.colorbar(sc, ax=axes[0], shrink=0.85)
+        if by_state:
+            _grid_scatter(axes[1], coords, colours[z], "tab20")
+        else:
+            axes[1].scatter(coords[:, 0], coords[:, 1], c="0.9", marker="s")
+            axes[1].set_aspect("equal")
+        for k in np.unique(z):
+            g = int(goals[np.flatnonzero(z == k)[0]])
+            axes[1].scatter(
+                coords[g, 0],
+                coords[g, 1],
+                marker="*",
+                s=260,
+                edgecolors="black",
+                c=[plt.get_cmap("tab20")(colours[k] % 20 / 19)],
+            )
+    else:
+        axes[0].bar(np.arange(S), marginal)
+        axes[0].set(xlabel="state", ylabel="posterior")
+        axes[1].plot(goals, ".")
+        axes[1].set(xlabel="customer", ylabel="subgoal")
+    axes[0].set_title("subgoal posterior (mean over customers)")
+    axes[1].set_title(f"best draw: {len(np.unique(z))} tables and their subgoals (stars)")
+    mask = np.asarray(idata.observed_data["mask"].values).astype(bool)
+    if by_state:
+        axes[2].hist(idata.posterior["num_tables"].values.ravel(), color="0.4")
+        axes[2].set(title="posterior of the number of tables", xlabel="tables")
+    else:
+        seg = np.full(mask.shape, np.nan)
+        seg[mask] = colours[z] % 20
+        axes[2].imshow(seg, aspect="auto", cmap="tab20", vmin=0, vmax=19, interpolation="nearest")
+        axes[2].set(
+            xlabel="time step",
+            ylabel="trajectory",
+            title="segmentation into intentions (best draw)",
+        )
+    return fig
+
+
 def _table_html(rows: list[dict[str, Any]]) -> str:
     head = (
         "<tr><th>quantity</th><th>mean</th><th>sd</th><th>R-hat</th><th>ESS bulk</th>"
@@ -203,7 +285,9 @@ def render_report(idata, *, title: str = "behaviorzoo posterior report") -> str:
         "seed": attrs.get("seed", "?"),
         "states x actions": f"{S} x {policy.shape[1]}",
         "trajectories": idata.observed_data["states"].shape[0],
-        "latent actions": int(np.asarray(cd["latent_mask"].values).sum()),
+        "latent actions": int(np.asarray(cd["latent_mask"].values).sum())
+        if "latent_mask" in cd
+        else 0,
         "model arguments": attrs.get("model_kwargs", ""),
     }
     parts = [
@@ -221,6 +305,22 @@ def render_report(idata, *, title: str = "behaviorzoo posterior report") -> str:
         "<h2>Posterior predictive policy</h2>",
         _img("policy", policy_figure(policy, sd, coords, disp, visits)),
     ]
+    if "predictive" in idata.groups():
+        parts += [
+            "<h2>Subgoals</h2>",
+            _img("subgoals", subgoal_figure(idata, coords)),
+        ]
+        pred = idata.predictive
+        if "current_policy" in pred and coords is not None:
+            R = pred["current_policy"].shape[0]
+            parts.append(
+                "<h3>Current intention of the last trajectory: its policy field over all "
+                "states (left), and the next-step predictive</h3>"
+            )
+            cur = np.asarray(pred["current_policy"].values[R - 1])
+            parts.append(
+                _img("current", policy_figure(cur, np.zeros_like(cur), coords, disp, visits))
+            )
     if "partition" in posterior:
         parts += [
             "<h2>Partition (the learned state representation)</h2>",

@@ -117,9 +117,7 @@ def fit(
     else:
         # Label-invariant per-draw summary for convergence checks.
         posterior["policy_entropy"] = np.asarray(
-            _draw_statistics(posterior["actions"], constant, posterior.get("partition"))[
-                "entropy"
-            ]
+            _draw_statistics(posterior["actions"], constant, posterior.get("partition"))["entropy"]
         )
     if hasattr(kernel, "prior_spec"):
         import json

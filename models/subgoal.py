@@ -295,8 +295,7 @@ def _state_distances(mdp: MDP, distances):
     if isinstance(distances, str):
         if distances not in ("grid", "euclidean"):
             raise ValueError(
-                "distances: expected 'hitting-time', 'grid', or a [S, S] matrix, got "
-                f"{distances!r}"
+                f"distances: expected 'hitting-time', 'grid', or a [S, S] matrix, got {distances!r}"
             )
         if mdp.coords is None:
             raise ValueError("distances: 'grid' needs an MDP with coords")

@@ -1,0 +1,708 @@
+"""Part II experiments (thesis ch. 11), one ``behaviorzoo reproduce subgoal-*`` command each.
+
+Every experiment is deterministic given its seed, writes ``results.csv``, figures and a
+self-contained ``report.html``, and runs a quick setting by default (``full=True`` for the
+thesis-sized one).  Policy prediction error is the mean total variation distance between the
+predicted and the expert's action distribution, over all states and over the states no
+demonstration visited.
+"""
+
+from __future__ import annotations
+
+import base64
+import csv
+import html
+import io
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from behaviorzoo.datasets import sample_trajectories
+from behaviorzoo.datasets import subgoal_tasks as tasks
+from behaviorzoo.datasets.io import atomic_path
+
+from . import baselines, report
+from .active import active_learning
+from .decay import ExponentialDecay
+from .metrics import adjusted_rand_index, policy_error
+from .registry import get_model
+from .runner import fit, predictive_policy
+
+MODEL_OF = {
+    "bnirl": ("bnirl", {}),
+    "ddbnirl_s": ("ddbnirl-s", {}),
+    "ddbnirl_t": ("ddbnirl-t", {}),
+    "ddbnirl_s_bnirl_likelihood": ("ddbnirl-s", {"likelihood": "bnirl"}),
+}
+
+
+def _sampling(full, sampling):
+    if sampling is not None:
+        return sampling
+    if full:
+        return {"num_samples": 1000, "num_warmup": 200, "num_chains": 2}
+    return {"num_samples": 150, "num_warmup": 50, "num_chains": 1}
+
+
+def _seed(key) -> int:
+    return int(jax.random.randint(key, (), 0, 2**30))
+
+
+def _fit(method, key, demos, mdp, sampling, **extra):
+    name, kw = MODEL_OF[method]
+    return fit(
+        get_model(name),
+        demos,
+        mdp=mdp,
+        seed=_seed(key),
+        progress_bar=False,
+        **sampling,
+        **kw,
+        **extra,
+    )
+
+
+def _visited(demos, S) -> np.ndarray:
+    mask = np.asarray(demos.mask)
+    return np.bincount(np.asarray(demos.states)[mask], minlength=S) > 0
+
+
+def _mean_se(values):
+    v = np.asarray([x for x in values if np.isfinite(x)], float)
+    if v.size == 0:
+        return float("nan"), float("nan")
+    se = v.std(ddof=1) / np.sqrt(v.size) if v.size > 1 else float("nan")
+    return float(v.mean()), float(se)
+
+
+def _summarise(scores, methods, sizes, reps, key_name="num_demonstrations"):
+    rows = []
+    for m in methods:
+        for n in sizes:
+            ea, sa = _mean_se([e for e, _ in scores[(m, n)]])
+            eu, su = _mean_se([u for _, u in scores[(m, n)]])
+            rows.append(
+                {
+                    "method": m,
+                    key_name: n,
+                    "error_all": ea,
+                    "error_all_se": sa,
+                    "error_unvisited": eu,
+                    "error_unvisited_se": su,
+                    "num_repetitions": reps,
+                }
+            )
+    return rows
+
+
+def _curve_figure(rows, x, ys, title, xlabel, logx=True):
+    plt = report._pyplot()
+    fig, axes = plt.subplots(1, len(ys), figsize=(6.5 * len(ys), 4.5), squeeze=False)
+    for ax, (col, label) in zip(axes[0], ys, strict=True):
+        for m in dict.fromkeys(r["method"] for r in rows):
+            sel = [r for r in rows if r["method"] == m]
+            se = [0 if not np.isfinite(r[col + "_se"]) else r[col + "_se"] for r in sel]
+            ax.errorbar(
+                [r[x] for r in sel], [r[col] for r in sel], yerr=se, marker="o", capsize=3, label=m
+            )
+        ax.set(xlabel=xlabel, ylabel=label, title=title)
+        if logx:
+            ax.set_xscale("log")
+        ax.legend(fontsize=8)
+    return fig
+
+
+def _write(out: Path, title: str, full: bool, rows, sections, extra_csv=None, intro=""):
+    """``results.csv`` (+ extra CSVs), ``figure.png`` (the first figure) and ``report.html``."""
+    out.mkdir(parents=True, exist_ok=True)
+    text = io.StringIO()
+    w = csv.DictWriter(text, fieldnames=list(rows[0]))
+    w.writeheader()
+    w.writerows(rows)
+    head = "".join(f"<th>{html.escape(k)}</th>" for k in rows[0])
+    body = "".join(
+        "<tr>"
+        + "".join(
+            f"<td>{v:.3f}</td>" if isinstance(v, float) else f"<td>{html.escape(str(v))}</td>"
+            for v in r.values()
+        )
+        + "</tr>"
+        for r in rows
+    )
+    parts = [
+        f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>",
+        f"<style>{report._CSS}</style></head><body><h1>{html.escape(title)}</h1>",
+        f"<p>{'full' if full else 'quick'} setting. {intro}</p>",
+        f"<table><tr>{head}</tr>{body}</table>",
+    ]
+    first_png = None
+    for caption, fig in sections:
+        buf = io.BytesIO()
+        fig.savefig(buf, format="png", dpi=100, bbox_inches="tight")
+        report._pyplot().close(fig)
+        png = buf.getvalue()
+        first_png = first_png or png
+        parts.append(f"<h2>{html.escape(caption)}</h2>")
+        parts.append("<img src='data:image/png;base64," + base64.b64encode(png).decode() + "'>")
+    parts.append("</body></html>")
+    with atomic_path(out / "results.csv") as tmp:
+        tmp.write_text(text.getvalue())
+    for name, extra_rows in (extra_csv or {}).items():
+        t = io.StringIO()
+        ww = csv.DictWriter(t, fieldnames=list(extra_rows[0]))
+        ww.writeheader()
+        ww.writerows(extra_rows)
+        with atomic_path(out / name) as tmp:
+            tmp.write_text(t.getvalue())
+    if first_png is not None:
+        with atomic_path(out / "figure.png") as tmp:
+            tmp.write_bytes(first_png)
+    with atomic_path(out / "report.html") as tmp:
+        tmp.write_text("\n".join(parts), encoding="utf-8")
+
+
+def _policy_section(name, pi, sd, mdp, visits):
+    return (
+        f"{name}: predicted policy over all cells",
+        report.policy_figure(
+            pi, sd, np.asarray(mdp.coords), np.asarray(mdp.action_displacement()), visits
+        ),
+    )
+
+
+def _subgoal_posterior_exact(mdp, demos, likelihood, discount=0.9, beta=None):
+    """``p(g | D)`` of a single subgoal explaining every step (uniform prior), exactly."""
+    from behaviorzoo.inference import planning
+
+    beta = float(np.log(100.0)) if beta is None else beta
+    q = planning.subgoal_q_values(mdp, None, discount)
+    scores = planning.normalized_q(q) if likelihood == "normalized" else q
+    logp = jax.nn.log_softmax(beta * scores, axis=-1)  # [G, S, A]
+    mask = np.asarray(demos.mask)
+    s = np.asarray(demos.states)[mask]
+    a = np.asarray(demos.actions)[mask]
+    ll = np.asarray(logp[:, s, a]).sum(1)
+    return np.exp(ll - jax.nn.logsumexp(ll))
+
+
+def reproduce_subgoal_gridworld(
+    out,
+    *,
+    full: bool = False,
+    seed: int = 0,
+    sampling: dict | None = None,
+    num_demonstrations: int | None = None,
+    log: Callable[[str], None] = print,
+) -> list[dict]:
+    """Proof of concept (thesis ch. 11): BNIRL vs ddBNIRL-S on a three-region grid world,
+    and the likelihood comparison of §10.1 on an expert whose flow piles up at a wall.
+
+    Writes ``results.csv`` (``method, num_demonstrations, error_all, error_unvisited`` and
+    ``_se``), ``likelihood.csv`` (posterior mass at the true subgoal and the distance of the
+    posterior mode to it, for both likelihoods), ``figure.png`` and ``report.html`` (policy
+    arrows over all cells, partitions, subgoal posteriors).
+    """
+    out = Path(out)
+    sampling = _sampling(full, sampling)
+    n = num_demonstrations or (20 if full else 8)
+    task = tasks.subgoal_gridworld()
+    mdp = task.mdp
+    S = mdp.num_states
+    root = jax.random.PRNGKey(seed)
+    k_data, k_fit, k_wall = jax.random.split(root, 3)
+    demos = sample_trajectories(k_data, mdp, task.expert, n, 12)
+    visited = _visited(demos, S)
+    visits = np.bincount(np.asarray(demos.states).ravel(), minlength=S).astype(float)
+    rows, sections = [], []
+    truth_visits = np.zeros(S)
+    sections.append(
+        _policy_section("expert", task.expert, np.zeros_like(task.expert), mdp, truth_visits)
+    )
+    for i, method in enumerate(("bnirl", "ddbnirl_s")):
+        t0 = time.perf_counter()
+        idata = _fit(method, jax.random.fold_in(k_fit, i), demos, mdp, sampling)
+        pi, sd = predictive_policy(idata, return_sd=True)
+        ea, eu = policy_error(pi, task.expert), policy_error(pi, task.expert, ~visited)
+        log(
+            f"  {method:<10} error all {ea:.3f} unvisited {eu:.3f} "
+            f"({time.perf_counter() - t0:.1f} s)"
+        )
+        rows.append(
+            {
+                "method": method,
+                "num_demonstrations": n,
+                "error_all": ea,
+                "error_all_se": float("nan"),
+                "error_unvisited": eu,
+                "error_unvisited_se": float("nan"),
+                "num_repetitions": 1,
+            }
+        )
+        sections.append(_policy_section(method, pi, sd, mdp, visits))
+        sections.append(
+            (f"{method}: subgoals", report.subgoal_figure(idata, np.asarray(mdp.coords)))
+        )
+        if method == "ddbnirl_s":
+            sections.append(
+                (
+                    f"{method}: partition of the states",
+                    report.partition_figure(idata, np.asarray(mdp.coords)),
+                )
+            )
+    # §10.1: likelihood comparison on the wall task (one subgoal, exact posterior).
+    wall = tasks.wall_task()
+    wdemos = sample_trajectories(
+        k_wall,
+        wall.mdp,
+        wall.expert,
+        30 if full else 10,
+        12,
+        initial=tasks.west_edge_start(wall.mdp),
+    )
+    coords = np.asarray(wall.mdp.coords)
+    goal = int(wall.goals[0])
+    lik_rows = []
+    plt = report._pyplot()
+    fig, axes = plt.subplots(1, 3, figsize=(18, 4.8))
+    wv = np.bincount(np.asarray(wdemos.states).ravel(), minlength=wall.mdp.num_states)
+    sc = report._grid_scatter(axes[0], coords, wv, "Greys")
+    fig.colorbar(sc, ax=axes[0], shrink=0.8)
+    axes[0].set_title("visits: the flow runs east, towards the wall")
+    for ax, lik in zip(axes[1:], ("bnirl", "normalized"), strict=True):
+        post = np.asarray(_subgoal_posterior_exact(wall.mdp, wdemos, lik), np.float64)
+        mode = int(np.argmax(post))
+        dist_mode = float(np.abs(coords[mode] - coords[goal]).sum())
+        lik_rows.append(
+            {
+                "likelihood": lik,
+                "p_true_subgoal": float(post[goal]),
+                "mode_distance_to_true": dist_mode,
+                "entropy": float(-(post * np.log(np.clip(post, 1e-300, None))).sum()),
+            }
+        )
+        log(
+            f"  likelihood {lik:<10} P(true subgoal) {post[goal]:.3f}, mode {dist_mode:.0f} "
+            "cells away"
+        )
+        sc = report._grid_scatter(ax, coords, post, "inferno", vmin=0)
+        fig.colorbar(sc, ax=ax, shrink=0.8)
+        ax.scatter(*coords[goal], marker="*", s=250, c="cyan", edgecolors="black")
+        ax.set_title(f"subgoal posterior, {lik} likelihood (star: truth)")
+    sections.append(
+        (
+            "§10.1: subgoal posterior under BNIRL's exp(αQ*) vs the normalised exp(βQ•) likelihood",
+            fig,
+        )
+    )
+    _write(
+        out,
+        "Subgoal grid world: BNIRL vs ddBNIRL-S, and the likelihood comparison",
+        full,
+        rows,
+        sections,
+        {"likelihood.csv": lik_rows},
+        intro=f"{n} demonstrations of length 12; policy error = mean total variation.",
+    )
+    return rows
+
+
+def _time_varying_sweep(task, methods, sizes, reps, seed, length, sampling, log, decay):
+    """Prediction of the *next* step's policy for a time-varying expert.
+
+    Every demonstration is simulated one step longer than shown; the truth is the policy of
+    the intention at that hidden step.  ddBNIRL-T predicts each trajectory's next-step
+    predictive; per-state models predict one policy for all trajectories.
+    """
+    mdp = task.mdp
+    S = mdp.num_states
+    scores = {(m, n): [] for m in methods for n in sizes}
+    example = {}
+    root = jax.random.PRNGKey(seed)
+    for n in sizes:
+        for r in range(reps):
+            k_data, k_fit = jax.random.split(jax.random.fold_in(jax.random.fold_in(root, n), r))
+            full_demos, intent = tasks.sample_intention_trajectories(k_data, task, n, length + 1)
+            demos = full_demos.replace(
+                states=np.asarray(full_demos.states)[:, :length],
+                actions=np.asarray(full_demos.actions)[:, :length],
+                mask=np.asarray(full_demos.mask)[:, :length],
+            )
+            truth = task.policies[intent[:, -1]]  # [n, S, A]
+            unvisited = ~_visited(demos, S)
+            for i, m in enumerate(methods):
+                t0 = time.perf_counter()
+                idata = None
+                if m == "maxent_irl":
+                    pred = np.broadcast_to(
+                        np.asarray(baselines.maxent_irl(demos, mdp).policy), truth.shape
+                    )
+                else:
+                    extra = {"decay": decay} if m == "ddbnirl_t" else {}
+                    idata = _fit(m, jax.random.fold_in(k_fit, i), demos, mdp, sampling, **extra)
+                    if m == "ddbnirl_t":
+                        pred = np.asarray(idata.predictive["next_step_policy"].values)
+                    else:
+                        pred = np.broadcast_to(predictive_policy(idata), truth.shape)
+                ea = float(np.mean([policy_error(pred[j], truth[j]) for j in range(n)]))
+                eu = float(np.mean([policy_error(pred[j], truth[j], unvisited) for j in range(n)]))
+                scores[(m, n)].append((ea, eu))
+                log(
+                    f"  n={n:3d} rep={r} {m:<12} error all {ea:.3f} unvisited {eu:.3f} "
+                    f"({time.perf_counter() - t0:.1f} s)"
+                )
+                if r == 0 and n == sizes[-1]:
+                    example[m] = (idata, pred, truth, demos, intent[:, :length])
+    return _summarise(scores, methods, sizes, reps), example
+
+
+def _segmentation_rows(example):
+    """ARI between the best draw's step partition and the true intentions (ddBNIRL-T)."""
+    out = []
+    for m, (idata, *_rest, demos, intent) in example.items():
+        if idata is None or "step_time" not in idata.constant_data:
+            continue
+        lj = idata.sample_stats["log_joint"].values.reshape(-1)
+        z = idata.posterior["partition"].values.reshape((lj.shape[0], -1))
+        mask = np.asarray(demos.mask)
+        true = intent[mask]
+        aris = [adjusted_rand_index(zi, true) for zi in z[:: max(1, len(z) // 200)]]
+        out.append(
+            {
+                "method": m,
+                "ari_mean": float(np.mean(aris)),
+                "ari_best_draw": adjusted_rand_index(z[int(np.argmax(lj))], true),
+            }
+        )
+    return out
+
+
+LOOP_METHODS = ("ddbnirl_t", "ddbnirl_s", "bnirl", "maxent_irl")
+
+
+def reproduce_subgoal_loop(
+    out,
+    *,
+    full: bool = False,
+    seed: int = 0,
+    methods=LOOP_METHODS,
+    sizes=None,
+    repetitions: int | None = None,
+    sampling: dict | None = None,
+    log: Callable[[str], None] = print,
+) -> list[dict]:
+    """The loop task (thesis ch. 11): a corridor walked back and forth, so every state is
+    passed with two intentions.  Only a time-varying model can predict the next step.
+
+    Metric: next-step policy error (mean TV over all / unvisited states) against the number
+    of demonstrations (quick: 2, 6 × 2 repetitions; full: 1, 2, 5, 10, 20 × 10).
+    """
+    out = Path(out)
+    unknown = sorted(set(methods) - set(LOOP_METHODS))
+    if unknown:
+        raise ValueError(f"methods: unknown {unknown}; expected some of {list(LOOP_METHODS)}")
+    sizes = sizes or ((1, 2, 5, 10, 20) if full else (2, 6))
+    reps = repetitions or (10 if full else 2)
+    sampling = _sampling(full, sampling)
+    task = tasks.loop_task()
+    rows, example = _time_varying_sweep(
+        task, methods, sizes, reps, seed, 20, sampling, log, ExponentialDecay(3.0)
+    )
+    seg = _segmentation_rows(example)
+    sections = [
+        (
+            "next-step policy error",
+            _curve_figure(
+                rows,
+                "num_demonstrations",
+                [
+                    ("error_all", "error, all states"),
+                    ("error_unvisited", "error, unvisited states"),
+                ],
+                "loop task",
+                "number of demonstrations",
+            ),
+        )
+    ]
+    sections += _example_sections(task, example)
+    _write(
+        out,
+        "Loop task: time-varying intentions",
+        full,
+        rows,
+        sections,
+        {"segmentation.csv": seg} if seg else None,
+        intro="Trajectories of 20 steps; the truth is the policy of the intention at the "
+        "hidden next step.",
+    )
+    return rows
+
+
+def _example_sections(task, example):
+    mdp = task.mdp
+    coords = np.asarray(mdp.coords)
+    S = mdp.num_states
+    out = []
+    for m, (idata, pred, _truth, demos, _intent) in example.items():
+        visits = np.bincount(np.asarray(demos.states)[np.asarray(demos.mask)], minlength=S)
+        out.append(
+            (
+                f"{m}: predicted next-step policy of the last demonstration",
+                report.policy_figure(
+                    pred[-1],
+                    np.zeros_like(pred[-1]),
+                    coords,
+                    np.asarray(mdp.action_displacement()),
+                    visits.astype(float),
+                ),
+            )
+        )
+        if idata is not None:
+            out.append((f"{m}: subgoals and segmentation", report.subgoal_figure(idata, coords)))
+    if example:
+        _, _, truth, demos, intent = next(iter(example.values()))
+        plt = report._pyplot()
+        fig, ax = plt.subplots(figsize=(7, 3))
+        seg = np.where(np.asarray(demos.mask), intent, -1).astype(float)
+        seg[seg < 0] = np.nan
+        ax.imshow(seg, aspect="auto", cmap="tab10", interpolation="nearest")
+        ax.set(xlabel="time step", ylabel="trajectory", title="true intentions")
+        out.append(("true segmentation", fig))
+    return out
+
+
+RANDOM_METHODS = ("bnirl", "ddbnirl_s", "maxent_irl", "ddbnirl_s_bnirl_likelihood")
+
+
+def reproduce_subgoal_random_mdp(
+    out,
+    *,
+    full: bool = False,
+    seed: int = 0,
+    methods=RANDOM_METHODS,
+    sizes=None,
+    repetitions: int | None = None,
+    sampling: dict | None = None,
+    num_states: int = 100,
+    log: Callable[[str], None] = print,
+) -> list[dict]:
+    """Random MDPs (thesis ch. 11): |S| = 100, |A| = 4, 3-5 successors with Dirichlet(1)
+    weights, an expert whose states are split among 3 subgoals by the dynamics distance.
+
+    Policy prediction error over all and over unvisited states against the number of
+    demonstrations (trajectories of 10 steps; quick: 2, 10 × 2 random MDPs; full: 1, 2, 5, 10,
+    20, 50 × 10), for BNIRL, ddBNIRL-S, MaxEnt IRL and ddBNIRL-S with BNIRL's likelihood.
+    """
+    out = Path(out)
+    unknown = sorted(set(methods) - set(RANDOM_METHODS))
+    if unknown:
+        raise ValueError(f"methods: unknown {unknown}; expected some of {list(RANDOM_METHODS)}")
+    sizes = sizes or ((1, 2, 5, 10, 20, 50) if full else (2, 10))
+    reps = repetitions or (10 if full else 2)
+    sampling = _sampling(full, sampling)
+    scores = {(m, n): [] for m in methods for n in sizes}
+    root = jax.random.PRNGKey(seed)
+    for r in range(reps):
+        task = tasks.random_subgoal_task(jax.random.fold_in(root, 10_000 + r), num_states)
+        mdp = task.mdp
+        for n in sizes:
+            k_data, k_fit = jax.random.split(jax.random.fold_in(jax.random.fold_in(root, n), r))
+            uniform = np.full(mdp.num_states, 1.0 / mdp.num_states)
+            demos = sample_trajectories(k_data, mdp, task.expert, n, 10, initial=uniform)
+            unvisited = ~_visited(demos, mdp.num_states)
+            for i, m in enumerate(methods):
+                t0 = time.perf_counter()
+                if m == "maxent_irl":
+                    pi = np.asarray(baselines.maxent_irl(demos, mdp).policy)
+                else:
+                    pi = predictive_policy(
+                        _fit(m, jax.random.fold_in(k_fit, i), demos, mdp, sampling)
+                    )
+                ea = policy_error(pi, task.expert)
+                eu = policy_error(pi, task.expert, unvisited)
+                scores[(m, n)].append((ea, eu))
+                log(
+                    f"  mdp={r} n={n:3d} {m:<27} error all {ea:.3f} unvisited {eu:.3f} "
+                    f"({time.perf_counter() - t0:.1f} s)"
+                )
+    rows = _summarise(scores, methods, sizes, reps)
+    sections = [
+        (
+            "policy prediction error",
+            _curve_figure(
+                rows,
+                "num_demonstrations",
+                [
+                    ("error_all", "error, all states"),
+                    ("error_unvisited", "error, unvisited states"),
+                ],
+                "random MDPs",
+                "number of demonstrations",
+            ),
+        )
+    ]
+    _write(
+        out,
+        "Random MDPs: policy prediction error",
+        full,
+        rows,
+        sections,
+        intro=f"|S| = {num_states}, |A| = 4, K = 3 subgoals; mean ± s.e. over random MDPs.",
+    )
+    return rows
+
+
+def reproduce_subgoal_active(
+    out,
+    *,
+    full: bool = False,
+    seed: int = 0,
+    num_queries: int | None = None,
+    repetitions: int | None = None,
+    sampling: dict | None = None,
+    num_states: int = 100,
+    log: Callable[[str], None] = print,
+) -> list[dict]:
+    """Active learning (thesis §11.4): ddBNIRL-S on random subgoal MDPs, querying the state
+    of highest predictive entropy vs a random state; one demonstration of 10 steps to start.
+
+    ``results.csv``: ``strategy, num_queries, error_all, error_all_se, num_repetitions``.
+    """
+    out = Path(out)
+    Q = num_queries or (30 if full else 6)
+    reps = repetitions or (10 if full else 2)
+    sampling = _sampling(full, sampling)
+    curves = {s: [] for s in ("entropy", "random")}
+    root = jax.random.PRNGKey(seed)
+    for r in range(reps):
+        task = tasks.random_subgoal_task(jax.random.fold_in(root, 20_000 + r), num_states)
+        uniform = np.full(num_states, 1.0 / num_states)
+        init = sample_trajectories(
+            jax.random.fold_in(root, r), task.mdp, task.expert, 1, 10, initial=uniform
+        )
+        for s in curves:
+            t0 = time.perf_counter()
+            res = active_learning(
+                jax.random.fold_in(root, 100 + r),
+                get_model("ddbnirl-s"),
+                task.mdp,
+                task.expert,
+                Q,
+                s,
+                initial=init,
+                fit_kwargs=sampling,
+            )
+            curves[s].append(res.errors)
+            log(
+                f"  mdp={r} {s:<8} error {res.errors[0]:.3f} -> {res.errors[-1]:.3f} "
+                f"({time.perf_counter() - t0:.1f} s)"
+            )
+    rows = []
+    for s, cs in curves.items():
+        c = np.asarray(cs)
+        for q in range(Q + 1):
+            mean, se = _mean_se(c[:, q])
+            rows.append(
+                {
+                    "strategy": s,
+                    "num_queries": q,
+                    "error_all": mean,
+                    "error_all_se": se,
+                    "num_repetitions": reps,
+                }
+            )
+    plt = report._pyplot()
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    for s in curves:
+        sel = [r for r in rows if r["strategy"] == s]
+        se = [0 if not np.isfinite(r["error_all_se"]) else r["error_all_se"] for r in sel]
+        ax.errorbar(
+            [r["num_queries"] for r in sel],
+            [r["error_all"] for r in sel],
+            yerr=se,
+            marker="o",
+            capsize=3,
+            label=s,
+        )
+    ax.set(xlabel="number of queries", ylabel="policy error (mean TV)", title="active learning")
+    ax.legend()
+    _write(
+        out,
+        "Active learning: entropy vs random queries (ddBNIRL-S)",
+        full,
+        rows,
+        [("learning curves", fig)],
+        intro=f"{reps} random MDPs, |S| = {num_states}.",
+    )
+    return rows
+
+
+ROBOT_METHODS = ("ddbnirl_t", "ddbnirl_s", "bnirl")
+
+
+def reproduce_subgoal_robot(
+    out,
+    *,
+    full: bool = False,
+    seed: int = 0,
+    methods=ROBOT_METHODS,
+    sizes=None,
+    repetitions: int | None = None,
+    sampling: dict | None = None,
+    log: Callable[[str], None] = print,
+) -> list[dict]:
+    """SYNTHETIC stand-in for the thesis' robot experiment (the KUKA recordings are not
+    available): a planar end-effector on a 10 × 10 grid (8 moves, slip 0.1) visiting three
+    targets in a recurring order.  Next-step policy error as for the loop task, and the
+    segmentation of each trajectory into intentions (``segmentation.csv``: adjusted Rand index
+    of the sampled time-step partitions to the true intentions).
+    """
+    out = Path(out)
+    unknown = sorted(set(methods) - set(ROBOT_METHODS))
+    if unknown:
+        raise ValueError(f"methods: unknown {unknown}; expected some of {list(ROBOT_METHODS)}")
+    sizes = sizes or ((2, 5, 10) if full else (3,))
+    reps = repetitions or (5 if full else 1)
+    sampling = _sampling(full, sampling)
+    task = tasks.robot_standin()
+    rows, example = _time_varying_sweep(
+        task, methods, sizes, reps, seed, 40, sampling, log, ExponentialDecay(3.0)
+    )
+    seg = _segmentation_rows(example)
+    sections = [
+        (
+            "next-step policy error",
+            _curve_figure(
+                rows,
+                "num_demonstrations",
+                [
+                    ("error_all", "error, all states"),
+                    ("error_unvisited", "error, unvisited states"),
+                ],
+                "robot stand-in (synthetic)",
+                "number of demonstrations",
+            ),
+        )
+    ]
+    sections += _example_sections(task, example)
+    _write(
+        out,
+        "Robot stand-in (SYNTHETIC data, not the thesis' recordings)",
+        full,
+        rows,
+        sections,
+        {"segmentation.csv": seg} if seg else None,
+        intro="Trajectories of 40 steps through three recurring targets.",
+    )
+    return rows
+
+
+EXPERIMENTS = {
+    "subgoal-gridworld": reproduce_subgoal_gridworld,
+    "subgoal-loop": reproduce_subgoal_loop,
+    "subgoal-random-mdp": reproduce_subgoal_random_mdp,
+    "subgoal-active": reproduce_subgoal_active,
+    "subgoal-robot": reproduce_subgoal_robot,
+}
