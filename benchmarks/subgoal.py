@@ -85,7 +85,8 @@ def memory_report(label, mdp, demos):
         f"  per-step gather [G, N, A]        {mib(G * n * A * scores.itemsize)}  (transient, "
         "only when β is sampled)"
     )
-    print(f"  statistics ℓ [M, G], M = S       {mib(S * G * 8)}  (ddBNIRL-S, float64)")
+    itemsize = np.dtype(np.float64 if jax.config.jax_enable_x64 else np.float32).itemsize
+    print(f"  statistics ℓ [M, G], M = S       {mib(S * G * itemsize)}  (ddBNIRL-S)")
     print(
         f"  with candidates='visited' G = {len(visited)}: score table "
         f"{mib(len(visited) * S * A * scores.itemsize)}"

@@ -246,10 +246,12 @@ def partition_prior_arrays(fn) -> tuple[str, partition.PartitionPrior, int]:
         finite = np.isfinite(np.asarray(fn.log_weights))
         if fn.decay.support is not None or 2 * int(finite.sum(1).max()) <= M:
             idx, w = fn.neighbour_lists()  # sparse: finite support, or most links forbidden
+            # With symmetric lists every in-link of a customer comes from its own candidates,
+            # which allows the local link updates; a one-way pair (e.g. the backward-only links
+            # of a sequential ddCRP) gets its reverse entry with weight 0 (log weight -inf).
+            idx, w = partition.symmetrise_candidates(idx, w)
             prior = partition.PartitionPrior(jnp.asarray(0.0), jnp.asarray(idx), jnp.asarray(w))
-            if partition.symmetric_candidates(idx):
-                # In-links are then among a customer's own candidates: local link updates.
-                return partition.LINKS_DDCRP_LOCAL, prior, M
+            return partition.LINKS_DDCRP_LOCAL, prior, M
         else:
             prior = partition.PartitionPrior(
                 jnp.asarray(0.0), jnp.tile(jnp.arange(M, dtype=jnp.int32), (M, 1)), fn.log_weights

@@ -316,6 +316,30 @@ def symmetric_candidates(candidates) -> bool:
     return all((j, i) in pairs for i, j in pairs)
 
 
+def symmetrise_candidates(candidates, log_weights) -> tuple[np.ndarray, np.ndarray]:
+    """Add ``i`` to ``j``'s list (log weight ``-inf``) wherever ``j`` is a candidate of ``i``
+    but not vice versa; the link distribution is unchanged (NumPy, at set-up time)."""
+    c = np.asarray(candidates)
+    lw = np.asarray(log_weights)
+    if symmetric_candidates(c):
+        return c, lw
+    M = c.shape[0]
+    lists = [
+        dict(zip(c[i][c[i] >= 0].tolist(), lw[i][c[i] >= 0].tolist(), strict=True))
+        for i in range(M)
+    ]
+    for i in range(M):
+        for j in c[i][c[i] >= 0].tolist():
+            lists[j].setdefault(i, -np.inf)
+    width = max(len(d) for d in lists)
+    out_c = np.full((M, width), -1, c.dtype)
+    out_w = np.full((M, width), -np.inf, lw.dtype)
+    for i, d in enumerate(lists):
+        out_c[i, : len(d)] = list(d)
+        out_w[i, : len(d)] = list(d.values())
+    return out_c, out_w
+
+
 def step(
     kind: str,
     rng_key: jax.Array,

@@ -39,6 +39,14 @@ MODEL_OF = {
 }
 
 
+#: ddBNIRL-T prior for the loop and robot tasks: slow decay over the time lag, few new
+#: intentions (chosen on the quick loop runs; the model's defaults are scale 3, η = 1).
+TIME_VARYING_SETTINGS = {"decay": ExponentialDecay(10.0), "self_weight": 0.1}
+#: ddBNIRL-S self-link weight on random MDPs, whose hitting-time distances are 5-12 steps:
+#: with η = 1 a third of the states sit alone (chosen on a separate random MDP, seed 12345).
+RANDOM_MDP_SELF_WEIGHT = 0.01
+
+
 def _sampling(full, sampling):
     if sampling is not None:
         return sampling
@@ -89,8 +97,8 @@ def _summarise(scores, methods, sizes, reps, key_name="num_demonstrations"):
                     "method": m,
                     key_name: n,
                     "error_all": ea,
-                    "error_all_se": sa,
                     "error_unvisited": eu,
+                    "error_all_se": sa,
                     "error_unvisited_se": su,
                     "num_repetitions": reps,
                 }
@@ -235,8 +243,8 @@ def reproduce_subgoal_gridworld(
                 "method": method,
                 "num_demonstrations": n,
                 "error_all": ea,
-                "error_all_se": float("nan"),
                 "error_unvisited": eu,
+                "error_all_se": float("nan"),
                 "error_unvisited_se": float("nan"),
                 "num_repetitions": 1,
             }
@@ -309,12 +317,13 @@ def reproduce_subgoal_gridworld(
     return rows
 
 
-def _time_varying_sweep(task, methods, sizes, reps, seed, length, sampling, log, decay):
-    """Prediction of the *next* step's policy for a time-varying expert.
+def _time_varying_sweep(task, methods, sizes, reps, seed, length, sampling, log, t_kwargs):
+    """The policy field of the expert's *current* intention, for a time-varying expert.
 
-    Every demonstration is simulated one step longer than shown; the truth is the policy of
-    the intention at that hidden step.  ddBNIRL-T predicts each trajectory's next-step
-    predictive; per-state models predict one policy for all trajectories.
+    The truth is ``p(a | s, g)`` over all states for the intention the expert holds at the
+    last step of each demonstration.  ddBNIRL-T predicts each trajectory's current-intention
+    policy (``Σ_g p(g | D_k(last)) p(a | s, g)``, averaged over draws); per-state models and
+    MaxEnt IRL can only predict one policy for every trajectory.
     """
     mdp = task.mdp
     S = mdp.num_states
@@ -324,12 +333,7 @@ def _time_varying_sweep(task, methods, sizes, reps, seed, length, sampling, log,
     for n in sizes:
         for r in range(reps):
             k_data, k_fit = jax.random.split(jax.random.fold_in(jax.random.fold_in(root, n), r))
-            full_demos, intent = tasks.sample_intention_trajectories(k_data, task, n, length + 1)
-            demos = full_demos.replace(
-                states=np.asarray(full_demos.states)[:, :length],
-                actions=np.asarray(full_demos.actions)[:, :length],
-                mask=np.asarray(full_demos.mask)[:, :length],
-            )
+            demos, intent = tasks.sample_intention_trajectories(k_data, task, n, length)
             truth = task.policies[intent[:, -1]]  # [n, S, A]
             unvisited = ~_visited(demos, S)
             for i, m in enumerate(methods):
@@ -340,10 +344,10 @@ def _time_varying_sweep(task, methods, sizes, reps, seed, length, sampling, log,
                         np.asarray(baselines.maxent_irl(demos, mdp).policy), truth.shape
                     )
                 else:
-                    extra = {"decay": decay} if m == "ddbnirl_t" else {}
+                    extra = t_kwargs if m == "ddbnirl_t" else {}
                     idata = _fit(m, jax.random.fold_in(k_fit, i), demos, mdp, sampling, **extra)
                     if m == "ddbnirl_t":
-                        pred = np.asarray(idata.predictive["next_step_policy"].values)
+                        pred = np.asarray(idata.predictive["current_policy"].values)
                     else:
                         pred = np.broadcast_to(predictive_policy(idata), truth.shape)
                 ea = float(np.mean([policy_error(pred[j], truth[j]) for j in range(n)]))
@@ -354,7 +358,7 @@ def _time_varying_sweep(task, methods, sizes, reps, seed, length, sampling, log,
                     f"({time.perf_counter() - t0:.1f} s)"
                 )
                 if r == 0 and n == sizes[-1]:
-                    example[m] = (idata, pred, truth, demos, intent[:, :length])
+                    example[m] = (idata, pred, truth, demos, intent)
     return _summarise(scores, methods, sizes, reps), example
 
 
@@ -396,8 +400,9 @@ def reproduce_subgoal_loop(
     """The loop task (thesis ch. 11): a corridor walked back and forth, so every state is
     passed with two intentions.  Only a time-varying model can predict the next step.
 
-    Metric: next-step policy error (mean TV over all / unvisited states) against the number
-    of demonstrations (quick: 2, 6 × 2 repetitions; full: 1, 2, 5, 10, 20 × 10).
+    Metric: error of the current intention's policy field (mean TV over all / unvisited
+    states, see :func:`_time_varying_sweep`) against the number of demonstrations (quick:
+    2, 6 × 2 repetitions; full: 1, 2, 5, 10, 20 × 10).
     """
     out = Path(out)
     unknown = sorted(set(methods) - set(LOOP_METHODS))
@@ -408,12 +413,12 @@ def reproduce_subgoal_loop(
     sampling = _sampling(full, sampling)
     task = tasks.loop_task()
     rows, example = _time_varying_sweep(
-        task, methods, sizes, reps, seed, 20, sampling, log, ExponentialDecay(3.0)
+        task, methods, sizes, reps, seed, 20, sampling, log, TIME_VARYING_SETTINGS
     )
     seg = _segmentation_rows(example)
     sections = [
         (
-            "next-step policy error",
+            "current-intention policy error",
             _curve_figure(
                 rows,
                 "num_demonstrations",
@@ -449,7 +454,7 @@ def _example_sections(task, example):
         visits = np.bincount(np.asarray(demos.states)[np.asarray(demos.mask)], minlength=S)
         out.append(
             (
-                f"{m}: predicted next-step policy of the last demonstration",
+                f"{m}: predicted policy of the last demonstration's current intention",
                 report.policy_figure(
                     pred[-1],
                     np.zeros_like(pred[-1]),
@@ -517,8 +522,9 @@ def reproduce_subgoal_random_mdp(
                 if m == "maxent_irl":
                     pi = np.asarray(baselines.maxent_irl(demos, mdp).policy)
                 else:
+                    extra = {"self_weight": RANDOM_MDP_SELF_WEIGHT} if "ddbnirl_s" in m else {}
                     pi = predictive_policy(
-                        _fit(m, jax.random.fold_in(k_fit, i), demos, mdp, sampling)
+                        _fit(m, jax.random.fold_in(k_fit, i), demos, mdp, sampling, **extra)
                     )
                 ea = policy_error(pi, task.expert)
                 eu = policy_error(pi, task.expert, unvisited)
@@ -593,6 +599,7 @@ def reproduce_subgoal_active(
                 s,
                 initial=init,
                 fit_kwargs=sampling,
+                self_weight=RANDOM_MDP_SELF_WEIGHT,
             )
             curves[s].append(res.errors)
             log(
@@ -655,7 +662,7 @@ def reproduce_subgoal_robot(
 ) -> list[dict]:
     """SYNTHETIC stand-in for the thesis' robot experiment (the KUKA recordings are not
     available): a planar end-effector on a 10 × 10 grid (8 moves, slip 0.1) visiting three
-    targets in a recurring order.  Next-step policy error as for the loop task, and the
+    targets in a recurring order.  Current-intention policy error as for the loop task, and the
     segmentation of each trajectory into intentions (``segmentation.csv``: adjusted Rand index
     of the sampled time-step partitions to the true intentions).
     """
@@ -668,12 +675,12 @@ def reproduce_subgoal_robot(
     sampling = _sampling(full, sampling)
     task = tasks.robot_standin()
     rows, example = _time_varying_sweep(
-        task, methods, sizes, reps, seed, 40, sampling, log, ExponentialDecay(3.0)
+        task, methods, sizes, reps, seed, 40, sampling, log, TIME_VARYING_SETTINGS
     )
     seg = _segmentation_rows(example)
     sections = [
         (
-            "next-step policy error",
+            "current-intention policy error",
             _curve_figure(
                 rows,
                 "num_demonstrations",
