@@ -1,5 +1,6 @@
 """Environments, demonstration simulators, loaders and bundled datasets."""
 
+from . import subgoal_tasks
 from .core import MDP, MISSING_ACTION, Trajectories
 from .environments import (
     ACTION_NAMES,
@@ -41,4 +42,5 @@ __all__ = [
     "sample_trajectories",
     "save_mdp",
     "save_trajectories",
+    "subgoal_tasks",
 ]

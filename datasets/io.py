@@ -84,8 +84,10 @@ def load_trajectories(path: str | os.PathLike) -> Trajectories:
 
     CSV columns: ``trajectory`` and ``t`` (required), then either ``state`` (finite) or
     coordinate columns (any other numeric columns, e.g. ``x,y``; continuous), and optionally
-    ``action``.  Rows may come in any order; ``t`` must be unique within a trajectory and its
-    sorted values give the order of the steps (ragged lengths are padded with a mask).
+    ``action``.  Rows may come in any order (also interleaved between trajectories): they are
+    grouped by ``trajectory`` (in order of first appearance) and sorted by ``t``, whose values
+    must be consecutive integers within a trajectory (a repeated or skipped time index is an
+    error); ragged lengths are padded with a mask.
     """
     path = Path(path)
     if not path.exists():
@@ -183,10 +185,14 @@ def _load_csv(path: Path) -> Trajectories:
     for n in range(N):
         sel = order[traj_index[order] == n]
         tn = t[sel]
+        name = ids[np.argsort(first)][n]
         if len(np.unique(tn)) != len(tn):
+            raise ValueError(f"{path.name}, column 't': trajectory {name!r} repeats a time index")
+        gaps = np.flatnonzero(np.diff(tn) != 1)
+        if gaps.size:
             raise ValueError(
-                f"{path.name}, column 't': trajectory {ids[np.argsort(first)][n]!r} repeats a "
-                "time index"
+                f"{path.name}, column 't': trajectory {name!r} skips from t = {tn[gaps[0]]} to "
+                f"t = {tn[gaps[0] + 1]}; expected consecutive time indices"
             )
         seqs.append(values[sel])
         if actions is not None:

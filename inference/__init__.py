@@ -5,12 +5,16 @@ This package never imports :mod:`behaviorzoo.models`: models are found through t
 """
 
 from . import gibbs, partition, planning
+from .active import active_learning
 from .diagnostics import load_posterior, save_posterior, summary_table
 from .mcmc import CollapsedActionGibbs, kernel_for
 from .runner import coclustering, fit, predictive_policy, representative_partition
+from .subgoal import SubgoalGibbs
 
 __all__ = [
     "CollapsedActionGibbs",
+    "SubgoalGibbs",
+    "active_learning",
     "coclustering",
     "partition",
     "representative_partition",

@@ -1,5 +1,5 @@
 """Declarative NumPyro programs, one module per thesis model family."""
 
-from . import distributions, policy_recognition
+from . import distributions, policy_recognition, subgoal
 
-__all__ = ["distributions", "policy_recognition"]
+__all__ = ["distributions", "policy_recognition", "subgoal"]

@@ -138,3 +138,14 @@ def test_bundled_datasets_are_deterministic(tmp_path):
         _equal(ds.demos, fresh)
     with pytest.raises(ValueError, match="unknown name"):
         load_dataset("nope")
+
+
+def test_csv_time_index_must_be_consecutive_and_rows_may_interleave(tmp_path):
+    p = tmp_path / "gap.csv"
+    p.write_text("trajectory,t,state,action\na,0,1,0\na,1,2,0\na,3,3,0\n")
+    with pytest.raises(ValueError, match="skips from t = 1 to t = 3; expected consecutive"):
+        load_trajectories(p)
+    p.write_text("trajectory,t,state,action\nb,1,2,1\na,0,0,0\nb,0,1,1\na,1,3,0\n")
+    demos = load_trajectories(p)
+    np.testing.assert_array_equal(demos.states, [[1, 2], [0, 3]])  # b first: first appearance
+    np.testing.assert_array_equal(demos.actions, [[1, 1], [0, 0]])

@@ -160,3 +160,32 @@ def test_usage_errors(argv):
     with pytest.raises(SystemExit) as exc:
         cli.main(argv)
     assert exc.value.code == 2
+
+
+def test_fit_subgoal_model_from_the_cli_and_report(tmp_path, capsys):
+    out = tmp_path / "t"
+    argv = ["fit", "ddbnirl-t", "--data", "subgoal-loop", "--chains", "1", "--samples", "30"]
+    argv += ["--warmup", "5", "--out", str(out), "--no-progress", "--set", "beta=3.0"]
+    assert cli.main(argv) == 0, capsys.readouterr().err
+    html = (out / "report.html").read_text()
+    assert "Subgoals" in html and "Current intention" in html
+    assert cli.main(["report", str(out / "posterior.nc"), "--out", str(tmp_path / "r")]) == 0
+    assert cli.main(["list"]) == 0
+    listing = capsys.readouterr().out
+    assert all(name in listing for name in ("bnirl", "ddbnirl-s", "ddbnirl-t", "subgoal-grid"))
+
+
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        (["ddbnirl-s", "--data", "circular-grid"], "demos: subgoal models need state-action"),
+        (["bnirl", "--data", "subgoal-grid", "--set", "beta=-1"], "beta: expected a finite"),
+        (["bnirl", "--data", "subgoal-grid", "--set", "likelihood=x"], "likelihood: expected"),
+    ],
+)
+def test_subgoal_bad_input_exits_2_without_output(tmp_path, capsys, extra, message):
+    out = tmp_path / "o"
+    assert cli.main(["fit", *extra, "--samples", "5", "--out", str(out), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert message in err and "Traceback" not in err
+    assert not out.exists()
