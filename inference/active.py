@@ -19,7 +19,7 @@ from behaviorzoo.datasets.core import MDP, Trajectories
 from .metrics import policy_error
 from .runner import fit, predictive_policy
 
-STRATEGIES = ("entropy", "random")
+STRATEGIES = ("entropy", "information", "random")
 
 
 class ActiveLearningResult(NamedTuple):
@@ -83,7 +83,10 @@ def active_learning(
       expert: ``(rng_key, state) -> action`` (e.g. asking a person), or an ``[S, A]`` policy
         from which a simulated expert samples.
       num_queries: number of rounds (>= 1).
-      strategy: ``"entropy"`` (the state of highest predictive entropy) or ``"random"``.
+      strategy: ``"entropy"`` (the state of highest predictive entropy), ``"information"``
+        (highest mutual information between the expert's action and the subgoal: the
+        predictive entropy minus its expected part ``E[H(p(·|s, g))]``, which ignores states
+        where every subgoal leaves the action uncertain) or ``"random"``.
       initial: demonstrations to start from (default: one query at a random state first).
       truth: ``[S, A]`` expert policy for the learning curve (default: ``expert`` if it is
         an array).
@@ -129,6 +132,11 @@ def active_learning(
             break
         if strategy == "entropy":
             state = int(pool[int(np.argmax(ent[pool]))])
+        elif strategy == "information":
+            if "predictive" not in idata.groups():
+                raise ValueError("strategy: 'information' needs a subgoal model's posterior")
+            info = ent - np.asarray(idata.predictive["expected_entropy"].values)
+            state = int(pool[int(np.argmax(info[pool]))])
         else:
             state = int(pool[int(jax.random.randint(k_q, (), 0, pool.size))])
         action = int(ask(k_a, state))

@@ -49,6 +49,7 @@ _DIMS = {
 _PREDICTIVE_DIMS = {
     "policy": ["state", "action"],
     "policy_sd": ["state", "action"],
+    "expected_entropy": ["state"],
     "subgoal_posterior": ["customer", "candidate"],
     "next_step_policy": ["trajectory", "state", "action"],
     "current_policy": ["trajectory", "state", "action"],

@@ -283,6 +283,10 @@ def predict(kernel: SubgoalGibbs, samples: dict[str, np.ndarray]) -> dict[str, n
     """Posterior predictive policy at every state, subgoal posteriors, and (ddBNIRL-T) the
     current intention's policy and the next-step predictive of each trajectory.
 
+    ``expected_entropy [S]`` is ``E[H(p(· | s, g))]`` under the posterior of ``g`` -- the part
+    of the predictive entropy that more data cannot remove; the predictive entropy minus it
+    is the information an action at ``s`` carries about the subgoal (active learning).
+
     Per draw the table subgoal posterior ``p(g | D_k)`` is exact given the partition, so the
     predictions average ``Σ_g p(g | D_k) p(a | s, g)`` over draws (Rao-Blackwellised):
 
@@ -318,10 +322,12 @@ def predict(kernel: SubgoalGibbs, samples: dict[str, np.ndarray]) -> dict[str, n
         ts = jax.ops.segment_sum(stats, zi, M)
         post = jax.nn.softmax(lp + ts, axis=-1)  # [T, G] (empty slots: the prior)
         pol = fixed_policy if fixed_policy is not None else kernel._lik.policy(beta)
+        ent_gs = -jnp.sum(pol * jnp.log(jnp.clip(pol, 1e-30)), -1)  # [G, S]
         cust_post = post[zi]  # [M, G]
         out = {"subgoal_posterior": cust_post}
         if is_state_customers:
             pi = jnp.einsum("sg,gsa->sa", cust_post, pol)
+            out["expected_entropy"] = jnp.einsum("sg,gs->s", cust_post, ent_gs)
         elif seq:
             prior_g = jnp.exp(lp)
             mix_next = w_next[:, :1] * prior_g + w_next[:, 1:] @ cust_post  # [R, G]
@@ -330,16 +336,22 @@ def predict(kernel: SubgoalGibbs, samples: dict[str, np.ndarray]) -> dict[str, n
             out["next_step_policy"] = nxt
             out["current_policy"] = jnp.einsum("rg,gsa->rsa", current, pol)
             pi = nxt[-1]
+            out["expected_entropy"] = mix_next[-1] @ ent_gs
         else:  # BNIRL: the CRP predictive for a new observation
             sizes = jax.ops.segment_sum(jnp.ones(M), zi, M)
             mix = (sizes @ post + eta * jnp.exp(lp)) / (M + eta)
             pi = jnp.einsum("g,gsa->sa", mix, pol)
+            out["expected_entropy"] = mix @ ent_gs
         out["policy"] = pi
         sums = jax.tree.map(lambda a, b: a + b, carry[0], out)
         sq = carry[1] + pi**2
         return (sums, sq), None
 
-    zero = {"subgoal_posterior": jnp.zeros((M, G)), "policy": jnp.zeros((S, A))}
+    zero = {
+        "subgoal_posterior": jnp.zeros((M, G)),
+        "policy": jnp.zeros((S, A)),
+        "expected_entropy": jnp.zeros(S),
+    }
     if seq:
         R = w_next.shape[0]
         zero["next_step_policy"] = jnp.zeros((R, S, A))

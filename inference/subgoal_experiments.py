@@ -572,7 +572,8 @@ def reproduce_subgoal_active(
     log: Callable[[str], None] = print,
 ) -> list[dict]:
     """Active learning (thesis §11.4): ddBNIRL-S on random subgoal MDPs, querying the state
-    of highest predictive entropy vs a random state; one demonstration of 10 steps to start.
+    of highest predictive entropy (the thesis' rule), of highest mutual information between
+    action and subgoal, or a random state; one demonstration of 10 steps to start.
 
     ``results.csv``: ``strategy, num_queries, error_all, error_all_se, num_repetitions``.
     """
@@ -580,7 +581,7 @@ def reproduce_subgoal_active(
     Q = num_queries or (30 if full else 6)
     reps = repetitions or (10 if full else 2)
     sampling = _sampling(full, sampling)
-    curves = {s: [] for s in ("entropy", "random")}
+    curves = {s: [] for s in ("entropy", "information", "random")}
     root = jax.random.PRNGKey(seed)
     for r in range(reps):
         task = tasks.random_subgoal_task(jax.random.fold_in(root, 20_000 + r), num_states)
@@ -637,7 +638,7 @@ def reproduce_subgoal_active(
     ax.legend()
     _write(
         out,
-        "Active learning: entropy vs random queries (ddBNIRL-S)",
+        "Active learning: entropy, information and random queries (ddBNIRL-S)",
         full,
         rows,
         [("learning curves", fig)],
