@@ -365,3 +365,65 @@ def test_trace_marks_the_collapsed_site():
     assert tr["links"]["fn"].num_customers == 3  # customers are the states
     tr = handlers.trace(handlers.seed(sg.ddbnirl_t_model, 0)).get_trace(demos, mdp=mdp)
     assert tr["links"]["fn"].num_customers == 5  # customers are the observed steps
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", list(CASES))
+def test_geweke_successive_conditional_keeps_the_prior(name):
+    """Geweke's successive-conditional check with independent replicates: start from the
+    prior (partition and subgoals), then alternate 'draw the actions from the likelihood' and
+    'one kernel sweep (partition, then subgoals)'.  A correct kernel keeps the joint invariant,
+    so after any number of rounds the partition is still distributed as its prior."""
+    model, kwargs, case = CASES[name]
+    mdp, demos = tiny()
+    mkw = {"mdp": mdp, "discount": GAMMA, "beta": BETA, **kwargs}
+    kernel = SubgoalGibbs(model)
+    kernel.prepare((demos,), mkw)
+    lik, pfn, kind = kernel._lik, kernel.prior_fn, kernel.kind
+    M, T = kernel.num_customers, kernel.num_slots
+    prior = jax.tree.map(jnp.asarray, kernel._prior)
+    log_pg = jnp.asarray(kernel.log_prior_g)
+    ev = subgoal_evidence(log_pg)
+    cust = jnp.asarray(kernel.customer)
+    is_links = name != "bnirl"
+
+    def labels_of(value):
+        return priors.link_components(value) if is_links else value
+
+    def one(key):
+        k_z, k_g, k_run = jax.random.split(key, 3)
+        value = pfn.sample(k_z).astype(jnp.int32)
+        labels = labels_of(value).astype(jnp.int32)
+        links = value if is_links else jnp.arange(M, dtype=jnp.int32)
+        goals = jax.random.categorical(k_g, log_pg, shape=(T,))
+
+        def body(carry, key):
+            labels, links, goals = carry
+            k_a, k_s, k_d = jax.random.split(key, 3)
+            actions = SubgoalPolicyLike(lik, goals[labels[cust]]).sample(k_a)
+            stats = jax.ops.segment_sum(lik.goal_log_prob(actions), cust, M)
+            pst = partition.init(labels, links, stats, T, ev)
+            pst, _ = partition.step(kind, k_s, pst, stats, prior, ev)
+            goals = jax.random.categorical(k_d, log_pg + pst.table_stats)
+            return (pst.labels, pst.links, goals), None
+
+        (labels, _, _), _ = jax.lax.scan(body, (labels, links, goals), jax.random.split(k_run, 6))
+        return labels
+
+    z = np.asarray(jax.jit(jax.vmap(one))(jax.random.split(jax.random.PRNGKey(7), 4000)))
+    _, parts = case(mdp)
+    keys = [k for k, _ in parts]
+    probs = np.exp(np.array([lp for _, lp in parts]))
+    probs = probs / probs.sum()
+    index = {k: i for i, k in enumerate(keys)}
+    counts = np.zeros(len(keys))
+    for zi in z:
+        counts[index[canon(zi)]] += 1
+    assert chi_square_pvalue(counts, probs) > FALSE_ALARM
+
+
+def SubgoalPolicyLike(lik, goal):
+    """The model's likelihood with the steps' subgoals replaced (same scores, β, states)."""
+    from behaviorzoo.models.distributions import SubgoalPolicy
+
+    return SubgoalPolicy(lik.scores, lik.beta, lik.state, goal)
