@@ -140,6 +140,11 @@ _CACHE_SIZE = 4
 
 def _mdp_fingerprint(mdp: MDP) -> str:
     h = hashlib.sha1()
+    if any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(mdp)):
+        raise ValueError(
+            "mdp: subgoal models plan once per dataset and need a concrete MDP, got one traced "
+            "under a JAX transformation"
+        )
     for leaf in jax.tree.leaves(mdp):
         a = np.asarray(leaf)
         h.update(str((a.shape, a.dtype)).encode())
@@ -289,9 +294,22 @@ def bnirl_model(
     )
 
 
+_DISTANCE_CACHE: OrderedDict = OrderedDict()
+
+
+def _hitting_times(mdp: MDP) -> np.ndarray:
+    """``planning.hitting_time_distance`` cached like the score tables (traces repeat)."""
+    key = _mdp_fingerprint(mdp)
+    if key not in _DISTANCE_CACHE:
+        _DISTANCE_CACHE[key] = np.asarray(planning.hitting_time_distance(mdp))
+        if len(_DISTANCE_CACHE) > _CACHE_SIZE:
+            _DISTANCE_CACHE.popitem(last=False)
+    return _DISTANCE_CACHE[key]
+
+
 def _state_distances(mdp: MDP, distances):
     if distances is None or (isinstance(distances, str) and distances == "hitting-time"):
-        return planning.hitting_time_distance(mdp)
+        return _hitting_times(mdp)
     if isinstance(distances, str):
         if distances not in ("grid", "euclidean"):
             raise ValueError(
