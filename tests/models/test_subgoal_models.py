@@ -427,3 +427,20 @@ def SubgoalPolicyLike(lik, goal):
     from behaviorzoo.models.distributions import SubgoalPolicy
 
     return SubgoalPolicy(lik.scores, lik.beta, lik.state, goal)
+
+
+def test_soft_q_scores_against_numpy_soft_value_iteration():
+    """q="soft": the log-sum-exp Q (temperature τ) feeds the same likelihoods."""
+    mdp, _ = tiny()
+    T = np.asarray(mdp.transitions)
+    tau = 0.5
+    got = sg.subgoal_scores(
+        mdp, np.arange(3), discount=GAMMA, likelihood="bnirl", q="soft", temperature=tau
+    )
+    for g in range(3):
+        R = (np.arange(3) == g).astype(float)
+        V = np.zeros(3)
+        for _ in range(3000):
+            Q = R[:, None] + GAMMA * T @ V
+            V = tau * logsumexp(Q / tau, axis=1)
+        np.testing.assert_allclose(got[g], Q, rtol=1e-4, atol=1e-5)
