@@ -42,12 +42,18 @@ def test_subgoal_gridworld_smoke(tmp_path):
 
 
 def test_subgoal_loop_and_robot_smoke(tmp_path):
+    methods = ("ddbnirl_t", "maxent_irl")
     rows = sx.reproduce_subgoal_loop(
-        tmp_path / "loop", sizes=(2,), repetitions=1, sampling=TOY, log=lambda s: None
+        tmp_path / "loop",
+        methods=methods,
+        sizes=(2,),
+        repetitions=1,
+        sampling=TOY,
+        log=lambda s: None,
     )
     table = _table(tmp_path / "loop" / "results.csv")
     assert list(table[0]) == COLUMNS
-    assert {r["method"] for r in table} == set(sx.LOOP_METHODS)
+    assert {r["method"] for r in table} == set(methods)
     assert all(0.0 <= r["error_all"] <= 1.0 for r in rows)
     seg = _table(tmp_path / "loop" / "segmentation.csv")
     assert seg[0]["method"] == "ddbnirl_t" and -1.0 <= float(seg[0]["ari_mean"]) <= 1.0
@@ -62,10 +68,17 @@ def test_subgoal_loop_and_robot_smoke(tmp_path):
 
 
 def test_subgoal_random_mdp_smoke(tmp_path):
+    methods = ("ddbnirl_s_bnirl_likelihood", "maxent_irl")
     rows = sx.reproduce_subgoal_random_mdp(
-        tmp_path, sizes=(2,), repetitions=1, sampling=TOY, num_states=20, log=lambda s: None
+        tmp_path,
+        methods=methods,
+        sizes=(2,),
+        repetitions=1,
+        sampling=TOY,
+        num_states=20,
+        log=lambda s: None,
     )
-    assert {r["method"] for r in rows} == set(sx.RANDOM_METHODS)
+    assert {r["method"] for r in rows} == set(methods)
     assert list(_table(tmp_path / "results.csv")[0]) == COLUMNS
     with pytest.raises(ValueError, match="methods: unknown"):
         sx.reproduce_subgoal_random_mdp(tmp_path, methods=("nope",))

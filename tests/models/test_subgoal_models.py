@@ -13,6 +13,7 @@ import pytest
 from numpyro import handlers
 from numpyro.infer.util import log_density
 from scipy.special import gammaln, logsumexp
+from scipy.stats import gamma as gamma_dist
 from stats_helpers import canon, chi_square_pvalue, set_partitions
 
 from behaviorzoo.datasets import MDP, Trajectories, gridworld
@@ -203,17 +204,22 @@ def test_beta_block_matches_quadrature():
     mdp, demos = tiny()
     prior = dist.Gamma(2.0, 1.0)
     grid = np.linspace(1e-3, 12.0, 1200)
-    tables = [numpy_q(np.asarray(mdp.transitions), g, GAMMA) for g in range(3)]
-    parts = [(np.array(z), crp_log_prior(np.array(z), ETA)) for z in set_partitions(len(STEPS))]
-    onehots = [np.eye(max(z) + 1)[z] for z, _ in parts]  # [N, K] memberships
-    log_post = np.zeros_like(grid)
-    for i, b in enumerate(grid):
-        ll = numpy_loglik(mdp, beta=b, tables=tables)
-        terms = [
-            lp + logsumexp(np.log(1 / 3) + oh.T @ ll, axis=1).sum()
-            for (_, lp), oh in zip(parts, onehots, strict=True)
-        ]
-        log_post[i] = float(prior.log_prob(b)) + logsumexp(terms)
+    qn = []  # normalised Q rows of every step under every goal: [N, G, A]
+    for g in range(3):
+        Q = numpy_q(np.asarray(mdp.transitions), g, GAMMA)
+        lo, hi = Q.min(1, keepdims=True), Q.max(1, keepdims=True)
+        qn.append(np.where(hi - lo > 1e-9, (Q - lo) / np.maximum(hi - lo, 1e-300), 0.0))
+    qn = np.stack([[qn[g][s] for g in range(3)] for s, *_ in STEPS])
+    acts = np.array([a for _, a, *_ in STEPS])
+    bq = grid[:, None, None, None] * qn[None]  # [B, N, G, A]
+    ll = np.take_along_axis(bq, acts[None, :, None, None], -1)[..., 0] - logsumexp(bq, -1)
+    terms = []
+    for z in set_partitions(len(STEPS)):
+        oh = np.eye(max(z) + 1)[list(z)]  # [N, K]
+        stats = np.einsum("nk,bng->bkg", oh, ll)
+        lse = logsumexp(np.log(1 / 3) + stats, axis=2).sum(1)
+        terms.append(crp_log_prior(np.array(z), ETA) + lse)
+    log_post = gamma_dist.logpdf(grid, 2.0, scale=1.0) + logsumexp(np.stack(terms), axis=0)
     w = np.exp(log_post - log_post.max())
     cdf = np.cumsum(w) / w.sum()
     idata = _fit_many(sg.bnirl_model, demos, mdp, beta=prior, concentration=ETA, seed=4)
@@ -342,7 +348,9 @@ def test_unreachable_goal_gives_uniform_likelihood_not_nan():
     scores = sg.subgoal_scores(mdp, np.arange(3))
     np.testing.assert_array_equal(scores[0, 2], scores[0, 2, 0])  # all actions tie at the trap
     for model in (sg.bnirl_model, sg.ddbnirl_s_model, sg.ddbnirl_t_model):
-        idata = fit(model, demos, mdp=mdp, num_samples=20, num_warmup=5, progress_bar=False)
+        idata = fit(
+            model, demos, mdp=mdp, num_samples=20, num_warmup=5, num_chains=1, progress_bar=False
+        )
         pi = predictive_policy(idata)
         assert np.all(np.isfinite(pi)) and np.all(np.isfinite(idata.sample_stats.log_joint))
         np.testing.assert_allclose(pi[2], 0.5, atol=1e-6)  # uniform at the trap
@@ -352,8 +360,9 @@ def test_unreachable_goal_gives_uniform_likelihood_not_nan():
 
 def test_same_seed_same_result():
     mdp, demos = tiny()
-    a = fit(sg.ddbnirl_t_model, demos, mdp=mdp, num_samples=30, seed=3, progress_bar=False)
-    b = fit(sg.ddbnirl_t_model, demos, mdp=mdp, num_samples=30, seed=3, progress_bar=False)
+    kw = {"num_samples": 30, "num_chains": 1, "seed": 3, "progress_bar": False}
+    a = fit(sg.ddbnirl_t_model, demos, mdp=mdp, **kw)
+    b = fit(sg.ddbnirl_t_model, demos, mdp=mdp, **kw)
     np.testing.assert_array_equal(a.posterior.partition.values, b.posterior.partition.values)
     np.testing.assert_array_equal(a.predictive.policy.values, b.predictive.policy.values)
 
