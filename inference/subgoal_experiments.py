@@ -404,43 +404,68 @@ def reproduce_subgoal_loop(
     states, see :func:`_time_varying_sweep`) against the number of demonstrations (quick:
     2, 6 × 2 repetitions; full: 1, 2, 5, 10, 20 × 10).
     """
-    out = Path(out)
-    unknown = sorted(set(methods) - set(LOOP_METHODS))
-    if unknown:
-        raise ValueError(f"methods: unknown {unknown}; expected some of {list(LOOP_METHODS)}")
     sizes = sizes or ((1, 2, 5, 10, 20) if full else (2, 6))
     reps = repetitions or (10 if full else 2)
+    return _time_varying_experiment(
+        out,
+        tasks.loop_task(),
+        methods,
+        LOOP_METHODS,
+        sizes,
+        reps,
+        seed,
+        20,
+        sampling,
+        full,
+        log,
+        "Loop task: time-varying intentions",
+        "loop task",
+        "Trajectories of 20 steps; the truth is the policy field of the intention the expert "
+        "holds at the last step of each demonstration.",
+    )
+
+
+def _error_curves(rows, title, caption):
+    fig = _curve_figure(
+        rows,
+        "num_demonstrations",
+        [("error_all", "error, all states"), ("error_unvisited", "error, unvisited states")],
+        title,
+        "number of demonstrations",
+    )
+    return caption, fig
+
+
+def _time_varying_experiment(
+    out,
+    task,
+    methods,
+    allowed,
+    sizes,
+    reps,
+    seed,
+    length,
+    sampling,
+    full,
+    log,
+    title,
+    plot_title,
+    intro,
+):
+    """Shared body of the loop and robot experiments (see :func:`_time_varying_sweep`)."""
+    out = Path(out)
+    unknown = sorted(set(methods) - set(allowed))
+    if unknown:
+        raise ValueError(f"methods: unknown {unknown}; expected some of {list(allowed)}")
     sampling = _sampling(full, sampling)
-    task = tasks.loop_task()
     rows, example = _time_varying_sweep(
-        task, methods, sizes, reps, seed, 20, sampling, log, TIME_VARYING_SETTINGS
+        task, methods, sizes, reps, seed, length, sampling, log, TIME_VARYING_SETTINGS
     )
     seg = _segmentation_rows(example)
-    sections = [
-        (
-            "current-intention policy error",
-            _curve_figure(
-                rows,
-                "num_demonstrations",
-                [
-                    ("error_all", "error, all states"),
-                    ("error_unvisited", "error, unvisited states"),
-                ],
-                "loop task",
-                "number of demonstrations",
-            ),
-        )
-    ]
+    sections = [_error_curves(rows, plot_title, "current-intention policy error")]
     sections += _example_sections(task, example)
     _write(
-        out,
-        "Loop task: time-varying intentions",
-        full,
-        rows,
-        sections,
-        {"segmentation.csv": seg} if seg else None,
-        intro="Trajectories of 20 steps; the truth is the policy of the intention at the "
-        "hidden next step.",
+        out, title, full, rows, sections, {"segmentation.csv": seg} if seg else None, intro=intro
     )
     return rows
 
@@ -534,21 +559,7 @@ def reproduce_subgoal_random_mdp(
                     f"({time.perf_counter() - t0:.1f} s)"
                 )
     rows = _summarise(scores, methods, sizes, reps)
-    sections = [
-        (
-            "policy prediction error",
-            _curve_figure(
-                rows,
-                "num_demonstrations",
-                [
-                    ("error_all", "error, all states"),
-                    ("error_unvisited", "error, unvisited states"),
-                ],
-                "random MDPs",
-                "number of demonstrations",
-            ),
-        )
-    ]
+    sections = [_error_curves(rows, "random MDPs", "policy prediction error")]
     _write(
         out,
         "Random MDPs: policy prediction error",
@@ -667,44 +678,24 @@ def reproduce_subgoal_robot(
     segmentation of each trajectory into intentions (``segmentation.csv``: adjusted Rand index
     of the sampled time-step partitions to the true intentions).
     """
-    out = Path(out)
-    unknown = sorted(set(methods) - set(ROBOT_METHODS))
-    if unknown:
-        raise ValueError(f"methods: unknown {unknown}; expected some of {list(ROBOT_METHODS)}")
     sizes = sizes or ((2, 5, 10) if full else (3,))
     reps = repetitions or (5 if full else 1)
-    sampling = _sampling(full, sampling)
-    task = tasks.robot_standin()
-    rows, example = _time_varying_sweep(
-        task, methods, sizes, reps, seed, 40, sampling, log, TIME_VARYING_SETTINGS
-    )
-    seg = _segmentation_rows(example)
-    sections = [
-        (
-            "current-intention policy error",
-            _curve_figure(
-                rows,
-                "num_demonstrations",
-                [
-                    ("error_all", "error, all states"),
-                    ("error_unvisited", "error, unvisited states"),
-                ],
-                "robot stand-in (synthetic)",
-                "number of demonstrations",
-            ),
-        )
-    ]
-    sections += _example_sections(task, example)
-    _write(
+    return _time_varying_experiment(
         out,
-        "Robot stand-in (SYNTHETIC data, not the thesis' recordings)",
+        tasks.robot_standin(),
+        methods,
+        ROBOT_METHODS,
+        sizes,
+        reps,
+        seed,
+        40,
+        sampling,
         full,
-        rows,
-        sections,
-        {"segmentation.csv": seg} if seg else None,
-        intro="Trajectories of 40 steps through three recurring targets.",
+        log,
+        "Robot stand-in (SYNTHETIC data, not the thesis' recordings)",
+        "robot stand-in (synthetic)",
+        "Trajectories of 40 steps through three recurring targets.",
     )
-    return rows
 
 
 EXPERIMENTS = {
