@@ -54,7 +54,8 @@ def subgoal_evidence(log_prior_g: jax.Array):
 
 class SubgoalMCMCState(NamedTuple):
     z: dict  # partition (canonical labels), num_tables, subgoal per customer, links, beta
-    partition: partition.PartitionState
+    partition: partition.PartitionState  # table statistics consistent with ``stats``
+    stats: jax.Array  # [M, G] customer statistics at the current β
     log_joint: jax.Array
     num_tables: jax.Array
     rng_key: jax.Array
@@ -154,10 +155,11 @@ class SubgoalGibbs(_VectorisableKernel):
 
     # -- sampling -----------------------------------------------------------------------------
     def _draw_goals(self, key, pst):
+        """Every table's subgoal from ``p(g | D_k)``: candidate index per customer ``[M]``."""
         lp = jnp.asarray(self.log_prior_g)
         g = jax.random.gumbel(key, pst.table_stats.shape, pst.table_stats.dtype)
-        per_table = jnp.argmax(lp + pst.table_stats + g, axis=-1)  # [T] candidate index
-        return jnp.asarray(self.candidates)[per_table[pst.labels]]
+        per_table = jnp.argmax(lp + pst.table_stats + g, axis=-1)  # [T]
+        return per_table[pst.labels]
 
     def _log_joint(self, pst, prior, beta):
         lj = partition.log_prior(self.kind, pst, prior) + jnp.sum(
@@ -171,7 +173,7 @@ class SubgoalGibbs(_VectorisableKernel):
         out = {
             "partition": partition.canonical_labels(pst.labels, self.num_slots),
             "num_tables": jnp.sum(pst.table_sizes > 0),
-            "subgoal": goals,
+            "subgoal": jnp.asarray(self.candidates)[goals],  # as a state index
         }
         if self.kind in (partition.LINKS_DDCRP, partition.LINKS_DDCRP_LOCAL):
             out["links"] = pst.links
@@ -200,6 +202,7 @@ class SubgoalGibbs(_VectorisableKernel):
             return SubgoalMCMCState(
                 self._output(pst, goals, beta),
                 pst,
+                stats,
                 self._log_joint(pst, prior, beta),
                 jnp.sum(pst.table_sizes > 0),
                 k_next,
@@ -212,16 +215,12 @@ class SubgoalGibbs(_VectorisableKernel):
         prior = jax.tree.map(jnp.asarray, self._prior)
         ev = subgoal_evidence(jnp.asarray(self.log_prior_g))
         beta = state.z.get("beta", jnp.asarray(0.0))
-        stats = self._stats(beta)
-        pst = state.partition
-        if self.beta_prior is not None:
-            pst = partition.refresh(pst, stats, ev)  # β moved: statistics changed
-        pst, pinfo = partition.step(self.kind, k_z, pst, stats, prior, ev)
+        stats = state.stats
+        pst, pinfo = partition.step(self.kind, k_z, state.partition, stats, prior, ev)
         goals = self._draw_goals(k_g, pst)
         if self.beta_prior is not None:
             value = jnp.asarray(self._value)
-            cand_index = jnp.searchsorted(jnp.asarray(self.candidates), goals)
-            step_goal = cand_index[jnp.asarray(self.customer)]
+            step_goal = goals[jnp.asarray(self.customer)]
 
             def log_beta(b):
                 ll = self._lik.goal_log_prob(value, b)
@@ -229,10 +228,12 @@ class SubgoalGibbs(_VectorisableKernel):
                 return self.beta_prior.log_prob(b) + jnp.sum(ll)
 
             beta = slice_step_positive(k_b, beta, log_beta)
-            pst = partition.refresh(pst, self._stats(beta), ev)
+            stats = self.customer_stats(beta)  # β moved: the statistics change with it
+            pst = partition.refresh(pst, stats, ev)
         return SubgoalMCMCState(
             self._output(pst, goals, beta),
             pst,
+            stats,
             self._log_joint(pst, prior, beta),
             pinfo.num_tables,
             key,

@@ -41,7 +41,7 @@ from behaviorzoo.inference import planning
 
 from . import priors
 from .distributions import SubgoalPolicy
-from .policy_recognition import _hyper
+from .policy_recognition import _check_hyper, _hyper
 
 COLLAPSED_SUBGOAL = "subgoal"
 LIKELIHOODS = ("normalized", "bnirl")
@@ -199,14 +199,7 @@ def subgoal_scores(
 
 
 def _check_beta(beta) -> None:
-    if isinstance(beta, dist.Distribution):
-        if beta.batch_shape != () or beta.event_shape != ():
-            raise ValueError(f"beta: expected a scalar prior distribution, got {beta}")
-        if beta.support is not dist.constraints.positive:
-            raise ValueError(
-                f"beta: expected a prior on (0, inf) such as dist.Gamma(2, 0.5), got support "
-                f"{beta.support}"
-            )
+    if _check_hyper("beta", beta):  # a prior: scalar, on (0, inf)
         return
     b = np.asarray(beta)
     if b.ndim != 0 or not np.isfinite(b) or b <= 0:

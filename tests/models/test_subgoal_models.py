@@ -222,7 +222,11 @@ def test_beta_block_matches_quadrature():
     log_post = gamma_dist.logpdf(grid, 2.0, scale=1.0) + logsumexp(np.stack(terms), axis=0)
     w = np.exp(log_post - log_post.max())
     cdf = np.cumsum(w) / w.sum()
-    idata = _fit_many(sg.bnirl_model, demos, mdp, beta=prior, concentration=ETA, seed=4)
+    # Candidates in a non-sorted order: β's block must pair steps with their tables' subgoals
+    # by candidate index, not by state (the posterior of β does not depend on the order).
+    idata = _fit_many(
+        sg.bnirl_model, demos, mdp, beta=prior, concentration=ETA, seed=4, candidates=[2, 0, 1]
+    )
     draws = idata.posterior["beta"].values[:, 0]
     edges = np.interp(np.linspace(0, 1, 11)[1:-1], cdf, grid)
     counts = np.bincount(np.searchsorted(edges, draws), minlength=10)
