@@ -25,7 +25,8 @@ import numpy as np
 from scipy.special import gammaln
 
 from behaviorzoo.datasets import gridworld, sample_trajectories
-from behaviorzoo.inference import diagnostics, partition
+from behaviorzoo.inference import diagnostics
+from behaviorzoo.inference.samplers import partition
 from behaviorzoo.models import policy_recognition, priors
 
 A = 8
@@ -40,17 +41,7 @@ def grid_customers(M):
 
 def make_prior(coords, decay):
     d = np.sqrt(((coords[:, None, :] - coords[None, :, :]) ** 2).sum(-1))
-    ddcrp = priors.DistanceDependentCRP(1.0, decay, d)
-    M = len(coords)
-    if decay.support is not None:
-        idx, w = ddcrp.neighbour_lists()
-        return partition.PartitionPrior(jnp.asarray(0.0), jnp.asarray(idx), jnp.asarray(w)), ddcrp
-    return (
-        partition.PartitionPrior(
-            jnp.asarray(0.0), jnp.tile(jnp.arange(M, dtype=jnp.int32), (M, 1)), ddcrp.log_weights
-        ),
-        ddcrp,
-    )
+    return priors.DistanceDependentCRP(1.0, decay, d)
 
 
 def random_stats(M, seed=0):
@@ -58,13 +49,15 @@ def random_stats(M, seed=0):
     return rng.multinomial(3, np.full(A, 1 / A), size=M).astype(np.float32)
 
 
-def jax_sweeper(prior, stats, num_sweeps, kind):
+def jax_sweeper(prior, stats, num_sweeps):
+    """The fitting kernel's partition sweep for ``prior`` (its own choice of sweep)."""
     ev = partition.dirichlet_multinomial_evidence(jnp.full(A, ALPHA))
+    kind, inputs = prior.sampler_sweep(), partition.sweep_inputs(prior)
 
     @jax.jit
     def run(key, st):
         def body(st, k):
-            return partition.step(kind, k, st, stats, prior, ev)[0], None
+            return partition.step(kind, k, st, stats, ev, **inputs)[0], None
 
         return jax.lax.scan(body, st, jax.random.split(key, num_sweeps))[0]
 
@@ -75,15 +68,9 @@ def jax_sweeper(prior, stats, num_sweeps, kind):
 
 def bench_ddcrp(M, decay, num_sweeps):
     coords = grid_customers(M)
-    prior, _ = make_prior(coords, decay)
+    prior = make_prior(coords, decay)
     stats = jnp.asarray(random_stats(M))
-    # The same choice as the fitting kernel: local link updates for sparse symmetric lists.
-    kind = (
-        partition.LINKS_DDCRP_LOCAL
-        if decay.support is not None and partition.symmetric_candidates(prior.candidates)
-        else partition.LINKS_DDCRP
-    )
-    run, st = jax_sweeper(prior, stats, num_sweeps, kind)
+    run, st = jax_sweeper(prior, stats, num_sweeps)
     t0 = time.perf_counter()
     st = run(jax.random.PRNGKey(0), st)
     jax.block_until_ready(st)
@@ -136,14 +123,13 @@ def numpy_ddcrp_sweep(rng, links, stats, cand, cand_lw):
 
 def bench_numpy_reference(M, decay):
     coords = grid_customers(M)
-    prior, _ = make_prior(coords, decay)
+    prior = make_prior(coords, decay)
+    cand, lw = prior.link_log_weights(prior.sampler_data(), prior.sampler_params())
     stats = random_stats(M)
     rng = np.random.default_rng(0)
     links = np.arange(M)
     t0 = time.perf_counter()
-    numpy_ddcrp_sweep(
-        rng, links, stats, np.asarray(prior.candidates), np.asarray(prior.candidate_log_weights)
-    )
+    numpy_ddcrp_sweep(rng, links, stats, np.asarray(cand), np.asarray(lw))
     return time.perf_counter() - t0
 
 

@@ -22,7 +22,7 @@ import numpy as np
 
 from behaviorzoo.datasets import gridworld, sample_trajectories
 from behaviorzoo.datasets import subgoal_tasks as tasks
-from behaviorzoo.inference.mcmc import kernel_for
+from behaviorzoo.inference.mcmc import kernel_for, read_model
 from behaviorzoo.models import subgoal as sg
 
 sys.path.insert(0, str(Path(__file__).parent))
@@ -47,7 +47,7 @@ def bench_sweeps(label, mdp, demos, num_sweeps):
     for name, model in MODELS.items():
         kw = {"mdp": mdp}
         kernel, _ = kernel_for(model, (demos,), kw)
-        kernel.prepare((demos,), kw)
+        problem = read_model(model, (demos,), kw)
         state = kernel.init(jax.random.PRNGKey(0), 0, None, (demos,), kw)
         step = jax.jit(lambda s, k=kernel, kw=kw: k.sample(s, (demos,), kw))
         t0 = time.perf_counter()
@@ -59,10 +59,11 @@ def bench_sweeps(label, mdp, demos, num_sweeps):
             state = step(state)
         jax.block_until_ready(state)
         dt = (time.perf_counter() - t0) / num_sweeps
-        stats = np.asarray(kernel._fixed_stats)
-        prior_bytes = sum(np.asarray(x).nbytes for x in kernel._prior)
+        stats = np.asarray(state.inner.stats)
+        prior_bytes = sum(np.asarray(x).nbytes for x in jax.tree.leaves(problem.data.prior))
         print(
-            f"  {name:<10} M = {kernel.num_customers:5d} customers, kind {kernel.kind:<11}"
+            f"  {name:<10} M = {problem.spec.num_customers:5d} customers, "
+            f"sweep {problem.spec.sweep:<11}"
             f" {1 / dt:8.1f} sweeps/s  ({dt * 1e3:7.2f} ms/sweep, compile {compile_s:.1f} s, "
             f"{int(state.num_tables)} tables)"
         )

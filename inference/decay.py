@@ -1,7 +1,10 @@
 """ddCRP decay functions ``f(d)`` (MODELS.md ch. 5.2).
 
-They live in ``inference`` because samplers and predictions evaluate them; model files use
-them through :mod:`behaviorzoo.models.priors`, which re-exports them.
+They live with the algorithms because samplers and predictions evaluate them; model files use
+them through :mod:`behaviorzoo.models.priors`, which re-exports them.  A decay's positive
+parameters may be given as a prior distribution (any object with ``log_prob`` and
+``support``); the ddCRP then samples them like any other scalar parameter
+(``DistanceDependentCRP.sampler_params`` names them ``decay_<name>``).
 """
 
 from __future__ import annotations
@@ -11,51 +14,103 @@ import jax.numpy as jnp
 import numpy as np
 
 
+def is_distribution(value) -> bool:
+    """Duck test for a NumPyro distribution (algorithms never import numpyro)."""
+    return hasattr(value, "log_prob") and hasattr(value, "support")
+
+
 def _positive(name: str, value):
-    if isinstance(value, jax.core.Tracer):  # a sampled hyperparameter inside a trace
+    if isinstance(value, jax.core.Tracer):  # a sampled parameter inside a trace
+        return value
+    if is_distribution(value):  # a prior on the parameter; the model samples it
         return value
     v = np.asarray(value)
     if v.ndim != 0 or not np.isfinite(v) or v <= 0:
-        raise ValueError(f"{name}: expected a finite number > 0, got {value!r}")
+        raise ValueError(f"{name}: expected a finite number > 0 (or a prior on it), got {value!r}")
     return float(v)
 
 
 class Decay:
-    """A ddCRP decay function ``f(d) >= 0`` of a distance; ``log_weight(d) = log f(d)``."""
+    """A ddCRP decay function ``f(d) >= 0`` of a distance; ``log_weight(d) = log f(d)``.
 
-    def spec(self) -> dict:
-        """Plain-data description (stored with a posterior); see :func:`decay_from_spec`."""
-        return {"kind": type(self).__name__, **vars(self)}
+    Subclasses list their parameters in ``param_names`` and implement
+    ``_log_weight(distances, **params)``; ``log_weight(d, params)`` evaluates the decay at other
+    parameter values (pure in ``params``, so a sampler can move them).
+    """
 
+    param_names: tuple[str, ...] = ()
     #: Finite support radius (customers farther apart never link), or None.
     support: float | None = None
 
-    def log_weight(self, distances: jax.Array) -> jax.Array:
+    def params(self) -> dict:
+        return {name: getattr(self, name) for name in self.param_names}
+
+    def with_params(self, params: dict) -> Decay:
+        new = object.__new__(type(self))
+        new.__dict__.update(self.__dict__)
+        new.__dict__.update({k: v for k, v in params.items() if k in self.param_names})
+        return new
+
+    def spec(self) -> dict:
+        """Plain-data description (stored with a posterior); see :func:`decay_from_spec`."""
+        return {"kind": type(self).__name__, **self.params()}
+
+    def allowed(self, distances) -> np.ndarray:
+        """Which pairs may link at all (NumPy, at set-up time): finite, within the support."""
+        d = np.asarray(distances)
+        ok = np.isfinite(d)
+        return ok & (d <= self.support) if self.support is not None else ok
+
+    def log_weight(self, distances: jax.Array, params: dict | None = None) -> jax.Array:
+        p = self.params() if params is None else {**self.params(), **params}
+        if any(is_distribution(v) for v in p.values()):
+            raise ValueError(
+                f"{type(self).__name__}: a parameter has a prior; sample it first "
+                "(DistanceDependentCRP does this through its sampler parameters)"
+            )
+        return self._log_weight(jnp.asarray(distances), **p)
+
+    def _log_weight(self, distances, **params):
         raise NotImplementedError
 
 
 class ExponentialDecay(Decay):
     """``f(d) = exp(−d / scale)``."""
 
-    def __init__(self, scale: float):
+    param_names = ("scale",)
+
+    def __init__(self, scale):
         self.scale = _positive("scale", scale)
 
-    def log_weight(self, distances):
-        return -jnp.asarray(distances) / self.scale
+    def _log_weight(self, distances, scale):
+        return -distances / scale
 
     def __repr__(self):
         return f"ExponentialDecay(scale={self.scale})"
 
 
 class WindowDecay(Decay):
-    """``f(d) = 1[d <= width]``: customers link only within the window (sparse links)."""
+    """``f(d) = 1[d <= width]``: customers link only within the window (sparse links).
+
+    The width fixes the candidate lists, so it cannot carry a prior.
+    """
+
+    param_names = ()
 
     def __init__(self, width: float):
+        if is_distribution(width):
+            raise ValueError(
+                "width: a WindowDecay's width fixes the candidate lists and cannot have a "
+                "prior; use LogisticDecay for a soft window with a sampled scale"
+            )
         self.width = _positive("width", width)
         self.support = self.width
 
-    def log_weight(self, distances):
-        return jnp.where(jnp.asarray(distances) <= self.width, 0.0, -jnp.inf)
+    def spec(self) -> dict:
+        return {"kind": "WindowDecay", "width": self.width}
+
+    def _log_weight(self, distances):
+        return jnp.where(distances <= self.width, 0.0, -jnp.inf)
 
     def __repr__(self):
         return f"WindowDecay(width={self.width})"
@@ -64,15 +119,20 @@ class WindowDecay(Decay):
 class LogisticDecay(Decay):
     """``f(d) = 1 / (1 + exp((d − midpoint) / width))``."""
 
-    def __init__(self, midpoint: float, width: float):
+    param_names = ("width",)
+
+    def __init__(self, midpoint: float, width):
         m = np.asarray(midpoint)
         if m.ndim != 0 or not np.isfinite(m):
             raise ValueError(f"midpoint: expected a finite number, got {midpoint!r}")
         self.midpoint = float(m)
         self.width = _positive("width", width)
 
-    def log_weight(self, distances):
-        return -jax.nn.softplus((jnp.asarray(distances) - self.midpoint) / self.width)
+    def spec(self) -> dict:
+        return {"kind": "LogisticDecay", "midpoint": self.midpoint, "width": self.width}
+
+    def _log_weight(self, distances, width):
+        return -jax.nn.softplus((distances - self.midpoint) / width)
 
     def __repr__(self):
         return f"LogisticDecay(midpoint={self.midpoint}, width={self.width})"

@@ -35,7 +35,7 @@ _DIMS = {
     "latent_mask": ["step"],
     "counted_mask": ["step"],
     "observed_actions": ["step"],
-    "concentration": ["policy_row", "action"],
+    "dirichlet_concentration": ["policy_row", "action"],
     "coords": ["state", "coord"],
     "subgoal": ["customer"],
     "candidates": ["candidate"],

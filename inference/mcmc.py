@@ -1,11 +1,20 @@
-"""NumPyro adapters: read a model's trace, build the matching kernel, run it under ``MCMC``.
+"""NumPyro glue: read a model's trace, build the collapsed problem, run it under ``MCMC``.
 
-A kernel is chosen from what the model *says* in its trace, never from its name: a latent
-sample site marked ``infer={"collapsed": "dirichlet-categorical", "parent": P,
-"parent_index": idx}`` is a categorical whose probabilities are rows ``idx`` of the
-Dirichlet site ``P``; the adapter integrates ``P`` out and runs the collapsed Gibbs sweep
-of :mod:`behaviorzoo.inference.gibbs`.  Swapping the Dirichlet concentration, the transition
-model or the data in the model file needs no change here.
+A model *states* what may be integrated out, and the kernel reads it from the trace:
+
+* a partition site whose distribution implements
+  :class:`~behaviorzoo.inference.samplers.partition.PartitionPriorProtocol` (recognised by the
+  protocol, never by class name);
+* a collapsed likelihood site marked ``infer={"collapsed": <component>, "partition": P, ...}``
+  -- ``"dirichlet-categorical"`` (Part I: a categorical whose probabilities are rows of the
+  Dirichlet site ``parent``, latent and observed actions) or ``"subgoal"`` (Part II: a
+  distribution with scores ``[G, S, A]`` per candidate subgoal, one subgoal per table);
+* parameter sites marked ``infer={"hyper": {"site": S, "param": name}}``: a scalar parameter of
+  the prior at site ``S`` (its ``sampler_params`` name) or of the collapsed likelihood.
+
+:func:`read_model` turns that into a :class:`CollapsedProblem` (static spec + arrays) for the
+pure kernel of :mod:`.samplers.collapsed`; :class:`CollapsedGibbs` is the thin
+``numpyro.infer.MCMCKernel`` adapter over it.
 """
 
 from __future__ import annotations
@@ -19,10 +28,12 @@ import numpyro.distributions as dist
 from numpyro import handlers
 from numpyro.infer.mcmc import MCMCKernel
 
-from . import gibbs, partition
-from .slice import slice_step_positive
+from .samplers import actions, collapsed, components
+from .samplers import partition as part
 
 DIRICHLET_CATEGORICAL = "dirichlet-categorical"
+COLLAPSED_SUBGOAL = "subgoal"
+HYPER = "hyper"
 
 
 def trace_model(model, model_args, model_kwargs, substitutions=None):
@@ -40,49 +51,41 @@ def _site_mask(site) -> jax.Array:
     return jnp.broadcast_to(jnp.asarray(mask, bool), fn.batch_shape)
 
 
-def _collapsed_sites(trace) -> tuple[str, list[str]]:
+def _collapsed_sites(trace, tag) -> tuple[list[str], list[str]]:
     latent, observed = [], []
     for name, site in trace.items():
-        if site["type"] != "sample" or site["infer"].get("collapsed") != DIRICHLET_CATEGORICAL:
-            continue
-        (observed if site["is_observed"] else latent).append(name)
-    if len(latent) != 1:
-        raise ValueError(
-            "model: expected exactly one latent site marked "
-            f"infer={{'collapsed': '{DIRICHLET_CATEGORICAL}'}}, found {latent}"
-        )
-    return latent[0], observed
+        if site["type"] == "sample" and site["infer"].get("collapsed") == tag:
+            (observed if site["is_observed"] else latent).append(name)
+    return latent, observed
 
 
-def has_collapsed_actions(model, model_args, model_kwargs) -> bool:
-    tr = trace_model(model, model_args, model_kwargs)
-    return any(
-        s["type"] == "sample" and s["infer"].get("collapsed") == DIRICHLET_CATEGORICAL
-        for s in tr.values()
-    )
+class CollapsedProblem(NamedTuple):
+    """What the kernel runs (``spec``, ``data``, initial ``params``) and what goes with the
+    posterior (``constant_data``; ``info``: site names and the objects predictions need)."""
+
+    spec: collapsed.CollapsedSpec
+    data: collapsed.CollapsedData
+    params: dict
+    constant_data: dict
+    info: dict
 
 
-class ActionModelInfo(NamedTuple):
-    """What the adapter read from the trace (also written to ``constant_data``)."""
-
-    site: str  # name of the latent action site
-    parent: str  # name of the Dirichlet site integrated out
-    observed_actions: jax.Array  # [N] observed values (0 where latent)
-    observed_mask: jax.Array  # [N]
-    customer: jax.Array  # [N] customer of every step
-    partition: str | None  # name of the partition site (None: one row per customer)
-
-
-def action_problem(model, model_args, model_kwargs) -> tuple[gibbs.ActionProblem, ActionModelInfo]:
-    """Build the collapsed-Gibbs problem of a Dirichlet-categorical action model from its trace.
+# -- components, read from the trace -----------------------------------------------------------
+def _read_dirichlet_categorical(model, model_args, model_kwargs, tr, with_data=True):
+    """Part I: latent/observed action sites whose probabilities are rows of a Dirichlet.
 
     The likelihood of each candidate action value is found by re-running the model with the
-    latent site set to that value at every step (one ``vmap`` over the ``A`` values) and
-    adding up the log-probabilities of the observed sites in the same plate.  This is valid
-    because a step's action influences only its own step's children.
+    latent site set to that value at every step (one ``vmap`` over the ``A`` values) and adding
+    up the log-probabilities of the observed sites in the same plate.  This is valid because a
+    step's action influences only its own step's children.
     """
-    tr = trace_model(model, model_args, model_kwargs)
-    latent_name, observed_names = _collapsed_sites(tr)
+    latent_names, observed_names = _collapsed_sites(tr, DIRICHLET_CATEGORICAL)
+    if len(latent_names) != 1:
+        raise ValueError(
+            "model: expected exactly one latent site marked "
+            f"infer={{'collapsed': '{DIRICHLET_CATEGORICAL}'}}, found {latent_names}"
+        )
+    latent_name = latent_names[0]
     site = tr[latent_name]
     parent_name = site["infer"]["parent"]
     parent = tr[parent_name]
@@ -91,26 +94,19 @@ def action_problem(model, model_args, model_kwargs) -> tuple[gibbs.ActionProblem
             f"model: site {parent_name!r} must be a Dirichlet to be integrated out, got "
             f"{type(parent['fn']).__name__}"
         )
-    concentration = jnp.broadcast_to(
-        parent["fn"].concentration, parent["fn"].batch_shape + parent["fn"].event_shape
-    )
+    fn = parent["fn"]
+    concentration = jnp.broadcast_to(fn.concentration, fn.batch_shape + fn.event_shape)
     num_actions = concentration.shape[-1]
-    customer = jnp.asarray(site["infer"]["customer"], jnp.int32)
-    partition_site = site["infer"].get("partition")
-    # With a partition the row of a step is its customer's table, re-read every sweep.
-    parent_index = customer
     (num_steps,) = site["fn"].batch_shape
     latent = _site_mask(site)
     plate_names = {f.name for f in site["cond_indep_stack"]}
-    collapsed = {latent_name, *observed_names}
-
+    collapsed_names = {latent_name, *observed_names}
     observed_mask = jnp.zeros(num_steps, bool)
     observed_actions = jnp.zeros(num_steps, jnp.int32)
     for name in observed_names:
-        s = tr[name]
-        m = _site_mask(s)
+        m = _site_mask(tr[name])
         observed_mask = observed_mask | m
-        observed_actions = jnp.where(m, s["value"], observed_actions).astype(jnp.int32)
+        observed_actions = jnp.where(m, tr[name]["value"], observed_actions).astype(jnp.int32)
 
     def child_log_lik(value):
         sub = trace_model(
@@ -118,357 +114,317 @@ def action_problem(model, model_args, model_kwargs) -> tuple[gibbs.ActionProblem
         )
         total = jnp.zeros(num_steps, concentration.dtype)
         for name, s in sub.items():
-            if s["type"] != "sample" or not s["is_observed"] or name in collapsed:
+            if s["type"] != "sample" or not s["is_observed"] or name in collapsed_names:
                 continue
             if not plate_names & {f.name for f in s["cond_indep_stack"]}:
                 continue
             total = total + jnp.broadcast_to(s["fn"].log_prob(s["value"]), (num_steps,))
         return total
 
-    log_lik = jax.vmap(child_log_lik)(jnp.arange(num_actions)).T  # [N, A]
-    problem = gibbs.ActionProblem(
-        parent_index=parent_index,
-        log_lik=log_lik,
-        latent=latent,
-        counted=latent | observed_mask,
-        concentration=concentration,
-    )
-    info = ActionModelInfo(
-        latent_name, parent_name, observed_actions, observed_mask, customer, partition_site
-    )
-    return problem, info
+    if with_data:
+        log_lik = jax.vmap(child_log_lik)(jnp.arange(num_actions)).T  # [N, A]
+    else:
+        log_lik = None
+    customer = jnp.asarray(site["infer"]["customer"], jnp.int32)
+    data = {
+        "customer": customer,
+        "log_lik": log_lik,
+        "latent": latent,
+        "counted": latent | observed_mask,
+        "observed_actions": observed_actions,
+        "concentration": concentration.reshape(-1, num_actions)[0],
+    }
+    constant = {
+        "customer_index": customer,
+        "latent_mask": latent,
+        "counted_mask": latent | observed_mask,
+        "observed_actions": observed_actions,
+        "dirichlet_concentration": concentration.reshape(-1, num_actions),
+    }
+    return {
+        "make": lambda param: components.DirichletCategorical(param, latent_name),
+        "default_param": ("alpha", jnp.asarray(1.0, concentration.dtype)),
+        # A sampled parameter of the Dirichlet site is its symmetric concentration α itself.
+        "data_if_sampled": {"concentration": jnp.ones(num_actions, concentration.dtype)},
+        "data": data,
+        "partition_site": site["infer"].get("partition"),
+        "sites": {latent_name, parent_name, *observed_names},
+        "constant": constant,
+        "info": {"action_site": latent_name},
+    }
 
 
-class CollapsedActionMCMCState(NamedTuple):
-    z: dict  # {"actions": [N]}: the sample field collected by MCMC
-    counts: jax.Array
-    log_joint: jax.Array
+def _read_subgoal(model, model_args, model_kwargs, tr, with_data=True):
+    """Part II: an observed action site whose distribution scores every candidate subgoal."""
+    latent_names, observed_names = _collapsed_sites(tr, COLLAPSED_SUBGOAL)
+    if latent_names or len(observed_names) != 1:
+        raise ValueError(
+            "model: expected exactly one observed site marked "
+            f"infer={{'collapsed': '{COLLAPSED_SUBGOAL}'}}, found {latent_names + observed_names}"
+        )
+    name = observed_names[0]
+    site = tr[name]
+    infer, lik = site["infer"], site["fn"]
+    for attr in ("scores", "state", "beta"):
+        if not hasattr(lik, attr):
+            raise ValueError(
+                f"model: the distribution of site {name!r} needs a {attr!r} attribute (scores "
+                f"[G, S, A], states [N], rationality), got {type(lik).__name__}"
+            )
+    goal_fn = tr[infer["subgoal"]]["fn"]
+    logits = jnp.broadcast_to(goal_fn.logits, goal_fn.batch_shape + goal_fn.logits.shape[-1:])
+    log_pg = jax.nn.log_softmax(logits.reshape(-1, logits.shape[-1])[0])
+    scores = jnp.asarray(lik.scores)
+    candidates = jnp.asarray(infer.get("candidates", np.arange(log_pg.shape[0])), jnp.int32)
+    customer = jnp.asarray(infer["customer"], jnp.int32)
+    data = {
+        "scores": scores,
+        "state": jnp.asarray(lik.state, jnp.int32),
+        "action": jnp.asarray(site["value"], jnp.int32),
+        "customer": customer,
+        "log_prior_g": log_pg,
+        "candidates": candidates,
+    }
+    constant = {
+        "customer_index": customer,
+        "observed_actions": data["action"],
+        "candidates": candidates,
+        "step_state": data["state"],
+    }
+    info = {"subgoal_site": name, "subgoal_infer": infer}
+    if "trajectory" in infer:
+        constant["step_trajectory"] = jnp.asarray(infer["trajectory"])
+        constant["step_time"] = jnp.asarray(infer["time"])
+    return {
+        "make": components.SubgoalEvidence,
+        "default_param": ("beta", jnp.asarray(lik.beta, scores.dtype)),
+        "data": data,
+        "partition_site": infer["partition"],
+        "sites": {name, infer["subgoal"]},
+        "constant": constant,
+        "info": info,
+    }
+
+
+#: Component readers by the tag a model puts in ``infer["collapsed"]``.
+COMPONENT_READERS = {
+    DIRICHLET_CATEGORICAL: _read_dirichlet_categorical,
+    COLLAPSED_SUBGOAL: _read_subgoal,
+}
+
+
+def _component_tag(tr) -> str | None:
+    tags = {s["infer"].get("collapsed") for s in tr.values() if s["type"] == "sample"}
+    found = sorted(t for t in tags if t in COMPONENT_READERS)
+    if len(found) > 1:
+        raise ValueError(f"model: expected one kind of collapsed site, found {found}")
+    return found[0] if found else None
+
+
+#: Split-merge moves per iteration for exchangeable priors (CRP, Pitman-Yor).
+SPLIT_MERGE_MOVES = 5
+
+
+def read_model(
+    model,
+    model_args,
+    model_kwargs,
+    *,
+    with_data: bool = True,
+    split_merge_moves: int = SPLIT_MERGE_MOVES,
+) -> CollapsedProblem:
+    """Read the collapsed problem of ``model`` from its trace (concrete, even under ``pmap``).
+
+    ``with_data=False`` skips the arrays that only ``init`` needs (the kernel's ``sample``
+    reads the static spec alone).
+    """
+    with jax.ensure_compile_time_eval():
+        return _read_model(model, model_args, model_kwargs, with_data, split_merge_moves)
+
+
+def _read_model(
+    model, model_args, model_kwargs, with_data=True, split_merge_moves=SPLIT_MERGE_MOVES
+) -> CollapsedProblem:
+    tr = trace_model(model, model_args, model_kwargs)
+    tag = _component_tag(tr)
+    if tag is None:
+        raise ValueError(
+            f"model: {getattr(model, '__name__', model)!r} declares no site that a behaviorzoo "
+            f"kernel can sample (expected a site marked infer={{'collapsed': ...}} with one of "
+            f"{sorted(COMPONENT_READERS)})"
+        )
+    comp = COMPONENT_READERS[tag](model, model_args, model_kwargs, tr, with_data)
+    psite = comp["partition_site"]
+    if psite is None or psite not in tr:
+        raise ValueError(f"model: the collapsed site names no partition site (got {psite!r})")
+    prior = tr[psite]["fn"]
+    if not part.is_partition_prior(prior):
+        raise ValueError(
+            f"model: the distribution at site {psite!r} ({type(prior).__name__}) does not "
+            "implement the partition prior protocol (behaviorzoo.inference.samplers.partition."
+            "PartitionPriorProtocol)"
+        )
+    dtype = comp["default_param"][1].dtype
+    params = {}
+    for k, v in prior.sampler_params().items():
+        if isinstance(v, dist.Distribution):
+            raise ValueError(
+                f"model: the prior at site {psite!r} has a prior on {k!r} that the model did "
+                "not sample; call priors.sample_parameters(site, prior) before numpyro.sample"
+            )
+        params[k] = jnp.asarray(v, dtype)
+    hyper_names, hyper_priors, comp_param = [], [], None
+    for name, site in tr.items():
+        target = site["infer"].get(HYPER) if site["type"] == "sample" else None
+        if target is None or site["is_observed"]:
+            continue
+        owner, param = target.get("site"), target.get("param", name)
+        if owner == psite:
+            if param not in params:
+                raise ValueError(
+                    f"model: site {name!r} is a parameter {param!r} of the prior at {psite!r}, "
+                    f"which has the parameters {sorted(params)}"
+                )
+            params.pop(param)
+        elif owner in comp["sites"]:
+            if comp_param is not None:
+                raise ValueError(
+                    f"model: two parameter sites of the likelihood: {comp_param}, {name}"
+                )
+            comp_param = name
+        else:
+            raise ValueError(f"model: site {name!r} is a parameter of unknown site {owner!r}")
+        params[name] = jnp.asarray(site["value"], dtype)
+        hyper_names.append(name)
+        hyper_priors.append(site["fn"])
+    prior_params = tuple(
+        k for k in params if k not in (comp_param,) and k in prior.sampler_params()
+    )
+    comp_data, constant, extra_info = comp["data"], dict(comp["constant"]), {}
+    if comp_param is not None:
+        comp_data = {**comp_data, **comp.get("data_if_sampled", {})}
+        if "dirichlet_concentration" in constant:  # stored as the base of the sampled α
+            rows = constant["dirichlet_concentration"]
+            constant["dirichlet_concentration"] = jnp.ones_like(rows)
+            extra_info["dirichlet_scale"] = comp_param
+    else:
+        comp_param, value = comp["default_param"]
+        if comp_param in params:
+            raise ValueError(
+                f"model: parameter name {comp_param!r} is used by prior and likelihood"
+            )
+        params[comp_param] = value
+    spec = collapsed.CollapsedSpec(
+        prior=prior,
+        component=comp["make"](comp_param),
+        prior_params=prior_params,
+        hyper_names=tuple(hyper_names),
+        hyper_priors=tuple(hyper_priors),
+        split_merge_moves=int(split_merge_moves),
+    )
+    data = collapsed.CollapsedData(prior.sampler_data() if with_data else None, comp_data)
+    info = {**comp["info"], **extra_info, "partition_site": psite, "prior": prior}
+    info["component_tag"] = tag
+    return CollapsedProblem(spec, data, params, constant, info)
+
+
+# -- the MCMC adapter ------------------------------------------------------------------------------
+class CollapsedMCMCState(NamedTuple):
+    z: dict  # what MCMC collects
+    inner: collapsed.CollapsedState
     num_changed: jax.Array
-    problem: gibbs.ActionProblem
     rng_key: jax.Array
 
+    @property
+    def log_joint(self):
+        return self.inner.log_joint
 
-class _VectorisableKernel(MCMCKernel):
-    """Shared adapter plumbing: batched keys for numpyro's ``"vectorized"`` chain method."""
+    @property
+    def num_tables(self):
+        return jnp.sum(self.inner.partition.table_sizes > 0, -1)
+
+
+def _draws(spec: collapsed.CollapsedSpec, st: collapsed.CollapsedState) -> dict:
+    pst = st.partition
+    out = dict(spec.component.outputs(st.data.component, pst.labels, st.latent, st.table_draws))
+    if spec.sweep != part.SWEEP_FIXED:
+        out["partition"] = part.canonical_labels(pst.labels, spec.num_slots)
+        out["num_tables"] = jnp.sum(pst.table_sizes > 0)
+    if spec.sweep in (part.SWEEP_LINKS, part.SWEEP_LINKS_LOCAL):
+        out["links"] = pst.links
+    out.update({name: st.params[name] for name in spec.hyper_names})
+    return out
+
+
+class CollapsedGibbs(MCMCKernel):
+    """``numpyro.infer.MCMC`` kernel for every collapsed model of the zoo.
+
+    Reads the model's partition prior, collapsed component and parameter priors from its
+    trace at ``init`` and runs :func:`behaviorzoo.inference.samplers.collapsed.step`; see that
+    module for the blocks (``read_model(...).spec.blocks`` lists them for a given model, and
+    ``fit`` stores them in the posterior's ``blocks`` attribute).  Nothing but the model and
+    the number of split-merge moves (for exchangeable priors) is stored on the kernel: a
+    second ``run``, ``pmap`` or ``vmap`` sees only the state.
+
+    Example:
+      >>> # mcmc = MCMC(CollapsedGibbs(ddcrp_model), num_warmup=200, num_samples=1000,
+      >>> #             num_chains=2, chain_method="parallel")
+      >>> # mcmc.run(jax.random.PRNGKey(0), demos, mdp=mdp, extra_fields=("log_joint",))
+      >>> # idata = arviz.from_numpyro(mcmc)
+    """
 
     sample_field = "z"
+
+    def __init__(self, model, *, split_merge_moves: int = SPLIT_MERGE_MOVES):
+        if isinstance(split_merge_moves, bool) or not isinstance(split_merge_moves, int):
+            raise ValueError(
+                f"split_merge_moves: expected an integer >= 0, got {split_merge_moves!r}"
+            )
+        if split_merge_moves < 0:
+            raise ValueError(
+                f"split_merge_moves: expected an integer >= 0, got {split_merge_moves}"
+            )
+        self._model = model
+        self._split_merge_moves = split_merge_moves  # configuration, fixed at construction
 
     @property
     def model(self):
         return self._model
 
-    def _init_chains(self, rng_key, one):
-        # numpyro's "vectorized" chain method passes a batch of keys [C, 2].
-        self._vectorized = jnp.ndim(rng_key) > 1
-        return jax.vmap(one)(rng_key) if self._vectorized else one(rng_key)
-
-    def sample(self, state, model_args, model_kwargs):
-        if getattr(self, "_vectorized", False):
-            return jax.vmap(self._sample_one)(state)
-        return self._sample_one(state)
-
-    def postprocess_fn(self, model_args, model_kwargs):
-        return lambda z: z
-
-
-class CollapsedActionGibbs(_VectorisableKernel):
-    """``numpyro.infer.MCMC`` kernel: collapsed Gibbs over a model's latent actions.
-
-    Example:
-      >>> from numpyro.infer import MCMC
-      >>> # mcmc = MCMC(CollapsedActionGibbs(static_model), num_warmup=100, num_samples=500)
-      >>> # mcmc.run(jax.random.PRNGKey(0), demos, mdp=mdp, extra_fields=("log_joint",))
-    """
-
-    def __init__(self, model):
-        self._model = model
-        self.site_name = "actions"
-
     def init(self, rng_key, num_warmup, init_params, model_args, model_kwargs):
-        problem, info = action_problem(self._model, model_args, model_kwargs)
-        self.site_name = info.site
+        problem = read_model(
+            self._model, model_args, model_kwargs, split_merge_moves=self._split_merge_moves
+        )
+        spec = problem.spec
 
         def one(key):
             k_init, k_next = jax.random.split(key)
-            if init_params is not None and info.site in init_params:
-                actions = jnp.where(problem.latent, init_params[info.site], info.observed_actions)
-            else:
-                actions = gibbs.initial_actions(k_init, problem, info.observed_actions)
-            st = gibbs.init(problem, actions)
-            return CollapsedActionMCMCState(
-                {info.site: st.actions}, st.counts, st.log_joint, jnp.array(0), problem, k_next
-            )
+            st = collapsed.init(spec, k_init, problem.data, problem.params)
+            return CollapsedMCMCState(_draws(spec, st), st, jnp.asarray(0), k_next)
 
-        return self._init_chains(rng_key, one)
+        # numpyro's "vectorized" chain method passes a batch of keys [C, 2].
+        return jax.vmap(one)(rng_key) if jnp.ndim(rng_key) > 1 else one(rng_key)
 
-    def _sample_one(self, state):
-        key, sub = jax.random.split(state.rng_key)
-        (actions,) = state.z.values()
-        inner = gibbs.ActionGibbsState(actions, state.counts, state.log_joint)
-        new, info = gibbs.step(sub, inner, state.problem)
-        return CollapsedActionMCMCState(
-            {self.site_name: new.actions},
-            new.counts,
-            new.log_joint,
-            info.num_changed,
-            state.problem,
-            key,
-        )
+    def sample(self, state, model_args, model_kwargs):
+        # The static spec (which prior, which component, which parameters) is read from the
+        # model again -- the arrays travel in the state -- so the kernel object holds nothing.
+        spec = read_model(
+            self._model,
+            model_args,
+            model_kwargs,
+            with_data=False,
+            split_merge_moves=self._split_merge_moves,
+        ).spec
 
-    def get_diagnostics_str(self, state):
-        return (
-            f"log joint {float(jnp.mean(state.log_joint)):.1f}, "
-            f"changed {float(jnp.mean(state.num_changed)):.0f}"
-        )
+        def one(s):
+            key, sub = jax.random.split(s.rng_key)
+            st, info = collapsed.step(spec, sub, s.inner)
+            return CollapsedMCMCState(_draws(spec, st), st, info.num_changed, key)
 
+        return jax.vmap(one)(state) if jnp.ndim(state.rng_key) > 1 else one(state)
 
-def partition_prior_arrays(fn) -> tuple[str, partition.PartitionPrior, int]:
-    """The sampler kind, the array form and the table capacity of a partition prior.
-
-    Priors are recognised by duck typing on their class name (inference never imports
-    ``models``): ``FiniteDirichletPartition``, ``PottsPartition``,
-    ``ChineseRestaurantProcess`` and ``DistanceDependentCRP``.
-    """
-    name = type(fn).__name__
-    M = fn.num_customers
-    none_idx = jnp.zeros((M, 1), jnp.int32)
-    none_w = jnp.zeros((M, 1))
-    if name == "FiniteDirichletPartition":
-        w = jnp.asarray(fn.concentration / fn.num_clusters)
-        return partition.LABELS_FINITE, partition.PartitionPrior(w, none_idx, none_w), fn.num_slots
-    if name == "PottsPartition":
-        prior = partition.PartitionPrior(jnp.asarray(fn.coupling), fn.neighbours, none_w)
-        return partition.LABELS_POTTS, prior, fn.num_slots
-    if name == "ChineseRestaurantProcess":
-        prior = partition.PartitionPrior(jnp.asarray(fn.concentration), none_idx, none_w)
-        return partition.LABELS_CRP, prior, M
-    if name == "DistanceDependentCRP":
-        finite = np.isfinite(np.asarray(fn.log_weights))
-        if fn.decay.support is not None or 2 * int(finite.sum(1).max()) <= M:
-            idx, w = fn.neighbour_lists()  # sparse: finite support, or most links forbidden
-            # With symmetric lists every in-link of a customer comes from its own candidates,
-            # which allows the local link updates; a one-way pair (e.g. the backward-only links
-            # of a sequential ddCRP) gets its reverse entry with weight 0 (log weight -inf).
-            idx, w = partition.symmetrise_candidates(idx, w)
-            prior = partition.PartitionPrior(jnp.asarray(0.0), jnp.asarray(idx), jnp.asarray(w))
-            return partition.LINKS_DDCRP_LOCAL, prior, M
-        else:
-            prior = partition.PartitionPrior(
-                jnp.asarray(0.0), jnp.tile(jnp.arange(M, dtype=jnp.int32), (M, 1)), fn.log_weights
-            )
-        return partition.LINKS_DDCRP, prior, M
-    raise ValueError(
-        f"model: the partition prior {name} has no sampler; expected FiniteDirichletPartition, "
-        "PottsPartition, ChineseRestaurantProcess or DistanceDependentCRP"
-    )
-
-
-class PartitionMCMCState(NamedTuple):
-    z: dict  # actions, partition (canonical labels), num_tables, links, hyperparameters
-    partition: partition.PartitionState
-    log_joint: jax.Array
-    num_changed: jax.Array
-    num_tables: jax.Array
-    problem: gibbs.ActionProblem
-    prior: partition.PartitionPrior
-    customer: jax.Array
-    rng_key: jax.Array
-
-
-class PartitionActionGibbs(_VectorisableKernel):
-    """``numpyro.infer.MCMC`` kernel: a collapsed partition block and a latent-action block.
-
-    Each iteration: (1) customers' action counts from the current actions; one sweep of the
-    partition sampler of :mod:`behaviorzoo.inference.partition` for the model's prior;
-    (2) one collapsed sweep over the latent actions with each step's policy row set to its
-    customer's table.  The local policies are integrated out throughout.
-    """
-
-    def __init__(self, model):
-        self._model = model
-        self.kind = None
-        self.num_slots = None
-        self.site_names = None
-        self._prior = None
-        self.hypers = {}
-        self._hyper_init = {}
-
-    def prepare(self, model_args, model_kwargs) -> None:
-        """Read the partition prior from the model's trace, outside any JAX transformation.
-
-        Sparse candidate lists have data-dependent sizes, so they are built here with NumPy
-        once; ``init`` (which numpyro may call under ``pmap``) then only reuses them.
-        """
-        tr = trace_model(self._model, model_args, model_kwargs)
-        _, info = action_problem(self._model, model_args, model_kwargs)
-        fn = tr[info.partition]["fn"]
-        kind, prior, num_slots = partition_prior_arrays(fn)
-        self.kind, self.num_slots = kind, num_slots
-        self.site_names = (info.site, info.partition)
-        self.num_customers = fn.num_customers
-        self.prior_spec = {"prior": type(fn).__name__}
-        if kind in (partition.LINKS_DDCRP, partition.LINKS_DDCRP_LOCAL):
-            self.prior_spec.update(decay=fn.decay.spec(), self_weight=fn.self_weight)
-        elif kind in (partition.LABELS_CRP, partition.LABELS_FINITE):
-            self.prior_spec.update(concentration=fn.concentration, num_slots=num_slots)
-        self._prior = jax.tree.map(np.asarray, prior)
-        # Latent hyperparameters (sites marked infer={"hyper": name}) and their priors.
-        self.hypers = {
-            name: site["fn"]
-            for name, site in tr.items()
-            if site["type"] == "sample" and site["infer"].get("hyper") and not site["is_observed"]
-        }
-        unknown = set(self.hypers) - {"alpha", "self_weight"}
-        if unknown or (
-            "self_weight" in self.hypers
-            and kind not in (partition.LINKS_DDCRP, partition.LINKS_DDCRP_LOCAL)
-        ):
-            raise ValueError(f"model: no sampler for the hyperparameters {sorted(self.hypers)}")
-        self._hyper_init = {name: float(tr[name]["value"]) for name in self.hypers}
-
-    def _setup(self, model_args, model_kwargs):
-        if getattr(self, "_prior", None) is None:
-            self.prepare(model_args, model_kwargs)
-        problem, info = action_problem(self._model, model_args, model_kwargs)
-        prior = jax.tree.map(jnp.asarray, self._prior)
-        return problem, info, prior, problem.concentration
-
-    def _evidence(self, problem):
-        return partition.dirichlet_multinomial_evidence(problem.concentration[0])
-
-    def _customer_stats(self, problem, customer, actions):
-        A = problem.concentration.shape[1]
-        onehot = jax.nn.one_hot(actions, A, dtype=problem.concentration.dtype)
-        return jax.ops.segment_sum(onehot * problem.counted[:, None], customer, self.num_customers)
-
-    def _output(self, pst, actions, hypers):
-        out = {
-            self.site_names[0]: actions,
-            "partition": partition.canonical_labels(pst.labels, self.num_slots),
-            "num_tables": jnp.sum(pst.table_sizes > 0),
-            **hypers,
-        }
-        if self.kind in (partition.LINKS_DDCRP, partition.LINKS_DDCRP_LOCAL):
-            out["links"] = pst.links
-        return out
-
-    def _with_hypers(self, problem, prior, hypers):
-        """The problem and prior arrays at the current values of sampled hyperparameters."""
-        if "alpha" in hypers:
-            conc = jnp.full_like(problem.concentration, hypers["alpha"])
-            problem = problem._replace(concentration=conc)
-        if "self_weight" in hypers:
-            is_self = prior.candidates == jnp.arange(prior.candidates.shape[0])[:, None]
-            lw = jnp.where(is_self, jnp.log(hypers["self_weight"]), prior.candidate_log_weights)
-            prior = prior._replace(candidate_log_weights=lw)
-        return problem, prior
-
-    def _update_hypers(self, key, hypers, pst, problem, prior, customer, actions):
-        """Slice-sampling blocks: ``η | links`` and ``α | table action counts``."""
-        new = dict(hypers)
-        k_eta, k_alpha = jax.random.split(key)
-        if "self_weight" in hypers:
-            fn = self.hypers["self_weight"]
-            cand = prior.candidates
-            M = cand.shape[0]
-            is_self = cand == jnp.arange(M)[:, None]
-            others = jnp.where(is_self | (cand < 0), -jnp.inf, prior.candidate_log_weights)
-            log_rest = jax.nn.logsumexp(others, axis=1)
-            num_self = jnp.sum(pst.links == jnp.arange(M))
-
-            def log_eta(eta):
-                return (
-                    fn.log_prob(eta)
-                    + num_self * jnp.log(eta)
-                    - jnp.sum(jnp.logaddexp(jnp.log(eta), log_rest))
-                )
-
-            new["self_weight"] = slice_step_positive(k_eta, hypers["self_weight"], log_eta)
-        if "alpha" in hypers:
-            fn = self.hypers["alpha"]
-            counts = gibbs.action_counts(
-                problem._replace(parent_index=pst.labels[customer]), actions
-            )
-
-            def log_alpha(a):
-                return fn.log_prob(a) + gibbs.log_dirichlet_multinomial(
-                    counts, jnp.full_like(counts, a)
-                )
-
-            new["alpha"] = slice_step_positive(k_alpha, hypers["alpha"], log_alpha)
-        return new
-
-    def _log_joint(self, problem, prior, pst, customer, actions, hypers):
-        problem, prior = self._with_hypers(problem, prior, hypers)
-        aprob = problem._replace(parent_index=pst.labels[customer])
-        lj = gibbs.collapsed_log_joint(aprob, actions) + partition.log_prior(self.kind, pst, prior)
-        for name, value in hypers.items():
-            lj = lj + self.hypers[name].log_prob(value)
-        return lj
-
-    def init(self, rng_key, num_warmup, init_params, model_args, model_kwargs):
-        problem, info, prior, _ = self._setup(model_args, model_kwargs)
-        M, T = self.num_customers, self.num_slots
-
-        def one(key):
-            k_a, k_z, k_next = jax.random.split(key, 3)
-            actions = gibbs.initial_actions(k_a, problem, info.observed_actions)
-            if self.kind == partition.LABELS_FINITE or self.kind == partition.LABELS_POTTS:
-                labels = jax.random.randint(k_z, (M,), 0, T).astype(jnp.int32)
-            else:
-                labels = jnp.arange(M, dtype=jnp.int32)  # every customer alone
-            hypers = {
-                k: jnp.asarray(v, problem.concentration.dtype) for k, v in self._hyper_init.items()
-            }
-            hprob, _ = self._with_hypers(problem, prior, hypers)
-            stats = self._customer_stats(problem, info.customer, actions)
-            pst = partition.init(
-                labels, jnp.arange(M, dtype=jnp.int32), stats, T, self._evidence(hprob)
-            )
-            lj = self._log_joint(problem, prior, pst, info.customer, actions, hypers)
-            return PartitionMCMCState(
-                self._output(pst, actions, hypers),
-                pst,
-                lj,
-                jnp.array(0),
-                jnp.sum(pst.table_sizes > 0),
-                problem,
-                prior,
-                info.customer,
-                k_next,
-            )
-
-        return self._init_chains(rng_key, one)
-
-    def _sample_one(self, state):
-        key, k_z, k_a, k_h = jax.random.split(state.rng_key, 4)
-        hypers = {name: state.z[name] for name in self.hypers}
-        problem, prior = self._with_hypers(state.problem, state.prior, hypers)
-        ev = self._evidence(problem)
-        actions = state.z[self.site_names[0]]
-        stats = self._customer_stats(problem, state.customer, actions)
-        pst = partition.refresh(state.partition, stats, ev)
-        pst, pinfo = partition.step(self.kind, k_z, pst, stats, prior, ev)
-        aprob = problem._replace(parent_index=pst.labels[state.customer])
-        ast, ainfo = gibbs.step(k_a, gibbs.init(aprob, actions), aprob)
-        if hypers:
-            hypers = self._update_hypers(
-                k_h, hypers, pst, problem, prior, state.customer, ast.actions
-            )
-        log_joint = self._log_joint(
-            state.problem, state.prior, pst, state.customer, ast.actions, hypers
-        )
-        return PartitionMCMCState(
-            self._output(pst, ast.actions, hypers),
-            pst,
-            log_joint,
-            ainfo.num_changed,
-            pinfo.num_tables,
-            state.problem,
-            state.prior,
-            state.customer,
-            key,
-        )
+    def postprocess_fn(self, model_args, model_kwargs):
+        return lambda z: z
 
     def get_diagnostics_str(self, state):
         return (
@@ -477,44 +433,49 @@ class PartitionActionGibbs(_VectorisableKernel):
         )
 
 
-def _has_partition(model, model_args, model_kwargs) -> bool:
-    tr = trace_model(model, model_args, model_kwargs)
-    return any(
-        s["type"] == "sample"
-        and s["infer"].get("collapsed") == DIRICHLET_CATEGORICAL
-        and s["infer"].get("partition") is not None
-        for s in tr.values()
-    )
-
-
 def kernel_for(model, model_args, model_kwargs) -> tuple[MCMCKernel, tuple[str, ...]]:
     """The kernel that belongs to ``model`` (read from its trace) and its extra fields."""
-    from .subgoal import SubgoalGibbs, has_subgoal_site
-
-    if has_subgoal_site(trace_model(model, model_args, model_kwargs)):
-        return SubgoalGibbs(model), ("log_joint",)
-    if has_collapsed_actions(model, model_args, model_kwargs):
-        if _has_partition(model, model_args, model_kwargs):
-            return PartitionActionGibbs(model), ("log_joint", "num_changed")
-        return CollapsedActionGibbs(model), ("log_joint", "num_changed")
-    raise ValueError(
-        f"model: {getattr(model, '__name__', model)!r} declares no site that a behaviorzoo "
-        "kernel can sample (expected a latent site marked infer={'collapsed': ...})"
-    )
+    tr = trace_model(model, model_args, model_kwargs)
+    if _component_tag(tr) is None:
+        raise ValueError(
+            f"model: {getattr(model, '__name__', model)!r} declares no site that a behaviorzoo "
+            "kernel can sample (expected a latent site marked infer={'collapsed': ...})"
+        )
+    return CollapsedGibbs(model), ("log_joint", "num_changed")
 
 
-def model_constant_data(kernel: MCMCKernel, model_args, model_kwargs) -> dict[str, Any]:
+def model_constant_data(problem: CollapsedProblem) -> dict[str, Any]:
     """Arrays describing the sampled problem, for ``constant_data`` and predictions."""
-    if hasattr(kernel, "constant_data"):
-        return kernel.constant_data()
-    if isinstance(kernel, CollapsedActionGibbs | PartitionActionGibbs):
-        problem, info = action_problem(kernel.model, model_args, model_kwargs)
-        out = {
-            "customer_index": info.customer,
-            "latent_mask": problem.latent,
-            "counted_mask": problem.counted,
-            "observed_actions": info.observed_actions,
-            "concentration": problem.concentration,
-        }
-        return out
-    raise ValueError(f"kernel: unknown kernel {type(kernel).__name__}")
+    return {k: np.asarray(v) for k, v in problem.constant_data.items()}
+
+
+# Names kept for code written against the earlier, separate kernels.
+CollapsedActionGibbs = PartitionActionGibbs = SubgoalGibbs = CollapsedGibbs
+
+
+class ActionModelInfo(NamedTuple):
+    """What :func:`action_problem` read besides the problem (NumPy-free views of the trace)."""
+
+    site: str
+    observed_actions: jax.Array  # [N] observed values (0 where latent)
+    observed_mask: jax.Array  # [N]
+    customer: jax.Array  # [N] customer of every step
+
+
+def action_problem(model, model_args, model_kwargs):
+    """The latent-action problem of a Dirichlet-categorical model (each step's row is its
+    customer's), for using :mod:`.samplers.actions` on its own."""
+    problem = read_model(model, model_args, model_kwargs)
+    if problem.info["component_tag"] != DIRICHLET_CATEGORICAL:
+        raise ValueError("model: expected a model with Dirichlet-categorical action sites")
+    d, c = problem.data.component, problem.constant_data
+    ap = actions.ActionProblem(
+        d["customer"], d["log_lik"], d["latent"], d["counted"], c["dirichlet_concentration"]
+    )
+    info = ActionModelInfo(
+        problem.info["action_site"],
+        d["observed_actions"],
+        d["counted"] & ~d["latent"],
+        d["customer"],
+    )
+    return ap, info

@@ -13,8 +13,8 @@ from numpyro.infer import MCMC
 
 from behaviorzoo.datasets.core import MDP, Trajectories
 
-from . import diagnostics, gibbs
-from .mcmc import kernel_for, model_constant_data
+from .mcmc import COLLAPSED_SUBGOAL, kernel_for, model_constant_data, read_model
+from .samplers import actions as gibbs
 
 
 def _positive_int(name: str, value, minimum: int = 1) -> int:
@@ -93,8 +93,6 @@ def fit(
         )
     args = (data,)
     kernel, extra_fields = kernel_for(model, args, model_kwargs)
-    if hasattr(kernel, "prepare"):
-        kernel.prepare(args, model_kwargs)  # static set-up, before MCMC may pmap the chains
     mcmc = MCMC(
         kernel,
         num_warmup=num_warmup,
@@ -108,23 +106,28 @@ def fit(
     posterior = {k: np.asarray(v) for k, v in mcmc.get_samples(group_by_chain=True).items()}
     extras = mcmc.get_extra_fields(group_by_chain=True)
     sample_stats = {k: np.asarray(v) for k, v in extras.items()}
-    constant = {
-        k: np.asarray(v) for k, v in model_constant_data(kernel, args, model_kwargs).items()
-    }
+    problem = read_model(model, args, model_kwargs)  # the same problem the kernel read
+    constant = model_constant_data(problem)
     predictive = None
-    if hasattr(kernel, "predictions"):
-        predictive = kernel.predictions(posterior)  # Rao-Blackwellised, over all draws
+    spec_dict = problem.info["prior"].spec()
+    if problem.info["component_tag"] == COLLAPSED_SUBGOAL:
+        from .subgoal import predict
+
+        predictive = predict(problem, posterior)  # Rao-Blackwellised, over all draws
+        infer = problem.info["subgoal_infer"]
+        spec_dict.update({k: infer.get(k) for k in ("likelihood", "q", "discount")})
+        sample_stats.pop("num_changed", None)
     else:
         # Label-invariant per-draw summary for convergence checks.
+        scale = _alpha_draws(posterior, problem.info, posterior["actions"][..., 0].size)
         posterior["policy_entropy"] = np.asarray(
-            _draw_statistics(posterior["actions"], constant, posterior.get("partition"))["entropy"]
+            _draw_statistics(posterior["actions"], constant, posterior.get("partition"), scale)[
+                "entropy"
+            ]
         )
-    if hasattr(kernel, "prior_spec"):
-        import json
+    import json
 
-        attrs_spec = json.dumps(kernel.prior_spec, default=_plain)
-    else:
-        attrs_spec = "{}"
+    attrs_spec = json.dumps(spec_dict, default=_plain)
     if data.is_continuous:
         flat = np.asarray(data.states).reshape(-1, data.states.shape[-1])
         counted = np.asarray(constant["counted_mask"])
@@ -143,14 +146,18 @@ def fit(
     attrs = {
         "model": getattr(model, "__name__", str(model)),
         "kernel": type(kernel).__name__,
+        "blocks": ", ".join(problem.spec.blocks),
         "seed": int(seed),
         "num_warmup": num_warmup,
         "thinning": thinning,
         "prior_spec": attrs_spec,
+        "dirichlet_scale": problem.info.get("dirichlet_scale", ""),
         "model_kwargs": repr(
             {k: v for k, v in model_kwargs.items() if isinstance(v, int | float | str)}
         ),
     }
+    from . import diagnostics  # ArviZ is loaded only here
+
     return diagnostics.to_inference_data(
         posterior=posterior,
         sample_stats=sample_stats,
@@ -177,26 +184,39 @@ def _observed_data(data: Trajectories) -> dict[str, np.ndarray]:
 def _problem_from_constants(constant) -> gibbs.ActionProblem:
     c = {
         k: jnp.asarray(np.asarray(constant[k]))
-        for k in ("customer_index", "latent_mask", "counted_mask", "concentration")
+        for k in ("customer_index", "latent_mask", "counted_mask", "dirichlet_concentration")
     }
-    log_lik = jnp.zeros((c["customer_index"].shape[0], c["concentration"].shape[1]))
+    conc = c["dirichlet_concentration"]
+    log_lik = jnp.zeros((c["customer_index"].shape[0], conc.shape[1]))
     return gibbs.ActionProblem(
-        c["customer_index"], log_lik, c["latent_mask"], c["counted_mask"], c["concentration"]
+        c["customer_index"], log_lik, c["latent_mask"], c["counted_mask"], conc
     )
 
 
-def _draw_statistics(actions: np.ndarray, constant, partition=None) -> dict[str, jax.Array]:
+def _alpha_draws(posterior, attrs, num_draws):
+    """Per-draw scale of the Dirichlet concentration: the sampled α, or ones."""
+    name = attrs.get("dirichlet_scale", "")
+    if name and name in posterior:
+        return jnp.asarray(np.asarray(posterior[name]).reshape(-1))
+    return jnp.ones(num_draws)
+
+
+def _draw_statistics(
+    actions: np.ndarray, constant, partition=None, scale=None
+) -> dict[str, jax.Array]:
     """Per-draw mean policy entropy and moments of every customer's policy over draws.
 
     For each draw (actions ``a`` and, for partition models, tables ``z``),
     ``θ_k | a, z ~ Dir(α + φ_k)`` for every table ``k``; a customer's policy is its table's.
     The predictive mean averages ``E[θ_{z(i)} | a, z]`` over draws and the posterior variance
     follows from the law of total variance, ``Var θ = E[Var(θ | a, z)] + Var(E[θ | a, z])``.
-    Without a partition every customer is its own row.
+    Without a partition every customer is its own row.  ``scale [draws]`` multiplies the
+    concentration per draw (a sampled α; the stored concentration is then its base).
     """
     problem = _problem_from_constants(constant)
     lead = actions.shape[:-1]
     flat = jnp.asarray(actions.reshape((-1, actions.shape[-1])), jnp.int32)
+    scale = jnp.ones(flat.shape[0]) if scale is None else jnp.asarray(scale)
     customer = problem.parent_index
     num_rows = problem.concentration.shape[0]
     if partition is None:
@@ -209,9 +229,9 @@ def _draw_statistics(actions: np.ndarray, constant, partition=None) -> dict[str,
 
     def body(carry, inp):
         s1, s2, var = carry
-        a, z = inp
+        a, z, c = inp
         counts = gibbs.action_counts(problem._replace(parent_index=z[customer]), a)
-        post = counts + problem.concentration
+        post = counts + c * problem.concentration
         total = jnp.sum(post, -1, keepdims=True)
         mean_rows = post / total
         mean = mean_rows[z]  # [customers, A]
@@ -221,7 +241,7 @@ def _draw_statistics(actions: np.ndarray, constant, partition=None) -> dict[str,
         return (s1 + mean, s2 + mean**2, var + dir_var), ent
 
     zeros = jnp.zeros((num_customers, problem.concentration.shape[1]), problem.concentration.dtype)
-    (s1, s2, var), ent = lax.scan(body, (zeros, zeros, zeros), (flat, z_flat))
+    (s1, s2, var), ent = lax.scan(body, (zeros, zeros, zeros), (flat, z_flat, scale))
     n = flat.shape[0]
     mean = s1 / n
     total_var = var / n + jnp.maximum(s2 / n - mean**2, 0.0)
@@ -265,7 +285,9 @@ def predictive_policy(idata, *, query_points=None, trajectory=None, return_sd: b
     partition = _partition_draws(idata)
     if query_points is not None:
         return _query_policy(idata, np.asarray(query_points), return_sd)
-    stats = _draw_statistics(idata.posterior["actions"].values, cd, partition)
+    acts = idata.posterior["actions"].values
+    scale = _alpha_draws(idata.posterior, idata.posterior.attrs, acts[..., 0].size)
+    stats = _draw_statistics(acts, cd, partition, scale)
     mean = np.asarray(stats["mean"])
     return (mean, np.asarray(stats["sd"])) if return_sd else mean
 
@@ -347,9 +369,9 @@ def _query_policy(idata, query_points, return_sd):
 
     def body(carry, inp):
         s1, s2 = carry
-        a, z = inp
+        a, z, c = inp
         counts = gibbs.action_counts(problem._replace(parent_index=z[problem.parent_index]), a)
-        post = counts + problem.concentration
+        post = counts + c * problem.concentration
         rows = post / post.sum(-1, keepdims=True)  # [T, A]
         if kind == "DistanceDependentCRP":
             wj = jnp.asarray(w)
@@ -364,7 +386,8 @@ def _query_policy(idata, query_points, return_sd):
         return (s1 + pred, s2 + pred**2), None
 
     zeros = jnp.zeros((Q, A))
-    (s1, s2), _ = lax.scan(body, (zeros, zeros), (flat_a, flat_z))
+    scale = _alpha_draws(idata.posterior, idata.posterior.attrs, flat_a.shape[0])
+    (s1, s2), _ = lax.scan(body, (zeros, zeros), (flat_a, flat_z, scale))
     n = flat_a.shape[0]
     mean = np.asarray(s1 / n)
     sd = np.sqrt(np.maximum(np.asarray(s2 / n) - mean**2, 0.0))

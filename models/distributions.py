@@ -4,10 +4,29 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from numpyro.distributions import Distribution, constraints
 from numpyro.distributions.util import promote_shapes
 
 from behaviorzoo.datasets.core import MDP
+from behaviorzoo.inference.samplers.components import subgoal_log_lik
+
+
+class InferArray:
+    """An array a model states in a site's ``infer`` dict (e.g. every step's customer).
+
+    NumPyro treats ``infer`` as static pytree metadata (``arviz.from_numpyro`` traces the model
+    with ``jax.eval_shape``), which must be hashable and never holds arrays; this box compares
+    by identity and gives the array back through ``numpy.asarray`` / ``jnp.asarray``.
+    """
+
+    __slots__ = ("value",)
+
+    def __init__(self, value):
+        self.value = value
+
+    def __array__(self, dtype=None, copy=None):
+        return np.asarray(self.value, dtype=dtype)
 
 
 class TransitionDistribution(Distribution):
@@ -79,8 +98,7 @@ class SubgoalPolicy(Distribution):
     def goal_log_prob(self, value, beta=None) -> jax.Array:
         """``log p(a_n | s_n, g)`` for every step and every candidate: ``[N, G]``."""
         beta = self.beta if beta is None else beta
-        per_goal = jax.nn.log_softmax(beta * self.scores[:, self.state], axis=-1)  # [G, N, A]
-        return jnp.take_along_axis(per_goal, jnp.asarray(value)[None, :, None], -1)[..., 0].T
+        return subgoal_log_lik(self.scores, beta, self.state, value)
 
     def policy(self, beta=None) -> jax.Array:
         """``p(a | s, g)`` for every candidate and state: ``[G, S, A]``."""

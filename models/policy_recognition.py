@@ -25,7 +25,8 @@ import numpyro.distributions as dist
 
 from behaviorzoo.datasets.core import MDP, MISSING_ACTION, Trajectories, _is_concrete
 
-from .distributions import TransitionDistribution
+from . import priors
+from .distributions import InferArray, TransitionDistribution
 
 COLLAPSED_DIRICHLET_CATEGORICAL = "dirichlet-categorical"
 
@@ -78,27 +79,8 @@ def demo_steps(demos: Trajectories) -> Steps:
     )
 
 
-HYPER = "hyper"
-
-
-def _hyper(name: str, value):
-    """A fixed hyperparameter, or a latent one if ``value`` is a (positive) Distribution."""
-    if isinstance(value, dist.Distribution):
-        return numpyro.sample(name, value, infer={HYPER: name})
-    return value
-
-
-def _check_hyper(name: str, value) -> bool:
-    if isinstance(value, dist.Distribution):
-        if value.batch_shape != () or value.event_shape != ():
-            raise ValueError(f"{name}: expected a scalar prior distribution, got {value}")
-        if value.support is not dist.constraints.positive:
-            raise ValueError(
-                f"{name}: expected a prior on (0, inf) such as dist.Gamma(1, 1), got support "
-                f"{value.support}"
-            )
-        return True
-    return False
+def _check_alpha(alpha) -> bool:
+    return priors.check_parameter_prior("alpha", alpha)
 
 
 def _check_inputs(demos, mdp, alpha) -> None:
@@ -109,7 +91,7 @@ def _check_inputs(demos, mdp, alpha) -> None:
             f"mdp: expected a finite MDP (behaviorzoo.datasets.MDP), got {type(mdp).__name__}"
         )
     demos.validate_for(mdp)
-    if _check_hyper("alpha", alpha):
+    if _check_alpha(alpha):
         return
     a = jnp.asarray(alpha)
     if a.ndim > 1 or (a.ndim == 1 and a.shape[0] != mdp.num_actions):
@@ -131,7 +113,7 @@ def _action_sites(
     infer = {
         "collapsed": COLLAPSED_DIRICHLET_CATEGORICAL,
         "parent": parent,
-        "customer": jnp.asarray(customer, jnp.int32),
+        "customer": InferArray(jnp.asarray(customer, jnp.int32)),
     }
     if partition is not None:
         infer["partition"] = partition
@@ -147,18 +129,71 @@ def _action_sites(
     return jnp.where(steps.observed, steps.observed_action, latent)
 
 
+def _link_valued(prior) -> bool:
+    return bool(getattr(prior, "link_valued", False))
+
+
+def _check_prior(prior, num_customers: int, what: str):
+    if not priors.is_partition_prior(prior):
+        raise ValueError(
+            "prior: expected a partition prior (e.g. priors.ChineseRestaurantProcess, "
+            "priors.DistanceDependentCRP, or an object implementing "
+            f"priors.PartitionPriorProtocol), got {type(prior).__name__}"
+        )
+    if prior.num_customers != num_customers:
+        raise ValueError(
+            f"prior: expected a prior over the {num_customers} {what}, got one over "
+            f"{prior.num_customers} customers"
+        )
+
+
+def partition_model(demos: Trajectories, *, mdp, prior, alpha=1.0):
+    """Policy recognition with any partition prior over the customers (thesis ch. 4-5).
+
+    ``c ~ prior`` (cluster labels, CRP tables or ddCRP links); a Dirichlet policy
+    ``θ_k ~ Dir(α)`` per table; ``a_t ~ Cat(θ_{z(s_t)})``; ``s_{t+1} ~ T(· | s_t, a_t)``.  The
+    learned partition is the state representation.  On a finite MDP the customers are the
+    ``S`` states (visited or not); on a continuous space (``mdp`` a ``GaussianMotion``) they
+    are the data points with an observed successor, in (trajectory, t) order.
+
+    Args:
+      demos: :class:`~behaviorzoo.datasets.Trajectories`; actions may be absent (latent),
+        observed, or partly missing (``MISSING_ACTION``).
+      mdp: the known transition model (finite :class:`MDP` or ``GaussianMotion``).
+      prior: any partition prior over the customers: ``priors.FiniteDirichletPartition``,
+        ``PottsPartition``, ``ChineseRestaurantProcess``, ``PitmanYorProcess``,
+        ``DistanceDependentCRP``, ``SingletonPartition`` or your own object implementing
+        ``priors.PartitionPriorProtocol``.  Its scalar parameters may be distributions
+        (sampled by slice steps).  On a continuous space, also a callable
+        ``prior(num_customers, points [M, d])`` returning one.
+      alpha: Dirichlet concentration ``α > 0`` (scalar or ``[A]``), or a prior on it.
+
+    Example:
+      >>> from behaviorzoo.datasets import gridworld, Trajectories
+      >>> from behaviorzoo.models import priors
+      >>> mdp = gridworld(2, 2)
+      >>> demos = Trajectories(states=[[0, 1, 3]])
+      >>> prior = priors.PitmanYorProcess(mdp.num_states, concentration=1.0, discount=0.3)
+      >>> # idata = fit(partition_model, demos, mdp=mdp, prior=prior)
+    """
+    if _is_continuous(mdp):
+        make = prior if callable(prior) and not priors.is_partition_prior(prior) else None
+        _continuous_partition_model(
+            demos, mdp, alpha, make or (lambda M, points: prior), with_points=True
+        )
+        return
+    _check_inputs(demos, mdp, alpha)
+    _check_prior(prior, mdp.num_states, "states")
+    _finite_policy_model(demos, mdp, alpha, prior)
+
+
 def static_model(demos: Trajectories, *, mdp: MDP, alpha=1.0):
     """The static model (thesis ch. 4.1): an independent Dirichlet policy at every state.
 
     ``θ_s ~ Dir(α 1_A)`` for each state ``s``; ``a_t ~ Cat(θ_{s_t})``;
-    ``s_{t+1} ~ T(· | s_t, a_t)``.  At unvisited states the posterior predictive stays
+    ``s_{t+1} ~ T(· | s_t, a_t)`` -- :func:`partition_model` with every state at its own
+    table (``priors.SingletonPartition``).  At unvisited states the posterior predictive stays
     uniform: the static model does not generalise across states.
-
-    Args:
-      demos: finite-state :class:`~behaviorzoo.datasets.Trajectories`; actions may be absent
-        (latent), observed, or partly missing (``MISSING_ACTION``).
-      mdp: the known transition model.
-      alpha: Dirichlet concentration ``α > 0`` (scalar, or ``[A]``).
 
     Example:
       >>> import jax
@@ -170,34 +205,18 @@ def static_model(demos: Trajectories, *, mdp: MDP, alpha=1.0):
       >>> tr["policy"]["value"].shape
       (4, 4)
     """
-    if isinstance(alpha, dist.Distribution):
-        raise ValueError("alpha: the static model takes a fixed concentration (a number > 0)")
     _check_inputs(demos, mdp, alpha)
-    S, A = mdp.num_states, mdp.num_actions
-    steps = demo_steps(demos)
-    concentration = jnp.broadcast_to(jnp.asarray(alpha, mdp.initial.dtype), (S, A))
-    with numpyro.plate("states", S):
-        policy = numpyro.sample("policy", dist.Dirichlet(concentration))
-    with numpyro.plate("steps", steps.state.shape[0]):
-        action = _action_sites(policy[steps.state], steps, "policy", steps.state)
-        numpyro.sample(
-            "next_state",
-            TransitionDistribution(mdp, steps.state, action).mask(steps.has_next),
-            obs=steps.next_state,
-        )
+    _finite_policy_model(demos, mdp, alpha, priors.SingletonPartition(mdp.num_states))
 
 
-def _finite_policy_model(demos, mdp, alpha, prior, site: str, labels_fn):
-    """Shared story of the finite-state partition models.
-
-    ``c ~ prior`` (labels, or ddCRP links turned into labels by ``labels_fn``); a Dirichlet
-    policy per table; every state's actions follow its table's policy.
-    """
+def _finite_policy_model(demos, mdp, alpha, prior):
+    """The story on a finite MDP: partition of the states, a Dirichlet policy per table."""
     A = mdp.num_actions
     steps = demo_steps(demos)
-    alpha = _hyper("alpha", alpha)
-    value = numpyro.sample(site, prior)
-    labels = labels_fn(value)
+    site = "links" if _link_valued(prior) else "partition"
+    alpha = priors.sample_parameter("alpha", alpha, site="policy")
+    prior = priors.sample_parameters(site, prior)
+    labels = prior.table_labels(numpyro.sample(site, prior))
     concentration = jnp.broadcast_to(jnp.asarray(alpha, mdp.initial.dtype), (prior.num_slots, A))
     with numpyro.plate("tables", prior.num_slots):
         policy = numpyro.sample("policy", dist.Dirichlet(concentration))
@@ -217,81 +236,72 @@ def clustering_model(
     mdp: MDP,
     num_clusters: int,
     alpha=1.0,
-    concentration: float = 1.0,
+    concentration=1.0,
     partition_prior=None,
 ):
     """Policy recognition by clustering states (thesis ch. 4.2).
 
-    ``z ~ partition_prior`` over the states (default: a finite mixture with weights
-    ``Dir(γ/K)``, ``γ = concentration``, integrated out); ``θ_k ~ Dir(α)`` per cluster;
-    ``a_t ~ Cat(θ_{z(s_t)})``.  The learned partition is the state representation.
-
-    Args:
-      num_clusters: ``K >= 1``.
-      partition_prior: a ``priors.FiniteDirichletPartition`` or ``priors.PottsPartition``
-        over the ``S`` states with ``K`` clusters (e.g. Potts on the grid graph,
-        ``priors.PottsPartition(K, J, priors.grid_neighbours(mdp.coords))``).
+    :func:`partition_model` with ``priors.FiniteDirichletPartition(S, num_clusters,
+    concentration)`` (weights ``Dir(γ/K)`` integrated out), or ``partition_prior`` (e.g. a
+    ``priors.PottsPartition`` on the grid graph) over the ``S`` states with ``K`` clusters.
     """
-    from behaviorzoo.datasets.environments import GaussianMotion
-
-    from . import priors
-
-    if isinstance(mdp, GaussianMotion):
+    if _is_continuous(mdp):
         if partition_prior is not None:
             raise ValueError(
                 "partition_prior: only the default prior is supported on a continuous space"
             )
-        _continuous_partition_model(
+        return partition_model(
             demos,
-            mdp,
-            alpha,
-            lambda M: priors.FiniteDirichletPartition(M, num_clusters, concentration),
-            "partition",
-            lambda z: z,
+            mdp=mdp,
+            alpha=alpha,
+            prior=lambda M, _: priors.FiniteDirichletPartition(M, num_clusters, concentration),
         )
-        return
-    _check_inputs(demos, mdp, alpha)
     if partition_prior is None:
         partition_prior = priors.FiniteDirichletPartition(
             mdp.num_states, num_clusters, concentration
         )
-    if not isinstance(partition_prior, priors.FiniteDirichletPartition | priors.PottsPartition):
+    if (
+        not priors.is_partition_prior(partition_prior)
+        or partition_prior.sampler_sweep() != priors.SWEEP_LABELS
+    ):
         raise ValueError(
-            "partition_prior: expected priors.FiniteDirichletPartition or priors.PottsPartition, "
-            f"got {type(partition_prior).__name__}"
+            "partition_prior: expected a cluster-label prior such as priors.PottsPartition, got "
+            f"{type(partition_prior).__name__} (use partition_model for any prior)"
         )
     if partition_prior.num_customers != mdp.num_states or partition_prior.num_slots != num_clusters:
         raise ValueError(
             f"partition_prior: expected {mdp.num_states} customers and {num_clusters} clusters, "
             f"got {partition_prior.num_customers} and {partition_prior.num_slots}"
         )
-    _finite_policy_model(demos, mdp, alpha, partition_prior, "partition", lambda z: z)
+    return partition_model(demos, mdp=mdp, alpha=alpha, prior=partition_prior)
 
 
-def dpmm_model(demos: Trajectories, *, mdp: MDP, alpha=1.0, concentration: float = 1.0):
+def dpmm_model(demos: Trajectories, *, mdp: MDP, alpha=1.0, concentration=1.0):
     """Dirichlet-process mixture of local policies (thesis ch. 5.1).
 
-    ``z ~ CRP(η)`` over the states (``η = concentration``), ``θ_k ~ Dir(α)`` per table: it
+    :func:`partition_model` with ``priors.ChineseRestaurantProcess(S, concentration)``: it
     learns how many local policies there are, but the CRP is exchangeable, so at unvisited
     states the prediction is the same global mixture everywhere.
     """
+    if _is_continuous(mdp):
+        prior = lambda M, _: priors.ChineseRestaurantProcess(M, concentration)  # noqa: E731
+    else:
+        prior = priors.ChineseRestaurantProcess(_num_states(mdp), concentration)
+    return partition_model(demos, mdp=mdp, alpha=alpha, prior=prior)
+
+
+def _is_continuous(mdp) -> bool:
     from behaviorzoo.datasets.environments import GaussianMotion
 
-    from . import priors
+    return isinstance(mdp, GaussianMotion)
 
-    if isinstance(mdp, GaussianMotion):
-        _continuous_partition_model(
-            demos,
-            mdp,
-            alpha,
-            lambda M: priors.ChineseRestaurantProcess(M, concentration),
-            "partition",
-            lambda z: z,
+
+def _num_states(mdp) -> int:
+    if not isinstance(mdp, MDP):
+        raise ValueError(
+            f"mdp: expected a finite MDP (behaviorzoo.datasets.MDP), got {type(mdp).__name__}"
         )
-        return
-    _check_inputs(demos, mdp, alpha)
-    prior = priors.ChineseRestaurantProcess(mdp.num_states, concentration)
-    _finite_policy_model(demos, mdp, alpha, prior, "partition", lambda z: z)
+    return mdp.num_states
 
 
 def ddcrp_model(
@@ -299,51 +309,41 @@ def ddcrp_model(
     *,
     mdp,
     alpha=1.0,
-    self_weight: float = 1.0,
+    self_weight=1.0,
     decay=None,
     distances=None,
 ):
     """Policy recognition with the distance-dependent CRP (thesis ch. 5.2).
 
-    Customer ``i`` links to ``j`` with probability ``∝ f(d_ij)`` (``∝ η`` to itself); tables
-    are the connected components of the links; ``θ_k ~ Dir(α)`` per table.  On a finite MDP
-    the customers are *all* states (visited or not: their links carry information to
-    unvisited states); on a continuous space (``mdp`` a ``GaussianMotion``) they are the data
-    points with an observed successor, in (trajectory, t) order.
+    :func:`partition_model` with ``priors.DistanceDependentCRP(self_weight, decay,
+    distances)``: customer ``i`` links to ``j`` with probability ``∝ f(d_ij)`` (``∝ η`` to
+    itself); tables are the connected components of the links.
 
     Args:
-      alpha: Dirichlet concentration of the local policies, or a prior on it (e.g.
-        ``dist.Gamma(1, 1)``): it is then sampled by a slice-sampling block.
-      self_weight: ``η > 0``, or a prior on it (sampled by its own slice-sampling block).
+      alpha: Dirichlet concentration of the local policies, or a prior on it.
+      self_weight: ``η > 0``, or a prior on it (e.g. ``dist.Gamma(1, 1)``).
       decay: ``priors.ExponentialDecay(scale)`` (default scale 1.5 state spacings),
-        ``priors.WindowDecay(width)`` or ``priors.LogisticDecay(midpoint, width)``.
+        ``priors.WindowDecay(width)`` or ``priors.LogisticDecay(midpoint, width)``; a
+        decay's scale may be a prior too.
       distances: ``[M, M]`` customer distances (default: Euclidean on ``mdp.coords``, or on
         the data points for a continuous space).
     """
-    from behaviorzoo.datasets.environments import GaussianMotion
-
-    from . import priors
-
     decay = priors.ExponentialDecay(1.5) if decay is None else decay
-    if isinstance(mdp, GaussianMotion):
+    if _is_continuous(mdp):
 
         def make_prior(M, points):
             d = priors.euclidean_distances(points) if distances is None else distances
             return priors.DistanceDependentCRP(self_weight, decay, priors.check_distances(d, M))
 
-        _continuous_partition_model(
-            demos, mdp, alpha, make_prior, "links", priors.link_components, with_points=True
-        )
-        return
-    _check_inputs(demos, mdp, alpha)
+        return partition_model(demos, mdp=mdp, alpha=alpha, prior=make_prior)
+    S = _num_states(mdp)
     if distances is None:
         if mdp.coords is None:
             raise ValueError("distances: the MDP has no coords; pass a [S, S] distance matrix")
         distances = priors.euclidean_distances(mdp.coords)
-    distances = priors.check_distances(distances, mdp.num_states)
-    _check_hyper("self_weight", self_weight)
-    prior = priors.DistanceDependentCRP(_hyper("self_weight", self_weight), decay, distances)
-    _finite_policy_model(demos, mdp, alpha, prior, "links", priors.link_components)
+    distances = priors.check_distances(distances, S)
+    prior = priors.DistanceDependentCRP(self_weight, decay, distances)
+    return partition_model(demos, mdp=mdp, alpha=alpha, prior=prior)
 
 
 def continuous_customers(demos: Trajectories) -> tuple[jnp.ndarray, jnp.ndarray]:
@@ -359,7 +359,7 @@ def continuous_customers(demos: Trajectories) -> tuple[jnp.ndarray, jnp.ndarray]
     return jnp.asarray(points, jnp.int32), jnp.asarray(customer)
 
 
-def _continuous_partition_model(demos, env, alpha, make_prior, site, labels_fn, with_points=False):
+def _continuous_partition_model(demos, env, alpha, make_prior, with_points=True):
     """Partition models on a continuous space: the customers are the data points."""
     if not isinstance(demos, Trajectories) or not demos.is_continuous:
         raise ValueError(
@@ -370,9 +370,10 @@ def _continuous_partition_model(demos, env, alpha, make_prior, site, labels_fn, 
         raise ValueError(
             f"demos.states: expected {env.dim}-D points, got {demos.states.shape[2]}-D"
         )
-    a = jnp.asarray(alpha)
-    if _is_concrete(a) and bool(jnp.any(a <= 0)):
-        raise ValueError(f"alpha: expected a Dirichlet concentration > 0, got {alpha}")
+    if not _check_alpha(alpha):
+        a = jnp.asarray(alpha)
+        if _is_concrete(a) and bool(jnp.any(a <= 0)):
+            raise ValueError(f"alpha: expected a Dirichlet concentration > 0, got {alpha}")
     N, T, d = demos.states.shape
     A = env.num_actions
     points, customer = continuous_customers(demos)
@@ -383,9 +384,12 @@ def _continuous_partition_model(demos, env, alpha, make_prior, site, labels_fn, 
     M = int(points.shape[0])
     if M == 0:
         raise ValueError("demos: no step has a successor, so there is nothing to learn from")
-    prior = make_prior(M, flat[points]) if with_points else make_prior(M)
-    value = numpyro.sample(site, prior)
-    labels = labels_fn(value)
+    prior = make_prior(M, flat[points])
+    _check_prior(prior, M, "data points with a successor")
+    site = "links" if _link_valued(prior) else "partition"
+    alpha = priors.sample_parameter("alpha", alpha, site="policy")
+    prior = priors.sample_parameters(site, prior)
+    labels = prior.table_labels(numpyro.sample(site, prior))
     concentration = jnp.broadcast_to(jnp.asarray(alpha, flat.dtype), (prior.num_slots, A))
     with numpyro.plate("tables", prior.num_slots):
         policy = numpyro.sample("policy", dist.Dirichlet(concentration))

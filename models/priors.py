@@ -6,11 +6,21 @@ Every prior here is a distribution over an integer vector with one entry per *cu
   ``z [M]`` in ``{0..K-1}``;
 * :class:`ChineseRestaurantProcess` -- table labels ``z [M]`` (any labelling of the same
   partition has the same probability);
+* :class:`PitmanYorProcess` -- table labels under the two-parameter CRP (built only on the
+  sampler protocol: nothing in ``inference`` knows it);
 * :class:`DistanceDependentCRP` -- customer links ``c [M]``; the tables are the connected
-  components of the link graph (:func:`link_components`).
+  components of the link graph (:func:`link_components`);
+* :class:`SingletonPartition` -- every customer alone (the static model).
 
-The samplers in :mod:`behaviorzoo.inference.partition` read these objects from a model's
-trace, so changing the prior in the model file changes the sampler with it.
+Each implements :class:`~behaviorzoo.inference.samplers.partition.PartitionPriorProtocol`:
+it carries the maths its sampler needs (the conditional weights a customer sees, the log
+prior, the rule for a new customer, its scalar parameters).  The collapsed kernel reads the
+prior object from the model's trace and calls those methods, so a prior of your own -- in your
+own file, implementing the protocol -- is fitted with no change in ``inference``.
+
+Any positive scalar parameter (``concentration``, ``discount``, ``self_weight``, a decay's
+``scale`` ...) may be given as a NumPyro distribution: the model then samples it
+(:func:`sample_parameters`) and the kernel updates it with a slice-sampling block.
 """
 
 from __future__ import annotations
@@ -18,6 +28,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
+import numpyro
 from jax import lax
 from jax.scipy.special import gammaln
 from numpyro.distributions import Distribution, constraints
@@ -31,11 +42,31 @@ from behaviorzoo.inference.decay import (
     _positive,
     decay_from_spec,
 )
-from behaviorzoo.inference.partition import canonical_labels
+from behaviorzoo.inference.samplers import partition as _partition
+from behaviorzoo.inference.samplers.partition import (
+    SWEEP_FIXED,
+    SWEEP_LABELS,
+    SWEEP_LINKS,
+    SWEEP_LINKS_LOCAL,
+    PartitionPriorProtocol,
+    canonical_labels,
+    is_partition_prior,
+)
 
 __all__ = [
     "NO_NEIGHBOUR",
     "ChineseRestaurantProcess",
+    "PartitionPriorProtocol",
+    "SWEEP_FIXED",
+    "SWEEP_LABELS",
+    "SWEEP_LINKS",
+    "SWEEP_LINKS_LOCAL",
+    "is_partition_prior",
+    "PitmanYorProcess",
+    "SingletonPartition",
+    "check_parameter_prior",
+    "sample_parameter",
+    "sample_parameters",
     "Decay",
     "DistanceDependentCRP",
     "ExponentialDecay",
@@ -114,9 +145,74 @@ def num_tables(z: jax.Array, num_slots: int | None = None) -> jax.Array:
     return jnp.sum(jnp.zeros(T, bool).at[z].set(True))
 
 
+# -- parameters that may carry a prior -------------------------------------------------------
+HYPER = "hyper"
+
+
+def check_parameter_prior(name: str, value) -> bool:
+    """True if ``value`` is a valid prior on a positive scalar parameter (else False for a
+    plain value); a distribution of the wrong shape or support is an error naming ``name``."""
+    if not isinstance(value, Distribution):
+        return False
+    if value.batch_shape != () or value.event_shape != ():
+        raise ValueError(f"{name}: expected a scalar prior distribution, got {value}")
+    support = value.support
+    ok = support is constraints.positive
+    if isinstance(support, constraints.interval | constraints.greater_than):
+        ok = float(support.lower_bound) >= 0
+    if not ok:
+        raise ValueError(
+            f"{name}: expected a prior on (0, inf) or on an interval of it, such as "
+            f"dist.Gamma(1, 1), got support {support}"
+        )
+    return True
+
+
+def sample_parameter(name: str, value, *, site: str):
+    """``value`` itself, or -- if it is a distribution -- a sample site ``name`` marked as a
+    parameter of the site ``site`` (``infer={"hyper": {"site": site, "param": name}}``).
+
+    The collapsed kernel slice-samples every such site from its conditional given the rest
+    (the collapsed joint), whatever the parameter is called.
+    """
+    if check_parameter_prior(name, value):
+        return numpyro.sample(name, value, infer={HYPER: {"site": site, "param": name}})
+    return value
+
+
+def sample_parameters(site: str, prior):
+    """Sample every parameter of ``prior`` that was given as a distribution (sites named after
+    the parameters, marked as belonging to ``site``); returns the prior at those values."""
+    params = prior.sampler_params()
+    drawn = {
+        name: sample_parameter(name, value, site=site)
+        for name, value in params.items()
+        if isinstance(value, Distribution)
+    }
+    return prior.with_params(drawn) if drawn else prior
+
+
+def _param(name: str, value):
+    """A positive scalar parameter: a number, a traced value, or a prior on it."""
+    if isinstance(value, Distribution):
+        check_parameter_prior(name, value)
+        return value
+    return _positive(name, value)
+
+
 # -- partition priors ----------------------------------------------------------------------
 class _PartitionPrior(Distribution):
+    """Shared plumbing: a distribution over one vector of ``M`` customers' labels or links.
+
+    Subclasses name their scalar parameters in ``param_names`` (attributes of the same name)
+    and implement the protocol methods; ``log_prob`` is ``partition_log_prob`` itself, so the
+    model's density and the sampler's prior are one formula.
+    """
+
     arg_constraints = {}
+    param_names: tuple[str, ...] = ()
+    #: Values are customer links (ddCRP-type; tables = link components), not table labels.
+    link_valued = False
 
     def __init__(self, num_customers: int):
         if not isinstance(num_customers, int | np.integer) or num_customers < 1:
@@ -129,63 +225,230 @@ class _PartitionPrior(Distribution):
         """Table capacity of the label vector."""
         return self.num_customers
 
+    @constraints.dependent_property(is_discrete=True, event_dim=1)
+    def support(self):
+        return constraints.integer_interval(0, self.num_slots - 1)
 
-class _LabelPrior(_PartitionPrior):
-    """Priors over cluster labels ``z [M]`` in ``{0..K-1}``."""
+    # -- the protocol ---------------------------------------------------------------------
+    def sampler_sweep(self) -> str:
+        return SWEEP_LABELS
+
+    def sampler_params(self) -> dict:
+        return {name: getattr(self, name) for name in self.param_names}
+
+    def with_params(self, params: dict):
+        new = object.__new__(type(self))
+        new.__dict__.update(self.__dict__)
+        new.__dict__.update({k: v for k, v in params.items() if k in self.param_names})
+        return new
+
+    def sampler_data(self):
+        return {}
+
+    def table_labels(self, value):
+        """Table labels ``[M]`` of a value of this prior (labels are their own tables)."""
+        return value
+
+    def spec(self) -> dict:
+        """Plain data describing the prior (stored with a posterior)."""
+        out = {"prior": type(self).__name__, "num_slots": self.num_slots}
+        for k, v in self.sampler_params().items():
+            out[k] = None if isinstance(v, Distribution) else v
+        return out
+
+    def _params_or_error(self):
+        params = self.sampler_params()
+        sampled = [k for k, v in params.items() if isinstance(v, Distribution)]
+        if sampled:
+            raise ValueError(
+                f"{type(self).__name__}: the parameters {sampled} have priors; a model samples "
+                "them first with priors.sample_parameters(site, prior)"
+            )
+        return params
+
+    def _sizes(self, labels):
+        return jnp.zeros(self.num_slots, jnp.result_type(float)).at[labels].add(1.0)
+
+    def log_prob(self, value):
+        value = jnp.asarray(value)
+        params = self._params_or_error()
+        data = self._density_data()
+
+        def one(v):
+            labels = v if self.sampler_sweep() == SWEEP_LABELS else link_components(v)
+            return self.partition_log_prob(data, params, labels, v, self._sizes(labels))
+
+        if value.ndim == 1:
+            return one(value)
+        flat = value.reshape((-1, self.num_customers))
+        return jax.vmap(one)(flat).reshape(value.shape[:-1])
+
+    def _density_data(self):
+        return self.sampler_data()
+
+
+class _ExchangeableLabelPrior(_PartitionPrior):
+    """Label priors whose conditional is their predictive rule (Pólya urns: finite, CRP, PY).
+
+    ``label_log_weights`` is ``predictive_log_weights`` at the sizes without customer ``i``,
+    the new-table weight going to the first empty slot; sampling seats the customers one by one
+    with the same rule.  Subclasses implement ``predictive_log_weights`` and
+    ``partition_log_prob``.
+    """
+
+    @staticmethod
+    def _slot_log_weights(log_w, log_new, sizes):
+        first_empty = jnp.argmin(sizes > 0)
+        return log_w.at[first_empty].set(jnp.logaddexp(log_w[first_empty], log_new))
+
+    def label_log_weights(self, data, params, i, labels, sizes):
+        log_w, log_new = self.predictive_log_weights(params, sizes=sizes)
+        return self._slot_log_weights(log_w, log_new, sizes)
+
+    def sample(self, key, sample_shape=()):
+        params = self._params_or_error()
+        M, T = self.num_customers, self.num_slots
+
+        def one(key):
+            def seat(sizes, k):
+                log_w, log_new = self.predictive_log_weights(params, sizes=sizes)
+                t = jax.random.categorical(k, self._slot_log_weights(log_w, log_new, sizes))
+                return sizes.at[t].add(1.0), t
+
+            return lax.scan(seat, jnp.zeros(T), jax.random.split(key, M))[1].astype(jnp.int32)
+
+        n = int(np.prod(sample_shape)) if sample_shape else 1
+        return jax.vmap(one)(jax.random.split(key, n)).reshape(sample_shape + (M,))
+
+
+def _occupied_log(sizes, offset=0.0):
+    return jnp.where(sizes > 0, jnp.log(jnp.maximum(sizes - offset, 1e-300)), -jnp.inf)
+
+
+class FiniteDirichletPartition(_ExchangeableLabelPrior):
+    """Finite mixture labels: weights ``w ~ Dir(γ/K · 1_K)`` integrated out, ``z_i ~ Cat(w)``.
+
+    ``p(z) = Γ(γ) / Γ(γ + M) · Π_k Γ(m_k + γ/K) / Γ(γ/K)``; collapsed conditional and
+    predictive rule ``p(z_i = k | z_{-i}) ∝ m_k^{-i} + γ/K`` (MODELS.md ch. 4.2).
+    """
+
+    pytree_aux_fields = ("num_customers", "num_clusters", "concentration")
+    param_names = ("concentration",)
+
+    def __init__(self, num_customers: int, num_clusters: int, concentration=1.0):
+        if not isinstance(num_clusters, int | np.integer) or num_clusters < 1:
+            raise ValueError(f"num_clusters: expected an integer >= 1, got {num_clusters!r}")
+        self.num_clusters = int(num_clusters)
+        self.concentration = _param("concentration", concentration)
+        super().__init__(num_customers)
 
     @property
     def num_slots(self):
         return self.num_clusters
 
-    @constraints.dependent_property(is_discrete=True, event_dim=1)
-    def support(self):
-        return constraints.integer_interval(0, self.num_clusters - 1)
+    def predictive_log_weights(self, params, *, sizes=None, distances=None):
+        g = params["concentration"] / self.num_clusters
+        return jnp.log(sizes + g), jnp.asarray(-jnp.inf)  # all K clusters exist already
+
+    def partition_log_prob(self, data, params, labels, links, sizes):
+        K, g, M = self.num_clusters, params["concentration"], self.num_customers
+        return gammaln(g) - gammaln(g + M) + jnp.sum(gammaln(sizes + g / K) - gammaln(g / K))
 
 
-class FiniteDirichletPartition(_LabelPrior):
-    """Finite mixture labels: weights ``w ~ Dir(γ/K · 1_K)`` integrated out, ``z_i ~ Cat(w)``.
+class ChineseRestaurantProcess(_ExchangeableLabelPrior):
+    """``z ~ CRP(η)`` over ``M`` customers (Dirichlet process mixture, MODELS.md ch. 5.1).
 
-    ``p(z) = Γ(γ) / Γ(γ + M) · Π_k Γ(m_k + γ/K) / Γ(γ/K)``; collapsed conditional
-    ``p(z_i = k | z_{-i}) ∝ m_k^{-i} + γ/K`` (MODELS.md ch. 4.2).
+    ``p(partition) = η^K Γ(η) / Γ(η + M) · Π_k Γ(m_k)`` for ``K`` tables of sizes ``m_k``;
+    collapsed conditional and predictive rule: existing table ``∝ m_k``, new table ``∝ η``.
     """
 
-    pytree_aux_fields = ("num_customers", "num_clusters", "concentration")
+    pytree_aux_fields = ("num_customers", "concentration")
+    param_names = ("concentration",)
+    #: The partition's probability depends on the table sizes only (split-merge moves apply).
+    exchangeable = True
 
-    def __init__(self, num_customers: int, num_clusters: int, concentration: float = 1.0):
-        if not isinstance(num_clusters, int | np.integer) or num_clusters < 1:
-            raise ValueError(f"num_clusters: expected an integer >= 1, got {num_clusters!r}")
-        self.num_clusters = int(num_clusters)
-        self.concentration = _positive("concentration", concentration)
+    def __init__(self, num_customers: int, concentration=1.0):
+        self.concentration = _param("concentration", concentration)
         super().__init__(num_customers)
 
-    def sample(self, key, sample_shape=()):
-        k1, k2 = jax.random.split(key)
-        K, g = self.num_clusters, self.concentration
-        w = jax.random.dirichlet(k1, jnp.full(K, g / K), sample_shape)
-        return jax.random.categorical(
-            k2, jnp.log(w)[..., None, :], shape=sample_shape + (self.num_customers,)
+    def predictive_log_weights(self, params, *, sizes=None, distances=None):
+        return _occupied_log(sizes), jnp.log(params["concentration"])
+
+    def partition_log_prob(self, data, params, labels, links, sizes):
+        M, eta = self.num_customers, params["concentration"]
+        occupied = sizes > 0
+        return (
+            jnp.sum(occupied) * jnp.log(eta)
+            + gammaln(eta)
+            - gammaln(eta + M)
+            + jnp.sum(jnp.where(occupied, gammaln(jnp.maximum(sizes, 1)), 0.0))
         )
 
-    def log_prob(self, value):
-        K, g, M = self.num_clusters, self.concentration, self.num_customers
-        m = jnp.sum(jax.nn.one_hot(value, K), axis=-2)
-        return gammaln(g) - gammaln(g + M) + jnp.sum(gammaln(m + g / K) - gammaln(g / K), -1)
+
+class PitmanYorProcess(_ExchangeableLabelPrior):
+    """The two-parameter CRP ``PY(θ, d)`` (Pitman 1995; Pitman & Yor 1997), ``0 <= d < 1``.
+
+    Customer ``M + 1`` joins table ``k`` with probability ``(m_k − d) / (M + θ)`` and opens a
+    new one with ``(θ + d K) / (M + θ)``; the partition has probability
+
+        p = Π_{k=1}^{K−1} (θ + k d) / (θ + 1)_{M−1} · Π_k (1 − d)_{m_k − 1},
+
+    ``(x)_n = Γ(x + n) / Γ(x)``.  ``d = 0`` is the CRP; ``d > 0`` gives power-law table sizes.
+    Built only on the sampler protocol (Neal-3 label updates through
+    ``label_log_weights``): nothing in ``inference`` names it.
+
+    Args:
+      concentration: ``θ > 0`` (or a prior on it).
+      discount: ``d`` in ``[0, 1)`` (or a prior on ``(0, 1)``, e.g. ``dist.Beta(1, 3)``).
+    """
+
+    pytree_aux_fields = ("num_customers", "concentration", "discount")
+    param_names = ("concentration", "discount")
+    exchangeable = True
+
+    def __init__(self, num_customers: int, concentration=1.0, discount=0.5):
+        self.concentration = _param("concentration", concentration)
+        if isinstance(discount, Distribution):
+            check_parameter_prior("discount", discount)
+        elif not isinstance(discount, jax.core.Tracer):
+            d = np.asarray(discount)
+            if d.ndim != 0 or not np.isfinite(d) or not 0 <= d < 1:
+                raise ValueError(f"discount: expected a number in [0, 1), got {discount!r}")
+            discount = float(d)
+        self.discount = discount
+        super().__init__(num_customers)
+
+    def predictive_log_weights(self, params, *, sizes=None, distances=None):
+        theta, d = params["concentration"], params["discount"]
+        num_tables = jnp.sum(sizes > 0)
+        return _occupied_log(sizes, d), jnp.log(theta + d * num_tables)
+
+    def partition_log_prob(self, data, params, labels, links, sizes):
+        M, theta, d = self.num_customers, params["concentration"], params["discount"]
+        occupied = sizes > 0
+        K = jnp.sum(occupied)
+        k = jnp.arange(1, M)
+        new_tables = jnp.sum(jnp.where(k < K, jnp.log(theta + k * d), 0.0))
+        seats = jnp.where(occupied, gammaln(jnp.maximum(sizes, 1) - d) - gammaln(1 - d), 0.0)
+        lp = new_tables - (gammaln(theta + M) - gammaln(theta + 1)) + jnp.sum(seats)
+        return jnp.where((d >= 0) & (d < 1), lp, -jnp.inf)
 
 
-class PottsPartition(_LabelPrior):
+class PottsPartition(_PartitionPrior):
     """Potts / MRF labels on a graph: ``p(z) ∝ exp(J Σ_{(i,j)∈E} 1[z_i = z_j])``.
 
     Args:
       num_clusters: ``K``.
-      coupling: ``J >= 0``.
+      coupling: ``J >= 0`` (a fixed number: the partition function is intractable, so ``J``
+        cannot be sampled exactly).
       neighbours: ``[M, D]`` padded neighbour lists (``NO_NEIGHBOUR`` = -1), symmetric.
 
-    ``log_prob`` is unnormalised (the partition function is intractable in general); it is
-    exact up to a constant that does not depend on ``z``.
+    ``log_prob`` is unnormalised (exact up to a constant that does not depend on ``z``).
     """
 
     pytree_data_fields = ("neighbours",)
     pytree_aux_fields = ("num_customers", "num_clusters", "coupling")
+    param_names = ("coupling",)
 
     def __init__(self, num_clusters: int, coupling: float, neighbours):
         nb = jnp.asarray(neighbours, jnp.int32)
@@ -193,6 +456,11 @@ class PottsPartition(_LabelPrior):
             raise ValueError(f"neighbours: expected [M, D] neighbour lists, got shape {nb.shape}")
         if not isinstance(num_clusters, int | np.integer) or num_clusters < 1:
             raise ValueError(f"num_clusters: expected an integer >= 1, got {num_clusters!r}")
+        if isinstance(coupling, Distribution):
+            raise ValueError(
+                "coupling: the Potts partition function is intractable, so the coupling must be "
+                "a fixed number, not a prior"
+            )
         c = np.asarray(coupling)
         if c.ndim != 0 or not np.isfinite(c) or c < 0:
             raise ValueError(f"coupling: expected a finite number >= 0, got {coupling!r}")
@@ -203,82 +471,74 @@ class PottsPartition(_LabelPrior):
         self.coupling = float(c)
         super().__init__(int(nb.shape[0]))
 
+    @property
+    def num_slots(self):
+        return self.num_clusters
+
+    def sampler_data(self):
+        return {"neighbours": self.neighbours}
+
+    def label_log_weights(self, data, params, i, labels, sizes):
+        nb = data["neighbours"][i]
+        votes = jnp.sum(
+            jax.nn.one_hot(jnp.where(nb >= 0, labels[jnp.clip(nb, 0)], -1), sizes.shape[0]), 0
+        )
+        return params["coupling"] * votes
+
+    def partition_log_prob(self, data, params, labels, links, sizes):
+        nb = data["neighbours"]
+        zj = jnp.where(nb >= 0, labels[jnp.clip(nb, 0)], -1)
+        return 0.5 * params["coupling"] * jnp.sum(zj == labels[:, None])  # edges appear twice
+
+    def predictive_log_weights(self, params, *, sizes=None, distances=None):
+        raise ValueError("PottsPartition: a new customer has no neighbours to predict from")
+
     def sample(self, key, sample_shape=()):
         # Exact sampling is intractable: 50 single-site Gibbs sweeps from uniform labels.
+        data, params = self.sampler_data(), self.sampler_params()
+        M, K = self.num_customers, self.num_clusters
+
         def one(key):
             k0, k1 = jax.random.split(key)
-            z = jax.random.randint(k0, (self.num_customers,), 0, self.num_clusters)
+            z = jax.random.randint(k0, (M,), 0, K)
 
             def site(z, inp):
                 i, g = inp
-                nb = self.neighbours[i]
-                same = jnp.sum(jax.nn.one_hot(jnp.where(nb >= 0, z[nb], -1), self.num_clusters), 0)
-                return z.at[i].set(jnp.argmax(self.coupling * same + g)), None
+                w = self.label_log_weights(data, params, i, z, jnp.zeros(K))
+                return z.at[i].set(jnp.argmax(w + g)), None
 
             def sweep(z, k):
-                g = jax.random.gumbel(k, (self.num_customers, self.num_clusters))
-                return lax.scan(site, z, (jnp.arange(self.num_customers), g))[0], None
+                g = jax.random.gumbel(k, (M, K))
+                return lax.scan(site, z, (jnp.arange(M), g))[0], None
 
             return lax.scan(sweep, z, jax.random.split(k1, 50))[0]
 
         n = int(np.prod(sample_shape)) if sample_shape else 1
         out = jax.vmap(one)(jax.random.split(key, n))
-        return out.reshape(sample_shape + (self.num_customers,))
-
-    def log_prob(self, value):
-        nb = self.neighbours
-        zi = value[..., :, None]
-        zj = jnp.where(nb >= 0, jnp.take(value, jnp.clip(nb, 0), axis=-1), -1)
-        agree = jnp.sum((zi == zj) & (nb >= 0), axis=(-2, -1))
-        return 0.5 * self.coupling * agree  # each edge appears twice in symmetric lists
+        return out.reshape(sample_shape + (M,))
 
 
-class ChineseRestaurantProcess(_PartitionPrior):
-    """``z ~ CRP(η)`` over ``M`` customers (Dirichlet process mixture, MODELS.md ch. 5.1).
+class SingletonPartition(_PartitionPrior):
+    """Every customer at its own table (a point mass): the static model as a partition model.
 
-    ``p(partition) = η^K Γ(η) / Γ(η + M) · Π_k Γ(m_k)`` for ``K`` tables of sizes ``m_k``;
-    collapsed conditional: existing table ``∝ m_k^{-i}``, new table ``∝ η``.
+    No partition moves (``sampler_sweep() == "fixed"``); ``log_prob`` is 0 at ``z = (0, ..., M−1)``
+    and ``-inf`` elsewhere.
     """
 
-    pytree_aux_fields = ("num_customers", "concentration")
+    pytree_aux_fields = ("num_customers",)
 
-    def __init__(self, num_customers: int, concentration: float = 1.0):
-        self.concentration = _positive("concentration", concentration)
-        super().__init__(num_customers)
+    def sampler_sweep(self) -> str:
+        return SWEEP_FIXED
 
-    @constraints.dependent_property(is_discrete=True, event_dim=1)
-    def support(self):
-        return constraints.integer_interval(0, self.num_customers - 1)
+    def partition_log_prob(self, data, params, labels, links, sizes):
+        return jnp.where(jnp.all(labels == jnp.arange(self.num_customers)), 0.0, -jnp.inf)
+
+    def predictive_log_weights(self, params, *, sizes=None, distances=None):
+        raise ValueError("SingletonPartition: a new customer has a table of its own (the prior)")
 
     def sample(self, key, sample_shape=()):
-        M, eta = self.num_customers, self.concentration
-
-        def one(key):
-            def seat(carry, inp):
-                sizes, n_tables = carry
-                i, k = inp
-                logits = jnp.where(sizes > 0, jnp.log(jnp.maximum(sizes, 1)), -jnp.inf)
-                logits = logits.at[n_tables].set(jnp.log(eta))
-                t = jax.random.categorical(k, logits)
-                return (sizes.at[t].add(1), n_tables + (t == n_tables)), t
-
-            keys = jax.random.split(key, M)
-            init = (jnp.zeros(M, jnp.int32), jnp.array(0))
-            return lax.scan(seat, init, (jnp.arange(M), keys))[1]
-
-        n = int(np.prod(sample_shape)) if sample_shape else 1
-        return jax.vmap(one)(jax.random.split(key, n)).reshape(sample_shape + (M,))
-
-    def log_prob(self, value):
-        M, eta = self.num_customers, self.concentration
-        sizes = jnp.sum(jax.nn.one_hot(value, M), axis=-2)
-        occupied = sizes > 0
-        K = jnp.sum(occupied, -1)
-        return (
-            K * jnp.log(eta)
-            + gammaln(eta)
-            - gammaln(eta + M)
-            + jnp.sum(jnp.where(occupied, gammaln(jnp.maximum(sizes, 1)), 0.0), -1)
+        return jnp.broadcast_to(
+            jnp.arange(self.num_customers), sample_shape + (self.num_customers,)
         )
 
 
@@ -287,64 +547,139 @@ class DistanceDependentCRP(_PartitionPrior):
 
     ``p(c_i = j) ∝ f(d_ij)`` for ``j ≠ i`` and ``∝ η`` for ``j = i``, independently over
     customers; tables are the components of the link graph.  A decay with finite support
-    (:class:`WindowDecay`) gives sparse candidate lists, so link updates cost ``O(window)``.
+    (:class:`WindowDecay`), or distances that forbid most links (``inf``), give sparse
+    candidate lists, so link updates cost ``O(window)``.
 
     Args:
-      self_weight: ``η > 0``.
-      decay: a :class:`Decay`.
-      distances: ``[M, M]`` non-negative distances.
+      self_weight: ``η > 0`` (or a prior on it).
+      decay: a :class:`Decay` (its parameters may carry priors too: ``decay_scale`` ...).
+      distances: ``[M, M]`` non-negative distances (``inf``: never link).
     """
 
-    pytree_data_fields = ("distances", "log_weights")
+    pytree_data_fields = ("distances",)
     pytree_aux_fields = ("num_customers", "self_weight", "decay")
+    link_valued = True
 
-    def __init__(self, self_weight: float, decay: Decay, distances):
+    def __init__(self, self_weight, decay: Decay, distances):
         if not isinstance(decay, Decay):
             raise ValueError(
                 f"decay: expected ExponentialDecay, WindowDecay or LogisticDecay, got {decay!r}"
             )
-        self.self_weight = _positive("self_weight", self_weight)
+        self.self_weight = _param("self_weight", self_weight)
         self.decay = decay
         d = jnp.asarray(distances)
         M = d.shape[0] if d.ndim == 2 else -1
         self.distances = check_distances(d, M if M > 0 else 0)
-        lw = decay.log_weight(self.distances)
-        eye = jnp.eye(M, dtype=bool)
-        self.log_weights = jnp.where(eye, jnp.log(self.self_weight), lw)  # [M, M]
         super().__init__(M)
 
-    def neighbour_lists(self) -> tuple[np.ndarray, np.ndarray]:
-        """Padded candidate lists ``[M, Kn]`` (self first) and their log weights."""
-        lw = np.asarray(self.log_weights)
-        finite = np.isfinite(lw)
-        width = int(finite.sum(1).max())
+    # Parameters: η and the decay's, the latter prefixed "decay_".
+    def sampler_params(self) -> dict:
+        return {
+            "self_weight": self.self_weight,
+            **{f"decay_{k}": v for k, v in self.decay.params().items()},
+        }
+
+    def with_params(self, params: dict):
+        new = object.__new__(type(self))
+        new.__dict__.update(self.__dict__)
+        if "self_weight" in params:
+            new.self_weight = params["self_weight"]
+        dec = {k[len("decay_") :]: v for k, v in params.items() if k.startswith("decay_")}
+        if dec:
+            new.decay = self.decay.with_params(dec)
+        return new
+
+    def spec(self) -> dict:
+        return {
+            "prior": type(self).__name__,
+            "num_slots": self.num_slots,
+            "self_weight": None if isinstance(self.self_weight, Distribution) else self.self_weight,
+            "decay": self.decay.spec()
+            if not any(isinstance(v, Distribution) for v in self.decay.params().values())
+            else {"kind": type(self.decay).__name__},
+        }
+
+    def table_labels(self, value):
+        return link_components(value)
+
+    def _decay_params(self, params):
+        return {k[len("decay_") :]: v for k, v in params.items() if k.startswith("decay_")}
+
+    @property
+    def log_weights(self) -> jax.Array:
+        """``[M, M]`` link log weights at the current parameter values."""
+        params = self._params_or_error()
+        lw = self.decay.log_weight(self.distances, self._decay_params(params))
+        eye = jnp.eye(self.num_customers, dtype=bool)
+        return jnp.where(eye, jnp.log(params["self_weight"]), lw)
+
+    def sampler_sweep(self) -> str:
         M = self.num_customers
+        if not _is_concrete(self.distances):  # traced (e.g. jax.eval_shape of the model)
+            return SWEEP_LINKS
+        allowed = self.decay.allowed(np.asarray(self.distances))
+        if self.decay.support is not None or 2 * int(allowed.sum(1).max()) <= M:
+            return SWEEP_LINKS_LOCAL
+        return SWEEP_LINKS
+
+    def neighbour_lists(self) -> tuple[np.ndarray, np.ndarray]:
+        """Padded candidate lists ``[M, Kn]`` (self first) and their distances (NumPy, set-up).
+
+        Made symmetric for the local sweep: where ``j`` may link to ``i`` but not vice versa,
+        ``i``'s list gets ``j`` at distance ``inf`` (weight 0), which leaves the distribution
+        unchanged and lets in-links be found among a customer's own candidates.
+        """
+        d = np.asarray(self.distances)
+        allowed = self.decay.allowed(d)
+        np.fill_diagonal(allowed, True)
+        M = self.num_customers
+        width = int(allowed.sum(1).max())
         idx = np.full((M, width), NO_NEIGHBOUR, np.int32)
-        w = np.full((M, width), -np.inf)
+        dist = np.full((M, width), np.inf, d.dtype)
         for i in range(M):
-            cand = np.flatnonzero(finite[i])
+            cand = np.flatnonzero(allowed[i])
             cand = np.concatenate([[i], cand[cand != i]])
             idx[i, : len(cand)] = cand
-            w[i, : len(cand)] = lw[i, cand]
-        return idx, w
+            dist[i, : len(cand)] = d[i, cand]
+        return _partition.symmetrise_candidates(idx, dist, fill=np.inf)
 
-    @constraints.dependent_property(is_discrete=True, event_dim=1)
-    def support(self):
-        return constraints.integer_interval(0, self.num_customers - 1)
+    def sampler_data(self):
+        if self.sampler_sweep() == SWEEP_LINKS_LOCAL:
+            idx, dist = self.neighbour_lists()
+            return {"candidates": jnp.asarray(idx), "distances": jnp.asarray(dist)}
+        return self._density_data()
+
+    def _density_data(self):
+        M = self.num_customers
+        return {
+            "candidates": jnp.broadcast_to(jnp.arange(M, dtype=jnp.int32), (M, M)),
+            "distances": self.distances,
+        }
+
+    def link_log_weights(self, data, params):
+        cand, dist = data["candidates"], data["distances"]
+        lw = self.decay.log_weight(dist, self._decay_params(params))
+        lw = jnp.where(jnp.isinf(dist), -jnp.inf, lw)
+        is_self = cand == jnp.arange(cand.shape[0], dtype=cand.dtype)[:, None]
+        lw = jnp.where(is_self, jnp.log(params["self_weight"]), lw)
+        return cand, jnp.where(cand >= 0, lw, -jnp.inf)
+
+    def partition_log_prob(self, data, params, labels, links, sizes):
+        cand, lw = self.link_log_weights(data, params)
+        chosen = jnp.sum(jnp.where(cand == links[:, None], lw, 0.0), -1)
+        return jnp.sum(chosen - jax.nn.logsumexp(lw, axis=-1))
+
+    def predictive_log_weights(self, params, *, sizes=None, distances=None):
+        """A new customer at ``distances [Q, M]`` from the customers: link log weights."""
+        d = jnp.asarray(distances)
+        lw = self.decay.log_weight(d, self._decay_params(params))
+        lw = jnp.where(jnp.isinf(d), -jnp.inf, lw)
+        return lw, jnp.full(d.shape[:-1], jnp.log(params["self_weight"]))
 
     def sample(self, key, sample_shape=()):
         return jax.random.categorical(
             key, self.log_weights, axis=-1, shape=sample_shape + (self.num_customers,)
         )
-
-    def log_prob(self, value):
-        log_norm = jax.nn.logsumexp(self.log_weights, axis=-1)  # [M]
-        chosen = jnp.take_along_axis(
-            jnp.broadcast_to(self.log_weights, value.shape[:-1] + self.log_weights.shape),
-            value[..., None],
-            axis=-1,
-        )[..., 0]
-        return jnp.sum(chosen - log_norm, -1)
 
 
 def grid_neighbours(coords: np.ndarray, radius: float = 1.0) -> np.ndarray:

@@ -40,8 +40,7 @@ from behaviorzoo.datasets.core import MDP, MISSING_ACTION, Trajectories
 from behaviorzoo.inference import planning
 
 from . import priors
-from .distributions import SubgoalPolicy
-from .policy_recognition import _check_hyper, _hyper
+from .distributions import InferArray, SubgoalPolicy
 
 COLLAPSED_SUBGOAL = "subgoal"
 LIKELIHOODS = ("normalized", "bnirl")
@@ -199,19 +198,39 @@ def subgoal_scores(
 
 
 def _check_beta(beta) -> None:
-    if _check_hyper("beta", beta):  # a prior: scalar, on (0, inf)
+    if priors.check_parameter_prior("beta", beta):  # a prior: scalar, on (0, inf)
         return
     b = np.asarray(beta)
     if b.ndim != 0 or not np.isfinite(b) or b <= 0:
         raise ValueError(f"beta: expected a finite number > 0 (or a prior on it), got {beta!r}")
 
 
-def _subgoal_story(steps, scores, beta, prior, site, labels_fn, customer, extra_infer=None):
+def _resolve_prior(prior, default, num_customers: int, what: str):
+    """``prior`` (an object, or a callable of the number of customers) or the default."""
+    if prior is None:
+        prior = default
+    elif callable(prior) and not priors.is_partition_prior(prior):
+        prior = prior(num_customers)
+    if not priors.is_partition_prior(prior):
+        raise ValueError(
+            "prior: expected a partition prior (or a callable num_customers -> prior), got "
+            f"{type(prior).__name__}"
+        )
+    if prior.num_customers != num_customers:
+        raise ValueError(
+            f"prior: expected a prior over the {num_customers} {what}, got one over "
+            f"{prior.num_customers} customers"
+        )
+    return prior
+
+
+def _subgoal_story(steps, scores, beta, prior, customer, extra_infer):
     """Partition → one subgoal per table → every step's action given its table's subgoal."""
     G = scores.shape[0]
-    beta = _hyper("beta", beta)
-    value = numpyro.sample(site, prior)
-    labels = labels_fn(value)
+    site = "links" if getattr(prior, "link_valued", False) else "partition"
+    beta = priors.sample_parameter("beta", beta, site="actions")
+    prior = priors.sample_parameters(site, prior)
+    labels = prior.table_labels(numpyro.sample(site, prior))
     with numpyro.plate("tables", prior.num_slots):
         goals = numpyro.sample(
             "subgoal", dist.Categorical(logits=jnp.zeros((prior.num_slots, G)))
@@ -220,8 +239,8 @@ def _subgoal_story(steps, scores, beta, prior, site, labels_fn, customer, extra_
         "collapsed": COLLAPSED_SUBGOAL,
         "partition": site,
         "subgoal": "subgoal",
-        "customer": np.asarray(customer, np.int32),
-        **(extra_infer or {}),
+        "customer": InferArray(np.asarray(customer, np.int32)),
+        **extra_infer,
     }
     with numpyro.plate("steps", steps.state.shape[0]):
         numpyro.sample(
@@ -242,8 +261,14 @@ def _setup(demos, mdp, discount, beta, candidates, likelihood, q, temperature):
     return steps, cand, scores
 
 
-def _ddcrp_infer(cand, likelihood, q, discount):
-    return {"candidates": cand, "likelihood": likelihood, "q": q, "discount": float(discount)}
+def _ddcrp_infer(cand, likelihood, q, discount, customers):
+    return {
+        "candidates": InferArray(cand),
+        "likelihood": likelihood,
+        "q": q,
+        "discount": float(discount),
+        "customers": customers,
+    }
 
 
 def bnirl_model(
@@ -257,6 +282,7 @@ def bnirl_model(
     likelihood: str = "normalized",
     q: str = "hard",
     temperature: float = 1.0,
+    prior=None,
 ):
     """Bayesian nonparametric IRL (Michini & How 2012; thesis ch. 9).
 
@@ -271,20 +297,16 @@ def bnirl_model(
       candidates: ``None`` (all states), ``"visited"`` (BNIRL's choice) or state indices.
       likelihood: ``"normalized"`` (``exp(β Q•)``) or ``"bnirl"`` (``exp(β Q*)``).
       q: ``"hard"`` (optimal Q) or ``"soft"`` (soft value iteration at ``temperature``).
+      prior: another partition prior over the ``N`` observations (an object, or a callable
+        ``num_customers -> prior``), e.g. ``lambda n: priors.PitmanYorProcess(n, 1.0, 0.3)``;
+        default ``priors.ChineseRestaurantProcess(N, concentration)``.
     """
     steps, cand, scores = _setup(demos, mdp, discount, beta, candidates, likelihood, q, temperature)
     N = steps.state.shape[0]
-    prior = priors.ChineseRestaurantProcess(N, concentration)
-    _subgoal_story(
-        steps,
-        scores,
-        beta,
-        prior,
-        "partition",
-        lambda z: z,
-        np.arange(N),
-        _ddcrp_infer(cand, likelihood, q, discount),
-    )
+    default = priors.ChineseRestaurantProcess(N, concentration) if prior is None else None
+    prior = _resolve_prior(prior, default, N, "observations")
+    infer = _ddcrp_infer(cand, likelihood, q, discount, "observations")
+    _subgoal_story(steps, scores, beta, prior, np.arange(N), infer)
 
 
 _DISTANCE_CACHE: OrderedDict = OrderedDict()
@@ -327,6 +349,7 @@ def ddbnirl_s_model(
     likelihood: str = "normalized",
     q: str = "hard",
     temperature: float = 1.0,
+    prior=None,
 ):
     """ddBNIRL-S: time-invariant intentions (thesis §10.2).
 
@@ -344,19 +367,14 @@ def ddbnirl_s_model(
       Others as :func:`bnirl_model`.
     """
     steps, cand, scores = _setup(demos, mdp, discount, beta, candidates, likelihood, q, temperature)
-    decay = priors.ExponentialDecay(2.0) if decay is None else decay
-    d = priors.check_distances(_state_distances(mdp, distances), mdp.num_states)
-    prior = priors.DistanceDependentCRP(self_weight, decay, d)
-    _subgoal_story(
-        steps,
-        scores,
-        beta,
-        prior,
-        "links",
-        priors.link_components,
-        steps.state,
-        _ddcrp_infer(cand, likelihood, q, discount),
-    )
+    default = None
+    if prior is None:
+        decay = priors.ExponentialDecay(2.0) if decay is None else decay
+        d = priors.check_distances(_state_distances(mdp, distances), mdp.num_states)
+        default = priors.DistanceDependentCRP(self_weight, decay, d)
+    prior = _resolve_prior(prior, default, mdp.num_states, "states")
+    infer = _ddcrp_infer(cand, likelihood, q, discount, "states")
+    _subgoal_story(steps, scores, beta, prior, steps.state, infer)
 
 
 def sequential_distances(trajectory: np.ndarray, time: np.ndarray) -> np.ndarray:
@@ -386,6 +404,7 @@ def ddbnirl_t_model(
     likelihood: str = "normalized",
     q: str = "hard",
     temperature: float = 1.0,
+    prior=None,
 ):
     """ddBNIRL-T: time-varying intentions (thesis §10.3).
 
@@ -399,18 +418,18 @@ def ddbnirl_t_model(
       Others as :func:`bnirl_model`.
     """
     steps, cand, scores = _setup(demos, mdp, discount, beta, candidates, likelihood, q, temperature)
-    decay = priors.ExponentialDecay(3.0) if decay is None else decay
-    d = sequential_distances(steps.trajectory, steps.time)
-    prior = priors.DistanceDependentCRP(self_weight, decay, d)
-    infer = _ddcrp_infer(cand, likelihood, q, discount)
-    infer.update(trajectory=steps.trajectory, time=steps.time)
-    _subgoal_story(
-        steps,
-        scores,
-        beta,
-        prior,
-        "links",
-        priors.link_components,
-        np.arange(steps.state.shape[0]),
-        infer,
-    )
+    N = steps.state.shape[0]
+    default = None
+    if prior is None:
+        decay = priors.ExponentialDecay(3.0) if decay is None else decay
+        d = sequential_distances(steps.trajectory, steps.time)
+        default = priors.DistanceDependentCRP(self_weight, decay, d)
+    prior = _resolve_prior(prior, default, N, "time steps")
+    if not getattr(prior, "link_valued", False):
+        raise ValueError(
+            "prior: ddBNIRL-T predicts the next step by links back in time; expected a "
+            f"ddCRP-type (link) prior over the {N} steps, got {type(prior).__name__}"
+        )
+    infer = _ddcrp_infer(cand, likelihood, q, discount, "time steps")
+    infer.update(trajectory=InferArray(steps.trajectory), time=InferArray(steps.time))
+    _subgoal_story(steps, scores, beta, prior, np.arange(N), infer)

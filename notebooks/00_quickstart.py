@@ -35,7 +35,7 @@ from behaviorzoo.datasets import (
     save_trajectories,
 )
 from behaviorzoo.inference import fit, planning, predictive_policy, summary_table
-from behaviorzoo.inference.report import write_report
+from behaviorzoo.inference.workflows.report import write_report
 from behaviorzoo.models import policy_recognition
 
 TOY = os.environ.get("BEHAVIORZOO_TOY") == "1"

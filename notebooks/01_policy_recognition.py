@@ -34,7 +34,7 @@ from behaviorzoo.datasets import (
 )
 from behaviorzoo.inference import coclustering, fit, predictive_policy, summary_table
 from behaviorzoo.inference.metrics import circular_emd
-from behaviorzoo.inference.report import write_report
+from behaviorzoo.inference.workflows.report import write_report
 from behaviorzoo.models import policy_recognition, priors
 
 TOY = os.environ.get("BEHAVIORZOO_TOY") == "1"

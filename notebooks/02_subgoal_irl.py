@@ -30,7 +30,7 @@ from behaviorzoo.datasets import sample_trajectories
 from behaviorzoo.datasets import subgoal_tasks as tasks
 from behaviorzoo.inference import fit, predictive_policy, summary_table
 from behaviorzoo.inference.metrics import adjusted_rand_index, policy_error
-from behaviorzoo.inference.report import write_report
+from behaviorzoo.inference.workflows.report import write_report
 from behaviorzoo.models import priors, subgoal
 
 TOY = os.environ.get("BEHAVIORZOO_TOY") == "1"

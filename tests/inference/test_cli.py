@@ -16,7 +16,7 @@ from behaviorzoo.datasets import (
     save_mdp,
     save_trajectories,
 )
-from behaviorzoo.inference import cli
+from behaviorzoo.inference.workflows import cli
 
 BIN = Path(sys.executable).with_name("behaviorzoo")
 

@@ -4,8 +4,8 @@ import csv
 
 import pytest
 
-from behaviorzoo.inference import cli
-from behaviorzoo.inference.experiments import (
+from behaviorzoo.inference.workflows import cli
+from behaviorzoo.inference.workflows.experiments import (
     reproduce_circular_continuous,
     reproduce_circular_grid,
 )

@@ -12,8 +12,8 @@ from scipy.stats import dirichlet
 from stats_helpers import chi_square_pvalue
 
 from behaviorzoo.datasets import MDP, MISSING_ACTION, Trajectories
-from behaviorzoo.inference import gibbs
 from behaviorzoo.inference.mcmc import action_problem
+from behaviorzoo.inference.samplers import actions as gibbs
 from behaviorzoo.models.policy_recognition import static_model
 
 FALSE_ALARM = 1e-3

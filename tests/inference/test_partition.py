@@ -9,7 +9,7 @@ import pytest
 from scipy.special import gammaln, logsumexp
 from stats_helpers import canon, chi_square_pvalue, set_partitions
 
-from behaviorzoo.inference import partition as part
+from behaviorzoo.inference.samplers import partition as part
 from behaviorzoo.models import priors
 
 FALSE_ALARM = 1e-3
@@ -46,16 +46,20 @@ def components(links):
 
 
 def run_chains(
-    kind, prior_arrays, num_slots, init_labels, init_links, num_chains=5000, sweeps=15, seed=0
+    prior, init_labels, init_links, sweep=None, data=None, num_chains=5000, sweeps=15, seed=0
 ):
+    """Chains of the partition sweep of ``prior`` (its own sweep, or ``sweep`` with ``data``)."""
     stats = jnp.asarray(STATS)
     ev = part.dirichlet_multinomial_evidence(jnp.asarray(ALPHA))
+    sweep = prior.sampler_sweep() if sweep is None else sweep
+    inputs = part.sweep_inputs(prior, data)
+    num_slots = prior.num_slots
 
     def one(key):
         st = part.init(init_labels, init_links, stats, num_slots, ev)
 
         def body(st, k):
-            return part.step(kind, k, st, stats, prior_arrays, ev)[0], None
+            return part.step(sweep, k, st, stats, ev, **inputs)[0], None
 
         st, _ = jax.lax.scan(body, st, jax.random.split(key, sweeps))
         return st.labels, st.links, st
@@ -89,11 +93,10 @@ def test_crp_matches_enumeration():
         sizes = np.bincount(z)
         lp = len(sizes) * np.log(eta) + gammaln(eta) - gammaln(eta + M) + gammaln(sizes).sum()
         exact[z] = lp + partition_evidence(z)
-    prior = part.PartitionPrior(jnp.asarray(eta), jnp.zeros((M, 1), jnp.int32), jnp.zeros((M, 1)))
-    labels, _, states = run_chains(part.LABELS_CRP, prior, M, jnp.arange(M), jnp.arange(M))
+    crp = priors.ChineseRestaurantProcess(M, eta)
+    labels, _, states = run_chains(crp, jnp.arange(M), jnp.arange(M))
     check([canon(z) for z in labels], normalise(exact))
     # The prior's own log_prob agrees with the sampler's log prior and the enumeration.
-    crp = priors.ChineseRestaurantProcess(M, eta)
     z = (0, 0, 1, 2, 1)
     sizes = np.bincount(z)
     want = len(sizes) * np.log(eta) + gammaln(eta) - gammaln(eta + M) + gammaln(sizes).sum()
@@ -105,7 +108,24 @@ def test_crp_matches_enumeration():
         M,
         part.dirichlet_multinomial_evidence(jnp.asarray(ALPHA)),
     )
-    assert float(part.log_prior(part.LABELS_CRP, st, prior)) == pytest.approx(want)
+    assert float(part.log_prior(crp, st)) == pytest.approx(want)
+
+
+def test_pitman_yor_matches_enumeration():
+    """The generic label sweep with Pitman-Yor's own conditional weights (a prior built only
+    on the protocol) against the exact posterior; EPPF by the sequential seating rule."""
+    theta, d = 1.1, 0.5
+    exact = {}
+    for z in set_partitions(M):
+        sizes, lp = [], 0.0
+        for n, k in enumerate(z):
+            new = k == len(sizes)
+            lp += np.log(theta + d * len(sizes) if new else sizes[k] - d) - np.log(n + theta)
+            sizes.append(1) if new else sizes.__setitem__(k, sizes[k] + 1)
+        exact[z] = lp + partition_evidence(z)
+    py = priors.PitmanYorProcess(M, theta, d)
+    labels, _, _ = run_chains(py, jnp.arange(M), jnp.arange(M))
+    check([canon(z) for z in labels], normalise(exact))
 
 
 @pytest.mark.parametrize("K", [2, 3])
@@ -120,12 +140,9 @@ def test_finite_dirichlet_matches_enumeration(K):
             + np.sum(gammaln(m + gamma / K) - gammaln(gamma / K))
         )
         exact[z] = lp + partition_evidence(z)
-    prior = part.PartitionPrior(
-        jnp.asarray(gamma / K), jnp.zeros((M, 1), jnp.int32), jnp.zeros((M, 1))
-    )
-    labels, _, _ = run_chains(part.LABELS_FINITE, prior, K, jnp.zeros(M, jnp.int32), jnp.arange(M))
-    check([tuple(int(v) for v in z) for z in labels], normalise(exact))
     fdp = priors.FiniteDirichletPartition(M, K, gamma)
+    labels, _, _ = run_chains(fdp, jnp.zeros(M, jnp.int32), jnp.arange(M))
+    check([tuple(int(v) for v in z) for z in labels], normalise(exact))
     z = np.array([0, 1, 1, 0, 0]) % K
     assert float(fdp.log_prob(jnp.asarray(z))) == pytest.approx(
         exact[tuple(z)] - partition_evidence(z)
@@ -139,10 +156,9 @@ def test_potts_matches_enumeration():
     exact = {}
     for z in itertools.product(range(K), repeat=M):
         exact[z] = J * sum(z[i] == z[j] for i, j in edges) + partition_evidence(z)
-    prior = part.PartitionPrior(jnp.asarray(J), jnp.asarray(nb), jnp.zeros(nb.shape))
-    labels, _, _ = run_chains(part.LABELS_POTTS, prior, K, jnp.zeros(M, jnp.int32), jnp.arange(M))
-    check([tuple(int(v) for v in z) for z in labels], normalise(exact))
     potts = priors.PottsPartition(K, J, nb)
+    labels, _, _ = run_chains(potts, jnp.zeros(M, jnp.int32), jnp.arange(M))
+    check([tuple(int(v) for v in z) for z in labels], normalise(exact))
     z = jnp.array([0, 0, 1, 1, 0])
     assert float(potts.log_prob(z)) == pytest.approx(J * sum(int(z[i] == z[j]) for i, j in edges))
 
@@ -166,19 +182,17 @@ def test_ddcrp_matches_enumeration_over_link_vectors(decay):
         lp = lw - logsumexp(logw, axis=1).sum() + partition_evidence(z)
         exact[z] = np.logaddexp(exact.get(z, -np.inf), lp)
     # Dense candidate lists (every customer) and sparse ones (finite weights only).
-    dense = part.PartitionPrior(
-        jnp.asarray(0.0), jnp.tile(jnp.arange(M), (M, 1)), jnp.asarray(logw)
-    )
-    idx, w = ddcrp.neighbour_lists()
-    sparse = part.PartitionPrior(jnp.asarray(0.0), jnp.asarray(idx), jnp.asarray(w))
+    dense = ddcrp._density_data()
+    idx, dist_c = ddcrp.neighbour_lists()
+    sparse = {"candidates": jnp.asarray(idx), "distances": jnp.asarray(dist_c)}
     assert part.symmetric_candidates(idx)
-    for kind, prior in [
-        (part.LINKS_DDCRP, dense),
-        (part.LINKS_DDCRP, sparse),
-        (part.LINKS_DDCRP_LOCAL, dense),
-        (part.LINKS_DDCRP_LOCAL, sparse),
+    for kind, data in [
+        (part.SWEEP_LINKS, dense),
+        (part.SWEEP_LINKS, sparse),
+        (part.SWEEP_LINKS_LOCAL, dense),
+        (part.SWEEP_LINKS_LOCAL, sparse),
     ]:
-        labels, links, states = run_chains(kind, prior, M, jnp.arange(M), jnp.arange(M))
+        labels, links, states = run_chains(ddcrp, jnp.arange(M), jnp.arange(M), kind, data)
         # Table statistics stay consistent with the labels.
         sizes = np.asarray(states.table_sizes)
         for c in range(5):
@@ -196,7 +210,8 @@ def test_ddcrp_matches_enumeration_over_link_vectors(decay):
     )
     want = float(ddcrp.log_prob(jnp.array([1, 0, 4, 0, 2])))
     if np.isfinite(want):
-        assert float(part.log_prior(part.LINKS_DDCRP, st, dense)) == pytest.approx(want)
+        assert float(part.log_prior(ddcrp, st, dense)) == pytest.approx(want)
+        assert float(part.log_prior(ddcrp, st, sparse)) == pytest.approx(want)
 
 
 def test_link_components_and_canonical_labels():
@@ -244,7 +259,7 @@ def test_prior_bad_arguments(make, match):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("kind", [part.LABELS_CRP, part.LINKS_DDCRP, part.LINKS_DDCRP_LOCAL])
+@pytest.mark.parametrize("kind", [part.SWEEP_LABELS, part.SWEEP_LINKS, part.SWEEP_LINKS_LOCAL])
 def test_geweke_partition_sampler(kind):
     """Geweke (2004) joint test: successive-conditional draws of (partition, customer counts)
     -- counts from the model given the tables, then one partition sweep given the counts --
@@ -256,19 +271,16 @@ def test_geweke_partition_sampler(kind):
     dist_ = np.sqrt(((coords[:, None] - coords[None]) ** 2).sum(-1))
     alpha = jnp.asarray(ALPHA)
     ev = part.dirichlet_multinomial_evidence(alpha)
-    if kind == part.LABELS_CRP:
+    if kind == part.SWEEP_LABELS:
         crp = priors.ChineseRestaurantProcess(M, 0.8)
-        prior = part.PartitionPrior(
-            jnp.asarray(0.8), jnp.zeros((M, 1), jnp.int32), jnp.zeros((M, 1))
-        )
+        inputs = part.sweep_inputs(crp)
 
         def prior_partition(key):
             z = crp.sample(key)
             return z.astype(jnp.int32), jnp.arange(M, dtype=jnp.int32)
     else:
         ddcrp = priors.DistanceDependentCRP(0.9, priors.WindowDecay(1.0), dist_)
-        idx, w = ddcrp.neighbour_lists()
-        prior = part.PartitionPrior(jnp.asarray(0.0), jnp.asarray(idx), jnp.asarray(w))
+        inputs = part.sweep_inputs(ddcrp)  # sparse window lists (both link sweeps take them)
 
         def prior_partition(key):
             links = ddcrp.sample(key).astype(jnp.int32)
@@ -305,7 +317,7 @@ def test_geweke_partition_sampler(kind):
             ka, kb = jax.random.split(k)
             counts = counts_given(ka, st.labels)
             st = part.refresh(st, counts, ev)
-            return part.step(kind, kb, st, counts, prior, ev)[0], counts
+            return part.step(kind, kb, st, counts, ev, **inputs)[0], counts
 
         st, counts = jax.lax.scan(body, st, jax.random.split(k1, 25))
         return st.labels, counts[-1]

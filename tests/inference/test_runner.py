@@ -14,7 +14,7 @@ from behaviorzoo.inference import (
     save_posterior,
     summary_table,
 )
-from behaviorzoo.inference.report import render_report, write_report
+from behaviorzoo.inference.workflows.report import render_report, write_report
 from behaviorzoo.models import policy_recognition
 
 

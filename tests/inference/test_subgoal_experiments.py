@@ -8,7 +8,7 @@ import pytest
 
 from behaviorzoo.datasets import subgoal_tasks as tasks
 from behaviorzoo.inference import active_learning
-from behaviorzoo.inference import subgoal_experiments as sx
+from behaviorzoo.inference.workflows import subgoal_experiments as sx
 from behaviorzoo.models import subgoal as sg
 
 TOY = {"num_samples": 20, "num_warmup": 5, "num_chains": 1}

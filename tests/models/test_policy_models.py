@@ -14,8 +14,10 @@ from stats_helpers import canon, chi_square_pvalue, set_partitions
 
 from behaviorzoo.datasets import MDP, Trajectories, circular_task_continuous, sample_trajectories
 from behaviorzoo.datasets import circular_continuous_expert as cont_expert
-from behaviorzoo.inference import coclustering, fit, gibbs, partition, predictive_policy
-from behaviorzoo.inference.mcmc import PartitionActionGibbs, kernel_for
+from behaviorzoo.inference import coclustering, fit, predictive_policy
+from behaviorzoo.inference.mcmc import CollapsedGibbs, kernel_for, read_model
+from behaviorzoo.inference.samplers import actions as gibbs
+from behaviorzoo.inference.samplers import partition
 from behaviorzoo.models import policy_recognition as pr
 from behaviorzoo.models import priors
 
@@ -167,28 +169,35 @@ def test_model_log_density_equals_kernel_collapsed_joint(name):
     mdp, demos = tiny()
     kw = {"mdp": mdp, "alpha": ALPHA, **kwargs}
     kernel, _ = kernel_for(model, (demos,), kw)
-    assert isinstance(kernel, PartitionActionGibbs)
+    assert isinstance(kernel, CollapsedGibbs)
+    problem = read_model(model, (demos,), kw)
+    comp = problem.data.component
+    customer = comp["customer"]
+    T = problem.spec.num_slots
+    base = gibbs.ActionProblem(
+        customer, comp["log_lik"], comp["latent"], comp["counted"], jnp.full((T, 2), ALPHA)
+    )
     state = kernel.init(jax.random.PRNGKey(0), 0, None, (demos,), kw)
     rng = np.random.default_rng(0)
     for _ in range(5):
         state = kernel.sample(state, (demos,), kw)
+        pst = state.inner.partition
         site = "links" if name == "ddcrp" else "partition"
-        value = state.partition.links if name == "ddcrp" else state.partition.labels
-        T = state.problem.concentration.shape[0]
+        value = pst.links if name == "ddcrp" else pst.labels
         theta = rng.dirichlet(np.ones(2), size=T)
         actions = state.z["actions"]
         joint, _ = log_density(
             model, (demos,), kw, {site: value, "policy": jnp.asarray(theta), "actions": actions}
         )
-        problem = state.problem._replace(parent_index=state.partition.labels[state.customer])
+        problem_k = base._replace(parent_index=pst.labels[customer])
         # The model labels ddCRP tables by link_components, the kernel by slots: the joint is
         # label-invariant, the conditional of θ must use the model's labels.
         model_labels = priors.link_components(value) if name == "ddcrp" else value
-        model_problem = state.problem._replace(parent_index=model_labels[state.customer])
+        model_problem = base._replace(parent_index=model_labels[customer])
         counts = np.asarray(gibbs.action_counts(model_problem, actions))
         log_cond = sum(dirichlet.logpdf(theta[k], ALPHA + counts[k]) for k in range(T))
-        want = float(gibbs.collapsed_log_joint(problem, actions)) + float(
-            partition.log_prior(kernel.kind, state.partition, state.prior)
+        want = float(gibbs.collapsed_log_joint(problem_k, actions)) + float(
+            partition.log_prior(problem.spec.prior, pst, problem.data.prior)
         )
         np.testing.assert_allclose(float(joint) - log_cond, want, rtol=1e-9)
         np.testing.assert_allclose(float(state.log_joint), want, rtol=1e-9)
@@ -261,8 +270,6 @@ def test_bad_input():
 
     with pytest.raises(ValueError, match=r"self_weight: expected a prior on \(0, inf\)"):
         fit(pr.ddcrp_model, demos, mdp=mdp, self_weight=dist.Normal(0.0, 1.0))
-    with pytest.raises(ValueError, match="alpha: the static model"):
-        fit(pr.static_model, demos, mdp=mdp, alpha=dist.Gamma(1.0, 1.0))
     with pytest.raises(ValueError, match="partition_prior"):
         fit(
             pr.clustering_model,

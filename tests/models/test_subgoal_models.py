@@ -17,9 +17,9 @@ from scipy.stats import gamma as gamma_dist
 from stats_helpers import canon, chi_square_pvalue, set_partitions
 
 from behaviorzoo.datasets import MDP, Trajectories, gridworld
-from behaviorzoo.inference import fit, partition, planning, predictive_policy
-from behaviorzoo.inference.mcmc import kernel_for
-from behaviorzoo.inference.subgoal import SubgoalGibbs, subgoal_evidence
+from behaviorzoo.inference import fit, planning, predictive_policy
+from behaviorzoo.inference.mcmc import CollapsedGibbs, kernel_for, read_model
+from behaviorzoo.inference.samplers import collapsed, partition
 from behaviorzoo.models import priors
 from behaviorzoo.models import subgoal as sg
 
@@ -239,20 +239,20 @@ def test_model_log_density_marginalised_over_subgoals_equals_kernel_joint(name):
     mdp, demos = tiny()
     mkw = {"mdp": mdp, "discount": GAMMA, "beta": BETA, **kwargs}
     kernel, _ = kernel_for(model, (demos,), mkw)
-    assert isinstance(kernel, SubgoalGibbs)
-    kernel.prepare((demos,), mkw)
+    assert isinstance(kernel, CollapsedGibbs)
+    problem = read_model(model, (demos,), mkw)
+    spec, data = problem.spec, problem.data
     # A partition with two tables: labels (BNIRL's CRP) or links (ddCRPs).
     value = jnp.array(
         {"bnirl": [0, 0, 1, 1, 1], "ddbnirl_s": [0, 0, 2], "ddbnirl_t": [0, 0, 2, 2, 3]}[name]
     )
     labels = value if name == "bnirl" else priors.link_components(value)
-    stats = kernel.customer_stats(None)
-    ev = subgoal_evidence(jnp.asarray(kernel.log_prior_g))
-    pst = partition.init(labels, value, stats, kernel.num_slots, ev)
-    prior = jax.tree.map(jnp.asarray, kernel._prior)
-    log_joint = kernel._log_joint(pst, prior, None)
-    site = kernel.partition_site
-    M = kernel.num_slots
+    stats = spec.component.customer_stats(data.component, problem.params, None, spec.num_customers)
+    ev = spec.component.log_evidence_fn(data.component, problem.params)
+    pst = partition.init(labels, value, stats, spec.num_slots, ev)
+    log_joint = collapsed.collapsed_log_joint(spec, data, problem.params, labels, value, None)
+    site = problem.info["partition_site"]
+    M = spec.num_slots
     occupied = np.flatnonzero(np.asarray(pst.table_sizes) > 0)
     assert len(occupied) == 2
     dens = []
@@ -390,14 +390,15 @@ def test_geweke_successive_conditional_keeps_the_prior(name):
     model, kwargs, case = CASES[name]
     mdp, demos = tiny()
     mkw = {"mdp": mdp, "discount": GAMMA, "beta": BETA, **kwargs}
-    kernel = SubgoalGibbs(model)
-    kernel.prepare((demos,), mkw)
-    lik, pfn, kind = kernel._lik, kernel.prior_fn, kernel.kind
-    M, T = kernel.num_customers, kernel.num_slots
-    prior = jax.tree.map(jnp.asarray, kernel._prior)
-    log_pg = jnp.asarray(kernel.log_prior_g)
-    ev = subgoal_evidence(log_pg)
-    cust = jnp.asarray(kernel.customer)
+    problem = read_model(model, (demos,), mkw)
+    spec, comp = problem.spec, problem.data.component
+    lik = handlers.trace(handlers.seed(model, 0)).get_trace(demos, **mkw)["actions"]["fn"]
+    pfn, kind = spec.prior, spec.sweep
+    M, T = spec.num_customers, spec.num_slots
+    inputs = partition.sweep_inputs(pfn, problem.data.prior)
+    log_pg = comp["log_prior_g"]
+    ev = spec.component.log_evidence_fn(comp, problem.params)
+    cust = comp["customer"]
     is_links = name != "bnirl"
 
     def labels_of(value):
@@ -416,7 +417,7 @@ def test_geweke_successive_conditional_keeps_the_prior(name):
             actions = SubgoalPolicyLike(lik, goals[labels[cust]]).sample(k_a)
             stats = jax.ops.segment_sum(lik.goal_log_prob(actions), cust, M)
             pst = partition.init(labels, links, stats, T, ev)
-            pst, _ = partition.step(kind, k_s, pst, stats, prior, ev)
+            pst, _ = partition.step(kind, k_s, pst, stats, ev, **inputs)
             goals = jax.random.categorical(k_d, log_pg + pst.table_stats)
             return (pst.labels, pst.links, goals), None
 

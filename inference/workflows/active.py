@@ -15,9 +15,8 @@ import jax
 import numpy as np
 
 from behaviorzoo.datasets.core import MDP, Trajectories
-
-from .metrics import policy_error
-from .runner import fit, predictive_policy
+from behaviorzoo.inference.metrics import policy_error
+from behaviorzoo.inference.runner import fit, predictive_policy
 
 STRATEGIES = ("entropy", "information", "random")
 

@@ -14,9 +14,8 @@ from typing import Any
 import numpy as np
 
 from behaviorzoo.datasets.io import atomic_path
-
-from . import diagnostics
-from .runner import coclustering, predictive_policy, representative_partition
+from behaviorzoo.inference import diagnostics
+from behaviorzoo.inference.runner import coclustering, predictive_policy, representative_partition
 
 
 def _pyplot():

@@ -1,8 +1,8 @@
 """Thesis experiments, one function (and one ``behaviorzoo reproduce`` command) each.
 
-Models are looked up by short name through the model registry (``inference`` never imports
-``models``).  Every experiment is deterministic given its seed, writes ``results.csv``, a
-figure and a self-contained HTML report, and has a quick default and a ``full`` setting.
+Models are looked up by short name through the model registry, as the CLI does.  Every
+experiment is deterministic given its seed, writes ``results.csv``, a figure and a
+self-contained HTML report, and has a quick default and a ``full`` setting.
 """
 
 from __future__ import annotations
@@ -19,11 +19,13 @@ import numpy as np
 
 from behaviorzoo.datasets import circular_grid_expert, circular_task_grid, sample_trajectories
 from behaviorzoo.datasets.io import atomic_path
+from behaviorzoo.inference import baselines
+from behaviorzoo.inference.metrics import circular_emd
+from behaviorzoo.inference.runner import fit, predictive_policy
+from behaviorzoo.models import priors
 
-from . import baselines, report
-from .metrics import circular_emd
+from . import report
 from .registry import get_model
-from .runner import fit, predictive_policy
 
 GRID_METHODS = ("static", "clustering", "dpmm", "ddcrp", "map_em", "maxent_irl", "max_margin_irl")
 
@@ -58,24 +60,13 @@ def _grid_policy(method, key, demos, mdp, sampling):
         )
         return predictive_policy(idata), idata
     if method == "map_em":
-        nb = _grid_neighbours(mdp)
+        nb = priors.grid_neighbours(mdp.coords)  # the 4-neighbourhood of the unit grid
         return baselines.em_policy(key, demos, mdp, coupling=1.0, neighbours=nb).policy, None
     if method == "maxent_irl":
         return baselines.maxent_irl(demos, mdp).policy, None
     if method == "max_margin_irl":
         return baselines.max_margin_irl(demos, mdp).policy, None
     raise ValueError(f"method: unknown method {method!r}; expected one of {GRID_METHODS}")
-
-
-def _grid_neighbours(mdp):
-    c = np.asarray(mdp.coords)
-    d = np.abs(c[:, None, :] - c[None, :, :]).sum(-1)
-    adj = d == 1
-    out = np.full((len(c), 4), -1, np.int32)
-    for i in range(len(c)):
-        nb = np.flatnonzero(adj[i])
-        out[i, : len(nb)] = nb
-    return out
 
 
 def reproduce_circular_grid(
@@ -177,7 +168,6 @@ def reproduce_circular_continuous(
     points.  Same outputs and overrides as :func:`reproduce_circular_grid`.
     """
     from behaviorzoo.datasets import circular_continuous_expert, circular_task_continuous
-    from behaviorzoo.inference.decay import ExponentialDecay
 
     out = Path(out)
     unknown = sorted(set(methods) - set(CONTINUOUS_METHODS))
@@ -208,7 +198,7 @@ def reproduce_circular_continuous(
         extra = {
             "clustering": {"num_clusters": 8},
             "dpmm": {},
-            "ddcrp": {"decay": ExponentialDecay(2.0)},
+            "ddcrp": {"decay": priors.ExponentialDecay(2.0)},
         }[m]
         idata = fit(get_model(m), demos, mdp=env, **common, **extra)
         return predictive_policy(idata, query_points=test_points), idata

@@ -27,7 +27,8 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 from jax import lax
-from jax.scipy.special import gammaln
+
+from .partition import dirichlet_multinomial_evidence
 
 
 class ActionProblem(NamedTuple):
@@ -58,11 +59,9 @@ def action_counts(problem: ActionProblem, actions: jax.Array) -> jax.Array:
 
 def log_dirichlet_multinomial(counts: jax.Array, concentration: jax.Array) -> jax.Array:
     """``Σ_p [log B(α_p + φ_p) − log B(α_p)]``, ``B(x) = Π Γ(x_a) / Γ(Σ x_a)``."""
-
-    def log_beta(x):
-        return jnp.sum(gammaln(x), -1) - gammaln(jnp.sum(x, -1))
-
-    return jnp.sum(log_beta(concentration + counts) - log_beta(concentration))
+    return jnp.sum(
+        jax.vmap(lambda c, n: dirichlet_multinomial_evidence(c)(n))(concentration, counts)
+    )
 
 
 def collapsed_log_joint(problem: ActionProblem, actions: jax.Array) -> jax.Array:
@@ -89,9 +88,13 @@ def initial_actions(rng_key: jax.Array, problem: ActionProblem, observed: jax.Ar
 
 
 def step(
-    rng_key: jax.Array, state: ActionGibbsState, problem: ActionProblem
+    rng_key: jax.Array, state: ActionGibbsState, problem: ActionProblem, *, with_log_joint=True
 ) -> tuple[ActionGibbsState, ActionGibbsInfo]:
-    """One systematic-scan sweep over all steps (each latent action resampled once)."""
+    """One systematic-scan sweep over all steps (each latent action resampled once).
+
+    ``with_log_joint=False`` skips the collapsed log joint (the partition kernel computes
+    its own); the state's ``log_joint`` is then left as it came.
+    """
     gumbel = jax.random.gumbel(rng_key, problem.log_lik.shape, problem.log_lik.dtype)
 
     def update(counts, inputs):
@@ -109,7 +112,8 @@ def step(
         state.counts,
         (problem.parent_index, problem.log_lik, problem.latent, state.actions, gumbel),
     )
-    new = ActionGibbsState(actions, counts, collapsed_log_joint(problem, actions))
+    log_joint = collapsed_log_joint(problem, actions) if with_log_joint else state.log_joint
+    new = ActionGibbsState(actions, counts, log_joint)
     return new, ActionGibbsInfo(jnp.sum(actions != state.actions))
 
 

@@ -75,7 +75,7 @@ def _load_data(data: str, mdp_arg: str | None):
 def _write_outputs(idata, out: str, title: str) -> None:
     from behaviorzoo.datasets.io import atomic_path
     from behaviorzoo.inference.diagnostics import save_posterior
-    from behaviorzoo.inference.report import render_report
+    from behaviorzoo.inference.workflows.report import render_report
 
     text = render_report(idata, title=title)
     out_dir = Path(out)
@@ -87,7 +87,7 @@ def _write_outputs(idata, out: str, title: str) -> None:
 
 def cmd_list(args) -> None:
     from behaviorzoo.datasets import describe_datasets
-    from behaviorzoo.inference.registry import describe_models
+    from behaviorzoo.inference.workflows.registry import describe_models
 
     print("models:")
     for name, doc in describe_models().items():
@@ -98,8 +98,8 @@ def cmd_list(args) -> None:
 
 
 def cmd_fit(args) -> None:
-    from behaviorzoo.inference.registry import get_model
     from behaviorzoo.inference.runner import fit
+    from behaviorzoo.inference.workflows.registry import get_model
 
     model = get_model(args.model)
     demos, mdp = _load_data(args.data, args.mdp)
@@ -121,7 +121,7 @@ def cmd_fit(args) -> None:
 
 def cmd_report(args) -> None:
     from behaviorzoo.inference.diagnostics import load_posterior
-    from behaviorzoo.inference.report import write_report
+    from behaviorzoo.inference.workflows.report import write_report
 
     idata = load_posterior(args.posterior)
     path = Path(args.out) / "report.html"
@@ -130,7 +130,7 @@ def cmd_report(args) -> None:
 
 
 def cmd_reproduce(args) -> None:
-    from behaviorzoo.inference.experiments import EXPERIMENTS
+    from behaviorzoo.inference.workflows.experiments import EXPERIMENTS
 
     if args.experiment not in EXPERIMENTS:
         raise ValueError(

@@ -8,10 +8,10 @@ finite priors); an empty slot has size 0.  Everything runs inside ``lax.scan``.
 
 Updates (one systematic sweep over the customers each):
 
-* labels (finite Dirichlet, Potts, CRP -- Neal 2000, algorithm 3):
-  ``p(z_i = k | ·) ∝ prior_k · exp(E(T_k + x_i) − E(T_k))``, with ``prior_k`` =
-  ``m_k + γ/K`` (finite), ``exp(J · #{j ~ i : z_j = k})`` (Potts), ``m_k`` or ``η`` for the
-  first empty slot (CRP);
+* labels (finite Dirichlet, Potts, CRP, Pitman-Yor, ... -- Neal 2000, algorithm 3):
+  ``p(z_i = k | ·) ∝ prior_k · exp(E(T_k + x_i) − E(T_k))``, where ``log prior_k`` is the
+  prior's own ``label_log_weights`` (e.g. ``m_k + γ/K`` finite, ``m_k`` or ``η`` for the first
+  empty slot under the CRP): the formulas live with the priors (``models.priors``);
 * links (distance-dependent CRP -- Blei & Frazier 2011): remove ``c_i`` (i's table may split
   into the customers whose links lead to ``i`` and the rest, found by pointer doubling on the
   link graph), then ``p(c_i = j | ·) ∝ w_ij · exp(Δ_j)`` with
@@ -21,7 +21,7 @@ Updates (one systematic sweep over the customers each):
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import NamedTuple
+from typing import Any, NamedTuple, Protocol, runtime_checkable
 
 import jax
 import jax.numpy as jnp
@@ -29,26 +29,104 @@ import numpy as np
 from jax import lax
 from jax.scipy.special import gammaln
 
-LABELS_FINITE = "finite"
-LABELS_POTTS = "potts"
-LABELS_CRP = "crp"
-LINKS_DDCRP = "ddcrp"
-#: ddCRP link updates by a traversal of in-links (needs symmetric candidate lists).
-LINKS_DDCRP_LOCAL = "ddcrp-local"
-KINDS = (LABELS_FINITE, LABELS_POTTS, LABELS_CRP, LINKS_DDCRP, LINKS_DDCRP_LOCAL)
+#: How a prior's partition is updated (:meth:`PartitionPriorProtocol.sampler_sweep`).
+SWEEP_LABELS = "labels"  # table labels, one customer at a time (Neal 2000, algorithm 3)
+SWEEP_LINKS = "links"  # ddCRP customer links, dense candidate lists
+SWEEP_LINKS_LOCAL = "links-local"  # ddCRP links by in-link traversal (symmetric sparse lists)
+SWEEP_FIXED = "fixed"  # a partition that is not sampled (e.g. every customer alone)
+SWEEPS = (SWEEP_LABELS, SWEEP_LINKS, SWEEP_LINKS_LOCAL, SWEEP_FIXED)
 
 
-class PartitionPrior(NamedTuple):
-    """Array form of a partition prior (``kind`` is static, the rest are arrays).
+@runtime_checkable
+class PartitionPriorProtocol(Protocol):
+    """What a partition prior tells the collapsed sampler (implemented in ``models.priors``).
 
-    * finite: ``weight`` = γ/K;  * CRP: ``weight`` = η;  * Potts: ``weight`` = J and
-      ``candidates [M, D]`` the neighbour lists;  * ddCRP: ``candidates [M, Kn]`` candidate
-      links (-1 padding) with ``candidate_log_weights [M, Kn]``.
+    A prior is an object with a table capacity and the maths of its own conditionals; the
+    sampler calls these methods and never looks at the prior's class.  ``data`` is what
+    :meth:`sampler_data` returned (a pytree of arrays built once, outside any JAX
+    transformation); ``params`` is a dict of the prior's scalar parameters (fixed numbers or
+    the current values of sampled ones), so every method is a pure function of
+    ``(data, params, partition)`` that ``jit``, ``vmap`` and ``grad`` see through.
+
+    Attributes:
+      num_customers: ``M``.
+      num_slots: table capacity ``T`` (``M`` for nonparametric priors, ``K`` for finite ones).
+
+      exchangeable: (optional, default False) ``partition_log_prob`` depends on the table
+        sizes only (CRP, Pitman-Yor); the kernel then adds split-merge moves.
+      link_valued: (optional, default False) values are customer links whose components are
+        the tables (ddCRP-type), not table labels; ``table_labels(value)`` gives the labels.
+
+    Methods:
+      sampler_sweep(): one of :data:`SWEEPS`.
+      table_labels(value): table labels ``[M]`` of a value of the prior (for model files).
+      sampler_params(): ``{name: value}`` for every scalar parameter; a value may be a NumPyro
+        distribution (a prior on the parameter, sampled by the kernel's slice block).
+      with_params(params): the same prior with those parameter values (used by models).
+      sampler_data(): static arrays for the methods below.
+      partition_log_prob(data, params, labels, links, sizes): ``log p(partition)``; exact in
+        every parameter that may carry a prior (normalising constants included).
+      label_log_weights(data, params, i, labels, sizes) -> [T]  (label sweeps): the log prior
+        weight of customer ``i`` joining each slot given everyone else (``sizes`` exclude
+        ``i``; ``-inf`` where impossible), i.e. ``log p(z_i = k | z_{-i}) + const``.
+      link_log_weights(data, params) -> (candidates [M, Kn], log_weights [M, Kn])  (link
+        sweeps): every customer's candidate links (``-1`` padding) and their log weights.
+      predictive_log_weights(params, *, sizes=None, distances=None): the rule for a new
+        customer at prediction time: label priors return ``(log w [T] of joining each slot,
+        log w of a new table)`` from the table ``sizes``; link priors return ``(log w [Q, M]
+        of linking to each customer, log w [Q] of a self link)`` from the new customers'
+        ``distances [Q, M]``.
     """
 
-    weight: jax.Array
+    num_customers: int
+    num_slots: int
+
+    def sampler_sweep(self) -> str: ...
+
+    def sampler_params(self) -> dict[str, Any]: ...
+
+    def sampler_data(self) -> Any: ...
+
+    def partition_log_prob(self, data, params, labels, links, sizes) -> jax.Array: ...
+
+    def predictive_log_weights(self, params, *, sizes=None, distances=None): ...
+
+
+def is_partition_prior(obj) -> bool:
+    """True if ``obj`` implements :class:`PartitionPriorProtocol`."""
+    return isinstance(obj, PartitionPriorProtocol)
+
+
+def sweep_inputs(prior, data=None, params=None) -> dict:
+    """Keyword arguments of :func:`step` for ``prior`` (its data and parameters bound):
+    ``label_log_weights_fn`` for label sweeps, ``links`` for link sweeps, none when fixed."""
+    data = prior.sampler_data() if data is None else data
+    params = prior.sampler_params() if params is None else params
+    sweep = prior.sampler_sweep()
+    if sweep == SWEEP_LABELS:
+
+        def label_log_weights_fn(i, labels, sizes):
+            return prior.label_log_weights(data, params, i, labels, sizes)
+
+        return {"label_log_weights_fn": label_log_weights_fn}
+    if sweep in (SWEEP_LINKS, SWEEP_LINKS_LOCAL):
+        return {"links": LinkArrays(*prior.link_log_weights(data, params))}
+    return {}
+
+
+def log_prior(prior, state: PartitionState, data=None, params=None) -> jax.Array:
+    """``log p(partition)`` of ``state`` under ``prior`` (the prior's own formula)."""
+    data = prior.sampler_data() if data is None else data
+    params = prior.sampler_params() if params is None else params
+    sizes = state.table_sizes.astype(state.table_log_evidence.dtype)
+    return prior.partition_log_prob(data, params, state.labels, state.links, sizes)
+
+
+class LinkArrays(NamedTuple):
+    """Candidate links of every customer: ``candidates [M, Kn]`` (-1 padding), log weights."""
+
     candidates: jax.Array
-    candidate_log_weights: jax.Array
+    log_weights: jax.Array
 
 
 class PartitionState(NamedTuple):
@@ -102,22 +180,7 @@ def refresh(state: PartitionState, stats: jax.Array, log_evidence_fn) -> Partiti
     return init(state.labels, state.links, stats, state.table_sizes.shape[0], log_evidence_fn)
 
 
-def _label_prior_logits(kind, prior: PartitionPrior, i, labels, sizes):
-    T = sizes.shape[0]
-    if kind == LABELS_FINITE:
-        return jnp.log(sizes + prior.weight)
-    if kind == LABELS_POTTS:
-        nb = prior.candidates[i]
-        votes = jnp.sum(jax.nn.one_hot(jnp.where(nb >= 0, labels[jnp.clip(nb, 0)], -1), T), 0)
-        return prior.weight * votes
-    # CRP: occupied tables by size, the first empty slot by η, other empty slots never.
-    occupied = sizes > 0
-    first_empty = jnp.argmin(occupied)
-    logits = jnp.where(occupied, jnp.log(jnp.maximum(sizes, 1)), -jnp.inf)
-    return logits.at[first_empty].set(jnp.log(prior.weight))
-
-
-def _label_sweep(kind, rng_key, state, stats, prior, log_evidence_fn):
+def _label_sweep(rng_key, state, stats, label_log_weights_fn, log_evidence_fn):
     M = stats.shape[0]
     T = state.table_sizes.shape[0]
     gumbel = jax.random.gumbel(rng_key, (M, T), stats.dtype)
@@ -130,7 +193,7 @@ def _label_sweep(kind, rng_key, state, stats, prior, log_evidence_fn):
         sizes = sizes.at[k_old].add(-1)
         tev = tev.at[k_old].set(log_evidence_fn(ts[k_old]))
         ev_with = log_evidence_fn(ts + x)  # [T]
-        logits = _label_prior_logits(kind, prior, i, labels, sizes) + ev_with - tev
+        logits = label_log_weights_fn(i, labels, sizes) + ev_with - tev
         k = jnp.argmax(logits + g).astype(jnp.int32)
         ts = ts.at[k].add(x)
         sizes = sizes.at[k].add(1)
@@ -158,13 +221,13 @@ def _split_off(ts, sizes, tev, lab, target, split, side_stats, side_size, log_ev
     return ts, sizes, tev
 
 
-def _propose_link(i, g, labels, ts, tev, lab_i, prior, log_evidence_fn):
+def _propose_link(i, g, labels, ts, tev, lab_i, links_arrays, log_evidence_fn):
     """Draw ``c_i`` among i's candidates: ``log w_ij + Δ_j`` (Δ = 0 within i's own table)."""
-    c_i = prior.candidates[i]
+    c_i = links_arrays.candidates[i]
     t_j = labels[jnp.clip(c_i, 0)]
     merged = log_evidence_fn(ts[lab_i] + ts[t_j])
     delta = jnp.where(t_j == lab_i, 0.0, merged - tev[lab_i] - tev[t_j])
-    logits = jnp.where(c_i >= 0, prior.candidate_log_weights[i] + delta, -jnp.inf)
+    logits = jnp.where(c_i >= 0, links_arrays.log_weights[i] + delta, -jnp.inf)
     pick = jnp.argmax(logits + g)
     return c_i[pick], t_j[pick], merged[pick]
 
@@ -180,10 +243,10 @@ def _merge_into(ts, sizes, tev, t_new, lab_i, merge, merged_ev, ev_empty):
     return ts, sizes, tev
 
 
-def _link_sweep(rng_key, state, stats, prior, log_evidence_fn):
+def _link_sweep(rng_key, state, stats, links_arrays, log_evidence_fn):
     M = stats.shape[0]
     steps = _doubling_steps(M)
-    cand = prior.candidates
+    cand = links_arrays.candidates
     gumbel = jax.random.gumbel(rng_key, cand.shape, stats.dtype)
     idx = jnp.arange(M)
     ev_empty = log_evidence_fn(jnp.zeros_like(stats[0]))
@@ -212,7 +275,9 @@ def _link_sweep(rng_key, state, stats, prior, log_evidence_fn):
         ts, sizes, tev = _split_off(
             ts, sizes, tev, lab, target, split, side_stats, side_size, log_evidence_fn
         )
-        j, t_new, merged_ev = _propose_link(i, g, labels, ts, tev, target, prior, log_evidence_fn)
+        j, t_new, merged_ev = _propose_link(
+            i, g, labels, ts, tev, target, links_arrays, log_evidence_fn
+        )
         links = links.at[i].set(j)
         merge = t_new != target
         labels = jnp.where(merge & (labels == target), t_new, labels)
@@ -232,7 +297,7 @@ def _relabel(labels, queue, count, value):
     return lax.fori_loop(0, count, body, labels)
 
 
-def _link_sweep_local(rng_key, state, stats, prior, log_evidence_fn):
+def _link_sweep_local(rng_key, state, stats, links_arrays, log_evidence_fn):
     """The ddCRP link sweep with work proportional to table sizes, not to M.
 
     When customer ``i``'s link is removed, its table becomes the set of customers whose links
@@ -244,7 +309,7 @@ def _link_sweep_local(rng_key, state, stats, prior, log_evidence_fn):
     traversed customers.  Exactly the same conditional distribution as ``_link_sweep``.
     """
     M = stats.shape[0]
-    cand = prior.candidates
+    cand = links_arrays.candidates
     gumbel = jax.random.gumbel(rng_key, cand.shape, stats.dtype)
     ev_empty = log_evidence_fn(jnp.zeros_like(stats[0]))
     i32 = state.labels.dtype
@@ -289,7 +354,9 @@ def _link_sweep_local(rng_key, state, stats, prior, log_evidence_fn):
         ts, sizes, tev = _split_off(
             ts, sizes, tev, lab, target, split, side_stats, side_size, log_evidence_fn
         )
-        j, t_new, merged_ev = _propose_link(i, g, labels, ts, tev, target, prior, log_evidence_fn)
+        j, t_new, merged_ev = _propose_link(
+            i, g, labels, ts, tev, target, links_arrays, log_evidence_fn
+        )
         links = links.at[i].set(j)
         merge = t_new != target
         labels = lax.cond(
@@ -316,11 +383,12 @@ def symmetric_candidates(candidates) -> bool:
     return all((j, i) in pairs for i, j in pairs)
 
 
-def symmetrise_candidates(candidates, log_weights) -> tuple[np.ndarray, np.ndarray]:
-    """Add ``i`` to ``j``'s list (log weight ``-inf``) wherever ``j`` is a candidate of ``i``
-    but not vice versa; the link distribution is unchanged (NumPy, at set-up time)."""
+def symmetrise_candidates(candidates, values, fill=-np.inf) -> tuple[np.ndarray, np.ndarray]:
+    """Add ``i`` to ``j``'s list (with ``values`` entry ``fill``: a log weight ``-inf`` or a
+    distance ``inf``) wherever ``j`` is a candidate of ``i`` but not vice versa; the link
+    distribution is unchanged (NumPy, at set-up time)."""
     c = np.asarray(candidates)
-    lw = np.asarray(log_weights)
+    lw = np.asarray(values)
     if symmetric_candidates(c):
         return c, lw
     M = c.shape[0]
@@ -330,10 +398,10 @@ def symmetrise_candidates(candidates, log_weights) -> tuple[np.ndarray, np.ndarr
     ]
     for i in range(M):
         for j in c[i][c[i] >= 0].tolist():
-            lists[j].setdefault(i, -np.inf)
+            lists[j].setdefault(i, fill)
     width = max(len(d) for d in lists)
     out_c = np.full((M, width), -1, c.dtype)
-    out_w = np.full((M, width), -np.inf, lw.dtype)
+    out_w = np.full((M, width), fill, lw.dtype)
     for i, d in enumerate(lists):
         out_c[i, : len(d)] = list(d)
         out_w[i, : len(d)] = list(d.values())
@@ -341,50 +409,29 @@ def symmetrise_candidates(candidates, log_weights) -> tuple[np.ndarray, np.ndarr
 
 
 def step(
-    kind: str,
+    sweep: str,
     rng_key: jax.Array,
     state: PartitionState,
     stats: jax.Array,
-    prior: PartitionPrior,
     log_evidence_fn,
+    *,
+    label_log_weights_fn=None,
+    links: LinkArrays | None = None,
 ) -> tuple[PartitionState, PartitionInfo]:
-    """One sweep of the partition block (``kind`` is static: one of :data:`KINDS`)."""
-    if kind == LINKS_DDCRP:
-        new = _link_sweep(rng_key, state, stats, prior, log_evidence_fn)
-    elif kind == LINKS_DDCRP_LOCAL:
-        new = _link_sweep_local(rng_key, state, stats, prior, log_evidence_fn)
-    elif kind in (LABELS_FINITE, LABELS_POTTS, LABELS_CRP):
-        new = _label_sweep(kind, rng_key, state, stats, prior, log_evidence_fn)
+    """One sweep of the partition block (``sweep`` is static: one of :data:`SWEEPS`).
+
+    Label sweeps need ``label_log_weights_fn(i, labels, sizes) -> [T]`` (a prior's
+    ``label_log_weights`` with its data and parameters bound); link sweeps need the candidate
+    ``links``.  ``SWEEP_FIXED`` leaves the partition as it is.
+    """
+    if sweep == SWEEP_LINKS:
+        new = _link_sweep(rng_key, state, stats, links, log_evidence_fn)
+    elif sweep == SWEEP_LINKS_LOCAL:
+        new = _link_sweep_local(rng_key, state, stats, links, log_evidence_fn)
+    elif sweep == SWEEP_LABELS:
+        new = _label_sweep(rng_key, state, stats, label_log_weights_fn, log_evidence_fn)
+    elif sweep == SWEEP_FIXED:
+        new = state
     else:
-        raise ValueError(f"kind: expected one of {KINDS}, got {kind!r}")
+        raise ValueError(f"sweep: expected one of {SWEEPS}, got {sweep!r}")
     return new, PartitionInfo(jnp.sum(new.table_sizes > 0))
-
-
-def log_prior(kind: str, state: PartitionState, prior: PartitionPrior) -> jax.Array:
-    """Log prior probability of the current partition (Potts: up to a constant)."""
-    sizes = state.table_sizes.astype(prior.candidate_log_weights.dtype)
-    M = state.labels.shape[0]
-    if kind == LABELS_FINITE:
-        K = sizes.shape[0]
-        g = prior.weight * K
-        return (
-            gammaln(g)
-            - gammaln(g + M)
-            + jnp.sum(gammaln(sizes + prior.weight) - gammaln(prior.weight))
-        )
-    if kind == LABELS_POTTS:
-        nb = prior.candidates
-        zj = jnp.where(nb >= 0, state.labels[jnp.clip(nb, 0)], -1)
-        return 0.5 * prior.weight * jnp.sum(zj == state.labels[:, None])
-    if kind == LABELS_CRP:
-        occ = sizes > 0
-        eta = prior.weight
-        return (
-            jnp.sum(occ) * jnp.log(eta)
-            + gammaln(eta)
-            - gammaln(eta + M)
-            + jnp.sum(jnp.where(occ, gammaln(jnp.maximum(sizes, 1)), 0.0))
-        )
-    lw = prior.candidate_log_weights  # ddCRP (either sweep)
-    chosen = jnp.sum(jnp.where(prior.candidates == state.links[:, None], lw, 0.0), -1)
-    return jnp.sum(chosen - jax.nn.logsumexp(lw, axis=-1))

@@ -23,13 +23,15 @@ import numpy as np
 from behaviorzoo.datasets import sample_trajectories
 from behaviorzoo.datasets import subgoal_tasks as tasks
 from behaviorzoo.datasets.io import atomic_path
+from behaviorzoo.inference import baselines
+from behaviorzoo.inference.metrics import adjusted_rand_index, policy_error
+from behaviorzoo.inference.runner import fit, predictive_policy
+from behaviorzoo.models import priors
+from behaviorzoo.models import subgoal as sg
 
-from . import baselines, report
+from . import report
 from .active import active_learning
-from .decay import ExponentialDecay
-from .metrics import adjusted_rand_index, policy_error
 from .registry import get_model
-from .runner import fit, predictive_policy
 
 MODEL_OF = {
     "bnirl": ("bnirl", {}),
@@ -41,7 +43,7 @@ MODEL_OF = {
 
 #: ddBNIRL-T prior for the loop and robot tasks: slow decay over the time lag, few new
 #: intentions (chosen on the quick loop runs; the model's defaults are scale 3, η = 1).
-TIME_VARYING_SETTINGS = {"decay": ExponentialDecay(10.0), "self_weight": 0.1}
+TIME_VARYING_SETTINGS = {"decay": priors.ExponentialDecay(10.0), "self_weight": 0.1}
 #: ddBNIRL-S self-link weight on random MDPs, whose hitting-time distances are 5-12 steps:
 #: with η = 1 a third of the states sit alone (chosen on a separate random MDP, seed 12345).
 RANDOM_MDP_SELF_WEIGHT = 0.01
@@ -181,18 +183,14 @@ def _policy_section(name, pi, sd, mdp, visits):
     )
 
 
-def _subgoal_posterior_exact(mdp, demos, likelihood, discount=0.9, beta=None):
-    """``p(g | D)`` of a single subgoal explaining every step (uniform prior), exactly."""
-    from behaviorzoo.inference import planning
-
-    beta = float(np.log(100.0)) if beta is None else beta
-    q = planning.subgoal_q_values(mdp, None, discount)
-    scores = planning.normalized_q(q) if likelihood == "normalized" else q
+def _subgoal_posterior_exact(mdp, demos, likelihood, discount=0.9, beta=sg.DEFAULT_BETA):
+    """``p(g | D)`` of a single subgoal explaining every step (uniform prior over all states),
+    exactly, from the models' own step flattening and score tables."""
+    steps = sg.observed_steps(demos, mdp)
+    cand = sg.candidate_states(None, mdp, steps)
+    scores = sg.subgoal_scores(mdp, cand, discount=discount, likelihood=likelihood)
     logp = jax.nn.log_softmax(beta * scores, axis=-1)  # [G, S, A]
-    mask = np.asarray(demos.mask)
-    s = np.asarray(demos.states)[mask]
-    a = np.asarray(demos.actions)[mask]
-    ll = np.asarray(logp[:, s, a]).sum(1)
+    ll = np.asarray(logp[:, steps.state, steps.action]).sum(1)
     return np.exp(ll - jax.nn.logsumexp(ll))
 
 
@@ -362,7 +360,7 @@ def _time_varying_sweep(task, methods, sizes, reps, seed, length, sampling, log,
     return _summarise(scores, methods, sizes, reps), example
 
 
-def _segmentation_rows(example):
+def _segmentation_rows(example, mdp):
     """ARI between the best draw's step partition and the true intentions (ddBNIRL-T)."""
     out = []
     for m, (idata, *_rest, demos, intent) in example.items():
@@ -370,8 +368,8 @@ def _segmentation_rows(example):
             continue
         lj = idata.sample_stats["log_joint"].values.reshape(-1)
         z = idata.posterior["partition"].values.reshape((lj.shape[0], -1))
-        mask = np.asarray(demos.mask)
-        true = intent[mask]
+        steps = sg.observed_steps(demos, mdp)  # the model's customers, in its order
+        true = np.asarray(intent)[steps.trajectory, steps.time]
         aris = [adjusted_rand_index(zi, true) for zi in z[:: max(1, len(z) // 200)]]
         out.append(
             {
@@ -461,7 +459,7 @@ def _time_varying_experiment(
     rows, example = _time_varying_sweep(
         task, methods, sizes, reps, seed, length, sampling, log, TIME_VARYING_SETTINGS
     )
-    seg = _segmentation_rows(example)
+    seg = _segmentation_rows(example, task.mdp)
     sections = [_error_curves(rows, plot_title, "current-intention policy error")]
     sections += _example_sections(task, example)
     _write(

@@ -15,7 +15,10 @@ def slice_step_positive(rng_key, x, log_density_fn, *, width: float = 1.0, max_s
     """
 
     def logp_u(u):
-        return log_density_fn(jnp.exp(u)) + u
+        lp = log_density_fn(jnp.exp(u)) + u
+        # A NaN density (e.g. a prior evaluated outside its support) counts as zero density,
+        # so the slice never contains it and the shrinkage loop ends.
+        return jnp.where(jnp.isnan(lp), -jnp.inf, lp)
 
     k_level, k_pos, k_shrink = jax.random.split(rng_key, 3)
     u0 = jnp.log(x)

@@ -1,0 +1,135 @@
+"""Collapsed components: the likelihood of one table with its parameters integrated out.
+
+A component is the second half of "a partition prior over customers + a component whose
+parameters integrate out in closed form" (DESIGN.md).  It states, as pure functions of its
+problem ``data`` (a dict of arrays) and its scalar ``params``:
+
+* ``customer_stats(data, params, latent, num_customers) -> [M, D]``: additive statistics;
+* ``log_evidence_fn(data, params)``: ``E(table_stats [..., D]) -> [...]``;
+* ``init_latent`` / ``update_latent``: a block for latent variables outside the partition
+  (the unobserved actions of Part I; none for the subgoal models);
+* ``log_likelihood(data, params, latent)``: what the table evidences leave out (constant in
+  the partition, e.g. ``log T(s' | s, a)`` of the chosen actions);
+* ``draw_tables(rng_key, data, params, table_stats) -> [T]``: per-table parameters drawn
+  from their exact conditional (each table's subgoal), or an empty array;
+* ``outputs(data, labels, latent, table_draws) -> dict``: the draws reported to the user.
+
+Parameters live in ``params`` under ``self.param_name``; a sampler moves them by slice steps.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from . import actions as _actions
+from .partition import dirichlet_multinomial_evidence
+
+
+class DirichletCategorical:
+    """Part I: a table is a Dirichlet policy ``θ ~ Dir(α c)`` over ``A`` actions; its
+    customers' (latent or observed) actions are integrated out to the Dirichlet-multinomial
+    ``log B(α c + n) − log B(α c)`` of the table's action counts ``n [A]``.
+
+    ``data``: ``customer [N]`` (the customer of every step), ``log_lik [N, A]`` (everything
+    else that depends on ``a_n``, e.g. ``log T(s_{n+1} | s_n, a)``), ``latent [N]``,
+    ``counted [N]``, ``observed_actions [N]``, ``concentration [A]`` (the base vector ``c``);
+    ``params[param_name]`` is the scalar ``α``.  Latent actions are resampled by the collapsed
+    sweep of :mod:`.actions` with every step's row set to its customer's table.
+    """
+
+    def __init__(self, param_name: str = "alpha", action_site: str = "actions"):
+        self.param_name = param_name
+        self.action_site = action_site
+
+    def _concentration(self, data, params):
+        return params[self.param_name] * data["concentration"]
+
+    def _problem(self, data, params, parent_index, num_rows):
+        conc = self._concentration(data, params)
+        return _actions.ActionProblem(
+            parent_index=parent_index,
+            log_lik=data["log_lik"],
+            latent=data["latent"],
+            counted=data["counted"],
+            concentration=jnp.broadcast_to(conc, (num_rows, conc.shape[-1])),
+        )
+
+    def customer_stats(self, data, params, latent, num_customers):
+        problem = self._problem(data, params, data["customer"], num_customers)
+        return _actions.action_counts(problem, latent)
+
+    def log_evidence_fn(self, data, params):
+        return dirichlet_multinomial_evidence(self._concentration(data, params))
+
+    def init_latent(self, rng_key, data, params):
+        problem = self._problem(data, params, data["customer"], 1)
+        return _actions.initial_actions(rng_key, problem, data["observed_actions"])
+
+    def update_latent(self, rng_key, data, params, labels, latent):
+        problem = self._problem(data, params, labels[data["customer"]], labels.shape[0])
+        state = _actions.ActionGibbsState(latent, _actions.action_counts(problem, latent), 0.0)
+        new, info = _actions.step(rng_key, state, problem, with_log_joint=False)
+        return new.actions, info.num_changed
+
+    def log_likelihood(self, data, params, latent):
+        chosen = jnp.take_along_axis(data["log_lik"], latent[:, None], axis=1)[:, 0]
+        return jnp.sum(jnp.where(data["counted"], chosen, 0.0))
+
+    def draw_tables(self, rng_key, data, params, table_stats):
+        return jnp.zeros((0,), jnp.int32)
+
+    def outputs(self, data, labels, latent, table_draws):
+        return {self.action_site: latent}
+
+
+def subgoal_log_lik(scores, beta, state, action) -> jax.Array:
+    """``log p(a_n | s_n, g) = log softmax(β · score_g(s_n, ·))[a_n]`` for every step and every
+    candidate subgoal: ``scores [G, S, A]``, ``state``/``action [N]`` -> ``[N, G]``."""
+    per_goal = jax.nn.log_softmax(beta * scores[:, state], axis=-1)  # [G, N, A]
+    return jnp.take_along_axis(per_goal, jnp.asarray(action)[None, :, None], -1)[..., 0].T
+
+
+class SubgoalEvidence:
+    """Part II: a table pursues one subgoal ``g ~ p(g)`` among ``G`` candidates; integrated out,
+    its evidence is ``logsumexp_g(log p(g) + ℓ(g))`` with ``ℓ(g) = Σ_members log p(a | s, g)``.
+
+    ``data``: ``scores [G, S, A]``, ``state``/``action``/``customer [N]``, ``log_prior_g [G]``,
+    ``candidates [G]`` (the state of every candidate); ``params[param_name]`` is ``β``.
+    ``draw_tables`` draws every table's subgoal from ``p(g | D_k) ∝ p(g) exp(ℓ_k(g))``.
+    """
+
+    def __init__(self, param_name: str = "beta"):
+        self.param_name = param_name
+
+    def step_log_lik(self, data, params):
+        return subgoal_log_lik(
+            data["scores"], params[self.param_name], data["state"], data["action"]
+        )
+
+    def customer_stats(self, data, params, latent, num_customers):
+        return jax.ops.segment_sum(self.step_log_lik(data, params), data["customer"], num_customers)
+
+    def log_evidence_fn(self, data, params):
+        log_prior_g = data["log_prior_g"]
+
+        def log_evidence(stats):
+            return jax.nn.logsumexp(log_prior_g + stats, axis=-1)
+
+        return log_evidence
+
+    def init_latent(self, rng_key, data, params):
+        return jnp.zeros((0,), jnp.int32)
+
+    def update_latent(self, rng_key, data, params, labels, latent):
+        return latent, jnp.asarray(0)
+
+    def log_likelihood(self, data, params, latent):
+        return jnp.zeros((), data["log_prior_g"].dtype)
+
+    def draw_tables(self, rng_key, data, params, table_stats):
+        g = jax.random.gumbel(rng_key, table_stats.shape, table_stats.dtype)
+        return jnp.argmax(data["log_prior_g"] + table_stats + g, axis=-1).astype(jnp.int32)
+
+    def outputs(self, data, labels, latent, table_draws):
+        return {"subgoal": data["candidates"][table_draws[labels]]}  # as a state index
