@@ -332,8 +332,16 @@ def _read_model(
 class CollapsedMCMCState(NamedTuple):
     z: dict  # what MCMC collects
     inner: collapsed.CollapsedState
-    num_changed: jax.Array
+    info: collapsed.CollapsedInfo  # of the last iteration
     rng_key: jax.Array
+
+    @property
+    def num_changed(self):
+        return self.info.num_changed
+
+    @property
+    def split_merge_accepted(self):
+        return self.info.split_merge_accepted
 
     @property
     def log_joint(self):
@@ -400,7 +408,9 @@ class CollapsedGibbs(MCMCKernel):
         def one(key):
             k_init, k_next = jax.random.split(key)
             st = collapsed.init(spec, k_init, problem.data, problem.params)
-            return CollapsedMCMCState(_draws(spec, st), st, jnp.asarray(0), k_next)
+            zero = jnp.asarray(0)
+            info = collapsed.CollapsedInfo(jnp.sum(st.partition.table_sizes > 0), zero, zero)
+            return CollapsedMCMCState(_draws(spec, st), st, info, k_next)
 
         # numpyro's "vectorized" chain method passes a batch of keys [C, 2].
         return jax.vmap(one)(rng_key) if jnp.ndim(rng_key) > 1 else one(rng_key)
@@ -419,7 +429,7 @@ class CollapsedGibbs(MCMCKernel):
         def one(s):
             key, sub = jax.random.split(s.rng_key)
             st, info = collapsed.step(spec, sub, s.inner)
-            return CollapsedMCMCState(_draws(spec, st), st, info.num_changed, key)
+            return CollapsedMCMCState(_draws(spec, st), st, info, key)
 
         return jax.vmap(one)(state) if jnp.ndim(state.rng_key) > 1 else one(state)
 
@@ -441,7 +451,13 @@ def kernel_for(model, model_args, model_kwargs) -> tuple[MCMCKernel, tuple[str, 
             f"model: {getattr(model, '__name__', model)!r} declares no site that a behaviorzoo "
             "kernel can sample (expected a latent site marked infer={'collapsed': ...})"
         )
-    return CollapsedGibbs(model), ("log_joint", "num_changed")
+    spec = read_model(model, model_args, model_kwargs, with_data=False).spec
+    fields = ["log_joint"]
+    if spec.component.latent_blocks:
+        fields.append("num_changed")
+    if spec.split_merge_moves:
+        fields.append("split_merge_accepted")
+    return CollapsedGibbs(model), tuple(fields)
 
 
 def model_constant_data(problem: CollapsedProblem) -> dict[str, Any]:

@@ -116,7 +116,6 @@ def fit(
         predictive = predict(problem, posterior)  # Rao-Blackwellised, over all draws
         infer = problem.info["subgoal_infer"]
         spec_dict.update({k: infer.get(k) for k in ("likelihood", "q", "discount")})
-        sample_stats.pop("num_changed", None)
     else:
         # Label-invariant per-draw summary for convergence checks.
         scale = _alpha_draws(posterior, problem.info, posterior["actions"][..., 0].size)
@@ -316,79 +315,94 @@ def _stored_policy(idata, query_points, trajectory, return_sd):
     return mean
 
 
+def _prior_for_prediction(spec: dict):
+    """The partition prior named by a stored ``prior_spec`` (its ``class`` path), rebuilt by its
+    own ``for_prediction``: predictions use the prior's rule, whatever the prior is."""
+    import importlib
+
+    path = spec.get("class")
+    if not path:
+        raise ValueError("idata: the posterior stores no partition prior (prior_spec.class)")
+    module, _, name = path.partition(":")
+    cls = importlib.import_module(module)
+    for part in name.split("."):
+        cls = getattr(cls, part)
+    return cls.for_prediction(spec)
+
+
 def _query_policy(idata, query_points, return_sd):
     """Predictive policy at new points of a continuous partition model (see predictive_policy).
 
-    ddCRP: the virtual customer links to data point ``j`` w.p. ``∝ f(d(s*, s_j))`` or to
-    itself w.p. ``∝ η`` (prior-mean policy).  CRP: it joins table ``k`` w.p.
-    ``m_k / (M + η)`` or a new table w.p. ``η / (M + η)`` -- the same everywhere.  Finite
-    mixture: cluster ``k`` w.p. ``(m_k + γ/K) / (M + γ)``.
+    The virtual customer at ``s*`` follows the prior's rule for a new customer
+    (``predictive_log_weights``), averaged over draws: a link prior (ddCRP) links to data point
+    ``j`` w.p. ``∝ f(d(s*, s_j))`` or to itself w.p. ``∝ η`` (prior-mean policy); a label prior
+    joins table ``k`` or opens a new one by its predictive weights (CRP: ``m_k`` and ``η``;
+    finite mixture: ``m_k + γ/K``; Pitman-Yor: ``m_k − d`` and ``θ + dK``) -- the same
+    everywhere.
     """
     import json
 
-    from .decay import decay_from_spec
-
     cd = idata.constant_data
     spec = json.loads(idata.posterior.attrs.get("prior_spec", "{}"))
-    kind = spec.get("prior")
-    if "customer_coords" not in cd or kind not in (
-        "DistanceDependentCRP",
-        "ChineseRestaurantProcess",
-        "FiniteDirichletPartition",
-    ):
+    if "customer_coords" not in cd or not spec.get("class"):
         raise ValueError(
             "query_points: predictions at new points need a posterior of a partition model on "
-            f"a continuous space (got prior {kind!r})"
+            f"a continuous space (got prior {spec.get('prior')!r})"
         )
+    try:
+        prior = _prior_for_prediction(spec)
+    except (ImportError, AttributeError, KeyError, TypeError) as err:
+        raise ValueError(
+            f"query_points: cannot rebuild the prior {spec.get('prior')!r}: {err}"
+        ) from err
     coords = np.asarray(cd["customer_coords"].values)
     if query_points.ndim != 2 or query_points.shape[1] != coords.shape[1]:
         raise ValueError(
             f"query_points: expected shape [Q, {coords.shape[1]}], got {query_points.shape}"
         )
     Q, M = len(query_points), len(coords)
-    if kind == "DistanceDependentCRP":
-        decay = decay_from_spec(spec["decay"])
-        d = np.sqrt(((query_points[:, None, :] - coords[None, :, :]) ** 2).sum(-1))
-        log_w = np.concatenate(
-            [
-                np.full((Q, 1), np.log(float(spec["self_weight"]))),
-                np.asarray(decay.log_weight(jnp.asarray(d))),
-            ],
-            axis=1,
-        )
-        w = np.exp(log_w - log_w.max(1, keepdims=True))
-        w /= w.sum(1, keepdims=True)  # [Q, 1 + M]: self, then data points
     partition = _partition_draws(idata)
     actions = idata.posterior["actions"].values
     problem = _problem_from_constants(cd)
     T, A = problem.concentration.shape
-    prior_mean = problem.concentration[0] / jnp.sum(problem.concentration[0])
     flat_a = jnp.asarray(actions.reshape((-1, actions.shape[-1])), jnp.int32)
     flat_z = jnp.asarray(partition.reshape((-1, partition.shape[-1])), jnp.int32)
-    conc = float(spec.get("concentration", 1.0))
+    n = flat_a.shape[0]
+    # The prior's parameters per draw: fixed ones from the spec, sampled ones from the draws.
+    names = [k for k in prior.sampler_params() if k in spec or k in idata.posterior]
+    params = {
+        k: (
+            jnp.asarray(idata.posterior[k].values.reshape(-1))
+            if k in idata.posterior
+            else jnp.full(n, float(spec[k]))
+        )
+        for k in names
+    }
+    link_valued = bool(getattr(prior, "link_valued", False))
+    d = jnp.asarray(np.sqrt(((query_points[:, None, :] - coords[None, :, :]) ** 2).sum(-1)))
+    scale = _alpha_draws(idata.posterior, idata.posterior.attrs, n)
 
     def body(carry, inp):
         s1, s2 = carry
-        a, z, c = inp
+        a, z, c, p = inp
         counts = gibbs.action_counts(problem._replace(parent_index=z[problem.parent_index]), a)
         post = counts + c * problem.concentration
         rows = post / post.sum(-1, keepdims=True)  # [T, A]
-        if kind == "DistanceDependentCRP":
-            wj = jnp.asarray(w)
-            pred = wj[:, :1] * prior_mean + wj[:, 1:] @ rows[z]
+        prior_mean = problem.concentration[0] / jnp.sum(problem.concentration[0])
+        if link_valued:
+            log_w, log_self = prior.predictive_log_weights(p, distances=d)  # [Q, M], [Q]
+            w = jax.nn.softmax(jnp.concatenate([log_self[:, None], log_w], 1), axis=1)
+            pred = w[:, :1] * prior_mean + w[:, 1:] @ rows[z]
         else:
             sizes = jax.ops.segment_sum(jnp.ones(M), z, T)
-            if kind == "ChineseRestaurantProcess":
-                pred_one = (sizes @ rows + conc * prior_mean) / (M + conc)
-            else:  # finite mixture with weights Dir(γ/K)
-                pred_one = ((sizes + conc / T) @ rows) / (M + conc)
+            log_w, log_new = prior.predictive_log_weights(p, sizes=sizes)
+            w = jax.nn.softmax(jnp.concatenate([log_w, jnp.reshape(log_new, (1,))]))
+            pred_one = w[:-1] @ rows + w[-1] * prior_mean
             pred = jnp.broadcast_to(pred_one, (Q, A))
         return (s1 + pred, s2 + pred**2), None
 
     zeros = jnp.zeros((Q, A))
-    scale = _alpha_draws(idata.posterior, idata.posterior.attrs, flat_a.shape[0])
-    (s1, s2), _ = lax.scan(body, (zeros, zeros), (flat_a, flat_z, scale))
-    n = flat_a.shape[0]
+    (s1, s2), _ = lax.scan(body, (zeros, zeros), (flat_a, flat_z, scale, params))
     mean = np.asarray(s1 / n)
     sd = np.sqrt(np.maximum(np.asarray(s2 / n) - mean**2, 0.0))
     return (mean, sd) if return_sd else mean

@@ -250,11 +250,26 @@ class _PartitionPrior(Distribution):
         return value
 
     def spec(self) -> dict:
-        """Plain data describing the prior (stored with a posterior)."""
-        out = {"prior": type(self).__name__, "num_slots": self.num_slots}
+        """Plain data describing the prior (stored with a posterior; see :meth:`for_prediction`)."""
+        out = {
+            "prior": type(self).__name__,
+            "class": f"{type(self).__module__}:{type(self).__qualname__}",
+            "num_customers": self.num_customers,
+            "num_slots": self.num_slots,
+        }
         for k, v in self.sampler_params().items():
             out[k] = None if isinstance(v, Distribution) else v
         return out
+
+    @classmethod
+    def for_prediction(cls, spec: dict):
+        """The prior rebuilt from :meth:`spec` far enough to evaluate
+        ``predictive_log_weights`` (its scalar parameters and sizes; no data arrays)."""
+        new = object.__new__(cls)
+        new.num_customers = int(spec["num_customers"])
+        for k in cls.param_names:
+            setattr(new, k, spec.get(k))
+        return new
 
     def _params_or_error(self):
         params = self.sampler_params()
@@ -345,6 +360,12 @@ class FiniteDirichletPartition(_ExchangeableLabelPrior):
     @property
     def num_slots(self):
         return self.num_clusters
+
+    @classmethod
+    def for_prediction(cls, spec: dict):
+        new = super().for_prediction(spec)
+        new.num_clusters = int(spec["num_slots"])
+        return new
 
     def predictive_log_weights(self, params, *, sizes=None, distances=None):
         g = params["concentration"] / self.num_clusters
@@ -582,6 +603,7 @@ class DistanceDependentCRP(_PartitionPrior):
     def with_params(self, params: dict):
         new = object.__new__(type(self))
         new.__dict__.update(self.__dict__)
+        new._sampled = frozenset(getattr(self, "_sampled", ())) | frozenset(params)
         if "self_weight" in params:
             new.self_weight = params["self_weight"]
         dec = {k[len("decay_") :]: v for k, v in params.items() if k.startswith("decay_")}
@@ -590,14 +612,26 @@ class DistanceDependentCRP(_PartitionPrior):
         return new
 
     def spec(self) -> dict:
-        return {
-            "prior": type(self).__name__,
-            "num_slots": self.num_slots,
-            "self_weight": None if isinstance(self.self_weight, Distribution) else self.self_weight,
-            "decay": self.decay.spec()
-            if not any(isinstance(v, Distribution) for v in self.decay.params().values())
-            else {"kind": type(self.decay).__name__},
+        out = super().spec()
+        # The decay's description, with None for parameters that are sampled (per draw).
+        out["decay"] = {
+            k: (None if isinstance(v, Distribution) else v) for k, v in self.decay.spec().items()
         }
+        return out
+
+    @classmethod
+    def for_prediction(cls, spec: dict):
+        new = object.__new__(cls)
+        new.num_customers = int(spec["num_customers"])
+        new.self_weight = spec.get("self_weight")
+        decay_spec = dict(spec["decay"])
+        kinds = {c.__name__: c for c in (ExponentialDecay, WindowDecay, LogisticDecay)}
+        decay = object.__new__(kinds[decay_spec.pop("kind")])
+        decay.__dict__.update(decay_spec)
+        if isinstance(decay, WindowDecay):
+            decay.support = decay.width
+        new.decay = decay
+        return new
 
     def table_labels(self, value):
         return link_components(value)
@@ -613,11 +647,33 @@ class DistanceDependentCRP(_PartitionPrior):
         eye = jnp.eye(self.num_customers, dtype=bool)
         return jnp.where(eye, jnp.log(params["self_weight"]), lw)
 
+    #: Links whose prior probability is below ``RESOLUTION / M`` are dropped from the
+    #: candidate lists (when no parameter is sampled): each customer's dropped links together
+    #: carry less than float32 resolution (2^-24) of its link distribution.
+    RESOLUTION = 2.0**-24
+
+    def _allowed(self) -> np.ndarray:
+        """``[M, M]`` links a sampler considers (NumPy, at set-up time)."""
+        d = np.asarray(self.distances)
+        allowed = self.decay.allowed(d)
+        np.fill_diagonal(allowed, True)
+        fixed = not getattr(self, "_sampled", ()) and not any(
+            isinstance(v, Distribution | jax.core.Tracer) for v in self.sampler_params().values()
+        )
+        if fixed:
+            with jax.ensure_compile_time_eval():  # set-up arithmetic, even inside a trace
+                lw = self.log_weights
+                rel = lw - jax.nn.logsumexp(lw, axis=1, keepdims=True)
+                keep = np.asarray(rel >= np.log(self.RESOLUTION / self.num_customers))
+            allowed &= keep
+            np.fill_diagonal(allowed, True)
+        return allowed
+
     def sampler_sweep(self) -> str:
         M = self.num_customers
         if not _is_concrete(self.distances):  # traced (e.g. jax.eval_shape of the model)
             return SWEEP_LINKS
-        allowed = self.decay.allowed(np.asarray(self.distances))
+        allowed = self._allowed()
         if self.decay.support is not None or 2 * int(allowed.sum(1).max()) <= M:
             return SWEEP_LINKS_LOCAL
         return SWEEP_LINKS
@@ -630,8 +686,7 @@ class DistanceDependentCRP(_PartitionPrior):
         unchanged and lets in-links be found among a customer's own candidates.
         """
         d = np.asarray(self.distances)
-        allowed = self.decay.allowed(d)
-        np.fill_diagonal(allowed, True)
+        allowed = self._allowed()
         M = self.num_customers
         width = int(allowed.sum(1).max())
         idx = np.full((M, width), NO_NEIGHBOUR, np.int32)
@@ -645,7 +700,7 @@ class DistanceDependentCRP(_PartitionPrior):
 
     def sampler_data(self):
         if self.sampler_sweep() == SWEEP_LINKS_LOCAL:
-            idx, dist = self.neighbour_lists()
+            idx, dist = self.neighbour_lists()  # only the links _allowed keeps
             return {"candidates": jnp.asarray(idx), "distances": jnp.asarray(dist)}
         return self._density_data()
 

@@ -19,7 +19,8 @@ One iteration runs these blocks, in order (each leaves the joint posterior invar
 4. **tables** -- the component's per-table draws (Part II: each table's subgoal) from their
    exact conditional given everything above.
 
-``CollapsedInfo`` reports ``num_tables`` and ``num_changed`` (latent values that changed).
+``CollapsedInfo`` reports ``num_tables``, ``num_changed`` (latent values that changed) and
+``split_merge_accepted``; ``CollapsedSpec.blocks`` names the blocks a given problem runs.
 """
 
 from __future__ import annotations
@@ -83,9 +84,9 @@ class CollapsedSpec:
         out = [] if self.sweep == partition.SWEEP_FIXED else [f"partition ({self.sweep})"]
         if self.split_merge_moves:
             out.append(f"split-merge ({self.split_merge_moves} moves)")
-        out.append("latent")
+        out += list(getattr(self.component, "latent_blocks", ()))
         out += [f"hyper {name} (slice)" for name in self.hyper_names]
-        out.append("tables")
+        out += list(getattr(self.component, "table_blocks", ()))
         return tuple(out)
 
 
@@ -105,8 +106,11 @@ class CollapsedState(NamedTuple):
 
 
 class CollapsedInfo(NamedTuple):
-    num_tables: jax.Array
-    num_changed: jax.Array
+    """Diagnostics of one iteration, one field per block that has them."""
+
+    num_tables: jax.Array  # occupied tables after the iteration
+    num_changed: jax.Array  # latent values changed by the latent block
+    split_merge_accepted: jax.Array  # accepted split-merge moves (0 when the block is off)
 
 
 def _prior_params(spec, params):
@@ -114,7 +118,7 @@ def _prior_params(spec, params):
 
 
 def _sweep_args(spec, data, params):
-    return partition.sweep_inputs(spec.prior, data.prior, _prior_params(spec, params))
+    return partition.sweep_inputs(spec.prior, data.prior, _prior_params(spec, params), spec.sweep)
 
 
 def collapsed_log_joint(spec, data, params, labels, links, latent) -> jax.Array:
@@ -151,9 +155,10 @@ def init(spec: CollapsedSpec, rng_key, data: CollapsedData, params: dict) -> Col
     return _finish(spec, k_tables, data, params, labels, links, latent)
 
 
-def _finish(spec, rng_key, data, params, labels, links, latent) -> CollapsedState:
+def _finish(spec, rng_key, data, params, labels, links, latent, stats=None) -> CollapsedState:
     comp = spec.component
-    stats = comp.customer_stats(data.component, params, latent, spec.num_customers)
+    if stats is None:
+        stats = comp.customer_stats(data.component, params, latent, spec.num_customers)
     ev = comp.log_evidence_fn(data.component, params)
     pst = partition.init(labels, links, stats, spec.num_slots, ev)
     draws = comp.draw_tables(rng_key, data.component, params, pst.table_stats)
@@ -176,10 +181,14 @@ def step(spec: CollapsedSpec, rng_key, state: CollapsedState):
             return spec.prior.partition_log_prob(data.prior, pparams, None, None, sizes)
 
         def move(pst, key):
-            return split_merge.split_merge_step(key, pst, state.stats, ev, log_prior_fn)[0], None
+            pst, info = split_merge.split_merge_step(key, pst, state.stats, ev, log_prior_fn)
+            return pst, info.is_accepted
 
         keys = jax.random.split(jax.random.fold_in(k_part, 1), spec.split_merge_moves)
-        pst, _ = jax.lax.scan(move, pst, keys)
+        pst, accepted = jax.lax.scan(move, pst, keys)
+        num_accepted = jnp.sum(accepted)
+    else:
+        num_accepted = jnp.asarray(0)
     latent, num_changed = comp.update_latent(
         k_latent, data.component, params, pst.labels, state.latent
     )
@@ -191,5 +200,9 @@ def step(spec: CollapsedSpec, rng_key, state: CollapsedState):
             return collapsed_log_joint(spec, data, p, pst.labels, pst.links, latent)
 
         params = {**params, name: slice_step_positive(key, params[name], log_density)}
-    new = _finish(spec, k_tables, data, params, pst.labels, pst.links, latent)
-    return new, CollapsedInfo(jnp.sum(new.partition.table_sizes > 0), num_changed)
+    # The statistics change only with the latent values or a sampled parameter.
+    unchanged = not spec.hyper_names and not getattr(comp, "latent_blocks", True)
+    stats = state.stats if unchanged else None
+    new = _finish(spec, k_tables, data, params, pst.labels, pst.links, latent, stats)
+    info = CollapsedInfo(jnp.sum(new.partition.table_sizes > 0), num_changed, num_accepted)
+    return new, info

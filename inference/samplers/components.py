@@ -12,7 +12,8 @@ problem ``data`` (a dict of arrays) and its scalar ``params``:
   the partition, e.g. ``log T(s' | s, a)`` of the chosen actions);
 * ``draw_tables(rng_key, data, params, table_stats) -> [T]``: per-table parameters drawn
   from their exact conditional (each table's subgoal), or an empty array;
-* ``outputs(data, labels, latent, table_draws) -> dict``: the draws reported to the user.
+* ``outputs(data, labels, latent, table_draws) -> dict``: the draws reported to the user;
+* ``latent_blocks`` / ``table_blocks``: names of those blocks (``CollapsedSpec.blocks``).
 
 Parameters live in ``params`` under ``self.param_name``; a sampler moves them by slice steps.
 """
@@ -37,6 +38,9 @@ class DirichletCategorical:
     ``params[param_name]`` is the scalar ``α``.  Latent actions are resampled by the collapsed
     sweep of :mod:`.actions` with every step's row set to its customer's table.
     """
+
+    latent_blocks = ("latent actions",)
+    table_blocks = ()
 
     def __init__(self, param_name: str = "alpha", action_site: str = "actions"):
         self.param_name = param_name
@@ -98,6 +102,9 @@ class SubgoalEvidence:
     ``candidates [G]`` (the state of every candidate); ``params[param_name]`` is ``β``.
     ``draw_tables`` draws every table's subgoal from ``p(g | D_k) ∝ p(g) exp(ℓ_k(g))``.
     """
+
+    latent_blocks = ()
+    table_blocks = ("table subgoals",)
 
     def __init__(self, param_name: str = "beta"):
         self.param_name = param_name

@@ -97,12 +97,14 @@ def is_partition_prior(obj) -> bool:
     return isinstance(obj, PartitionPriorProtocol)
 
 
-def sweep_inputs(prior, data=None, params=None) -> dict:
+def sweep_inputs(prior, data=None, params=None, sweep=None) -> dict:
     """Keyword arguments of :func:`step` for ``prior`` (its data and parameters bound):
-    ``label_log_weights_fn`` for label sweeps, ``links`` for link sweeps, none when fixed."""
+    ``label_log_weights_fn`` for label sweeps, ``links`` for link sweeps, none when fixed.
+    ``sweep`` defaults to ``prior.sampler_sweep()`` (pass it inside ``jit``: the prior decides
+    it from concrete arrays)."""
     data = prior.sampler_data() if data is None else data
     params = prior.sampler_params() if params is None else params
-    sweep = prior.sampler_sweep()
+    sweep = prior.sampler_sweep() if sweep is None else sweep
     if sweep == SWEEP_LABELS:
 
         def label_log_weights_fn(i, labels, sizes):

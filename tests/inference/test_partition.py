@@ -333,3 +333,21 @@ def test_geweke_partition_sampler(kind):
         g_succ.var(0, ddof=1) / n + g_prior.var(0, ddof=1) / n
     )
     assert np.all(np.abs(z) < norm.isf(FALSE_ALARM / (2 * z.size))), z
+
+
+def test_ddcrp_drops_only_links_below_float32_resolution():
+    """Candidate lists of a dense decay keep every link but those whose prior probabilities add
+    up to less than 2^-24 per customer (float32 resolution); with a sampled parameter none."""
+    x = np.arange(60, dtype=float)[:, None]
+    d = np.abs(x - x.T)
+    ddcrp = priors.DistanceDependentCRP(1.0, priors.ExponentialDecay(0.5), d)
+    allowed = ddcrp._allowed()
+    assert not allowed.all() and np.all(np.diag(allowed))
+    lw = np.asarray(ddcrp.log_weights)
+    p = np.exp(lw - logsumexp(lw, axis=1, keepdims=True))
+    assert np.all((p * ~allowed).sum(1) < ddcrp.RESOLUTION)
+    assert ddcrp.sampler_sweep() == part.SWEEP_LINKS_LOCAL
+    idx, _ = ddcrp.neighbour_lists()
+    assert part.symmetric_candidates(idx) and idx.shape[1] < len(x)
+    sampled = ddcrp.with_params({"self_weight": 1.0})
+    assert sampled._allowed().all()
