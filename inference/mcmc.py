@@ -238,8 +238,34 @@ def read_model(
     ``with_data=False`` skips the arrays that only ``init`` needs (the kernel's ``sample``
     reads the static spec alone).
     """
+    key = (model, tuple(model_args), tuple(sorted(model_kwargs.items())), split_merge_moves)
+    for entry_key, entry in _READ_CACHE:
+        if _same_call(entry_key, key) and (entry[1] or not with_data):
+            return entry[0]
     with jax.ensure_compile_time_eval():
-        return _read_model(model, model_args, model_kwargs, with_data, split_merge_moves)
+        problem = _read_model(model, model_args, model_kwargs, with_data, split_merge_moves)
+    _READ_CACHE.insert(0, (key, (problem, with_data)))
+    del _READ_CACHE[_READ_CACHE_SIZE:]
+    return problem
+
+
+# The kernel's init (under numpyro's pmap too), its sample and fit read the same model with the
+# same arguments; the last few reads are kept, keyed by the identity of the model and of every
+# argument (the entry holds them, so an id cannot be reused while it lives).
+_READ_CACHE: list = []
+_READ_CACHE_SIZE = 4
+
+
+def _same_call(a, b) -> bool:
+    (model_a, args_a, kw_a, sm_a), (model_b, args_b, kw_b, sm_b) = a, b
+    return (
+        model_a is model_b
+        and sm_a == sm_b
+        and len(args_a) == len(args_b)
+        and all(x is y for x, y in zip(args_a, args_b, strict=True))
+        and len(kw_a) == len(kw_b)
+        and all(ka == kb and va is vb for (ka, va), (kb, vb) in zip(kw_a, kw_b, strict=True))
+    )
 
 
 def _read_model(
@@ -451,7 +477,8 @@ def kernel_for(model, model_args, model_kwargs) -> tuple[MCMCKernel, tuple[str, 
             f"model: {getattr(model, '__name__', model)!r} declares no site that a behaviorzoo "
             "kernel can sample (expected a latent site marked infer={'collapsed': ...})"
         )
-    spec = read_model(model, model_args, model_kwargs, with_data=False).spec
+    # A full read here (cached) spares the kernel's init the eager set-up work inside pmap.
+    spec = read_model(model, model_args, model_kwargs).spec
     fields = ["log_joint"]
     if spec.component.latent_blocks:
         fields.append("num_changed")
