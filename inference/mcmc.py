@@ -222,7 +222,7 @@ def _component_tag(tr) -> str | None:
 
 
 #: Split-merge moves per iteration for exchangeable priors (CRP, Pitman-Yor).
-SPLIT_MERGE_MOVES = 5
+SPLIT_MERGE_MOVES = 1
 
 
 def read_model(
@@ -434,9 +434,7 @@ class CollapsedGibbs(MCMCKernel):
         def one(key):
             k_init, k_next = jax.random.split(key)
             st = collapsed.init(spec, k_init, problem.data, problem.params)
-            zero = jnp.asarray(0)
-            info = collapsed.CollapsedInfo(jnp.sum(st.partition.table_sizes > 0), zero, zero)
-            return CollapsedMCMCState(_draws(spec, st), st, info, k_next)
+            return CollapsedMCMCState(_draws(spec, st), st, collapsed.initial_info(st), k_next)
 
         # numpyro's "vectorized" chain method passes a batch of keys [C, 2].
         return jax.vmap(one)(rng_key) if jnp.ndim(rng_key) > 1 else one(rng_key)

@@ -204,5 +204,18 @@ def step(spec: CollapsedSpec, rng_key, state: CollapsedState):
     unchanged = not spec.hyper_names and not getattr(comp, "latent_blocks", True)
     stats = state.stats if unchanged else None
     new = _finish(spec, k_tables, data, params, pst.labels, pst.links, latent, stats)
-    info = CollapsedInfo(jnp.sum(new.partition.table_sizes > 0), num_changed, num_accepted)
-    return new, info
+    return new, _info(new.partition, num_changed, num_accepted)
+
+
+def _info(pst, num_changed, num_accepted) -> CollapsedInfo:
+    # Fixed dtypes (not weak types), so a jitted step's output matches its input exactly and
+    # a second call never retraces.
+    def i32(x):
+        return jnp.asarray(x, jnp.int32)
+
+    return CollapsedInfo(i32(jnp.sum(pst.table_sizes > 0)), i32(num_changed), i32(num_accepted))
+
+
+def initial_info(state: CollapsedState) -> CollapsedInfo:
+    """The ``CollapsedInfo`` of a state no step has produced yet (zero counts)."""
+    return _info(state.partition, 0, 0)

@@ -73,11 +73,11 @@ acceptance rate 0).  This is exact for the target restricted to partitions with 
 ``T`` tables: the split would leave that support and is rejected; a merge from ``T`` tables
 leaves a free slot, so its reverse split is always possible.
 
-Cost.  ``(1 + num_scans)`` masked ``lax.scan`` passes over a random permutation of all ``M``
-customers (customers outside ``S`` are no-ops), ~3 evidence evaluations of size ``D`` per
-customer and pass, plus two calls of ``log_prior_fn`` on ``[T]``: ``O((1 + num_scans) M D +
-T)`` per move, fixed shapes, ``jit``/``vmap``-able (``log_evidence_fn``, ``log_prior_fn``
-and ``num_scans`` are static).
+Cost.  ``(1 + num_scans)`` passes, each a loop over the ``|S|`` members of the two tables in a
+random order (found by sorting a random permutation of all ``M``), ~3 evidence evaluations of
+size ``D`` per member and pass, plus two calls of ``log_prior_fn`` on ``[T]``:
+``O((1 + num_scans) (|S| D + M log M) + T)`` per move, fixed shapes, ``jit``/``vmap``-able
+(``log_evidence_fn``, ``log_prior_fn`` and ``num_scans`` are static).
 
 References.
   D. B. Dahl (2003), An improved merge-split sampler for conjugate Dirichlet process mixture
@@ -159,6 +159,10 @@ def _allocation_pass(
     M = stats.shape[0]
     k_perm, k_u = jax.random.split(rng_key)
     order = jax.random.permutation(k_perm, M)
+    # The members of S first, in the permutation's (uniformly random) order: the loop below
+    # visits only them, so a pass costs O(|S|) steps, not O(M).
+    order = order[jnp.argsort(~in_s[order], stable=True)]
+    num_visits = jnp.sum(in_s)
     log_u = jnp.log(jax.random.uniform(k_u, (M,), stats.dtype))
     if sequential:
         a, b = x_i, x_j
@@ -198,7 +202,9 @@ def _allocation_pass(
         return carry, None
 
     carry = (to_b, a, b, ev[0], ev[1], jnp.zeros((), ev.dtype))
-    (to_b, *_, log_q), _ = lax.scan(visit, carry, (order, log_u))
+    to_b, *_, log_q = lax.fori_loop(
+        0, num_visits, lambda t, c: visit(c, (order[t], log_u[t]))[0], carry
+    )
     return to_b, log_q
 
 
