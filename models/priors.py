@@ -332,7 +332,9 @@ class _ExchangeableLabelPrior(_PartitionPrior):
 
             return lax.scan(seat, jnp.zeros(T), jax.random.split(key, M))[1].astype(jnp.int32)
 
-        n = int(np.prod(sample_shape)) if sample_shape else 1
+        if not sample_shape:  # the common case (a model trace): no batching
+            return one(key)
+        n = int(np.prod(sample_shape))
         return jax.vmap(one)(jax.random.split(key, n)).reshape(sample_shape + (M,))
 
 

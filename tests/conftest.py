@@ -11,3 +11,12 @@ jax.config.update("jax_enable_x64", True)
 @pytest.fixture
 def rng():
     return np.random.default_rng(12345)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _free_compiled_programs():
+    """Drop JAX's caches of compiled programs after each test module: the suite runs in one
+    process, and the executables of earlier modules are never needed again."""
+    yield
+    jax.clear_caches()
+

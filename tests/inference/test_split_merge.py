@@ -59,21 +59,9 @@ def check_pvalue(labels, exact):
 
 
 def crp_gibbs_sweep(key, st, stats):
-    """One label sweep of the project's collapsed CRP Gibbs sampler (``partition.step``)."""
-    if hasattr(part, "LABELS_CRP"):  # the sampler core before the prior-protocol rewrite
-        prior = part.PartitionPrior(
-            jnp.asarray(ETA), jnp.zeros((M, 1), jnp.int32), jnp.zeros((M, 1))
-        )
-        return part.step(part.LABELS_CRP, key, st, stats, prior, EV)[0]
-
-    def label_log_weights(i, labels, sizes):  # occupied: m_k; the first empty slot: η
-        occupied = sizes > 0
-        w = jnp.where(occupied, jnp.log(jnp.maximum(sizes, 1)), -jnp.inf)
-        return w.at[jnp.argmin(occupied)].set(jnp.log(ETA))
-
-    new, _ = part.step(
-        part.SWEEP_LABELS, key, st, stats, EV, label_log_weights_fn=label_log_weights
-    )
+    """One label sweep of the project's collapsed CRP Gibbs sampler (the prior's own weights)."""
+    crp = priors.ChineseRestaurantProcess(M, ETA)
+    new, _ = part.step(part.SWEEP_LABELS, key, st, stats, EV, **part.sweep_inputs(crp))
     return new
 
 
