@@ -57,6 +57,18 @@ def exact_joint(mdp, demos, log_prior_of):
     return keys, np.exp(v - logsumexp(v))
 
 
+def partition_action_counts(idata, keys):
+    """Counts of the one-draw-per-chain ``(canonical partition, latent actions)`` over keys."""
+    z = idata.posterior["partition"].values[:, 0]
+    a = idata.posterior["actions"].values[:, 0]
+    latent = np.asarray(idata.constant_data["latent_mask"].values).astype(bool)
+    index = {k: i for i, k in enumerate(keys)}
+    counts = np.zeros(len(keys))
+    for zi, ai in zip(z, a[:, latent], strict=True):
+        counts[index[(canon(zi), tuple(int(v) for v in ai))]] += 1
+    return counts
+
+
 def crp_prior(eta):
     for z in set_partitions(3):
         sizes = np.bincount(z)
@@ -321,14 +333,7 @@ def test_hyperprior_blocks_match_quadrature(hyper):
         progress_bar=False,
         **kwargs,
     )
-    z = idata.posterior["partition"].values[:, 0]
-    a = idata.posterior["actions"].values[:, 0]
-    latent = np.asarray(idata.constant_data["latent_mask"].values).astype(bool)
-    index = {k: i for i, k in enumerate(ks)}
-    counts = np.zeros(len(ks))
-    for zi, ai in zip(z, a[:, latent], strict=True):
-        counts[index[(canon(zi), tuple(int(v) for v in ai))]] += 1
-    assert chi_square_pvalue(counts, probs) > FALSE_ALARM
+    assert chi_square_pvalue(partition_action_counts(idata, ks), probs) > FALSE_ALARM
     h = idata.posterior[hyper].values.ravel()
     zscore = (h.mean() - mean_h) / (h.std() / np.sqrt(len(h)))
     assert abs(zscore) < norm.isf(FALSE_ALARM / 2), (h.mean(), mean_h)

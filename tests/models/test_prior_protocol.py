@@ -12,7 +12,7 @@ import pytest
 from numpyro.distributions import constraints
 from scipy.special import gammaln, logsumexp
 from stats_helpers import canon, chi_square_pvalue, set_partitions
-from test_policy_models import ALPHA, exact_joint, tiny
+from test_policy_models import ALPHA, exact_joint, partition_action_counts, tiny
 
 from behaviorzoo.inference import fit
 from behaviorzoo.inference.samplers import partition as part
@@ -118,14 +118,7 @@ def _check_fit(prior, log_prior_of, **kwargs):
         progress_bar=False,
         **kwargs,
     )
-    z = idata.posterior["partition"].values[:, 0]
-    a = idata.posterior["actions"].values[:, 0]
-    latent = np.asarray(idata.constant_data["latent_mask"].values).astype(bool)
-    index = {k: i for i, k in enumerate(keys)}
-    counts = np.zeros(len(keys))
-    for zi, ai in zip(z, a[:, latent], strict=True):
-        counts[index[(canon(zi), tuple(int(v) for v in ai))]] += 1
-    assert chi_square_pvalue(counts, probs) > FALSE_ALARM
+    assert chi_square_pvalue(partition_action_counts(idata, keys), probs) > FALSE_ALARM
     return idata
 
 
