@@ -2,8 +2,8 @@
 
 * datasets    -- ``behaviorzoo.datasets``: environments and data; may use the planning
   algorithms to build experts.
-* algorithms  -- ``inference/planning.py``, ``decay.py``, ``baselines.py``, ``metrics.py`` and
-  ``inference/samplers/``: jax/numpy/scipy/optax and the standard library only.
+* algorithms  -- ``inference/planning.py``, ``decay.py``, ``baselines.py``, ``metrics.py``,
+  ``swarm.py``, ``continuum.py`` and ``inference/samplers/``: jax/numpy/scipy/optax and the standard library only.
 * glue        -- every other module directly in ``inference/`` (the numpyro glue, diagnostics,
   the package ``__init__``): never imports ``models`` or the workflows.
 * models      -- ``behaviorzoo.models``: the stories and the priors; may use datasets, numpyro
@@ -32,6 +32,8 @@ ALGORITHM_MODULES = {
     "behaviorzoo.inference.decay",
     "behaviorzoo.inference.baselines",
     "behaviorzoo.inference.metrics",
+    "behaviorzoo.inference.swarm",
+    "behaviorzoo.inference.continuum",
 }
 ALGORITHM_PACKAGES = ("behaviorzoo.inference.samplers",)
 WORKFLOW_PACKAGE = "behaviorzoo.inference.workflows"
