@@ -12,6 +12,8 @@ Every function takes an :class:`~behaviorzoo.datasets.MDP` (dense ``[S, A, S]`` 
 Iteration counts are static (``lax.fori_loop`` with fixed bounds, i.e. a ``scan``), so the
 soft planner is reverse-mode differentiable with respect to the reward; only the hard
 planner's optional convergence test uses a ``while_loop``, and it is never differentiated.
+:func:`soft_bellman_fixed_point` differentiates the soft planner implicitly at its fixed point
+instead (one adjoint linear solve, memory independent of the iteration count).
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ from functools import partial
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import lax
 
 from behaviorzoo.datasets.core import MDP
@@ -33,6 +36,7 @@ __all__ = [
     "normalized_q",
     "policy_evaluation",
     "q_from_values",
+    "soft_bellman_fixed_point",
     "soft_value_iteration",
     "state_occupancy",
     "subgoal_q_values",
@@ -475,3 +479,160 @@ def _hitting_time(mdp, *, symmetric, tol, max_iterations):
     still_moving = jnp.abs(backup(m) - m) >= tol
     m = jnp.where(reach & ~still_moving & (m < suspect), m, jnp.inf)
     return 0.5 * (m + m.T) if symmetric else m
+
+
+# -- implicit differentiation at the soft-Bellman fixed point -------------------------------------
+#: How :func:`soft_bellman_fixed_point` differentiates.
+GRADIENTS = ("implicit", "unrolled")
+#: How the implicit gradient solves its adjoint system.
+ADJOINT_SOLVERS = ("iterative", "direct")
+
+
+def soft_bellman_fixed_point(
+    mdp: MDP,
+    reward: jax.Array,
+    discount: float = 0.9,
+    *,
+    temperature: float = 1.0,
+    num_iterations: int | None = None,
+    tol: float = 1e-6,
+    gradient: str = "implicit",
+    adjoint: str = "iterative",
+) -> tuple[jax.Array, jax.Array]:
+    """Soft values and Q at the soft-Bellman fixed point, differentiated implicitly.
+
+    The forward pass is the soft value iteration of :func:`soft_value_iteration` (from 0, a
+    static number of backups).  With ``gradient="implicit"`` (default) the reverse pass does
+    not replay the loop: ``V* = F(V*, θ)`` with ``F(V) = τ logsumexp_a((R + γ T V) / τ)``, and
+    the implicit function theorem gives, for a cotangent ``ḡ = ∂L/∂V*``,
+
+    * the adjoint ``λ [S]`` solving ``(I − γ P_π)ᵀ λ = ḡ``, where
+      ``P_π(s, s') = Σ_a π(a|s) T(s'|s, a)`` is the transition matrix of the soft policy
+      ``π = softmax(Q / τ)`` (``∂F/∂V = γ P_π``);
+    * ``∂L/∂R(s, a) = π(a|s) λ(s)`` (summed over ``a`` for a state reward ``R [S]``),
+      ``∂L/∂γ = Σ_s λ(s) Σ_a π(a|s) (T V*)(s, a)``,
+      ``∂L/∂τ = Σ_s λ(s) (V*(s) − Σ_a π(a|s) Q(s, a)) / τ`` (the soft policy's entropy),
+      ``∂L/∂T(s'|s, a) = γ π(a|s) λ(s) V*(s')``.
+
+    The direct path ``Q = R + γ T V*`` is differentiated as usual.  ``adjoint="iterative"``
+    solves ``λ ← ḡ + γ P_πᵀ λ`` for as many sweeps as the forward pass (the same contraction
+    ``γ^n``), ``"direct"`` builds ``P_π`` densely and calls ``jnp.linalg.solve`` (small ``S``).
+    Either way the memory of the gradient is that of a few ``[S, A]`` arrays, whatever the
+    number of iterations.  The gradient is that of the exact fixed point; it agrees with the
+    unrolled gradient up to the contraction error ``γ^n`` of the forward iterate.
+    ``gradient="unrolled"`` differentiates through the loop instead (what
+    :func:`soft_value_iteration` does; memory grows with ``num_iterations``).
+
+    Args:
+      mdp: the MDP (dense or sparse).
+      reward: ``[S]`` or ``[S, A]``.
+      discount: ``γ ∈ [0, 1)``; a Python float when ``num_iterations`` is None.
+      temperature: ``τ > 0``.
+      num_iterations: backups of the forward pass (and sweeps of the iterative adjoint);
+        default :func:`default_num_iterations` for ``tol``.
+      tol: target contraction ``γ^n`` when ``num_iterations`` is None.
+      gradient: ``"implicit"`` or ``"unrolled"``.
+      adjoint: ``"iterative"`` or ``"direct"`` (implicit gradient only).
+
+    Returns:
+      ``(V [S], Q [S, A])``, the same values as :func:`soft_value_iteration`.
+
+    Example:
+      >>> from behaviorzoo.datasets import gridworld
+      >>> mdp = gridworld(3, 1, actions=4)
+      >>> def loss(r):
+      ...     return soft_bellman_fixed_point(mdp, r, 0.5)[0].sum()
+      >>> g = jax.grad(loss)(jnp.array([0.0, 0.0, 1.0]))
+      >>> g.shape
+      (3,)
+    """
+    if gradient not in GRADIENTS:
+        raise ValueError(f"gradient: expected one of {GRADIENTS}, got {gradient!r}")
+    if adjoint not in ADJOINT_SOLVERS:
+        raise ValueError(f"adjoint: expected one of {ADJOINT_SOLVERS}, got {adjoint!r}")
+    if isinstance(temperature, int | float) and temperature <= 0:
+        raise ValueError(f"temperature: expected > 0, got {temperature}")
+    if num_iterations is None:
+        num_iterations = default_num_iterations(discount, tol)
+    if isinstance(num_iterations, bool) or int(num_iterations) < 1:
+        raise ValueError(f"num_iterations: expected an integer >= 1, got {num_iterations!r}")
+    _check_discount(discount)
+    _reward_sa(mdp, reward)
+    if gradient == "unrolled":
+        return _soft_value_iteration(
+            mdp, reward, discount, temperature, None, num_iterations=int(num_iterations)
+        )
+    return _soft_fixed_point(
+        mdp, reward, discount, temperature, num_iterations=int(num_iterations), adjoint=adjoint
+    )
+
+
+@partial(jax.jit, static_argnames=("num_iterations", "adjoint"))
+def _soft_fixed_point(mdp, reward, discount, temperature, *, num_iterations, adjoint):
+    r = _reward_sa(mdp, reward)
+    dtype = r.dtype
+    discount = jnp.asarray(discount, dtype)
+    temperature = jnp.asarray(temperature, dtype)
+    v = _soft_fixed_point_values(mdp, r, discount, temperature, num_iterations, adjoint)
+    return v, q_from_values(mdp, r, v, discount)
+
+
+def _soft_iterate(mdp, r, discount, temperature, num_iterations):
+    def body(_, v):
+        return _soft_max(q_from_values(mdp, r, v, discount), temperature)
+
+    return lax.fori_loop(0, num_iterations, body, jnp.zeros(mdp.num_states, r.dtype))
+
+
+@partial(jax.custom_vjp, nondiff_argnums=(4, 5))
+def _soft_fixed_point_values(mdp, r, discount, temperature, num_iterations, adjoint):
+    return _soft_iterate(mdp, r, discount, temperature, num_iterations)
+
+
+def _soft_fixed_point_fwd(mdp, r, discount, temperature, num_iterations, adjoint):
+    v = _soft_iterate(mdp, r, discount, temperature, num_iterations)
+    # Residuals are the fixed point and the inputs only: nothing per iteration is kept.
+    return v, (mdp, r, discount, temperature, v)
+
+
+def _soft_fixed_point_bwd(num_iterations, adjoint, residuals, g):
+    mdp, r, discount, temperature, v = residuals
+    next_v = mdp.expected_next(v)  # [S, A]
+    q = r + discount * next_v
+    pi = jax.nn.softmax(q / temperature, axis=-1)
+    if adjoint == "direct":
+        eye = jnp.eye(mdp.num_states, dtype=v.dtype)
+        lam = jnp.linalg.solve((eye - discount * _policy_matrix(mdp, pi)).T, g)
+    else:
+
+        def body(_, lam):
+            return g + discount * _push_forward(mdp, lam[:, None] * pi)
+
+        lam = lax.fori_loop(0, num_iterations, body, g)
+    weights = lam[:, None] * pi  # ∂L/∂R(s, a) through V*
+    r_bar = jnp.sum(weights, axis=-1, keepdims=True) if r.shape[-1] == 1 else weights
+    discount_bar = jnp.sum(weights * next_v)
+    temperature_bar = jnp.sum(lam * (v - jnp.sum(pi * q, axis=-1))) / temperature
+    return (_mdp_cotangent(mdp, discount * weights, v), r_bar, discount_bar, temperature_bar)
+
+
+def _mdp_cotangent(mdp: MDP, scaled_weights: jax.Array, v: jax.Array) -> MDP:
+    """``∂L/∂T(s'|s, a) = scaled_weights(s, a) V(s')`` in the MDP's own layout (integer
+    successor lists get the ``float0`` zero cotangent; ``initial`` and ``coords`` zeros)."""
+    children = []
+    for name in MDP._fields:
+        leaf = getattr(mdp, name)
+        if leaf is None:
+            children.append(None)
+        elif name == "transitions":
+            children.append(scaled_weights[:, :, None] * v[None, None, :])
+        elif name == "probs":
+            children.append(scaled_weights[:, :, None] * v[mdp.successors])
+        elif name == "successors":
+            children.append(np.zeros(leaf.shape, jax.dtypes.float0))
+        else:
+            children.append(jnp.zeros_like(leaf))
+    return MDP.tree_unflatten(None, tuple(children))
+
+
+_soft_fixed_point_values.defvjp(_soft_fixed_point_fwd, _soft_fixed_point_bwd)
