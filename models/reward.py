@@ -1,0 +1,261 @@
+"""Bayesian inverse reinforcement learning with a linear reward and a Boltzmann expert.
+
+Ramachandran & Amir, "Bayesian inverse reinforcement learning" (IJCAI 2007), with the
+maximum-entropy (soft) planner of Ziebart et al. (2008) in place of the optimal one:
+
+    w ~ p(w)                                       (default N(0, I_F))
+    R(s, a) = Σ_f φ_f(s, a) w_f                    (features [S, F] or [S, A, F])
+    Q = soft value iteration of R                  (discount γ, temperature τ)
+    a_t | s_t ~ Categorical(logits = β Q(s_t, ·))
+
+(MODELS.md, Fundamentals: ``V(s) = τ logsumexp_a(Q(s, a)/τ)``.)  ``β = 1/τ`` makes the
+expert the soft-optimal policy of the planner itself; ``β`` may also carry a prior.
+
+When a step's action is not observed (state-only demonstrations, or ``MISSING_ACTION``), the
+action is summed out exactly: the step contributes the next-state probability
+
+    p(s_{t+1} | s_t) = Σ_a π(a | s_t) T(s_{t+1} | s_t, a),   π = softmax(β Q),
+
+which is as differentiable in ``w`` as the action likelihood (a ``logsumexp`` of
+``log π + log T``).  A step with an observed action contributes ``π(a_t | s_t)``; its
+transition factor ``T(s_{t+1} | s_t, a_t)`` does not depend on ``w`` and is left out, as is the
+start state.  Padding (``mask``) contributes nothing.
+
+The planner is :func:`behaviorzoo.inference.planning.soft_bellman_fixed_point`, differentiated
+implicitly at the fixed point by default, so gradient-based samplers (NUTS) pay about one extra
+solve per gradient.  The model has no collapsed site: ``fit`` runs NUTS on it.
+
+The model *returns* ``{"policy": π [S, A], "reward": R [S] or [S, A], "constant": {...}}``
+(ignored by MCMC): predictions re-run it at posterior draws and read the policy and reward.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import numpyro
+import numpyro.distributions as dist
+from numpyro.distributions import Distribution
+
+from behaviorzoo.datasets.core import MDP, MISSING_ACTION, Trajectories
+from behaviorzoo.inference import planning
+
+from . import priors
+
+__all__ = ["boltzmann_irl_model", "check_features", "one_hot_state_features"]
+
+#: Default rationality: the soft-optimal expert of the planner at temperature 1.
+DEFAULT_BETA = 1.0
+
+
+def one_hot_state_features(num_states: int) -> np.ndarray:
+    """``[S, S]`` identity features: one free reward per state (``R = w``)."""
+    if isinstance(num_states, bool) or int(num_states) < 1:
+        raise ValueError(f"num_states: expected an integer >= 1, got {num_states!r}")
+    return np.eye(int(num_states))
+
+
+def check_features(features, mdp: MDP) -> np.ndarray:
+    """``features`` as a finite ``[S, F]`` or ``[S, A, F]`` array (``None``: one-hot states)."""
+    S, A = mdp.num_states, mdp.num_actions
+    if features is None:
+        return one_hot_state_features(S)
+    if isinstance(features, jax.core.Tracer):
+        raise ValueError("features: expected a concrete array, got one traced under JAX")
+    try:
+        phi = np.asarray(features, dtype=float)
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"features: expected a numeric array [S, F] or [S, A, F] ({err})") from err
+    if phi.ndim == 2:
+        ok = phi.shape[0] == S and phi.shape[1] >= 1
+    elif phi.ndim == 3:
+        ok = phi.shape[:2] == (S, A) and phi.shape[2] >= 1
+    else:
+        ok = False
+    if not ok:
+        raise ValueError(
+            f"features: expected shape [{S}, F] (state features) or [{S}, {A}, F] "
+            f"(state-action features) with F >= 1, got {phi.shape}"
+        )
+    if not np.all(np.isfinite(phi)):
+        bad = np.argwhere(~np.isfinite(phi))[0]
+        raise ValueError(
+            f"features: expected finite values, found {phi[tuple(bad)]} at index "
+            f"{tuple(bad.tolist())} ({int((~np.isfinite(phi)).sum())} such entries)"
+        )
+    return phi
+
+
+def _weight_prior(weight_prior, num_features: int) -> Distribution:
+    if weight_prior is None:
+        return dist.Normal(0.0, 1.0).expand([num_features]).to_event(1)
+    if not isinstance(weight_prior, Distribution):
+        raise ValueError(
+            "weight_prior: expected a numpyro distribution over the F weights (e.g. "
+            f"dist.Normal(0, 2).expand([F]).to_event(1)), got {type(weight_prior).__name__}"
+        )
+    if weight_prior.event_shape == () and weight_prior.batch_shape == (num_features,):
+        weight_prior = weight_prior.to_event(1)
+    if weight_prior.batch_shape != () or weight_prior.event_shape != (num_features,):
+        raise ValueError(
+            f"weight_prior: expected a distribution with event shape ({num_features},) (one "
+            f"weight per feature), got batch shape {weight_prior.batch_shape} and event shape "
+            f"{weight_prior.event_shape}"
+        )
+    return weight_prior
+
+
+def _check_scalar(name: str, value, low: float, high: float, closed_low: bool) -> float:
+    try:
+        x = float(np.asarray(value))
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"{name}: expected a number, got {value!r}") from err
+    inside = (x >= low if closed_low else x > low) and x < high and np.isfinite(x)
+    if np.ndim(value) != 0 or not inside:
+        interval = f"{'[' if closed_low else '('}{low}, {high})"
+        raise ValueError(f"{name}: expected a finite number in {interval}, got {value!r}")
+    return x
+
+
+def _check_demos(demos, mdp) -> None:
+    if not isinstance(demos, Trajectories):
+        raise ValueError(f"demos: expected a Trajectories object, got {type(demos).__name__}")
+    if not isinstance(mdp, MDP):
+        raise ValueError(
+            f"mdp: expected a finite MDP (behaviorzoo.datasets.MDP), got {type(mdp).__name__}"
+        )
+    demos.validate_for(mdp)
+    if any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves((demos, mdp))):
+        return
+    # State-only steps need a transition that some action makes possible (NumPy: this runs
+    # while NumPyro traces the model, where JAX operations would be traced too).
+    mask = np.asarray(demos.mask, bool)
+    states = np.asarray(demos.states)
+    actions = None if demos.actions is None else np.asarray(demos.actions)
+    unobserved = mask if actions is None else mask & (actions == MISSING_ACTION)
+    n, t = np.nonzero(unobserved[:, :-1] & mask[:, 1:])
+    if n.size == 0:
+        return
+    s, s_next = states[n, t], states[n, t + 1]
+    if mdp.is_sparse:
+        succ, probs = np.asarray(mdp.successors)[s], np.asarray(mdp.probs)[s]
+        p = np.sum(np.where(succ == s_next[:, None, None], probs, 0.0), axis=-1)
+    else:
+        p = np.asarray(mdp.transitions)[s, :, s_next]
+    impossible = ~np.any(p > 0, axis=1)
+    if impossible.any():
+        i = int(np.flatnonzero(impossible)[0])
+        raise ValueError(
+            f"demos: {int(impossible.sum())} state-only step(s) move between states that no "
+            f"action connects, the first at trajectory {n[i]}, t = {t[i]}, from state {s[i]} "
+            f"to {s_next[i]}"
+        )
+
+
+class _Steps(NamedTuple):
+    """Every ``(trajectory, t)`` cell, flattened ``[N·T]``, with what it contributes."""
+
+    state: jax.Array  # s_t
+    action: jax.Array  # a_t (0 where not observed)
+    next_state: jax.Array  # s_{t+1} (0 where none)
+    with_action: jax.Array  # the step contributes π(a_t | s_t)
+    transition: jax.Array  # the step contributes Σ_a π(a | s_t) T(s_{t+1} | s_t, a)
+
+
+def _steps(demos: Trajectories) -> _Steps:
+    """Masks instead of index lists: the same shapes for every dataset of one size (the model
+    may be traced with the data as arguments, ``jit_model_args``)."""
+    mask = jnp.asarray(demos.mask, bool)
+    states = jnp.asarray(demos.states, jnp.int32)
+    if demos.actions is None:
+        actions = jnp.full(states.shape, MISSING_ACTION, jnp.int32)
+    else:
+        actions = jnp.asarray(demos.actions, jnp.int32)
+    with_action = mask & (actions != MISSING_ACTION)
+    has_next = jnp.concatenate([mask[:, 1:], jnp.zeros_like(mask[:, :1])], axis=1)
+    next_state = jnp.concatenate([states[:, 1:], jnp.zeros_like(states[:, :1])], axis=1)
+    return _Steps(
+        states.ravel(),
+        jnp.where(with_action, actions, 0).ravel(),
+        jnp.where(has_next, next_state, 0).ravel(),
+        with_action.ravel(),
+        (mask & has_next & ~with_action).ravel(),
+    )
+
+
+def _log_transitions(mdp: MDP, steps: _Steps) -> jax.Array:
+    """``log T(s_{t+1} | s_t, a)`` for every action ``[N·T, A]`` (0 where no transition counts,
+    so that no ``-inf`` row reaches a gradient)."""
+    A = mdp.num_actions
+    probs = mdp.transition_prob(
+        steps.state[:, None], jnp.arange(A)[None, :], steps.next_state[:, None]
+    )
+    safe = jnp.where(steps.transition[:, None], probs, 1.0)
+    return jnp.where(safe > 0, jnp.log(jnp.where(safe > 0, safe, 1.0)), -jnp.inf)
+
+
+def boltzmann_irl_model(
+    demos: Trajectories,
+    *,
+    mdp: MDP,
+    features=None,
+    weight_prior: Distribution | None = None,
+    beta=DEFAULT_BETA,
+    discount: float = 0.9,
+    temperature: float = 1.0,
+    gradient: str = "implicit",
+):
+    """Bayesian IRL: a prior on reward weights, soft value iteration, a Boltzmann expert.
+
+    Args:
+      demos: trajectories of ``mdp``: state-action, state-only, or mixed (``MISSING_ACTION``
+        steps have their action summed out through the next state).
+      mdp: the finite MDP (dense or sparse).
+      features: ``[S, F]`` state features or ``[S, A, F]`` state-action features; the reward is
+        ``R = features @ w``.  Default (``None``): one-hot state features (``F = S``).
+      weight_prior: a distribution with event shape ``(F,)`` (default ``N(0, I)``).
+      beta: the rationality ``β > 0`` of ``π ∝ exp(β Q)``, or a scalar prior on ``(0, ∞)``
+        (then sampled with ``w``).
+      discount: ``γ ∈ [0, 1)``.
+      temperature: ``τ > 0`` of the soft planner.
+      gradient: ``"implicit"`` (default) or ``"unrolled"``, passed to the planner.
+
+    Returns:
+      ``{"policy": [S, A], "reward": [S] or [S, A], "constant": {"features": ...}}`` at the
+      sampled values (MCMC ignores it; predictions use it).
+
+    Example:
+      >>> # idata = fit(boltzmann_irl_model, demos, mdp=mdp, features=phi)
+      >>> # policy = predictive_policy(idata)   # posterior-mean Boltzmann policy [S, A]
+    """
+    _check_demos(demos, mdp)
+    phi = check_features(features, mdp)
+    prior_w = _weight_prior(weight_prior, phi.shape[-1])
+    if not priors.check_parameter_prior("beta", beta):
+        _check_scalar("beta", beta, 0.0, np.inf, closed_low=False)
+    discount = _check_scalar("discount", discount, 0.0, 1.0, closed_low=True)
+    temperature = _check_scalar("temperature", temperature, 0.0, np.inf, closed_low=False)
+    if gradient not in planning.GRADIENTS:
+        raise ValueError(f"gradient: expected one of {planning.GRADIENTS}, got {gradient!r}")
+
+    w = numpyro.sample("w", prior_w)
+    b = numpyro.sample("beta", beta) if isinstance(beta, Distribution) else beta
+    reward = jnp.asarray(phi, w.dtype) @ w  # [S] or [S, A]
+    _, q = planning.soft_bellman_fixed_point(
+        mdp, reward, discount, temperature=temperature, gradient=gradient
+    )
+    log_pi = jax.nn.log_softmax(b * q, axis=-1)  # [S, A]
+    steps = _steps(demos)
+    log_t = _log_transitions(mdp, steps)
+    with numpyro.plate("steps", steps.state.shape[0]):
+        numpyro.sample(
+            "actions",
+            dist.Categorical(logits=log_pi[steps.state]).mask(steps.with_action),
+            obs=steps.action,
+        )
+        log_next = jax.nn.logsumexp(log_pi[steps.state] + log_t, axis=-1)
+        numpyro.factor("next_states", jnp.where(steps.transition, log_next, 0.0))
+    return {"policy": jnp.exp(log_pi), "reward": reward, "constant": {"features": phi}}
