@@ -96,7 +96,7 @@ def test_rbf_policy_bounds_and_target_features():
     pol = dc.rbf_policy(jnp.array([-9.0, -3, 0, 3, 9]), centers=c, width=0.3, u_max=2.0)
     y = jnp.linspace(-1, 1, 101)
     u = pol(y, 0.0 * y)
-    assert float(jnp.max(jnp.abs(u))) <= 2.0 and pol.max_speed == 2.0
+    assert float(jnp.max(jnp.abs(u))) <= 2.0 and float(pol.max_speed) == 2.0
     np.testing.assert_allclose(u, -u[::-1], atol=1e-12)  # odd weights, symmetric centres
     c2 = jnp.stack(jnp.meshgrid(jnp.linspace(-1, 1, 3), jnp.linspace(-1, 1, 3)), -1).reshape(9, 2)
     loc = dc.rbf_policy(jnp.arange(9.0), centers=c2, width=0.5, u_max=1.0, target=1.0)
