@@ -1,7 +1,13 @@
 """Environments, demonstration simulators, loaders and bundled datasets."""
 
 from . import subgoal_tasks
-from .core import MDP, MISSING_ACTION, Trajectories
+from .core import (
+    MDP,
+    MISSING_ACTION,
+    ImpossibleTransitionWarning,
+    Trajectories,
+    UninformativeDataWarning,
+)
 from .environments import (
     ACTION_NAMES,
     GaussianMotion,
@@ -19,6 +25,8 @@ from .registry import Dataset, dataset_names, describe_datasets, load_dataset
 from .simulate import sample_trajectories
 
 __all__ = [
+    "ImpossibleTransitionWarning",
+    "UninformativeDataWarning",
     "ACTION_NAMES",
     "MDP",
     "MISSING_ACTION",

@@ -14,6 +14,17 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+
+class ImpossibleTransitionWarning(UserWarning):
+    """Demonstrations contain a move the MDP gives probability zero (see
+    :meth:`Trajectories.check_transitions`).  Silence it with
+    ``warnings.simplefilter("ignore", ImpossibleTransitionWarning)``."""
+
+
+class UninformativeDataWarning(UserWarning):
+    """The demonstrations carry no information for the model: its posterior is its prior."""
+
+
 #: Sentinel for an action that was not observed (in ``Trajectories.actions``).
 MISSING_ACTION = -1
 
@@ -99,6 +110,7 @@ class MDP(_Validated):
             T = _as_array("transitions", self.transitions)
             if T.ndim != 3 or T.shape[0] != T.shape[2]:
                 raise ValueError(f"transitions: expected shape [S, A, S], got {T.shape}")
+            _check_sizes("transitions", T.shape)
             _check_probabilities("transitions", T, axis=-1)
             num_states = T.shape[0]
             object.__setattr__(self, "transitions", jnp.asarray(T, dtype=_float()))
@@ -112,6 +124,7 @@ class MDP(_Validated):
                     f"successors/probs: expected equal shapes [S, A, K], got {succ.shape} "
                     f"and {p.shape}"
                 )
+            _check_sizes("successors", succ.shape)
             if not np.issubdtype(succ.dtype, np.integer):
                 raise ValueError(f"successors: expected integers, got dtype {succ.dtype}")
             num_states = succ.shape[0]
@@ -204,6 +217,53 @@ class MDP(_Validated):
         return self.expected_next(self.coords) - self.coords[:, None, :]
 
 
+#: Largest id a state or action may have (ids are stored as int32 on the device).
+MAX_ID = int(np.iinfo(np.int32).max) - 1
+
+
+def _check_ids(name: str, values: np.ndarray, mask: np.ndarray, *, minimum: int) -> None:
+    """Integer ids in ``[minimum, MAX_ID]`` at the valid steps, checked on the values as given
+    (before any cast, so a large id can never wrap around to a small one)."""
+    valid = values[mask]
+    what = "state indices" if name == "states" else "action indices"
+    if np.issubdtype(values.dtype, np.bool_) or not (
+        np.issubdtype(values.dtype, np.integer) or np.issubdtype(values.dtype, np.floating)
+    ):
+        extra = " (or [N, T, d] coordinates for a continuous space)" if name == "states" else ""
+        raise ValueError(f"{name}: expected integer {what}{extra}, got dtype {values.dtype}")
+    if np.issubdtype(values.dtype, np.floating):
+        bad = ~np.isfinite(valid) | (valid != np.round(valid))
+        if np.any(bad):
+            raise ValueError(
+                f"{name}: expected integer {what}, found {float(valid[bad][0])!r} at step "
+                f"{_step_of(mask, np.flatnonzero(bad)[0])}"
+            )
+    low = valid < minimum
+    high = valid > MAX_ID
+    lowest = "0 (or -1 for a missing action)" if name == "actions" else str(minimum)
+    for bad, bound in ((low, f">= {lowest}"), (high, f"<= {MAX_ID}")):
+        if np.any(bad):
+            first = np.flatnonzero(bad)[0]
+            given = valid[first]
+            given = int(given) if np.issubdtype(values.dtype, np.integer) else float(given)
+            raise ValueError(
+                f"{name}: expected {what} {bound}, found {given!r} at step {_step_of(mask, first)}"
+            )
+
+
+def _step_of(mask: np.ndarray, flat_valid_index: int) -> str:
+    """``(trajectory, t)`` of the ``i``-th valid step, for error messages."""
+    n, t = np.argwhere(mask)[flat_valid_index]
+    return f"(trajectory {int(n)}, t = {int(t)})"
+
+
+def _check_sizes(name: str, shape: tuple[int, ...]) -> None:
+    labels = ("state", "action", "successor slot" if name == "successors" else "state")
+    for size, label in zip(shape, labels, strict=True):
+        if size == 0:
+            raise ValueError(f"{name}: expected at least one {label}, got shape {shape}")
+
+
 def _float():
     return jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
 
@@ -291,32 +351,16 @@ class Trajectories(_Validated):
             states = np.where(mask[..., None], states, 0.0)
             states = jnp.asarray(states, dtype=_float())
         else:
-            if np.issubdtype(states.dtype, np.floating):
-                valid = states[mask]
-                if not np.all(np.isfinite(valid)) or np.any(valid != np.round(valid)):
-                    raise ValueError(
-                        "states: expected integer state indices for a finite MDP (or [N, T, d] "
-                        "coordinates for a continuous space), found non-integer values"
-                    )
-            elif not np.issubdtype(states.dtype, np.integer):
-                raise ValueError(f"states: expected integers, got dtype {states.dtype}")
-            if np.any(states[mask] < 0):
-                raise ValueError(f"states: expected indices >= 0, found {states[mask].min()}")
-            states = jnp.asarray(np.where(mask, states, 0), dtype=jnp.int32)
+            _check_ids("states", states, mask, minimum=0)
+            states = jnp.asarray(np.where(mask, states, 0).astype(np.int64), dtype=jnp.int32)
         if self.actions is not None:
             actions = _as_array("actions", self.actions)
             if actions.shape != (N, T):
                 raise ValueError(f"actions: expected shape [{N}, {T}], got {actions.shape}")
-            if np.issubdtype(actions.dtype, np.floating):
-                valid = actions[mask]
-                if np.any(valid != np.round(valid)):
-                    raise ValueError("actions: expected integer action indices")
-            if np.any(actions[mask] < MISSING_ACTION):
-                raise ValueError(
-                    f"actions: expected indices >= 0 (or {MISSING_ACTION} for a missing action), "
-                    f"found {actions[mask].min()}"
-                )
-            actions = jnp.asarray(np.where(mask, actions, MISSING_ACTION), dtype=jnp.int32)
+            _check_ids("actions", actions, mask, minimum=MISSING_ACTION)
+            actions = jnp.asarray(
+                np.where(mask, actions, MISSING_ACTION).astype(np.int64), dtype=jnp.int32
+            )
             object.__setattr__(self, "actions", actions)
         object.__setattr__(self, "states", states)
         object.__setattr__(self, "mask", jnp.asarray(mask))
@@ -386,6 +430,79 @@ class Trajectories(_Validated):
                     f"{argument}.actions: expected indices in [0, {mdp.num_actions}), found "
                     f"{actions.max()}"
                 )
+
+    def impossible_steps(self, mdp: MDP) -> np.ndarray:
+        """The steps ``(trajectory, t)`` whose observed move ``s_t -> s_{t+1}`` has probability
+        zero under ``mdp``: under the observed action, or under every action when it is
+        missing.  ``[K, 2]`` integers (empty if the data are possible)."""
+        self.validate_for(mdp)
+        mask = np.asarray(self.mask)
+        moved = mask[:, :-1] & mask[:, 1:]
+        n, t = np.nonzero(moved)
+        if n.size == 0:
+            return np.zeros((0, 2), np.int64)
+        states = np.asarray(self.states)
+        s, s_next = states[n, t], states[n, t + 1]
+        # T(s' | s, a) for all a: [K, A]
+        p = np.asarray(
+            mdp.transition_prob(
+                jnp.asarray(s)[:, None],
+                jnp.arange(mdp.num_actions)[None, :],
+                jnp.asarray(s_next)[:, None],
+            )
+        )
+        if self.actions is None:
+            possible = p.max(axis=1) > 0
+        else:
+            a = np.asarray(self.actions)[n, t]
+            observed = a != MISSING_ACTION
+            possible = np.where(
+                observed, p[np.arange(a.size), np.maximum(a, 0)] > 0, p.max(axis=1) > 0
+            )
+        return np.stack([n[~possible], t[~possible]], axis=1).astype(np.int64)
+
+    def check_transitions(self, mdp: MDP, *, argument: str = "demos", warn: bool = False):
+        """Raise (or, with ``warn=True``, warn with :class:`ImpossibleTransitionWarning`) if a
+        step of these trajectories is impossible under ``mdp``; see :meth:`impossible_steps`.
+
+        A model that scores the transitions would give such data probability zero, so its
+        posterior would be ``-inf`` everywhere and its sampler could not move.
+        """
+        if self.is_continuous or not _is_concrete(self.states):
+            return
+        bad = self.impossible_steps(mdp)
+        if bad.size == 0:
+            return
+        n, t = (int(v) for v in bad[0])
+        s, s_next = int(self.states[n, t]), int(self.states[n, t + 1])
+        a = MISSING_ACTION if self.actions is None else int(self.actions[n, t])
+        if a == MISSING_ACTION:
+            what = f"no action can produce it (T({s_next} | {s}, a) = 0 for every action a)"
+        else:
+            what = f"the observed action {a} cannot produce it (T({s_next} | {s}, {a}) = 0)"
+        more = f"; {len(bad)} such steps in all" if len(bad) > 1 else ""
+        where = (
+            f"{argument}: trajectory {n} moves from state {s} at t = {t} to state {s_next} at "
+            f"t = {t + 1}, but {what}{more}"
+        )
+        fix = (
+            "Fix the data (drop the step or split the trajectory there) or give the MDP a "
+            "noise/slip model that allows the move"
+        )
+        if warn:
+            import warnings
+
+            warnings.warn(
+                f"{where}. This model does not score moves, so the fit goes on, but the data "
+                f"disagree with the MDP its plans are made in. {fix}",
+                ImpossibleTransitionWarning,
+                stacklevel=3,
+            )
+            return
+        raise ValueError(
+            f"{where}; the model would give these data probability 0 (a posterior of -inf "
+            f"everywhere). {fix}"
+        )
 
     def __repr__(self) -> str:
         kind = "continuous" if self.is_continuous else "finite"

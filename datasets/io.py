@@ -6,11 +6,12 @@ import contextlib
 import csv
 import os
 import tempfile
+import zipfile
 from pathlib import Path
 
 import numpy as np
 
-from .core import MDP, MISSING_ACTION, Trajectories
+from .core import MAX_ID, MDP, MISSING_ACTION, Trajectories
 
 _ID_COLUMNS = ("trajectory", "t")
 
@@ -93,36 +94,68 @@ def load_trajectories(path: str | os.PathLike) -> Trajectories:
     if not path.exists():
         raise ValueError(f"path: no such file {str(path)!r}")
     if path.suffix == ".npz":
-        with np.load(path) as z:
-            if "states" not in z.files:
-                raise ValueError(
-                    f"{path.name}: expected an array named 'states' (and optional 'actions', "
-                    f"'mask'), found {sorted(z.files)}"
-                )
-            unknown = set(z.files) - {"states", "actions", "mask"}
-            if unknown:
-                raise ValueError(
-                    f"{path.name}: unexpected arrays {sorted(unknown)}; expected 'states', "
-                    "'actions', 'mask'"
-                )
-            return Trajectories(
-                states=z["states"],
-                actions=z["actions"] if "actions" in z.files else None,
-                mask=z["mask"] if "mask" in z.files else None,
+        arrays = _read_npz(path)
+        if "states" not in arrays:
+            raise ValueError(
+                f"{path.name}: expected an array named 'states' (and optional 'actions', "
+                f"'mask'), found {sorted(arrays)}"
             )
+        unknown = set(arrays) - {"states", "actions", "mask"}
+        if unknown:
+            raise ValueError(
+                f"{path.name}: unexpected arrays {sorted(unknown)}; expected 'states', "
+                "'actions', 'mask'"
+            )
+        return Trajectories(
+            states=arrays["states"], actions=arrays.get("actions"), mask=arrays.get("mask")
+        )
     if path.suffix != ".csv":
         raise ValueError(f"path: expected a .npz or .csv file, got {path.name!r}")
     return _load_csv(path)
 
 
+def _read_npz(path: Path) -> dict[str, np.ndarray]:
+    """The arrays of an ``.npz`` archive; never unpickles (object arrays are an error)."""
+    if not zipfile.is_zipfile(path):
+        raise ValueError(
+            f"{path.name}: not an NPZ archive (expected a zip of .npy arrays as numpy.savez "
+            "writes it)"
+        )
+    out = {}
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            for name in z.files:
+                try:
+                    out[name] = z[name]
+                except ValueError:
+                    raise ValueError(
+                        f"{path.name}: array {name!r} holds Python objects; behaviorzoo reads "
+                        "numeric arrays only and never loads pickled data"
+                    ) from None
+    except (OSError, EOFError, KeyError, zipfile.BadZipFile) as err:
+        raise ValueError(f"{path.name}: not a readable NPZ archive ({err})") from None
+    return out
+
+
 def _load_csv(path: Path) -> Trajectories:
-    with open(path, newline="") as f:
-        reader = csv.reader(f)
-        try:
-            header = [h.strip() for h in next(reader)]
-        except StopIteration:
-            raise ValueError(f"{path.name}: the file is empty (expected a header row)") from None
-        rows = [r for r in reader if r]
+    # utf-8-sig: spreadsheet programs often start a CSV with a byte-order mark.
+    try:
+        with open(path, newline="", encoding="utf-8-sig") as f:
+            reader = csv.reader(f)
+            try:
+                header = [h.strip() for h in next(reader)]
+            except StopIteration:
+                raise ValueError(
+                    f"{path.name}: the file is empty (expected a header row)"
+                ) from None
+            rows = [r for r in reader if r]
+    except UnicodeDecodeError as err:
+        raise ValueError(
+            f"{path.name}: not a UTF-8 text file (byte {err.start}: {err.reason}); expected a "
+            "CSV file"
+        ) from None
+    except csv.Error as err:
+        raise ValueError(f"{path.name}: not a readable CSV file ({err})") from None
     missing = [c for c in _ID_COLUMNS if c not in header]
     if missing:
         raise ValueError(
@@ -145,40 +178,60 @@ def _load_csv(path: Path) -> Trajectories:
         raise ValueError(f"{path.name}: the dataset is empty (no data rows)")
     idx = {c: header.index(c) for c in header}
 
-    def column(name, kind):
+    def column(name, kind, bounds=None):
         out = []
         for line, r in enumerate(rows, start=2):
+            cell = r[idx[name]] if idx[name] < len(r) else "<missing>"
             try:
-                out.append(kind(r[idx[name]]))
-            except (ValueError, IndexError):
-                cell = r[idx[name]] if idx[name] < len(r) else "<missing>"
+                value = kind(r[idx[name]])
+            except (ValueError, IndexError, OverflowError):
+                expected = {float: "a number", str: "a value"}.get(kind, "an integer")
                 raise ValueError(
-                    f"{path.name}, line {line}, column {name!r}: expected a "
-                    f"{'number' if kind is float else 'integer'}, found {cell!r}"
+                    f"{path.name}, line {line}, column {name!r}: expected {expected}, found "
+                    f"{cell!r}"
                 ) from None
+            if bounds is not None and not bounds[0] <= value <= bounds[1]:
+                raise ValueError(
+                    f"{path.name}, line {line}, column {name!r}: expected an integer in "
+                    f"[{bounds[0]}, {bounds[1]}], found {cell!r}"
+                )
+            out.append(value)
         return np.array(out)
 
     def integer(cell):
-        v = float(cell)
-        if v != round(v):
-            raise ValueError
-        return int(round(v))
+        """An integer written as ``12``, ``12.0`` or ``1.2e1``; exact for long integers."""
+        try:
+            return int(cell)
+        except ValueError:
+            v = float(cell)
+            if not np.isfinite(v) or v != round(v):
+                raise ValueError(cell) from None
+            return int(v)
 
     traj = column("trajectory", str)
-    t = column("t", integer)
+    t = column("t", integer, (-(2**62), 2**62))
     ids, traj_index = np.unique(traj, return_inverse=True)
     # Keep trajectories in order of first appearance (not lexicographic order of ids).
     first = np.array([np.argmax(traj_index == i) for i in range(len(ids))])
     rank = np.empty(len(ids), int)
     rank[np.argsort(first)] = np.arange(len(ids))
     traj_index = rank[traj_index]
-    values = np.stack([column(c, float) for c in value_cols], axis=-1)
-    if not continuous:
-        v = values[:, 0]
-        if np.any(v != np.round(v)):
-            raise ValueError(f"{path.name}, column 'state': expected integer state indices")
-        values = v.astype(np.int64)
-    actions = column("action", integer) if "action" in header else None
+    if continuous:
+        values = np.stack([column(c, float) for c in value_cols], axis=-1)
+        bad = ~np.isfinite(values)
+        if np.any(bad):
+            line, col = np.argwhere(bad)[0]
+            raise ValueError(
+                f"{path.name}, line {line + 2}, column {value_cols[col]!r}: expected a finite "
+                f"coordinate, found {rows[line][idx[value_cols[col]]]!r}"
+            )
+    else:
+        values = column("state", integer, (0, MAX_ID)).astype(np.int64)
+    actions = (
+        column("action", integer, (MISSING_ACTION, MAX_ID)).astype(np.int64)
+        if "action" in header
+        else None
+    )
     order = np.lexsort((t, traj_index))
     N = len(ids)
     seqs, acts = [], []
@@ -220,19 +273,19 @@ def load_mdp(path: str | os.PathLike) -> MDP:
         raise ValueError(f"path: no such file {str(path)!r}")
     if path.suffix != ".npz":
         raise ValueError(f"path: expected an .npz file for an MDP, got {path.name!r}")
-    with np.load(path) as z:
-        files = set(z.files)
-        known = {"transitions", "successors", "probs", "initial", "coords"}
-        if files - known:
-            raise ValueError(
-                f"{path.name}: unexpected arrays {sorted(files - known)}; expected {sorted(known)}"
-            )
-        if "transitions" not in files and not {"successors", "probs"} <= files:
-            raise ValueError(
-                f"{path.name}: expected 'transitions' [S, A, S] or 'successors' and 'probs' "
-                f"[S, A, K], found {sorted(files)}"
-            )
-        return MDP(**{k: z[k] for k in files})
+    arrays = _read_npz(path)
+    files = set(arrays)
+    known = {"transitions", "successors", "probs", "initial", "coords"}
+    if files - known:
+        raise ValueError(
+            f"{path.name}: unexpected arrays {sorted(files - known)}; expected {sorted(known)}"
+        )
+    if "transitions" not in files and not {"successors", "probs"} <= files:
+        raise ValueError(
+            f"{path.name}: expected 'transitions' [S, A, S] or 'successors' and 'probs' "
+            f"[S, A, K], found {sorted(files)}"
+        )
+    return MDP(**arrays)
 
 
 __all__ = [

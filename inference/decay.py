@@ -24,8 +24,11 @@ def _positive(name: str, value):
         return value
     if is_distribution(value):  # a prior on the parameter; the model samples it
         return value
-    v = np.asarray(value)
-    if v.ndim != 0 or not np.isfinite(v) or v <= 0:
+    try:
+        v = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        v = np.asarray(np.nan)
+    if isinstance(value, bool) or v.ndim != 0 or not np.isfinite(v) or v <= 0:
         raise ValueError(f"{name}: expected a finite number > 0 (or a prior on it), got {value!r}")
     return float(v)
 
@@ -147,3 +150,39 @@ def decay_from_spec(spec: dict) -> Decay:
         raise ValueError(f"decay: unknown kind {kind!r}; expected one of {sorted(kinds)}")
     spec.pop("support", None)
     return kinds[kind](**spec)
+
+
+#: ``parse_decay`` syntax: kind -> (class, parameter names in order).
+DECAY_SYNTAX = {
+    "exponential": (ExponentialDecay, ("scale",)),
+    "window": (WindowDecay, ("width",)),
+    "logistic": (LogisticDecay, ("midpoint", "width")),
+}
+
+
+def parse_decay(text: str) -> Decay:
+    """A decay from a short text (the command line's ``--set decay=...``).
+
+    ``exponential:SCALE`` (``f(d) = exp(-d / SCALE)``), ``window:WIDTH`` (``f(d) = 1`` for
+    ``d <= WIDTH``, else 0) or ``logistic:MIDPOINT,WIDTH``.
+
+    Example:
+      >>> parse_decay("exponential:2.0")
+      ExponentialDecay(scale=2.0)
+    """
+    usage = "expected exponential:SCALE, window:WIDTH or logistic:MIDPOINT,WIDTH"
+    kind, sep, rest = str(text).partition(":")
+    kind = kind.strip().lower()
+    if not sep or kind not in DECAY_SYNTAX:
+        raise ValueError(f"decay: {usage}, got {text!r}")
+    cls, names = DECAY_SYNTAX[kind]
+    parts = [p.strip() for p in rest.split(",")]
+    if len(parts) != len(names):
+        raise ValueError(f"decay: {kind} takes {len(names)} number(s) ({usage}), got {text!r}")
+    values = []
+    for name, part in zip(names, parts, strict=True):
+        try:
+            values.append(float(part))
+        except ValueError:
+            raise ValueError(f"decay: {name} must be a number ({usage}), got {text!r}") from None
+    return cls(*values)

@@ -17,13 +17,21 @@ the trace; nothing here says how to sample).
 
 from __future__ import annotations
 
+import warnings
 from typing import NamedTuple
 
 import jax.numpy as jnp
+import numpy as np
 import numpyro
 import numpyro.distributions as dist
 
-from behaviorzoo.datasets.core import MDP, MISSING_ACTION, Trajectories, _is_concrete
+from behaviorzoo.datasets.core import (
+    MDP,
+    MISSING_ACTION,
+    Trajectories,
+    UninformativeDataWarning,
+    _is_concrete,
+)
 
 from . import priors
 from .distributions import InferArray, TransitionDistribution
@@ -83,6 +91,23 @@ def _check_alpha(alpha) -> bool:
     return priors.check_parameter_prior("alpha", alpha)
 
 
+def _check_concentration(alpha, num_actions: int | None = None) -> None:
+    """``alpha``: a prior on it, or finite values > 0 (a scalar, or ``[A]`` if sized)."""
+    if _check_alpha(alpha) or not _is_concrete(alpha):
+        return
+    try:
+        a = np.asarray(alpha, dtype=float)
+    except (TypeError, ValueError):
+        raise ValueError(
+            f"alpha: expected a Dirichlet concentration (a number > 0, an array of them, or a "
+            f"prior distribution), got {alpha!r}"
+        ) from None
+    if num_actions is not None and (a.ndim > 1 or (a.ndim == 1 and a.shape[0] != num_actions)):
+        raise ValueError(f"alpha: expected a scalar or [{num_actions}], got shape {a.shape}")
+    if not np.all(np.isfinite(a)) or np.any(a <= 0):
+        raise ValueError(f"alpha: expected a finite Dirichlet concentration > 0, got {alpha!r}")
+
+
 def _check_inputs(demos, mdp, alpha) -> None:
     if not isinstance(demos, Trajectories):
         raise ValueError(f"demos: expected a Trajectories object, got {type(demos).__name__}")
@@ -91,13 +116,27 @@ def _check_inputs(demos, mdp, alpha) -> None:
             f"mdp: expected a finite MDP (behaviorzoo.datasets.MDP), got {type(mdp).__name__}"
         )
     demos.validate_for(mdp)
-    if _check_alpha(alpha):
+    # These models score every move s -> s': an impossible one is an error, not -inf.
+    demos.check_transitions(mdp)
+    _warn_if_uninformative(demos)
+    _check_concentration(alpha, mdp.num_actions)
+
+
+def _warn_if_uninformative(demos: Trajectories) -> None:
+    """The local policies are learned from moves and observed actions; with neither, the
+    posterior is the prior."""
+    if not _is_concrete(demos.states):
         return
-    a = jnp.asarray(alpha)
-    if a.ndim > 1 or (a.ndim == 1 and a.shape[0] != mdp.num_actions):
-        raise ValueError(f"alpha: expected a scalar or [{mdp.num_actions}], got shape {a.shape}")
-    if _is_concrete(a) and bool(jnp.any(a <= 0)):
-        raise ValueError(f"alpha: expected a Dirichlet concentration > 0, got {alpha}")
+    mask = np.asarray(demos.mask)
+    moves = int((mask[:, :-1] & mask[:, 1:]).sum())
+    observed = 0 if demos.actions is None else int((np.asarray(demos.actions)[mask] >= 0).sum())
+    if moves == 0 and observed == 0:
+        warnings.warn(
+            "demos: no trajectory has a second step and no action is observed, so the data "
+            "carry no information about the policy: the posterior is the prior",
+            UninformativeDataWarning,
+            stacklevel=4,
+        )
 
 
 def _action_sites(
@@ -370,10 +409,7 @@ def _continuous_partition_model(demos, env, alpha, make_prior, with_points=True)
         raise ValueError(
             f"demos.states: expected {env.dim}-D points, got {demos.states.shape[2]}-D"
         )
-    if not _check_alpha(alpha):
-        a = jnp.asarray(alpha)
-        if _is_concrete(a) and bool(jnp.any(a <= 0)):
-            raise ValueError(f"alpha: expected a Dirichlet concentration > 0, got {alpha}")
+    _check_concentration(alpha, env.num_actions)
     N, T, d = demos.states.shape
     A = env.num_actions
     points, customer = continuous_customers(demos)

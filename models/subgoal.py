@@ -79,6 +79,9 @@ def observed_steps(demos: Trajectories, mdp: MDP) -> ObservedSteps:
             f"mdp: expected a finite MDP (behaviorzoo.datasets.MDP), got {type(mdp).__name__}"
         )
     demos.validate_for(mdp)
+    # The subgoal likelihood scores actions, never moves: a move the MDP cannot make leaves
+    # the posterior defined, so it is a warning (the user may know the MDP is approximate).
+    demos.check_transitions(mdp, warn=True)
     if demos.actions is None:
         raise ValueError(
             "demos: subgoal models need state-action demonstrations, got states only "
@@ -170,9 +173,12 @@ def subgoal_scores(
         raise ValueError(f"likelihood: expected one of {LIKELIHOODS}, got {likelihood!r}")
     if q not in Q_KINDS:
         raise ValueError(f"q: expected one of {Q_KINDS}, got {q!r}")
-    d = np.asarray(discount)
-    if d.ndim != 0 or not 0.0 <= float(d) < 1.0:
+    d = _number("discount", discount, "a number in [0, 1)")
+    if not 0.0 <= d < 1.0:
         raise ValueError(f"discount: expected a number in [0, 1), got {discount!r}")
+    t = _number("temperature", temperature, "a finite number > 0")
+    if not np.isfinite(t) or t <= 0:
+        raise ValueError(f"temperature: expected a finite number > 0, got {temperature!r}")
     key = (
         _mdp_fingerprint(mdp),
         np.asarray(candidates, np.int32).tobytes(),
@@ -200,9 +206,22 @@ def subgoal_scores(
 def _check_beta(beta) -> None:
     if priors.check_parameter_prior("beta", beta):  # a prior: scalar, on (0, inf)
         return
-    b = np.asarray(beta)
-    if b.ndim != 0 or not np.isfinite(b) or b <= 0:
+    b = _number("beta", beta, "a finite number > 0 (or a prior on it)")
+    if not np.isfinite(b) or b <= 0:
         raise ValueError(f"beta: expected a finite number > 0 (or a prior on it), got {beta!r}")
+
+
+def _number(name: str, value, expected: str) -> float:
+    """``value`` as a float; anything that is not one scalar number is an error naming it."""
+    if isinstance(value, bool):
+        raise ValueError(f"{name}: expected {expected}, got {value!r}")
+    try:
+        v = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name}: expected {expected}, got {value!r}") from None
+    if v.ndim != 0:
+        raise ValueError(f"{name}: expected {expected}, got an array of shape {v.shape}")
+    return float(v)
 
 
 def _resolve_prior(prior, default, num_customers: int, what: str):

@@ -8,9 +8,12 @@ written atomically.
 from __future__ import annotations
 
 import argparse
+import inspect
 import os
 import sys
 from pathlib import Path
+
+import numpy as np
 
 
 def _set_host_devices(num_chains: int) -> None:
@@ -32,14 +35,65 @@ def _parse_value(text: str):
     return text
 
 
+def _parse_candidates(text: str):
+    """``all``, ``visited`` or comma-separated state indices such as ``0,5,9``."""
+    if text in ("all", "visited"):
+        return text
+    try:
+        return np.array([int(p) for p in text.split(",")], dtype=np.int64)
+    except ValueError:
+        raise ValueError(
+            f"--set candidates: expected all, visited or state indices such as 0,5,9, got {text!r}"
+        ) from None
+
+
+def _parse_decay(text: str):
+    from behaviorzoo.inference.decay import parse_decay
+
+    return parse_decay(text)
+
+
+#: ``--set`` arguments whose value is not a plain number or word, and how to read them.
+SPECIAL_VALUES = {"decay": _parse_decay, "candidates": _parse_candidates}
+
+
 def _model_kwargs(pairs: list[str]) -> dict:
     out = {}
     for pair in pairs:
-        if "=" not in pair:
+        key, sep, value = pair.partition("=")
+        key, value = key.strip(), value.strip()
+        if not sep or not key.isidentifier():
             raise ValueError(f"--set: expected NAME=VALUE, got {pair!r}")
-        key, value = pair.split("=", 1)
-        out[key.strip()] = _parse_value(value.strip())
+        if key in out:
+            raise ValueError(f"--set: {key} is given twice")
+        out[key] = SPECIAL_VALUES[key](value) if key in SPECIAL_VALUES else _parse_value(value)
     return out
+
+
+def _check_required(model, name: str, kwargs: dict) -> None:
+    """Keyword arguments the model needs and the command line has not given."""
+    params = inspect.signature(model).parameters.values()
+    missing = [
+        p.name
+        for p in params
+        if p.kind is inspect.Parameter.KEYWORD_ONLY
+        and p.default is inspect.Parameter.empty
+        and p.name not in kwargs
+        and p.name != "mdp"
+    ]
+    if missing:
+        hint = " ".join(f"--set {m}=VALUE" for m in missing)
+        raise ValueError(f"{', '.join(missing)}: model {name!r} needs this argument; give {hint}")
+
+
+#: Seeds are honoured in full up to 64 bits (see ``behaviorzoo.inference.keys``).
+MAX_SEED = 2**64 - 1
+
+
+def _check_seed(seed: int) -> int:
+    if not 0 <= seed <= MAX_SEED:
+        raise ValueError(f"--seed: expected an integer in [0, 2**64 - 1], got {seed}")
+    return seed
 
 
 def _load_data(data: str, mdp_arg: str | None):
@@ -72,17 +126,19 @@ def _load_data(data: str, mdp_arg: str | None):
     return demos, mdp
 
 
-def _write_outputs(idata, out: str, title: str) -> None:
-    from behaviorzoo.datasets.io import atomic_path
+def _write_outputs(idata, folder, title: str, manifest: dict) -> None:
     from behaviorzoo.inference.diagnostics import save_posterior
     from behaviorzoo.inference.workflows.report import render_report
 
     text = render_report(idata, title=title)
-    out_dir = Path(out)
-    save_posterior(idata, out_dir / "posterior.nc")
-    with atomic_path(out_dir / "report.html") as tmp:
-        tmp.write_text(text, encoding="utf-8")
-    print(f"wrote {out_dir / 'posterior.nc'} and {out_dir / 'report.html'}")
+    folder.write(
+        {
+            "posterior.nc": lambda path: save_posterior(idata, path),
+            "report.html": lambda path: path.write_text(text, encoding="utf-8"),
+        },
+        manifest,
+    )
+    print(f"wrote {folder.path / 'posterior.nc'} and {folder.path / 'report.html'}")
 
 
 def cmd_list(args) -> None:
@@ -99,11 +155,15 @@ def cmd_list(args) -> None:
 
 def cmd_fit(args) -> None:
     from behaviorzoo.inference.runner import fit
+    from behaviorzoo.inference.workflows.outputs import RunFolder
     from behaviorzoo.inference.workflows.registry import get_model
 
+    seed = _check_seed(args.seed)
     model = get_model(args.model)
-    demos, mdp = _load_data(args.data, args.mdp)
     kwargs = _model_kwargs(args.set or [])
+    _check_required(model, args.model, kwargs)
+    folder = RunFolder(args.out, model=args.model, overwrite=args.overwrite)
+    demos, mdp = _load_data(args.data, args.mdp)
     idata = fit(
         model,
         demos,
@@ -111,33 +171,42 @@ def cmd_fit(args) -> None:
         num_samples=args.samples,
         num_warmup=args.warmup,
         num_chains=args.chains,
-        seed=args.seed,
+        seed=seed,
         thinning=args.thinning,
         progress_bar=not args.no_progress,
         **kwargs,
     )
-    _write_outputs(idata, args.out, f"behaviorzoo: {args.model} on {args.data}")
+    manifest = {"data": args.data, "mdp": args.mdp, "set": args.set or [], "seed": seed}
+    _write_outputs(idata, folder, f"behaviorzoo: {args.model} on {args.data}", manifest)
 
 
 def cmd_report(args) -> None:
+    from behaviorzoo.datasets.io import atomic_path
     from behaviorzoo.inference.diagnostics import load_posterior
-    from behaviorzoo.inference.workflows.report import write_report
+    from behaviorzoo.inference.workflows.outputs import check_writable_folder
+    from behaviorzoo.inference.workflows.report import render_report
 
+    out = check_writable_folder(args.out)
     idata = load_posterior(args.posterior)
-    path = Path(args.out) / "report.html"
-    write_report(idata, path, title=f"behaviorzoo report: {Path(args.posterior).name}")
+    text = render_report(idata, title=f"behaviorzoo report: {Path(args.posterior).name}")
+    path = out / "report.html"
+    with atomic_path(path) as tmp:
+        tmp.write_text(text, encoding="utf-8")
     print(f"wrote {path}")
 
 
 def cmd_reproduce(args) -> None:
     from behaviorzoo.inference.workflows.experiments import EXPERIMENTS
+    from behaviorzoo.inference.workflows.outputs import check_writable_folder
 
     if args.experiment not in EXPERIMENTS:
         raise ValueError(
             f"experiment: unknown experiment {args.experiment!r}; expected one of "
             f"{sorted(EXPERIMENTS)}"
         )
-    EXPERIMENTS[args.experiment](args.out, full=args.full, seed=args.seed)
+    seed = _check_seed(args.seed)
+    check_writable_folder(args.out)
+    EXPERIMENTS[args.experiment](args.out, full=args.full, seed=seed)
     print(f"wrote {Path(args.out) / 'results.csv'} and report.html (with figures) in {args.out}")
 
 
@@ -159,6 +228,11 @@ def build_parser() -> argparse.ArgumentParser:
         q.add_argument("--seed", type=int, default=0)
         q.add_argument("--out", required=out_default is None, default=out_default)
         q.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+        q.add_argument(
+            "--overwrite",
+            action="store_true",
+            help="replace an --out folder that holds a run of another model",
+        )
 
     f = sub.add_parser("fit", help="fit a model and write posterior.nc and report.html")
     f.add_argument("model", help="model short name (see `behaviorzoo list`)")
@@ -192,8 +266,11 @@ def main(argv: list[str] | None = None) -> int:
     _set_host_devices(getattr(args, "chains", 1))
     try:
         args.fn(args)
-    except ValueError as err:
-        print(f"behaviorzoo: error: {err}", file=sys.stderr)
+    except (ValueError, OSError) as err:
+        # Input errors (ours are ValueErrors naming the argument) and file-system refusals
+        # are the user's to fix: one line, no traceback.
+        message = " ".join(str(err).split()) or type(err).__name__
+        print(f"behaviorzoo: error: {message}", file=sys.stderr)
         return 2
     return 0
 

@@ -73,14 +73,14 @@ def test_trajectories_basic_and_ragged():
     "kwargs, match",
     [
         ({"states": [[0, 1, 2], [0, 1]]}, "different lengths"),
-        ({"states": [[0.5, 1.0]]}, "non-integer"),
+        ({"states": [[0.5, 1.0]]}, r"expected integer state indices, found 0.5 at step"),
         ({"states": np.array([[[0.0, np.nan]]])}, "NaN"),
         ({"states": np.zeros((0, 3), int)}, "at least one step"),
         ({"states": [[0, 1]], "mask": [[False, False]]}, "empty"),
         ({"states": [[0, 1]], "mask": [[False, True]]}, "prefix"),
         ({"states": [[0, -1]]}, ">= 0"),
         ({"states": [[0, 1]], "actions": [[0]]}, r"actions: expected shape"),
-        ({"states": [[0, 1]], "actions": [[0, -3]]}, "actions: expected indices"),
+        ({"states": [[0, 1]], "actions": [[0, -3]]}, r"actions: expected action indices >= 0 \(or -1"),
         ({"states": [[0, 1]], "mask": [[1, 1, 1]]}, "mask: expected shape"),
     ],
 )

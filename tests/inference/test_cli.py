@@ -88,7 +88,8 @@ def test_fit_user_files_in_process(tmp_path, capsys):
         ]
     )
     assert code == 0
-    assert sorted(p.name for p in (tmp_path / "o").iterdir()) == ["posterior.nc", "report.html"]
+    names = sorted(p.name for p in (tmp_path / "o").iterdir())
+    assert names == ["posterior.nc", "report.html", "run.json"]
     code = cli.main(["list"])
     listing = capsys.readouterr().out
     assert code == 0 and "static" in listing and "circular-grid" in listing
