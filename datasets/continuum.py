@@ -160,8 +160,8 @@ class ConstantPolicy:
 
 @partial(
     jax.tree_util.register_dataclass,
-    data_fields=["weights", "centers"],
-    meta_fields=["width", "u_max", "target"],
+    data_fields=["weights", "centers", "width", "u_max"],
+    meta_fields=["target"],
 )
 @dataclasses.dataclass(frozen=True)
 class RBFPolicy:
@@ -175,8 +175,8 @@ class RBFPolicy:
 
     weights: jax.Array
     centers: jax.Array
-    width: float
-    u_max: float
+    width: jax.Array
+    u_max: jax.Array
     target: float | None = None
 
     def features(self, y, x):
@@ -233,7 +233,11 @@ def rbf_policy(weights, *, centers, width, u_max, target=None) -> RBFPolicy:
     _positive("width", width)
     _positive("u_max", u_max)
     return RBFPolicy(
-        weights, centers, float(width), float(u_max), None if target is None else float(target)
+        weights,
+        centers,
+        jnp.asarray(width, dtype=float),
+        jnp.asarray(u_max, dtype=float),
+        None if target is None else float(target),
     )
 
 

@@ -7,9 +7,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from stats_helpers import chi_square_pvalue
 
 from behaviorzoo.datasets import continuum as dc
-from tests.stats_helpers import chi_square_pvalue
 
 
 def _numpy_window(x, eps):
