@@ -100,9 +100,10 @@ class SwarmTrajectory(NamedTuple):
 
     Attributes:
       states: the states at t = 0…T (a :class:`VicsekState` with leading axis ``T+1``, or
-        spins ``[T+1, side, side]``); ``None`` when ``keep_states=False``.
-      observations: ``[T+1, N]`` int32, the observation of every agent at every state.
-      actions: ``[T, N]`` int32, the actions taken at t = 0…T−1.
+        spins ``[T+1, side, side]``); ``None`` unless ``keep="all"``.
+      observations: ``[T+1, N]`` int32, the observation of every agent at every state
+        (``None`` when ``keep="metric"``).
+      actions: ``[T, N]`` int32, the actions taken at t = 0…T−1 (likewise).
       metric_t: ``[T+1]``, the system's metric (order parameter / global energy).
       overflow: bool scalar, True if a cell list overflowed anywhere in the rollout (the
         results are then incomplete; :func:`simulate` raises instead of returning them).
@@ -480,11 +481,14 @@ def policy_log_table(system, policy) -> jax.Array:
         return jnp.asarray(np.log(p), jnp.float32)
 
 
-@partial(jax.jit, static_argnames=("system", "num_steps", "keep_states"))
-def _simulate(rng_key, system, log_policy, num_steps, initial, keep_states=True):
+_KEEP = ("all", "observations", "metric")
+
+
+def _simulate(rng_key, system, log_policy, num_steps, initial, keep="all"):
     k0, krun = jax.random.split(rng_key)
     state = system.init(k0) if initial is None else initial
     obs, overflow = system.observe(state)
+    keep_obs = keep != "metric"
 
     def body(carry, key):
         state, obs, overflow = carry
@@ -492,7 +496,12 @@ def _simulate(rng_key, system, log_policy, num_steps, initial, keep_states=True)
         actions = jax.random.categorical(ka, log_policy[obs]).astype(jnp.int32)
         state = system.transition(kt, state, actions)
         new_obs, flag = system.observe(state)
-        out = (state if keep_states else None, new_obs, actions, system.metric(state))
+        out = (
+            state if keep == "all" else None,
+            new_obs if keep_obs else None,
+            actions if keep_obs else None,
+            system.metric(state),
+        )
         return (state, new_obs, overflow | flag), out
 
     (_, _, overflow), (states, obs_t, act_t, metric_t) = lax.scan(
@@ -502,14 +511,27 @@ def _simulate(rng_key, system, log_policy, num_steps, initial, keep_states=True)
     def prepend(first, rest):
         return jnp.concatenate([first[None], rest], 0)
 
-    states = jax.tree.map(prepend, state, states) if keep_states else None
     return SwarmTrajectory(
-        states,
-        prepend(obs, obs_t),
+        jax.tree.map(prepend, state, states) if keep == "all" else None,
+        prepend(obs, obs_t) if keep_obs else None,
         act_t,
         prepend(system.metric(state), metric_t),
         overflow,
     )
+
+
+_simulate_one = jax.jit(_simulate, static_argnames=("system", "num_steps", "keep"))
+#: Monte Carlo runs: one compiled program per (system, T, keep), whatever the policy values.
+_simulate_many = jax.jit(
+    jax.vmap(_simulate, in_axes=(0, None, None, None, None, None)),
+    static_argnums=(1, 3, 5),
+)
+
+
+def _check_keep(keep):
+    if keep not in _KEEP:
+        raise ValueError(f"keep: expected one of {_KEEP}, got {keep!r}")
+    return keep
 
 
 def check_overflow(trajectory: SwarmTrajectory, system) -> None:
@@ -539,7 +561,7 @@ def _check_initial(system, initial):
 
 
 def simulate(
-    rng_key, system, policy, num_steps: int, *, initial=None, keep_states: bool = True
+    rng_key, system, policy, num_steps: int, *, initial=None, keep: str = "all"
 ) -> SwarmTrajectory:
     """Roll a swarm out for ``num_steps`` under a shared reactive policy table.
 
@@ -549,7 +571,9 @@ def simulate(
       policy: ``[O]`` action indices or ``[O, A]`` action probabilities.
       num_steps: T ≥ 1.
       initial: optional start state (default: ``system.init``, uniform/random).
-      keep_states: return the states (else ``states`` is None; saves memory in long runs).
+      keep: what to return besides the metric: ``"all"``, ``"observations"`` (observations
+        and actions, ``states`` None) or ``"metric"`` (``states``, ``observations`` and
+        ``actions`` None: long runs of big swarms).
 
     Returns:
       a :class:`SwarmTrajectory`.  When the result is concrete, a cell-list overflow raises a
@@ -565,8 +589,9 @@ def simulate(
     _check_system(system)
     log_policy = policy_log_table(system, policy)
     num_steps = _int("num_steps", num_steps, 1)
-    traj = _simulate(
-        rng_key, system, log_policy, num_steps, _check_initial(system, initial), keep_states
+    keep = _check_keep(keep)
+    traj = _simulate_one(
+        rng_key, system, log_policy, num_steps, _check_initial(system, initial), keep
     )
     if not isinstance(traj.overflow, jax.core.Tracer):
         check_overflow(traj, system)
@@ -574,7 +599,7 @@ def simulate(
 
 
 def simulate_runs(
-    rng_key, system, policy, num_steps: int, num_runs: int, *, keep_states: bool = False
+    rng_key, system, policy, num_steps: int, num_runs: int, *, keep: str = "metric"
 ) -> SwarmTrajectory:
     """``num_runs`` independent rollouts (``vmap`` over keys); leading axis ``num_runs``."""
     _check_system(system)
@@ -582,6 +607,6 @@ def simulate_runs(
     num_steps = _int("num_steps", num_steps, 1)
     num_runs = _int("num_runs", num_runs, 1)
     keys = jax.random.split(rng_key, num_runs)
-    traj = jax.vmap(lambda k: _simulate(k, system, log_policy, num_steps, None, keep_states))(keys)
+    traj = _simulate_many(keys, system, log_policy, num_steps, None, _check_keep(keep))
     check_overflow(traj, system)
     return traj

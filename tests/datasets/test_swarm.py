@@ -84,7 +84,7 @@ def test_rollouts_jit_vmap_and_expert_orders():
     system = sw.vicsek_system(100)
     expert = sw.vicsek_expert(system)
     key = jax.random.key(3)
-    runs = sw.simulate_runs(key, system, expert, 60, 4)
+    runs = sw.simulate_runs(key, system, expert, 60, 4, keep="observations")
     keys = jax.random.split(key, 4)
     one = sw.simulate(keys[1], system, expert, 60)
     np.testing.assert_array_equal(np.asarray(runs.observations[1]), np.asarray(one.observations))
