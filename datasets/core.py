@@ -148,6 +148,10 @@ class MDP(_Validated):
             c = _as_array("coords", self.coords)
             if c.ndim != 2 or c.shape[0] != num_states:
                 raise ValueError(f"coords: expected shape [{num_states}, d], got {c.shape}")
+            if c.dtype == np.bool_ or not (
+                np.issubdtype(c.dtype, np.floating) or np.issubdtype(c.dtype, np.integer)
+            ):
+                raise ValueError(f"coords: expected real numbers, got dtype {c.dtype}")
             if not np.all(np.isfinite(c)):
                 raise ValueError("coords: expected finite values, found NaN or inf")
             object.__setattr__(self, "coords", jnp.asarray(c, dtype=_float()))
@@ -269,6 +273,10 @@ def _float():
 
 
 def _check_probabilities(name: str, p: np.ndarray, axis: int) -> None:
+    if p.dtype == np.bool_ or not (
+        np.issubdtype(p.dtype, np.floating) or np.issubdtype(p.dtype, np.integer)
+    ):
+        raise ValueError(f"{name}: expected probabilities (real numbers), got dtype {p.dtype}")
     if not np.all(np.isfinite(p)):
         raise ValueError(f"{name}: expected finite probabilities, found NaN or inf")
     if p.size and p.min() < 0:
