@@ -26,6 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 import numpyro.distributions as dist
 from numpyro import handlers
+from numpyro.infer import NUTS
 from numpyro.infer.mcmc import MCMCKernel
 
 from .samplers import actions, collapsed, components
@@ -467,13 +468,34 @@ class CollapsedGibbs(MCMCKernel):
         )
 
 
+#: What ``fit`` collects from NUTS per draw (``log_joint`` is derived from the potential).
+NUTS_FIELDS = ("diverging", "num_steps", "accept_prob", "potential_energy", "energy")
+
+
+def _gradient_sites(tr) -> list[str] | None:
+    """The latent sites of a model NUTS can sample (all continuous), or None."""
+    latent = [n for n, s in tr.items() if s["type"] == "sample" and not s["is_observed"]]
+    if not latent or any(tr[n]["fn"].support.is_discrete for n in latent):
+        return None
+    return latent
+
+
 def kernel_for(model, model_args, model_kwargs) -> tuple[MCMCKernel, tuple[str, ...]]:
-    """The kernel that belongs to ``model`` (read from its trace) and its extra fields."""
+    """The kernel that belongs to ``model`` (read from its trace) and its extra fields.
+
+    A model with a collapsed site gets :class:`CollapsedGibbs`; a model without one whose
+    latent sites are all continuous (e.g. ``models.reward.boltzmann_irl_model``) gets
+    ``numpyro.infer.NUTS`` and the fields :data:`NUTS_FIELDS`.
+    """
     tr = trace_model(model, model_args, model_kwargs)
     if _component_tag(tr) is None:
+        if _gradient_sites(tr) is not None:
+            return NUTS(model), NUTS_FIELDS
+        latent = [n for n, s in tr.items() if s["type"] == "sample" and not s["is_observed"]]
         raise ValueError(
             f"model: {getattr(model, '__name__', model)!r} declares no site that a behaviorzoo "
-            "kernel can sample (expected a latent site marked infer={'collapsed': ...})"
+            "kernel can sample (expected a latent site marked infer={'collapsed': ...}, or only "
+            f"continuous latent sites for NUTS; its latent sites are {latent})"
         )
     # A full read here (cached) spares the kernel's init the eager set-up work inside pmap.
     spec = read_model(model, model_args, model_kwargs).spec

@@ -13,7 +13,13 @@ from numpyro.infer import MCMC
 
 from behaviorzoo.datasets.core import MDP, Trajectories
 
-from .mcmc import COLLAPSED_SUBGOAL, kernel_for, model_constant_data, read_model
+from .mcmc import (
+    COLLAPSED_SUBGOAL,
+    CollapsedGibbs,
+    kernel_for,
+    model_constant_data,
+    read_model,
+)
 from .samplers import actions as gibbs
 
 
@@ -106,6 +112,10 @@ def fit(
     posterior = {k: np.asarray(v) for k, v in mcmc.get_samples(group_by_chain=True).items()}
     extras = mcmc.get_extra_fields(group_by_chain=True)
     sample_stats = {k: np.asarray(v) for k, v in extras.items()}
+    if not isinstance(kernel, CollapsedGibbs):
+        return _gradient_fit_data(
+            model, args, model_kwargs, kernel, posterior, sample_stats, seed, num_warmup, thinning
+        )
     problem = read_model(model, args, model_kwargs)  # the same problem the kernel read
     constant = model_constant_data(problem)
     predictive = None
@@ -165,6 +175,92 @@ def fit(
         attrs=attrs,
         predictive=predictive,
     )
+
+
+#: Posterior draws (evenly spaced) at which a NUTS model is re-run for its predictions.
+MAX_PREDICTIVE_DRAWS = 400
+
+
+def _model_outputs(model, args, model_kwargs, posterior, max_draws=MAX_PREDICTIVE_DRAWS):
+    """The model's returned ``policy`` and ``reward`` at up to ``max_draws`` posterior draws
+    (the model re-run with its latent sites substituted), ``[D, ...]`` each."""
+    from numpyro import handlers
+
+    flat = {k: v.reshape((-1,) + v.shape[2:]) for k, v in posterior.items()}
+    n = next(iter(flat.values())).shape[0]
+    idx = np.unique(np.linspace(0, n - 1, min(n, max_draws)).round().astype(int))
+    params = {k: jnp.asarray(v[idx]) for k, v in flat.items()}
+
+    def one(p):
+        out = handlers.substitute(handlers.seed(model, rng_seed=0), data=p)(*args, **model_kwargs)
+        return out["policy"], out["reward"]
+
+    policy, reward = jax.jit(lambda p: lax.map(one, p, batch_size=16))(params)
+    return np.asarray(policy), np.asarray(reward), len(idx)
+
+
+def _gradient_fit_data(
+    model, args, model_kwargs, kernel, posterior, sample_stats, seed, num_warmup, thinning
+):
+    """``InferenceData`` of a NUTS fit (a model without a collapsed site).
+
+    ``sample_stats`` holds NUTS's own fields and ``log_joint = −potential_energy`` (the log
+    joint density in the sampler's unconstrained coordinates, Jacobians included).  A model
+    that returns ``{"policy": [S, A], "reward": ..., "constant": {...}}`` (as
+    ``models.reward.boltzmann_irl_model`` does) gets a ``predictive`` group: the posterior mean
+    and sd of ``π(a|s)`` and of the reward, over evenly spaced draws, and its ``constant``
+    arrays (the features) in ``constant_data``.
+    """
+    from numpyro import handlers
+
+    data = args[0]
+    if "potential_energy" in sample_stats:
+        sample_stats["log_joint"] = -sample_stats["potential_energy"]
+    first = handlers.seed(model, rng_seed=0)(*args, **model_kwargs)
+    constant: dict[str, np.ndarray] = {}
+    predictive = None
+    reward_stats = {}
+    num_used = 0
+    if isinstance(first, dict) and "policy" in first:
+        constant.update({k: np.asarray(v) for k, v in first.get("constant", {}).items()})
+        policy, reward, num_used = _model_outputs(model, args, model_kwargs, posterior)
+        predictive = {"policy": policy.mean(0), "policy_sd": policy.std(0)}
+        reward_stats = {"reward_mean": reward.mean(0), "reward_sd": reward.std(0)}
+    mdp = model_kwargs.get("mdp")
+    if isinstance(mdp, MDP):
+        constant["num_states"] = np.asarray(mdp.num_states)
+        constant["num_actions"] = np.asarray(mdp.num_actions)
+        if mdp.coords is not None:
+            constant["coords"] = np.asarray(mdp.coords)
+            constant["action_displacement"] = np.asarray(mdp.action_displacement())
+    attrs = {
+        "model": getattr(model, "__name__", str(model)),
+        "kernel": type(kernel).__name__,
+        "blocks": ", ".join(f"{name} (NUTS)" for name in posterior),
+        "seed": int(seed),
+        "num_warmup": num_warmup,
+        "thinning": thinning,
+        "prior_spec": "{}",
+        "dirichlet_scale": "",
+        "predictive_draws": int(num_used),
+        "model_kwargs": repr(
+            {k: v for k, v in model_kwargs.items() if isinstance(v, int | float | str)}
+        ),
+    }
+    from . import diagnostics  # ArviZ is loaded only here
+
+    idata = diagnostics.to_inference_data(
+        posterior=posterior,
+        sample_stats=sample_stats,
+        observed_data=_observed_data(data),
+        constant_data=constant,
+        attrs=attrs,
+        predictive=predictive,
+    )
+    for name, value in reward_stats.items():
+        dims = ("state",) if value.ndim == 1 else ("state", "action")
+        idata.predictive[name] = (dims, value)
+    return idata
 
 
 def _plain(x):
@@ -264,6 +360,9 @@ def predictive_policy(idata, *, query_points=None, trajectory=None, return_sd: b
       ``j`` with weight ``f(d(s*, s_j))`` or to itself with weight ``η`` (then the policy is
       uniform), and the linked table's posterior-mean policy is averaged over draws.
 
+    * NUTS models (``models.reward.boltzmann_irl_model``): ``[S, A]``, the posterior mean of
+      the Boltzmann policy ``softmax(β Q_w)`` (over the evenly spaced draws named by the
+      posterior's ``predictive_draws`` attribute), computed at fit time (group ``predictive``).
     * Subgoal models (Part II): ``[S, A]`` at every state, visited or not, computed at fit
       time (group ``predictive``): ``mean over draws of Σ_g p(g | D_k(s)) p(a | s, g)``; for
       ddBNIRL-T the next-step predictive after the end of ``trajectory`` (default: the last).

@@ -238,6 +238,88 @@ def subgoal_figure(idata, coords):
     return fig
 
 
+def reward_figure(idata, coords):
+    """Posterior mean and sd of the reward per state (maps on a 2-D grid, else bars).
+
+    A state-action reward ``R(s, a)`` is shown by its mean over actions.
+    """
+    plt = _pyplot()
+    pred = idata.predictive
+    mean = np.asarray(pred["reward_mean"].values)
+    sd = np.asarray(pred["reward_sd"].values)
+    note = ""
+    if mean.ndim == 2:
+        mean, sd, note = mean.mean(-1), sd.mean(-1), " (mean over actions)"
+    draws = idata.posterior.attrs.get("predictive_draws", "?")
+    fig, axes = plt.subplots(1, 2, figsize=(12, 5))
+    titles = (f"posterior mean of R(s){note}", f"posterior sd of R(s){note}")
+    for ax, values, cmap, title in zip(axes, (mean, sd), ("RdBu_r", "magma"), titles, strict=True):
+        if coords is not None and coords.shape[1] == 2:
+            lim = float(np.abs(values).max()) or 1.0
+            kw = {"vmin": -lim, "vmax": lim} if cmap == "RdBu_r" else {"vmin": 0}
+            sc = _grid_scatter(ax, coords, values, cmap, **kw)
+            fig.colorbar(sc, ax=ax, shrink=0.85)
+        else:
+            ax.bar(np.arange(len(values)), values, color="0.4")
+            ax.set(xlabel="state")
+        ax.set_title(f"{title}, {draws} draws")
+    return fig
+
+
+def _split_rhat(x: np.ndarray) -> float:
+    """Split R-hat (Gelman et al. 2013, BDA3 §11.4) of ``[chain, draw]`` draws."""
+    half = x.shape[1] // 2
+    if x.shape[0] * 2 < 2 or half < 2:
+        return float("nan")
+    chains = np.concatenate([x[:, :half], x[:, half : 2 * half]], 0)
+    n = chains.shape[1]
+    within = chains.var(axis=1, ddof=1).mean()
+    between = n * chains.mean(axis=1).var(ddof=1)
+    if within == 0:
+        return float("nan")
+    return float(np.sqrt(((n - 1) / n * within + between / n) / within))
+
+
+def _weights_table_html(idata, max_rows: int = 30) -> str:
+    """Mean, sd, split R-hat and bulk ESS of every sampled scalar (the reward weights, β),
+    at most ``max_rows`` of them (the rest are summarised by the reward maps)."""
+    rows = []
+    num_chains = idata.posterior.sizes["chain"]
+    for name, var in idata.posterior.data_vars.items():
+        values = np.asarray(var.values)
+        flat = values.reshape(values.shape[:2] + (-1,))
+        for i in range(flat.shape[-1]):
+            x = flat[..., i]
+            label = name if flat.shape[-1] == 1 and values.ndim == 2 else f"{name}[{i}]"
+            ess = diagnostics.effective_sample_size(x) if np.ptp(x) > 0 else float("nan")
+            r_hat = _split_rhat(x) if num_chains > 1 else float("nan")
+            flags = []
+            if num_chains > 1 and not r_hat <= diagnostics.RHAT_THRESHOLD:
+                flags.append(f"R-hat > {diagnostics.RHAT_THRESHOLD}")
+            if not ess >= diagnostics.MIN_ESS_PER_CHAIN * num_chains:
+                flags.append("low ESS")
+            rows.append((label, x.mean(), x.std(), r_hat, ess, flags))
+    shown = rows[:max_rows]
+    cells = []
+    for n, m, s, r, e, f in shown:
+        cls = ' class="flag"' if f else ""
+        cells.append(
+            f"<tr{cls}><td>{html.escape(n)}</td><td>{m:.4g}</td><td>{s:.3g}</td>"
+            f"<td>{r:.4f}</td><td>{e:.0f}</td><td>{html.escape('; '.join(f) or 'ok')}</td></tr>"
+        )
+    body = "".join(cells)
+    head = "<tr><th>weight</th><th>mean</th><th>sd</th><th>split R-hat</th><th>ESS bulk</th>"
+    head += "<th>flags</th></tr>"
+    more = f"<p>{len(rows) - len(shown)} more not shown.</p>" if len(rows) > len(shown) else ""
+    diverging = idata.sample_stats.get("diverging")
+    div = (
+        f"<p>Divergent transitions: {int(diverging.values.sum())}.</p>"
+        if diverging is not None
+        else ""
+    )
+    return f"<table>{head}{body}</table>{more}{div}"
+
+
 def _table_html(rows: list[dict[str, Any]]) -> str:
     head = (
         "<tr><th>quantity</th><th>mean</th><th>sd</th><th>R-hat</th><th>ESS bulk</th>"
@@ -304,7 +386,14 @@ def render_report(idata, *, title: str = "behaviorzoo posterior report") -> str:
         "<h2>Posterior predictive policy</h2>",
         _img("policy", policy_figure(policy, sd, coords, disp, visits)),
     ]
-    if "predictive" in idata.groups():
+    if "predictive" in idata.groups() and "reward_mean" in idata.predictive:
+        parts += [
+            "<h2>Reward (posterior mean and sd per state)</h2>",
+            _img("reward", reward_figure(idata, coords)),
+            "<h3>Reward weights</h3>",
+            _weights_table_html(idata),
+        ]
+    if "predictive" in idata.groups() and "subgoal_posterior" in idata.predictive:
         parts += [
             "<h2>Subgoals</h2>",
             _img("subgoals", subgoal_figure(idata, coords)),
