@@ -1,0 +1,102 @@
+"""Part III, beyond the paper: a Bayesian posterior over a swarm's reward weights.
+
+The swarm's agents share a reward on the local observation, ``R(o) = wᵀφ(o)`` (one-hot φ).
+With successor features ``ψ(o, a)`` of the expert's swarm
+(:func:`behaviorzoo.inference.swarm.successor_features`: the discounted feature counts after
+taking ``a`` at ``o`` and following the expert), the action values are linear in the weights,
+``Q_w(o, a) = wᵀψ(o, a)``.  The story: weights from a Gaussian prior, every observed expert
+action Boltzmann-rational in them::
+
+    w_k ~ N(0, σ²)                                 k = 1..K
+    a_m | o_m, w ~ Categorical(softmax_a(β wᵀψ(o_m, a)))   m = 1..M
+
+Only differences of ``Q`` between actions enter, so directions of ``w`` that leave every
+``ψ(o, a) − ψ(o, a')`` unchanged (e.g. adding a constant to all ``w`` when ``ψ`` rows sum to
+``1/(1−γ)``) are not identified by the data: there the posterior is the prior.  The likelihood
+is log-concave in ``w``, so NUTS handles it well.
+
+Several independent data sets can be fitted at once: ``observations``/``actions`` of shape
+``[B, M]`` give weights ``[B, K]`` under a ``"datasets"`` plate (used to check calibration).
+"""
+
+from __future__ import annotations
+
+import contextlib
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import numpyro
+import numpyro.distributions as dist
+
+__all__ = ["reward_policy", "swarm_reward_model"]
+
+
+def reward_policy(psi, w, beta=1.0):
+    """Boltzmann policy ``π(a|o) ∝ exp(β wᵀψ(o, a))``: ``psi [O, A, K]``, ``w [..., K]`` ->
+    ``[..., O, A]``."""
+    q = jnp.einsum("oak,...k->...oa", jnp.asarray(psi), jnp.asarray(w))
+    return jax.nn.softmax(beta * q, axis=-1)
+
+
+def _check(psi, observations, actions, beta, prior_scale):
+    psi = np.asarray(psi)
+    if psi.ndim != 3 or not np.all(np.isfinite(psi)):
+        raise ValueError(f"psi: expected finite successor features [O, A, K], got {psi.shape}")
+    obs = np.asarray(observations)
+    if obs.ndim not in (1, 2) or not np.issubdtype(obs.dtype, np.integer):
+        raise ValueError(f"observations: expected integers of shape [M] or [B, M], got {obs.shape}")
+    if obs.size and (obs.min() < 0 or obs.max() >= psi.shape[0]):
+        raise ValueError(f"observations: expected values in 0..{psi.shape[0] - 1}")
+    if actions is not None:
+        act = np.asarray(actions)
+        if act.shape != obs.shape:
+            raise ValueError(
+                f"actions: expected the shape of observations {obs.shape}, got {act.shape}"
+            )
+        if act.size and (act.min() < 0 or act.max() >= psi.shape[1]):
+            raise ValueError(f"actions: expected values in 0..{psi.shape[1] - 1}")
+    for name, v in (("beta", beta), ("prior_scale", prior_scale)):
+        if not (np.isfinite(v) and v > 0):
+            raise ValueError(f"{name}: expected a positive finite number, got {v}")
+
+
+def swarm_reward_model(psi, observations, actions=None, *, beta=1.0, prior_scale=1.0):
+    """NumPyro program: reward weights ``"w"`` and Boltzmann expert actions ``"actions"``.
+
+    Args:
+      psi: successor features ``[O, A, K]``.
+      observations: ``[M]`` (or ``[B, M]``: B independent data sets) observation indices.
+      actions: the expert's actions, same shape (None: sample them, e.g. for prior checks).
+      beta: rationality (inverse temperature) β.
+      prior_scale: σ of the Gaussian prior on each weight.
+
+    Example:
+      >>> import jax, numpy as np
+      >>> from numpyro.infer import Predictive
+      >>> psi = np.random.default_rng(0).normal(size=(4, 2, 3))
+      >>> draws = Predictive(swarm_reward_model, num_samples=2)(
+      ...     jax.random.key(0), psi, np.array([0, 1, 3]))
+      >>> draws["w"].shape, draws["actions"].shape
+      ((2, 3), (2, 3))
+    """
+    if not isinstance(observations, jax.core.Tracer):
+        _check(psi, observations, actions, beta, prior_scale)
+    psi = jnp.asarray(psi)
+    obs = jnp.asarray(observations)
+    K = psi.shape[-1]
+    batched = obs.ndim == 2
+    datasets = (
+        numpyro.plate("datasets", obs.shape[0], dim=-2) if batched else contextlib.nullcontext()
+    )
+    with datasets:
+        w = numpyro.sample(
+            "w", dist.Normal(0.0, prior_scale).expand((K,)).to_event(1)
+        )  # [B, 1, K] batched, else [K]
+    if batched:
+        w = w[:, 0]
+        q = jnp.einsum("bmak,bk->bma", psi[obs], w)
+    else:
+        q = jnp.einsum("mak,k->ma", psi[obs], w)
+    with datasets, numpyro.plate("steps", obs.shape[-1], dim=-1):
+        numpyro.sample("actions", dist.Categorical(logits=beta * q), obs=actions)
