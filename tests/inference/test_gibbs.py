@@ -204,16 +204,17 @@ def test_jitted_and_unjitted_sweeps_agree_and_trace_once():
     assert jaxpr.count("scan[") == 1
 
 
-@pytest.mark.slow
-def test_geweke_joint_distribution():
-    """Geweke (2004): successive-conditional draws of (a, s') must match prior draws.
+def geweke_actions_z(step_fn=gibbs.step, *, n=20_000, rounds=40):
+    """Geweke (2004) z-scores for the latent-action sweep ``step_fn``: draws of (a, s') from
+    the model against a successive-conditional simulator that alternates ``s' ~ T(· | s, a)``
+    and one collapsed sweep over ``a | s'``.
 
-    Steps have fixed states ``s_n``; the successive-conditional simulator alternates
-    ``s' ~ T(· | s, a)`` and one collapsed sweep over ``a | s'``.  Each of many independent
-    simulator chains is run for 40 iterations and its final state kept (independent draws).
+    Steps have fixed states ``s_n``.  Each of ``n`` independent simulator chains starts from
+    the all-zero actions (not from the prior: a sweep that never moves cannot pass) and keeps
+    its final state.  Two statistics depend on the actions and the data together (the log
+    likelihood of the moves, and same action x same successor), so a sweep that ignores the
+    moves fails as well.
     """
-    from scipy.stats import norm
-
     mdp = tiny_mdp(seed=7, S=3, A=3)
     T = jnp.asarray(mdp.transitions)
     states = jnp.array([0, 0, 1, 2, 1, 0])
@@ -229,46 +230,50 @@ def test_geweke_joint_distribution():
             concentration=conc,
         )
 
+    def stats(a, s_next):
+        return jnp.stack(
+            [
+                (a == 0).mean(-1),
+                (a[0] == a[1]).astype(float),  # same state: coupled through θ
+                (a[2] == a[4]).astype(float),
+                (s_next == 0).mean(-1),
+                (s_next[0] == s_next[1]).astype(float),
+                jnp.sum(jnp.log(T[states, a, s_next])),  # log likelihood of the moves
+                ((a[0] == a[5]) & (s_next[0] == s_next[5])).astype(float),
+            ]
+        )
+
     def prior_draw(key):
         k1, k2, k3 = jax.random.split(key, 3)
         theta = jax.random.dirichlet(k1, conc)
         a = jax.random.categorical(k2, jnp.log(theta[states])).astype(jnp.int32)
         s_next = jax.random.categorical(k3, jnp.log(T[states, a])).astype(jnp.int32)
-        return a, s_next
+        return stats(a, s_next)
 
     def successive(key):
-        k0, k1 = jax.random.split(key)
-        a, s_next = prior_draw(k0)
-
         def body(carry, k):
             a, _ = carry
             ka, kb = jax.random.split(k)
             s_next = jax.random.categorical(ka, jnp.log(T[states, a])).astype(jnp.int32)
             problem = problem_for(s_next)
-            st, _ = gibbs.step(kb, gibbs.init(problem, a), problem)
+            st, _ = step_fn(kb, gibbs.init(problem, a), problem)
             return (st.actions, s_next), None
 
-        (a, s_next), _ = jax.lax.scan(body, (a, s_next), jax.random.split(k1, 40))
-        return a, s_next
+        start = (jnp.zeros(N, jnp.int32), jnp.zeros(N, jnp.int32))
+        (a, s_next), _ = jax.lax.scan(body, start, jax.random.split(key, rounds))
+        return stats(a, s_next)
 
-    def stats(a, s_next):
-        return jnp.stack(
-            [
-                (a == 0).mean(-1),
-                (a[..., 0] == a[..., 1]).astype(float),  # same state: coupled through θ
-                (a[..., 2] == a[..., 4]).astype(float),
-                (s_next == 0).mean(-1),
-                (s_next[..., 0] == s_next[..., 1]).astype(float),
-            ],
-            -1,
-        )
-
-    n = 20_000
-    g_prior = np.asarray(stats(*jax.vmap(prior_draw)(jax.random.split(jax.random.PRNGKey(0), n))))
-    g_succ = np.asarray(
-        stats(*jax.jit(jax.vmap(successive))(jax.random.split(jax.random.PRNGKey(1), n)))
-    )
-    z = (g_succ.mean(0) - g_prior.mean(0)) / np.sqrt(
+    g_prior = np.asarray(jax.jit(jax.vmap(prior_draw))(jax.random.split(jax.random.PRNGKey(0), n)))
+    g_succ = np.asarray(jax.jit(jax.vmap(successive))(jax.random.split(jax.random.PRNGKey(1), n)))
+    return (g_succ.mean(0) - g_prior.mean(0)) / np.sqrt(
         g_succ.var(0, ddof=1) / n + g_prior.var(0, ddof=1) / n
     )
+
+
+@pytest.mark.slow
+def test_geweke_joint_distribution():
+    """The successive-conditional simulator of :func:`geweke_actions_z` matches the model."""
+    from scipy.stats import norm
+
+    z = geweke_actions_z()
     assert np.all(np.abs(z) < norm.isf(FALSE_ALARM / (2 * z.size))), z

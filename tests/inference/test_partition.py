@@ -258,14 +258,16 @@ def test_prior_bad_arguments(make, match):
         make()
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("kind", [part.SWEEP_LABELS, part.SWEEP_LINKS, part.SWEEP_LINKS_LOCAL])
-def test_geweke_partition_sampler(kind):
-    """Geweke (2004) joint test: successive-conditional draws of (partition, customer counts)
-    -- counts from the model given the tables, then one partition sweep given the counts --
-    must match draws from the prior and the model.  Independent simulator chains, final states."""
-    from scipy.stats import norm
+def geweke_partition_z(kind, sweep_fn=part.step, *, n=10_000, rounds=25):
+    """Geweke (2004) joint test statistics (z-scores) for a partition sweep ``sweep_fn``.
 
+    Marginal draws: partition from the prior, then counts from the model.  Successive-
+    conditional draws: independent simulator chains started from all-singletons (not from the
+    prior, so a sweep that never moves cannot pass), alternating "counts given the tables" and
+    one sweep given the counts, final state kept.  The statistics include two that depend on
+    the partition and the data together (the collapsed log evidence of the counts under the
+    partition, and same-table x count agreement), so a sweep that ignores the data fails too.
+    """
     n_per = 3  # actions per customer
     coords = np.array([[0, 0], [1, 0], [2, 0], [0, 1], [1, 1]], float)
     dist_ = np.sqrt(((coords[:, None] - coords[None]) ** 2).sum(-1))
@@ -276,15 +278,13 @@ def test_geweke_partition_sampler(kind):
         inputs = part.sweep_inputs(crp)
 
         def prior_partition(key):
-            z = crp.sample(key)
-            return z.astype(jnp.int32), jnp.arange(M, dtype=jnp.int32)
+            return crp.sample(key).astype(jnp.int32)
     else:
         ddcrp = priors.DistanceDependentCRP(0.9, priors.WindowDecay(1.0), dist_)
         inputs = part.sweep_inputs(ddcrp)  # sparse window lists (both link sweeps take them)
 
         def prior_partition(key):
-            links = ddcrp.sample(key).astype(jnp.int32)
-            return priors.link_components(links).astype(jnp.int32), links
+            return priors.link_components(ddcrp.sample(key).astype(jnp.int32)).astype(jnp.int32)
 
     def counts_given(key, z):
         k1, k2 = jax.random.split(key)
@@ -297,41 +297,52 @@ def test_geweke_partition_sampler(kind):
         )
         return draw(keys, theta[z])
 
-    def stats_of(z, counts):
-        same01 = (z[..., 0] == z[..., 1]).astype(float)
-        same24 = (z[..., 2] == z[..., 4]).astype(float)
-        tables = jax.vmap(priors.num_tables)(z).astype(float)
-        return jnp.stack([same01, same24, tables, counts[..., 0, 0], counts[..., 2, 1]], -1)
+    def stats_one(z, counts):
+        table_counts = jax.ops.segment_sum(counts, z, M)
+        return jnp.stack(
+            [
+                (z[0] == z[1]).astype(float),
+                (z[2] == z[4]).astype(float),
+                priors.num_tables(z).astype(float),
+                counts[0, 0],
+                counts[2, 1],
+                jnp.sum(ev(table_counts)),  # log evidence of the data under the partition
+                (z[0] == z[3]) * jnp.dot(counts[0], counts[3]),  # same table x agreement
+            ]
+        )
 
     def marginal(key):
         k1, k2 = jax.random.split(key)
-        z, _ = prior_partition(k1)
-        return z, counts_given(k2, z)
+        z = prior_partition(k1)
+        return stats_one(z, counts_given(k2, z))
 
     def successive(key):
-        k0, k1 = jax.random.split(key)
-        z, links = prior_partition(k0)
-        st = part.init(z, links, jnp.zeros((M, 3)), M, ev)
+        singletons = jnp.arange(M, dtype=jnp.int32)
+        st = part.init(singletons, singletons, jnp.zeros((M, 3)), M, ev)
 
         def body(st, k):
             ka, kb = jax.random.split(k)
             counts = counts_given(ka, st.labels)
             st = part.refresh(st, counts, ev)
-            return part.step(kind, kb, st, counts, ev, **inputs)[0], counts
+            return sweep_fn(kind, kb, st, counts, ev, **inputs)[0], counts
 
-        st, counts = jax.lax.scan(body, st, jax.random.split(k1, 25))
-        return st.labels, counts[-1]
+        st, counts = jax.lax.scan(body, st, jax.random.split(key, rounds))
+        return stats_one(st.labels, counts[-1])
 
-    n = 10_000
-    g_prior = np.asarray(
-        stats_of(*jax.jit(jax.vmap(marginal))(jax.random.split(jax.random.PRNGKey(0), n)))
-    )
-    g_succ = np.asarray(
-        stats_of(*jax.jit(jax.vmap(successive))(jax.random.split(jax.random.PRNGKey(1), n)))
-    )
-    z = (g_succ.mean(0) - g_prior.mean(0)) / np.sqrt(
+    g_prior = np.asarray(jax.jit(jax.vmap(marginal))(jax.random.split(jax.random.PRNGKey(0), n)))
+    g_succ = np.asarray(jax.jit(jax.vmap(successive))(jax.random.split(jax.random.PRNGKey(1), n)))
+    return (g_succ.mean(0) - g_prior.mean(0)) / np.sqrt(
         g_succ.var(0, ddof=1) / n + g_prior.var(0, ddof=1) / n
     )
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("kind", [part.SWEEP_LABELS, part.SWEEP_LINKS, part.SWEEP_LINKS_LOCAL])
+def test_geweke_partition_sampler(kind):
+    """The successive-conditional simulator of :func:`geweke_partition_z` matches the prior."""
+    from scipy.stats import norm
+
+    z = geweke_partition_z(kind)
     assert np.all(np.abs(z) < norm.isf(FALSE_ALARM / (2 * z.size))), z
 
 

@@ -380,13 +380,16 @@ def test_trace_marks_the_collapsed_site():
     assert tr["links"]["fn"].num_customers == 5  # customers are the observed steps
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("name", list(CASES))
-def test_geweke_successive_conditional_keeps_the_prior(name):
-    """Geweke's successive-conditional check with independent replicates: start from the
-    prior (partition and subgoals), then alternate 'draw the actions from the likelihood' and
-    'one kernel sweep (partition, then subgoals)'.  A correct kernel keeps the joint invariant,
-    so after any number of rounds the partition is still distributed as its prior."""
+def geweke_subgoal(name, sweep_fn=partition.step, *, n=6000, rounds=12):
+    """Geweke's successive-conditional check for a subgoal kernel: independent replicates
+    start from all-singletons with prior subgoals (not from the prior, so a kernel that never
+    moves cannot pass), then alternate "draw the actions from the likelihood" and "one kernel
+    sweep (partition, then subgoals)".  A correct kernel keeps the joint invariant.
+
+    Returns the chi-square p-value of the final partitions against the prior, and z-scores of
+    statistics that depend on the partition, the subgoals and the actions together (the log
+    likelihood of the actions, same table x same action) against draws from the model.
+    """
     model, kwargs, case = CASES[name]
     mdp, demos = tiny()
     mkw = {"mdp": mdp, "discount": GAMMA, "beta": BETA, **kwargs}
@@ -404,36 +407,71 @@ def test_geweke_successive_conditional_keeps_the_prior(name):
     def labels_of(value):
         return priors.link_components(value) if is_links else value
 
+    def stats(labels, goals, actions):
+        per_goal = lik.goal_log_prob(actions)  # [steps, G]
+        log_lik = per_goal[jnp.arange(actions.shape[0]), goals[labels[cust]]]
+        tables = jax.ops.segment_sum(jax.ops.segment_sum(per_goal, cust, M), labels, T)
+        same = labels[cust[0]] == labels[cust[1]]  # steps 0 and 1 may share a table in all
+        return jnp.stack(
+            [
+                jnp.sum(log_lik),  # the actions under the sampled subgoals
+                jnp.sum(ev(tables)),  # the actions under the partition, subgoals summed out
+                (same & (actions[0] == actions[1])).astype(float),
+            ]
+        )
+
+    def marginal(key):
+        k_z, k_g, k_a = jax.random.split(key, 3)
+        labels = labels_of(pfn.sample(k_z).astype(jnp.int32)).astype(jnp.int32)
+        goals = jax.random.categorical(k_g, log_pg, shape=(T,))
+        actions = SubgoalPolicyLike(lik, goals[labels[cust]]).sample(k_a)
+        return stats(labels, goals, actions)
+
     def one(key):
-        k_z, k_g, k_run = jax.random.split(key, 3)
-        value = pfn.sample(k_z).astype(jnp.int32)
-        labels = labels_of(value).astype(jnp.int32)
-        links = value if is_links else jnp.arange(M, dtype=jnp.int32)
+        k_g, k_run = jax.random.split(key)
+        singletons = jnp.arange(M, dtype=jnp.int32)
         goals = jax.random.categorical(k_g, log_pg, shape=(T,))
 
         def body(carry, key):
-            labels, links, goals = carry
+            labels, links, goals, _ = carry
             k_a, k_s, k_d = jax.random.split(key, 3)
             actions = SubgoalPolicyLike(lik, goals[labels[cust]]).sample(k_a)
-            stats = jax.ops.segment_sum(lik.goal_log_prob(actions), cust, M)
-            pst = partition.init(labels, links, stats, T, ev)
-            pst, _ = partition.step(kind, k_s, pst, stats, ev, **inputs)
+            stats_ = jax.ops.segment_sum(lik.goal_log_prob(actions), cust, M)
+            pst = partition.init(labels, links, stats_, T, ev)
+            pst, _ = sweep_fn(kind, k_s, pst, stats_, ev, **inputs)
             goals = jax.random.categorical(k_d, log_pg + pst.table_stats)
-            return (pst.labels, pst.links, goals), None
+            return (pst.labels, pst.links, goals, actions), None
 
-        (labels, _, _), _ = jax.lax.scan(body, (labels, links, goals), jax.random.split(k_run, 6))
-        return labels
+        start = (singletons, singletons, goals, jnp.zeros(cust.shape[0], jnp.int32))
+        (labels, _, goals, actions), _ = jax.lax.scan(body, start, jax.random.split(k_run, rounds))
+        return labels, stats(labels, goals, actions)
 
-    z = np.asarray(jax.jit(jax.vmap(one))(jax.random.split(jax.random.PRNGKey(7), 4000)))
+    z, g_succ = jax.jit(jax.vmap(one))(jax.random.split(jax.random.PRNGKey(7), n))
+    g_prior = np.asarray(jax.jit(jax.vmap(marginal))(jax.random.split(jax.random.PRNGKey(8), n)))
+    g_succ = np.asarray(g_succ)
     _, parts = case(mdp)
     keys = [k for k, _ in parts]
     probs = np.exp(np.array([lp for _, lp in parts]))
     probs = probs / probs.sum()
     index = {k: i for i, k in enumerate(keys)}
     counts = np.zeros(len(keys))
-    for zi in z:
+    for zi in np.asarray(z):
         counts[index[canon(zi)]] += 1
-    assert chi_square_pvalue(counts, probs) > FALSE_ALARM
+    zscores = (g_succ.mean(0) - g_prior.mean(0)) / np.sqrt(
+        g_succ.var(0, ddof=1) / n + g_prior.var(0, ddof=1) / n
+    )
+    return chi_square_pvalue(counts, probs), zscores
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", list(CASES))
+def test_geweke_successive_conditional_keeps_the_prior(name):
+    """See :func:`geweke_subgoal`; three tests share the false-alarm rate (Bonferroni)."""
+    from scipy.stats import norm
+
+    p_value, z = geweke_subgoal(name)
+    assert p_value > FALSE_ALARM / 3
+    assert np.all(np.abs(z) < norm.isf(FALSE_ALARM / 3 / (2 * z.size))), z
 
 
 def SubgoalPolicyLike(lik, goal):
