@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import difflib
 import os
 import tempfile
 import zipfile
@@ -84,11 +85,12 @@ def load_trajectories(path: str | os.PathLike) -> Trajectories:
     """Read demonstrations from ``.npz`` or ``.csv`` (see :func:`save_trajectories`).
 
     CSV columns: ``trajectory`` and ``t`` (required), then either ``state`` (finite) or
-    coordinate columns (any other numeric columns, e.g. ``x,y``; continuous), and optionally
-    ``action``.  Rows may come in any order (also interleaved between trajectories): they are
-    grouped by ``trajectory`` (in order of first appearance) and sorted by ``t``, whose values
-    must be consecutive integers within a trajectory (a repeated or skipped time index is an
-    error); ragged lengths are padded with a mask.
+    coordinate columns named ``x, y, z`` or ``x0, x1, ...`` (continuous), and optionally
+    ``action``; any other column is an error (it names the column and the closest expected
+    name).  A UTF-8 byte-order mark is allowed.  Rows may come in any order (also interleaved
+    between trajectories): they are grouped by ``trajectory`` (in order of first appearance)
+    and sorted by ``t``, whose values must be consecutive integers within a trajectory (a
+    repeated or skipped time index is an error); ragged lengths are padded with a mask.
     """
     path = Path(path)
     if not path.exists():
@@ -106,12 +108,22 @@ def load_trajectories(path: str | os.PathLike) -> Trajectories:
                 f"{path.name}: unexpected arrays {sorted(unknown)}; expected 'states', "
                 "'actions', 'mask'"
             )
-        return Trajectories(
-            states=arrays["states"], actions=arrays.get("actions"), mask=arrays.get("mask")
-        )
+        try:
+            return Trajectories(
+                states=arrays["states"], actions=arrays.get("actions"), mask=arrays.get("mask")
+            )
+        except ValueError as err:
+            raise ValueError(f"{path.name}: {err}") from None
     if path.suffix != ".csv":
         raise ValueError(f"path: expected a .npz or .csv file, got {path.name!r}")
     return _load_csv(path)
+
+
+def _is_value_column(name: str) -> bool:
+    """``state``, or a coordinate named ``x``, ``y``, ``z`` or ``x0``, ``x1``, ..."""
+    return name in ("state", "x", "y", "z") or (
+        name.startswith("x") and name[1:].isdigit() and str(int(name[1:])) == name[1:]
+    )
 
 
 def _read_npz(path: Path) -> dict[str, np.ndarray]:
@@ -165,6 +177,16 @@ def _load_csv(path: Path) -> Trajectories:
     if len(set(header)) != len(header):
         raise ValueError(f"{path.name}: duplicate column names in {header}")
     value_cols = [c for c in header if c not in _ID_COLUMNS and c != "action"]
+    unknown = [c for c in value_cols if not _is_value_column(c)]
+    if unknown:
+        c = unknown[0]
+        close = difflib.get_close_matches(c, ["state", "action", "trajectory", "t", "x", "y", "z"])
+        hint = f" (did you mean {close[0]!r}?)" if close else ""
+        raise ValueError(
+            f"{path.name}: unexpected column {c!r}{hint}; expected 'trajectory', 't', then "
+            "'state' (finite states) or coordinates named x, y, z or x0, x1, ... (continuous), "
+            "and optionally 'action'"
+        )
     if not value_cols:
         raise ValueError(
             f"{path.name}: no state column; expected 'state' or coordinate columns such as "
@@ -174,6 +196,13 @@ def _load_csv(path: Path) -> Trajectories:
     if not continuous and len(value_cols) > 1:
         extra = [c for c in value_cols if c != "state"]
         raise ValueError(f"{path.name}: unexpected column(s) {extra} beside 'state'")
+    if continuous:
+        xyz, indexed = ["x", "y", "z"][: len(value_cols)], [f"x{i}" for i in range(len(value_cols))]
+        if value_cols not in (xyz, indexed):
+            raise ValueError(
+                f"{path.name}: coordinate columns {value_cols}; expected {xyz} or {indexed} "
+                "(in this order)"
+            )
     if not rows:
         raise ValueError(f"{path.name}: the dataset is empty (no data rows)")
     idx = {c: header.index(c) for c in header}
@@ -285,7 +314,10 @@ def load_mdp(path: str | os.PathLike) -> MDP:
             f"{path.name}: expected 'transitions' [S, A, S] or 'successors' and 'probs' "
             f"[S, A, K], found {sorted(files)}"
         )
-    return MDP(**arrays)
+    try:
+        return MDP(**arrays)
+    except ValueError as err:
+        raise ValueError(f"{path.name}: {err}") from None
 
 
 __all__ = [

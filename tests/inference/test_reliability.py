@@ -114,6 +114,24 @@ def test_npz_with_objects_is_refused_without_unpickling(tmp_path):
         load_mdp(tmp_path / "m.npz")
 
 
+@pytest.mark.parametrize(
+    "header, message",
+    [
+        ("trajectory,t,stat", "unexpected column 'stat' (did you mean 'state'?)"),
+        ("trajectory,t,x,yy", "unexpected column 'yy'"),
+        ("trajectory,t,y,x", "expected ['x', 'y'] or ['x0', 'x1'] (in this order)"),
+    ],
+)
+def test_csv_columns_are_named_explicitly(tmp_path, header, message):
+    path = _write(
+        tmp_path / "c.csv",
+        f"{header}\n0,0,1,2\n" if header.count(",") == 3 else f"{header}\n0,0,1\n",
+    )
+    with pytest.raises(ValueError) as err:
+        load_trajectories(path)
+    assert message in str(err.value)
+
+
 def test_csv_with_byte_order_mark_reads(tmp_path):
     path = _write(tmp_path / "bom.csv", "trajectory,t,state\n0,0,0\n0,1,1\n", "utf-8-sig")
     demos = load_trajectories(path)
