@@ -20,6 +20,7 @@ import numpy as np
 from behaviorzoo.datasets import circular_grid_expert, circular_task_grid, sample_trajectories
 from behaviorzoo.datasets.io import atomic_path
 from behaviorzoo.inference import baselines
+from behaviorzoo.inference.keys import seed_key
 from behaviorzoo.inference.metrics import circular_emd
 from behaviorzoo.inference.runner import fit, predictive_policy
 from behaviorzoo.models import priors
@@ -115,7 +116,7 @@ def _emd_sweep(methods, sizes, reps, seed, make_demos, predict, truth, log):
     """Mean EMD of each method's predicted policy to ``truth`` over sizes and repetitions."""
     scores = {(m, n): [] for m in methods for n in sizes}
     example = {}
-    root = jax.random.PRNGKey(seed)
+    root = seed_key(seed)
     for n in sizes:
         for r in range(reps):
             k_data, k_fit = jax.random.split(jax.random.fold_in(jax.random.fold_in(root, n), r))

@@ -24,6 +24,7 @@ from behaviorzoo.datasets import sample_trajectories
 from behaviorzoo.datasets import subgoal_tasks as tasks
 from behaviorzoo.datasets.io import atomic_path
 from behaviorzoo.inference import baselines
+from behaviorzoo.inference.keys import seed_key
 from behaviorzoo.inference.metrics import adjusted_rand_index, policy_error
 from behaviorzoo.inference.runner import fit, predictive_policy
 from behaviorzoo.models import priors
@@ -217,7 +218,7 @@ def reproduce_subgoal_gridworld(
     task = tasks.subgoal_gridworld()
     mdp = task.mdp
     S = mdp.num_states
-    root = jax.random.PRNGKey(seed)
+    root = seed_key(seed)
     k_data, k_fit, k_wall = jax.random.split(root, 3)
     demos = sample_trajectories(k_data, mdp, task.expert, n, 12)
     visited = _visited(demos, S)
@@ -327,7 +328,7 @@ def _time_varying_sweep(task, methods, sizes, reps, seed, length, sampling, log,
     S = mdp.num_states
     scores = {(m, n): [] for m in methods for n in sizes}
     example = {}
-    root = jax.random.PRNGKey(seed)
+    root = seed_key(seed)
     for n in sizes:
         for r in range(reps):
             k_data, k_fit = jax.random.split(jax.random.fold_in(jax.random.fold_in(root, n), r))
@@ -531,7 +532,7 @@ def reproduce_subgoal_random_mdp(
     reps = repetitions or (10 if full else 2)
     sampling = _sampling(full, sampling)
     scores = {(m, n): [] for m in methods for n in sizes}
-    root = jax.random.PRNGKey(seed)
+    root = seed_key(seed)
     for r in range(reps):
         task = tasks.random_subgoal_task(jax.random.fold_in(root, 10_000 + r), num_states)
         mdp = task.mdp
@@ -591,7 +592,7 @@ def reproduce_subgoal_active(
     reps = repetitions or (10 if full else 2)
     sampling = _sampling(full, sampling)
     curves = {s: [] for s in ("entropy", "information", "random")}
-    root = jax.random.PRNGKey(seed)
+    root = seed_key(seed)
     for r in range(reps):
         task = tasks.random_subgoal_task(jax.random.fold_in(root, 20_000 + r), num_states)
         uniform = np.full(num_states, 1.0 / num_states)
