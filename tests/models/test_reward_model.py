@@ -11,6 +11,7 @@ from numpyro import handlers
 from numpyro.infer import MCMC, NUTS
 from numpyro.infer.util import log_density
 from scipy.stats import norm
+from stats_helpers import chi_square_pvalue
 
 from behaviorzoo.datasets import MDP, MISSING_ACTION, Trajectories, gridworld
 from behaviorzoo.models.reward import boltzmann_irl_model, one_hot_state_features
@@ -280,3 +281,60 @@ def test_impossible_state_only_step_is_reported():
     demos = Trajectories(states=[[0, 2]])
     with pytest.raises(ValueError, match="demos: 1 state-only step"):
         handlers.seed(boltzmann_irl_model, rng_seed=0)(demos, mdp=MDP(transitions=T))
+
+
+# -- simulation-based calibration -----------------------------------------------------------
+@pytest.mark.slow
+def test_simulation_based_calibration():
+    """Talts et al. (2018): with w ~ prior and data ~ p(· | w), the rank of each true weight
+    among (thinned) posterior draws is uniform.  100 datasets of demonstrations with 30% of
+    the actions missing.  The 100 posteriors are sampled as one: NUTS on their product (the
+    weights of all datasets stacked, the model's own log density vmapped over the datasets),
+    which is exact for every factor and costs one batched planner per gradient.  Chi-square
+    test of the ranks in 10 bins per weight, at the declared false-alarm rate."""
+    rng = np.random.default_rng(99)
+    S, A, F, D = 4, 2, 2, 100
+    T = rng.dirichlet(np.ones(S), size=(S, A))
+    phi = rng.normal(size=(S, F))
+    mdp = MDP(transitions=T)
+    w_true = rng.normal(size=(D, F))
+    states, actions = [], []
+    for d in range(D):
+        q = np_soft_q(T, (phi @ w_true[d])[:, None] * np.ones(A), discount=0.8)
+        policy = np.exp(q - _np_logsumexp(q, -1)[:, None])
+        s_d, a_d = _simulate(rng, T, policy, 4, 6)
+        a_d[rng.random(a_d.shape) < 0.3] = MISSING_ACTION
+        states.append(s_d)
+        actions.append(a_d)
+    one = Trajectories(states=states[0], actions=actions[0])
+    # A batch of datasets: the same pytree with a leading axis [D, N, T] (checked one by one).
+    for s_d, a_d in zip(states, actions, strict=True):
+        Trajectories(states=s_d, actions=a_d).validate_for(mdp)
+    stacked = type(one).tree_unflatten(
+        None,
+        (jnp.asarray(np.stack(states)), jnp.asarray(np.stack(actions)), jnp.ones((D, 4, 6), bool)),
+    )
+
+    def log_joint(w, demos):
+        kw = {"mdp": mdp, "features": phi, "discount": 0.8}
+        return log_density(boltzmann_irl_model, (demos,), kw, {"w": w})[0]
+
+    def potential(params):
+        return -jnp.sum(jax.vmap(log_joint)(params["w"], stacked))
+
+    num_draws, thin = 99, 10
+    mcmc = MCMC(
+        NUTS(potential_fn=potential),
+        num_warmup=300,
+        num_samples=num_draws * thin,
+        thinning=thin,
+        num_chains=1,
+        progress_bar=False,
+    )
+    mcmc.run(jax.random.PRNGKey(0), init_params={"w": jnp.zeros((D, F))})
+    draws = np.asarray(mcmc.get_samples()["w"])  # [L, D, F]
+    ranks = (draws < w_true[None]).sum(0)  # [D, F]
+    for f in range(F):
+        counts = np.bincount(ranks[:, f] * 10 // (num_draws + 1), minlength=10)
+        p = chi_square_pvalue(counts, np.full(10, 0.1))
+        assert p > FALSE_ALARM / F, (f, counts, p)
