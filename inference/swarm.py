@@ -29,7 +29,8 @@ ends after finitely many steps); ``method="projection"`` is Abbeel & Ng's projec
 **IRL meta-loop** (:func:`swarm_irl`).  ``w₀ = μ_E / ‖μ_E‖``; repeat: policy update
 (heterogeneous Q-learning for ``R = w``), value estimation (feature expectations of one simulated
 trajectory), reward update (max margin over all policies so far); stop when the margin is at
-most ``tol ‖μ_E‖`` or after ``num_iterations``.  Returns the last policy and the best one (the
+most ``tol ‖μ_E‖``, when it has not shrunk for ``patience`` iterations, or after
+``num_iterations``.  Returns the last policy and the best one (the
 smallest estimated ``‖μ_E − μ_j‖``).
 
 **Successor features** (:func:`successor_features`), for the Bayesian reward posterior of
@@ -429,6 +430,7 @@ def swarm_irl(
     estimator: str = "swarm",
     method: str = "exact",
     tol: float = 1e-2,
+    patience: int | None = 3,
     q_learning: dict[str, Any] | None = None,
     log=None,
 ) -> IRLResult:
@@ -445,6 +447,9 @@ def swarm_irl(
       estimator: ``"swarm"`` or ``"single"`` (feature expectations of agent 0 only).
       method: ``"exact"`` or ``"projection"`` max-margin step.
       tol: stop when the margin is at most ``tol ‖μ_E‖``.
+      patience: also stop when the margin has not shrunk for this many iterations (the new
+        policies add nothing to the hull; None: never).  With one-shot Q-learning this is
+        the rule that usually ends the loop.
       q_learning: keyword arguments of :func:`heterogeneous_q_learning`.
       log: optional callable receiving one progress line per iteration.
     """
@@ -459,6 +464,7 @@ def swarm_irl(
     w = mu_e / np.linalg.norm(mu_e)
     qkw = {"discount": discount, **(q_learning or {})}
     mus, ws, margins, policies = [], [], [], []
+    best_margin, stale = np.inf, 0
     for j in range(int(num_iterations)):
         rng_key, k_q, k_roll = jax.random.split(rng_key, 3)
         res = heterogeneous_q_learning(k_q, system, w, **qkw)
@@ -475,6 +481,10 @@ def swarm_irl(
                 f"dist {np.linalg.norm(mu_e - mus[-1]):.4f}"
             )
         if margin <= tol * np.linalg.norm(mu_e):
+            break
+        stale = 0 if margin < best_margin * (1 - 1e-9) else stale + 1
+        best_margin = min(best_margin, margin)
+        if patience is not None and stale >= patience:
             break
     mus = np.stack(mus)
     distances = np.linalg.norm(mu_e[None] - mus, axis=1)

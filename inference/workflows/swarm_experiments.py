@@ -197,7 +197,8 @@ def _reward_figure(learned, system, polar):
             theta = np.deg2rad(np.arange(O + 1) * 360.0 / O)
             for row in w:
                 ax.plot(theta, np.r_[row, row[:1]], alpha=0.3, color="grey")
-            ax.plot(theta, np.r_[w.mean(0), w[:1].mean(0)[:1]], color="C0", lw=2)
+            mean = w.mean(0)
+            ax.plot(theta, np.r_[mean, mean[:1]], color="C0", lw=2)
             ax.set_title(f"{est}: learned reward over misalignment")
         else:
             ax = fig.add_subplot(1, 2, i + 1)

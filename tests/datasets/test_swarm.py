@@ -86,12 +86,12 @@ def test_rollouts_jit_vmap_and_expert_orders():
     key = jax.random.key(3)
     runs = sw.simulate_runs(key, system, expert, 60, 4, keep="observations")
     keys = jax.random.split(key, 4)
-    one = sw.simulate(keys[1], system, expert, 60)
+    one = sw.simulate(keys[1], system, expert, 60, keep="observations")
     np.testing.assert_array_equal(np.asarray(runs.observations[1]), np.asarray(one.observations))
     np.testing.assert_allclose(np.asarray(runs.metric_t[1]), np.asarray(one.metric_t), rtol=1e-6)
-    assert one.states.positions.shape == (61, 100, 2)
+    assert one.states is None and one.observations.shape == (61, 100)
     assert runs.metric_t[:, -1].min() > 0.8  # the expert aligns the flock
-    rand = sw.simulate_runs(key, system, sw.random_policy(system), 60, 4)
+    rand = sw.simulate_runs(key, system, sw.random_policy(system), 60, 4, keep="observations")
     assert rand.metric_t[:, -1].max() < 0.4
     # an expert's actions are its table at the observations
     np.testing.assert_array_equal(

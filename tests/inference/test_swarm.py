@@ -180,6 +180,16 @@ def test_irl_loop_recovers_the_chain_expert():
     assert res.mus.shape == (len(res.margins), system.length)
     assert np.all(np.diff(res.margins) <= 1e-9)  # more policies can only shrink the hull gap
     np.testing.assert_allclose(res.weights_t[0], res.expert_mu / np.linalg.norm(res.expert_mu))
+    # stopping rule: the loop ends at the first iteration whose margin has not shrunk for
+    # `patience` iterations in a row (or at num_iterations)
+    res = irl.swarm_irl(jax.random.key(4), system, obs, num_iterations=8, patience=2)
+    m, stale, stop = res.margins, 0, None
+    for j in range(len(m)):
+        stale = 0 if j == 0 or m[j] < m[:j].min() * (1 - 1e-9) else stale + 1
+        if stale >= 2:
+            stop = j
+            break
+    assert len(m) == (8 if stop is None else stop + 1)
 
 
 def test_bad_inputs():

@@ -1,0 +1,223 @@
+"""Swarm benchmark (Part III): Vicsek and Ising steps per second, all measured in this run.
+
+Run with ``env -u OPENBLAS_CORETYPE -u OPENBLAS_L2_SIZE python benchmarks/swarm.py`` (the SciPy
+reference must not be slowed by those work-arounds).  float32 throughout (JAX's default).
+
+Printed:
+* Vicsek steps/s at constant density (box side ``√(N/200)``, ρ = 0.1, ≈ 6 neighbours per
+  agent) for N = 200, 2 000, 10 000, 100 000: our cell lists, the dense ``O(N²)`` path (where
+  its ``N × N`` arrays fit the memory budget) and a NumPy/SciPy step of the same model whose
+  neighbour pairs come from ``scipy.spatial.cKDTree(boxsize=...)`` (periodic).  Ratios
+  cells / k-d tree and the log–log slope of the cell-list cost from 2 000 to 100 000 agents.
+  Every timing runs the expert for ``--steps`` steps from a uniform random start; clusters
+  start to form within them, so the cell capacity is doubled from ``--capacity`` until that
+  run does not overflow (the capacity used is printed: the cost is ∝ 9 K per agent).
+* ``vmap`` over 100 Monte Carlo runs at N = 200: agent-steps/s.
+* Ising 100 × 100: steps/s, one run and 100 runs under ``vmap``.
+* One IRL iteration (heterogeneous Q-learning + one rollout + the max-margin step) at the
+  paper's sizes, and how Q-learning scales with N.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import time
+
+import jax
+import numpy as np
+from scipy.spatial import cKDTree
+
+from behaviorzoo.datasets import swarm as sw
+from behaviorzoo.inference import swarm as irl
+
+
+def best_of(fn, repeats=3):
+    fn()  # compile / warm up
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        out = fn()
+        jax.block_until_ready(out)
+        times.append(time.perf_counter() - t0)
+    return min(times)
+
+
+class KDTreeVicsek:
+    """The same Vicsek step in NumPy, neighbour pairs from a periodic ``cKDTree``."""
+
+    def __init__(self, system, expert, seed=0):
+        self.s = system
+        self.expert = np.asarray(expert)
+        self.turns = system.turns
+        rng = np.random.default_rng(seed)
+        self.rng = rng
+        self.pos = rng.uniform(0, system.box, (system.num_agents, 2))
+        self.head = rng.uniform(-np.pi, np.pi, system.num_agents)
+
+    def step(self):
+        s, L = self.s, self.s.box
+        pos = np.where(self.pos >= L, self.pos - L, self.pos)
+        pairs = cKDTree(pos, boxsize=L).query_pairs(s.radius, output_type="ndarray")
+        c, sn = np.cos(self.head), np.sin(self.head)
+        sx = c + np.bincount(pairs[:, 0], c[pairs[:, 1]], s.num_agents)
+        sx += np.bincount(pairs[:, 1], c[pairs[:, 0]], s.num_agents)
+        sy = sn + np.bincount(pairs[:, 0], sn[pairs[:, 1]], s.num_agents)
+        sy += np.bincount(pairs[:, 1], sn[pairs[:, 0]], s.num_agents)
+        delta = np.arctan2(-sx * sn + sy * c, sx * c + sy * sn)
+        obs = np.round(delta / s.bin_width).astype(int) % s.num_observations
+        noise = np.deg2rad(s.noise_deg) * self.rng.normal(size=s.num_agents)
+        self.head = np.angle(np.exp(1j * (self.head + self.turns[self.expert[obs]] + noise)))
+        self.pos = np.mod(pos + s.speed * np.stack([np.cos(self.head), np.sin(self.head)], 1), L)
+        return obs
+
+
+def _timed_rollout(system, expert, steps, key):
+    return best_of(lambda: sw.simulate(key, system, expert, steps, keep="metric").metric_t)
+
+
+def _cells_system(N, box, capacity, steps):
+    """Cell-list system whose capacity holds this run (doubled until no cell overflows)."""
+    while True:
+        system = sw.vicsek_system(N, box=box, neighbours="cells", cell_capacity=capacity)
+        try:
+            sw.simulate(jax.random.key(0), system, sw.vicsek_expert(system), steps, keep="metric")
+            return system
+        except ValueError as err:
+            if "overflow" not in str(err) or capacity >= N:
+                raise
+            capacity *= 2
+
+
+def vicsek_rates(sizes, steps, dense_max_bytes, capacity):
+    rows = []
+    for N in sizes:
+        box = math.sqrt(N / 200)
+        cells = _cells_system(N, box, capacity, steps)
+        expert = sw.vicsek_expert(cells)
+        key = jax.random.key(0)
+        t_cells = _timed_rollout(cells, expert, steps, key)
+        dense_bytes = 16 * N * N  # a few float32 [N, N] temporaries
+        if dense_bytes <= dense_max_bytes:
+            dense = sw.vicsek_system(N, box=box, neighbours="dense")
+            t_dense = _timed_rollout(dense, expert, steps, key)
+        else:
+            t_dense = float("nan")
+        ref = KDTreeVicsek(cells, expert)
+        t_tree = best_of(lambda ref=ref: [ref.step() for _ in range(steps)], repeats=2)
+        rows.append(
+            {
+                "N": N,
+                "cells": steps / t_cells,
+                "dense": steps / t_dense,
+                "kdtree": steps / t_tree,
+                "capacity": cells.cell_capacity,
+            }
+        )
+        r = rows[-1]
+        print(
+            f"Vicsek N={N:>6}: cells {r['cells']:9.1f} steps/s (K={r['capacity']}), "
+            f"dense {r['dense']:9.1f}, cKDTree {r['kdtree']:8.1f}; "
+            f"cells/kdtree {r['cells'] / r['kdtree']:6.1f}x, cells/dense "
+            f"{r['cells'] / r['dense']:6.2f}x",
+            flush=True,
+        )
+    big = [r for r in rows if r["N"] >= 2000]
+    if len(big) >= 2:
+        x = np.log([r["N"] for r in big])
+        y = np.log([1.0 / r["cells"] for r in big])
+        print(
+            f"cell-list cost log-log slope (N = {big[0]['N']}..{big[-1]['N']}): "
+            f"{np.polyfit(x, y, 1)[0]:.2f}"
+        )
+    both = [r for r in rows if np.isfinite(r["dense"])]
+    faster = [r["N"] for r in both if r["cells"] > r["dense"]]
+    print(
+        "dense/cell-list crossover: cells faster from N = "
+        + (str(min(faster)) if faster else "(not within the sizes where dense ran)")
+    )
+    return rows
+
+
+def vmap_rate(runs, steps):
+    # N = 200 uses the dense path ("auto"): a flock of 200 packs most of itself into a few of
+    # the 81 cells, so a safe cell capacity would scan more candidates than there are agents
+    system = sw.vicsek_system(200)
+    expert = sw.vicsek_expert(system)
+    key = jax.random.key(1)
+    t = best_of(lambda: sw.simulate_runs(key, system, expert, steps, runs).metric_t)
+    print(
+        f"Vicsek N=200, vmap over {runs} runs ({system.neighbours}): "
+        f"{runs * steps * 200 / t:.3g} agent-steps/s ({runs * steps / t:.1f} run-steps/s)"
+    )
+
+
+def ising_rates(steps):
+    system = sw.ising_system(100)
+    expert = sw.ising_expert(system)
+    key = jax.random.key(2)
+    t1 = best_of(lambda: sw.simulate(key, system, expert, steps, keep="metric").metric_t)
+    t100 = best_of(lambda: sw.simulate_runs(key, system, expert, steps, 100).metric_t)
+    print(
+        f"Ising 100x100: {steps / t1:.1f} steps/s (one run), "
+        f"{100 * steps / t100:.1f} run-steps/s over 100 runs in vmap "
+        f"({100 * steps * 10_000 / t100:.3g} agent-steps/s)"
+    )
+
+
+def irl_iteration(system, label, horizon=50):
+    expert = (
+        sw.vicsek_expert(system) if isinstance(system, sw.VicsekSystem) else sw.ising_expert(system)
+    )
+    demo = sw.simulate(jax.random.key(3), system, expert, horizon, keep="observations")
+    O = system.num_observations
+    mu_e = np.asarray(irl.feature_expectations(demo.observations, O, 0.9))
+    w = mu_e / np.linalg.norm(mu_e)
+    mus = [np.asarray(irl.feature_expectations(demo.observations, O, 0.9)) * 0.9]
+
+    def one():
+        res = irl.heterogeneous_q_learning(jax.random.key(4), system, w)
+        obs = irl.rollout_observations(jax.random.key(5), system, np.asarray(res.policy), horizon)
+        mu = np.asarray(irl.feature_expectations(obs, O, 0.9))
+        return irl.max_margin(mu_e, np.stack([*mus, mu]))
+
+    def q_only():
+        return irl.heterogeneous_q_learning(jax.random.key(4), system, w).q
+
+    t = best_of(one, repeats=2)
+    tq = best_of(q_only, repeats=2)
+    print(
+        f"one IRL iteration, {label} (N={system.num_agents}): {t:.3f} s "
+        f"(Q-learning {tq:.3f} s = {200 * system.num_agents / tq:.3g} sequential updates/s)"
+    )
+    return t
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--steps", type=int, default=20, help="Vicsek steps per timing")
+    parser.add_argument("--sizes", type=int, nargs="+", default=[200, 2000, 10_000, 100_000])
+    parser.add_argument("--dense-max-gb", type=float, default=2.0)
+    parser.add_argument(
+        "--capacity",
+        type=int,
+        default=32,
+        help="cell capacity (the default 32 overflows once "
+        "clusters start to form, within 20 expert steps at N = 2000)",
+    )
+    parser.add_argument("--vicsek-only", action="store_true", help="only the N sweep")
+    args = parser.parse_args(argv)
+    print(f"devices: {jax.devices()}; initial cell capacity {args.capacity}")
+    vicsek_rates(args.sizes, args.steps, args.dense_max_gb * 2**30, args.capacity)
+    if args.vicsek_only:
+        return
+    vmap_rate(100, 100)
+    ising_rates(100)
+    irl_iteration(sw.vicsek_system(200), "Vicsek")
+    irl_iteration(sw.ising_system(100), "Ising 100x100")
+    for N in (2000, 10_000):
+        irl_iteration(sw.vicsek_system(N, box=math.sqrt(N / 200)), "Vicsek, constant density")
+
+
+if __name__ == "__main__":
+    main()
