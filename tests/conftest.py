@@ -1,11 +1,15 @@
 """Tests run in double precision so that oracles can be compared tightly; the CLI and notebook
-tests run in subprocesses with the library's default single precision."""
+tests run in subprocesses with the library's default single precision, and so do the exactness
+tests a second time (``tests/test_float32.py`` sets ``BEHAVIORZOO_TEST_FLOAT32=1``)."""
+
+import os
 
 import jax
 import numpy as np
 import pytest
 
-jax.config.update("jax_enable_x64", True)
+FLOAT32 = os.environ.get("BEHAVIORZOO_TEST_FLOAT32") == "1"
+jax.config.update("jax_enable_x64", not FLOAT32)
 
 
 @pytest.fixture

@@ -119,8 +119,12 @@ def assert_tables_consistent(states, stats, num_slots):
         states.labels
     )
     np.testing.assert_array_equal(states.table_sizes, again.table_sizes)
-    np.testing.assert_allclose(states.table_stats, again.table_stats, atol=1e-9)
-    np.testing.assert_allclose(states.table_log_evidence, again.table_log_evidence, atol=1e-9)
+    # Incremental updates add and subtract statistics: exact up to rounding of the dtype.
+    tol = 1e-9 if states.table_stats.dtype == np.float64 else 2e-5
+    np.testing.assert_allclose(states.table_stats, again.table_stats, atol=tol, rtol=tol)
+    np.testing.assert_allclose(
+        states.table_log_evidence, again.table_log_evidence, atol=tol, rtol=tol
+    )
 
 
 @pytest.mark.parametrize(
