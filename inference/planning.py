@@ -25,6 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
+from jax.custom_derivatives import CustomVJPPrimal, SymbolicZero
 
 from behaviorzoo.datasets.core import MDP
 
@@ -590,13 +591,26 @@ def _soft_fixed_point_values(mdp, r, discount, temperature, num_iterations, adjo
 
 
 def _soft_fixed_point_fwd(mdp, r, discount, temperature, num_iterations, adjoint):
+    # With symbolic zeros, every input leaf arrives as a CustomVJPPrimal (value, perturbed):
+    # the transition model's cotangent ([S, A, S] for a dense MDP) is built only when the MDP
+    # itself is differentiated.
+    def is_primal(x):
+        return isinstance(x, CustomVJPPrimal)
+
+    mdp_perturbed = any(p.perturbed for p in jax.tree.leaves(mdp, is_leaf=is_primal))
+    mdp, r, discount, temperature = jax.tree.map(
+        lambda p: p.value, (mdp, r, discount, temperature), is_leaf=is_primal
+    )
     v = _soft_iterate(mdp, r, discount, temperature, num_iterations)
     # Residuals are the fixed point and the inputs only: nothing per iteration is kept.
-    return v, (mdp, r, discount, temperature, v)
+    # (A residual that is None when the MDP is not differentiated: a static flag.)
+    return v, (mdp, r, discount, temperature, v, v if mdp_perturbed else None)
 
 
 def _soft_fixed_point_bwd(num_iterations, adjoint, residuals, g):
-    mdp, r, discount, temperature, v = residuals
+    mdp, r, discount, temperature, v, v_for_mdp = residuals
+    if isinstance(g, SymbolicZero):
+        g = jnp.zeros_like(v)
     next_v = mdp.expected_next(v)  # [S, A]
     q = r + discount * next_v
     pi = jax.nn.softmax(q / temperature, axis=-1)
@@ -606,14 +620,26 @@ def _soft_fixed_point_bwd(num_iterations, adjoint, residuals, g):
     else:
 
         def body(_, lam):
-            return g + discount * _push_forward(mdp, lam[:, None] * pi)
+            return g + discount * _transpose_backup(mdp, lam[:, None] * pi)
 
         lam = lax.fori_loop(0, num_iterations, body, g)
     weights = lam[:, None] * pi  # ∂L/∂R(s, a) through V*
     r_bar = jnp.sum(weights, axis=-1, keepdims=True) if r.shape[-1] == 1 else weights
     discount_bar = jnp.sum(weights * next_v)
     temperature_bar = jnp.sum(lam * (v - jnp.sum(pi * q, axis=-1))) / temperature
-    return (_mdp_cotangent(mdp, discount * weights, v), r_bar, discount_bar, temperature_bar)
+    mdp_bar = None if v_for_mdp is None else _mdp_cotangent(mdp, discount * weights, v)
+    return (mdp_bar, r_bar, discount_bar, temperature_bar)
+
+
+def _transpose_backup(mdp: MDP, weights: jax.Array) -> jax.Array:
+    """``Σ_{s,a} w(s, a) T(· | s, a)`` ``[S]``, the transpose of ``MDP.expected_next``.
+
+    Dense: a vector-matrix product with ``T`` viewed as ``[S·A, S]`` (on the CPU about 4x
+    faster than the equivalent two-axis ``einsum`` of :func:`_push_forward`)."""
+    if mdp.is_sparse:
+        return _push_forward(mdp, weights)
+    S, A = mdp.num_states, mdp.num_actions
+    return weights.reshape(S * A) @ mdp.transitions.reshape(S * A, S)
 
 
 def _mdp_cotangent(mdp: MDP, scaled_weights: jax.Array, v: jax.Array) -> MDP:
@@ -635,4 +661,4 @@ def _mdp_cotangent(mdp: MDP, scaled_weights: jax.Array, v: jax.Array) -> MDP:
     return MDP.tree_unflatten(None, tuple(children))
 
 
-_soft_fixed_point_values.defvjp(_soft_fixed_point_fwd, _soft_fixed_point_bwd)
+_soft_fixed_point_values.defvjp(_soft_fixed_point_fwd, _soft_fixed_point_bwd, symbolic_zeros=True)
