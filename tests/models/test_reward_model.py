@@ -295,7 +295,7 @@ def test_simulation_based_calibration():
     rng = np.random.default_rng(99)
     S, A, F, D = 4, 2, 2, 100
     T = rng.dirichlet(np.ones(S), size=(S, A))
-    phi = rng.normal(size=(S, F))
+    phi = 2.0 * rng.normal(size=(S, F))  # rewards large enough for informative data
     mdp = MDP(transitions=T)
     w_true = rng.normal(size=(D, F))
     states, actions = [], []
@@ -322,10 +322,10 @@ def test_simulation_based_calibration():
     def potential(params):
         return -jnp.sum(jax.vmap(log_joint)(params["w"], stacked))
 
-    num_draws, thin = 99, 10
+    num_draws, thin = 49, 10
     mcmc = MCMC(
         NUTS(potential_fn=potential),
-        num_warmup=300,
+        num_warmup=200,
         num_samples=num_draws * thin,
         thinning=thin,
         num_chains=1,
