@@ -70,7 +70,7 @@ def _window_ok(window):
         v = float(window)
     except (TypeError, jax.errors.ConcretizationTypeError):
         return
-    if not (0.0 < v <= math.pi + 1e-12):
+    if not (0.0 < v <= math.pi * (1 + 1e-6)):  # float32 π rounds up
         raise ValueError(f"window: expected a half-width ε in (0, π], got {window}")
 
 
@@ -332,7 +332,8 @@ def _simulate(key, system, policy, x0, dt, num_steps, record_every, method):
         x, (r, psi) = lax.scan(step, x, keys)
         return x, (x, r, psi)
 
-    keys = jax.random.split(key, num_steps).reshape(num_steps // record_every, record_every)
+    keys = jax.random.split(key, num_steps)  # typed keys [S] or raw uint32 keys [S, 2]
+    keys = keys.reshape((num_steps // record_every, record_every) + keys.shape[1:])
     _, (xs, r, psi) = lax.scan(chunk, x0, keys)
     r0, psi0 = _stats(x0)
     return AgentTrajectory(
@@ -408,7 +409,11 @@ def simulate_agents(
         initial_density = jnp.asarray(initial_density, dtype=float)
         if initial_density.ndim != 1 or initial_density.shape[0] < 2:
             raise ValueError(f"initial_density: expected [M] values, got {initial_density.shape}")
-        if bool(jnp.any(initial_density < 0)):
+        try:
+            negative = bool(np.any(np.asarray(initial_density) < 0))
+        except jax.errors.TracerArrayConversionError:
+            negative = False  # traced: the caller vouches for it
+        if negative:
             raise ValueError("initial_density: expected non-negative values, got a negative one")
 
     def one(k):

@@ -243,7 +243,7 @@ def _validate(system, policy, density0, num_steps, dt):
             continue  # traced: checked where it was concrete
         if not (math.isfinite(v) and v > low):
             raise ValueError(f"{name}: expected a positive finite number, got {value}")
-        if name == "window" and v > math.pi + 1e-12:
+        if name == "window" and v > math.pi * (1 + 1e-6):  # float32 π rounds up
             raise ValueError(f"window: expected a half-width ε in (0, π], got {value}")
     try:
         density0 = np.asarray(density0, dtype=float)
