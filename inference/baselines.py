@@ -4,7 +4,8 @@
   by expectation maximisation in the HMM with transition matrix ``P_μ(i, j) = T(j | i, μ(i))``
   (MODELS.md ch. 3): forward-backward E-step, per-state M-step
   ``μ(i) = argmax_a Σ_t Σ_j ξ_t(i, j) log T(j | i, a)``, optionally with a Potts smoothness
-  prior solved by ICM sweeps (MAP-EM); restarts from random policies, best likelihood kept.
+  prior solved by ICM sweeps (MAP-EM); restarts from random policies, the best by the
+  objective each one maximises (the likelihood for ML-EM, the posterior for MAP-EM).
 * :func:`maxent_irl` -- maximum-entropy IRL (Ziebart et al. 2008) with a linear state reward
   ``R(s) = w·φ(s)``; the expert acts by the soft-optimal policy
   ``π(a|s) = exp((Q(s, a) − V(s)) / τ)`` of soft value iteration, and ``w`` maximises the
@@ -32,12 +33,16 @@ from behaviorzoo.datasets.core import MDP, Trajectories
 
 from . import planning
 
+#: ICM's mark for a state whose action no data and no decided neighbour has fixed yet.
+UNDECIDED = -1
+
 
 class EMResult(NamedTuple):
     policy: jax.Array  # [S, A] one-hot rows of the deterministic policy μ
     actions: jax.Array  # [S] μ
     log_likelihood: jax.Array  # of the best restart
     history: jax.Array  # [num_restarts, num_iterations] log-likelihood per iteration
+    log_objective: jax.Array  # of the best restart: log-likelihood (+ log prior for MAP-EM)
 
 
 def _transition_pairs(demos: Trajectories):
@@ -150,38 +155,67 @@ def em_policy(
         xi, ll = jax.vmap(lambda e, m: expected_transitions(P, e, mdp.initial, m))(emission, mask)
         return jnp.sum(xi, axis=0), jnp.sum(ll)
 
-    def m_step(xi, mu):
-        score = jnp.einsum("ij,iaj->ia", xi, logT) + log_rho  # [S, A]
-        mu = jnp.argmax(score, -1) if coupling == 0 else mu
+    def log_prior(mu):
+        """``log p(μ)`` up to a constant: Potts agreements over neighbour pairs + ``Σ log ρ``."""
+        nbv = jnp.where(nb >= 0, mu[jnp.clip(nb, 0)], UNDECIDED)
+        agree = jnp.sum((nbv == mu[:, None]) & (nb >= 0)) / 2  # each pair counted twice
+        return coupling * agree + jnp.sum(log_rho[mu])
 
-        def icm(mu, _):
+    def icm_order(visited):
+        """Visited states first, then the others by graph distance from them: ICM then
+        carries the data outwards instead of freezing the random start at unvisited states."""
+
+        def grow(reached, _):
+            nbr = jnp.where(nb >= 0, reached[jnp.clip(nb, 0)], False)
+            return reached | jnp.any(nbr, axis=1), reached
+
+        _, layers = lax.scan(grow, visited, None, length=S)
+        dist = S - jnp.sum(layers, axis=0)  # steps until reached (S if never)
+        return jnp.argsort(dist, stable=True)
+
+    def m_step(key, xi, mu):
+        score = jnp.einsum("ij,iaj->ia", xi, logT) + log_rho  # [S, A]
+        if coupling == 0:
+            return jnp.argmax(score, -1)
+        visited = jnp.sum(xi, axis=1) > 0
+        order = icm_order(visited)
+        mu = jnp.where(visited, mu, UNDECIDED)
+        noise = jax.random.uniform(key, (icm_sweeps, S, A)) * 1e-6  # random tie-breaking
+
+        def icm(mu, tie):
             def site(mu, i):
                 votes = jnp.sum(
                     jax.nn.one_hot(jnp.where(nb[i] >= 0, mu[jnp.clip(nb[i], 0)], -1), A), 0
                 )
-                return mu.at[i].set(jnp.argmax(score[i] + coupling * votes)), None
+                best = jnp.argmax(score[i] + coupling * votes + tie[i])
+                # An unvisited state with no decided neighbour stays undecided.
+                keep = ~visited[i] & (jnp.sum(votes) == 0)
+                return mu.at[i].set(jnp.where(keep, mu[i], best)), None
 
-            return lax.scan(site, mu, jnp.arange(S))[0], None
+            return lax.scan(site, mu, order)[0], None
 
-        if coupling > 0:
-            mu = lax.scan(icm, mu, None, length=icm_sweeps)[0]
-        return mu
+        mu = lax.scan(icm, mu, noise)[0]
+        # States cut off from every visited one: any action is a mode; take ρ's.
+        return jnp.where(mu == UNDECIDED, jnp.argmax(log_rho), mu)
 
     @jax.jit
     def run(key):
-        mu0 = jax.random.randint(key, (S,), 0, A)
+        k0, k_it = jax.random.split(key)
+        mu0 = jax.random.randint(k0, (S,), 0, A)
 
-        def it(mu, _):
+        def it(mu, k):
             xi, ll = e_step(mu)
-            return m_step(xi, mu), ll
+            return m_step(k, xi, mu), ll
 
-        mu, lls = lax.scan(it, mu0, None, length=num_iterations)
-        return mu, e_step(mu)[1], lls
+        mu, lls = lax.scan(it, mu0, jax.random.split(k_it, num_iterations))
+        ll = e_step(mu)[1]
+        objective = ll + log_prior(mu) if (coupling > 0 or action_prior is not None) else ll
+        return mu, ll, lls, objective
 
-    mus, lls, hist = jax.vmap(run)(jax.random.split(rng_key, num_restarts))
-    best = int(jnp.argmax(lls))
+    mus, lls, hist, objectives = jax.vmap(run)(jax.random.split(rng_key, num_restarts))
+    best = int(jnp.argmax(objectives))
     mu = mus[best]
-    return EMResult(jax.nn.one_hot(mu, A), mu, lls[best], hist)
+    return EMResult(jax.nn.one_hot(mu, A), mu, lls[best], hist, objectives[best])
 
 
 class IRLResult(NamedTuple):

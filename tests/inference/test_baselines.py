@@ -84,6 +84,24 @@ def test_map_em_potts_prior_smooths():
         baselines.em_policy(jax.random.PRNGKey(0), demos, mdp, coupling=1.0)
 
 
+def test_map_em_carries_the_data_into_unvisited_regions_and_ranks_by_posterior():
+    """A 6 x 1 corridor walked east at its west end only: the unvisited east half copies the
+    data through ICM (visited states first, then outwards) for every restart; before, ICM kept
+    the random start there whenever two unvisited neighbours agreed with each other."""
+    mdp = gridworld(8, 1, actions=4)
+    demos = Trajectories(states=[[0, 1, 2, 3]] * 3)
+    nb = np.array([[i - 1 if i > 0 else -1, i + 1 if i < 7 else -1] for i in range(8)])
+    for seed in range(5):
+        res = baselines.em_policy(
+            jax.random.PRNGKey(seed), demos, mdp, coupling=1.0, neighbours=nb, num_restarts=3
+        )
+        assert np.all(np.asarray(res.actions) == 1), res.actions
+    # The best restart is the best by the MAP objective (likelihood + log prior).
+    ll = float(res.log_likelihood)
+    agree = 7  # all 7 neighbour pairs agree
+    assert float(res.log_objective) == pytest.approx(ll + 1.0 * agree, rel=1e-6)
+
+
 def test_maxent_irl_explains_goal_directed_behaviour():
     mdp = gridworld(5, 5, actions=5, slip=0.1)
     reward = np.zeros(25)
