@@ -9,8 +9,9 @@
 * :func:`maxent_irl` -- maximum-entropy IRL (Ziebart et al. 2008) with a linear state reward
   ``R(s) = w·φ(s)``; the expert acts by the soft-optimal policy
   ``π(a|s) = exp((Q(s, a) − V(s)) / τ)`` of soft value iteration, and ``w`` maximises the
-  likelihood of the observed state transitions with the actions summed out,
-  ``Π_t Σ_a π(a|s_t) T(s_{t+1}|s_t, a)``, by Adam (optax) through the differentiable planner.
+  likelihood of the demonstrated actions ``Π_t π(a_t|s_t)`` and, where an action is missing,
+  of the move with the action summed out, ``Σ_a π(a|s_t) T(s_{t+1}|s_t, a)``, by Adam (optax)
+  through the differentiable planner.
 * :func:`max_margin_irl` -- apprenticeship learning by the projection method (Abbeel & Ng
   2004): feature expectations ``μ = E[Σ_t γ^t φ(s_t)]`` of the expert are matched by greedy
   policies of rewards ``w·φ``.
@@ -244,18 +245,34 @@ def maxent_irl(
     learning_rate: float = 0.1,
     num_steps: int = 300,
     l2: float = 1e-3,
+    use_actions: bool = True,
 ) -> IRLResult:
     """Maximum-entropy IRL with a linear state reward, fitted by optax Adam.
 
-    Objective (to maximise): ``Σ_t log Σ_a π_w(a | s_t) T(s_{t+1} | s_t, a) − l2 ‖w‖²``, with
-    ``π_w`` the soft-optimal policy of ``R = φ w`` (discounted soft value iteration).
+    Objective (to maximise), per observed step, normalised by the number of terms:
+    ``log π_w(a_t | s_t)`` where the action ``a_t`` is observed (Ziebart et al.'s likelihood
+    of the demonstrated actions; ``log T(s_{t+1} | s_t, a_t)`` does not depend on ``w`` and is
+    left out), and ``log Σ_a π_w(a | s_t) T(s_{t+1} | s_t, a)`` for a move whose action is
+    missing (state-only steps, actions summed out), minus ``l2 ‖w‖²``; ``π_w`` is the
+    soft-optimal policy of ``R = φ w`` (discounted soft value iteration).
 
     Args:
       features: ``[S, F]`` state features (default: one-hot, a free reward per state).
+      use_actions: score the observed actions (default True); False treats every step as
+        state-only (the transitions alone), e.g. as an ablation.
     """
     _check(demos, mdp)
     phi = _features(mdp, features)
-    s, s_next, valid = _transition_pairs(demos)
+    s, s_next, moved = _transition_pairs(demos)
+    mask = jnp.asarray(demos.mask)
+    states = jnp.asarray(demos.states)
+    if demos.actions is None or not use_actions:
+        actions = jnp.full(states.shape, -1, jnp.int32)
+    else:
+        actions = jnp.asarray(demos.actions)
+    observed = mask & (actions >= 0)  # [N, T]
+    summed = moved & ~observed[:, :-1]  # moves scored with the action summed out
+    num_terms = jnp.maximum(jnp.sum(observed) + jnp.sum(summed), 1)
     num_iter = planning.default_num_iterations(discount, 1e-6)
 
     def policy_of(w):
@@ -266,12 +283,15 @@ def maxent_irl(
 
     def loss(w):
         pi = policy_of(w)
+        log_pi_a = jnp.log(jnp.take_along_axis(pi[states], jnp.maximum(actions, 0)[..., None], -1))
         lik = jnp.sum(
             pi[s]
             * mdp.transition_prob(s[..., None], jnp.arange(mdp.num_actions), s_next[..., None]),
             -1,
         )
-        return -jnp.sum(jnp.where(valid, jnp.log(lik), 0.0)) / jnp.sum(valid) + l2 * jnp.sum(w**2)
+        total = jnp.sum(jnp.where(observed, log_pi_a[..., 0], 0.0))
+        total = total + jnp.sum(jnp.where(summed, jnp.log(jnp.where(summed, lik, 1.0)), 0.0))
+        return -total / num_terms + l2 * jnp.sum(w**2)
 
     opt = optax.adam(learning_rate)
     w0 = jnp.zeros(phi.shape[1])

@@ -116,6 +116,27 @@ def test_maxent_irl_explains_goal_directed_behaviour():
     assert tv < total_variation(np.full((25, 5), 0.2), np.asarray(expert)).mean()
 
 
+def test_maxent_irl_scores_observed_actions():
+    """With the actions observed the likelihood is that of the actions: on a slippery grid
+    (half the moves go astray, so moves say little about the chosen action) the fitted policy
+    is closer to the expert than the state-only fit on the same data."""
+    mdp = gridworld(4, 4, actions=5, slip=0.5)
+    reward = np.zeros(16)
+    reward[15] = 1.0
+    _, Q = planning.soft_value_iteration(mdp, reward * 5, 0.9, temperature=1.0)
+    expert = np.asarray(jax.nn.softmax(Q, -1))
+    demos = sample_trajectories(jax.random.PRNGKey(3), mdp, expert, 15, 8)
+
+    def error(d, **kw):
+        pi = np.asarray(baselines.maxent_irl(d, mdp, num_steps=200, **kw).policy)
+        return total_variation(pi, expert).mean()
+
+    with_actions = error(demos)
+    state_only = error(demos, use_actions=False)
+    assert state_only == pytest.approx(error(demos.replace(actions=None)), abs=1e-6)
+    assert with_actions < 0.5 * state_only, (with_actions, state_only)  # measured 0.074, 0.294
+
+
 def test_max_margin_irl_matches_expert_features():
     mdp = gridworld(5, 5, actions=5)
     reward = np.zeros(25)
