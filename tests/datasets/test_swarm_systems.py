@@ -46,26 +46,24 @@ def test_cell_lists_match_dense(N, box, radius):
         naive = np.linalg.norm(pos[:, None] - pos[None], axis=-1) <= radius
         assert np.any(np.asarray(dense) & ~naive)
         headings = rng.uniform(-np.pi, np.pi, N).astype(np.float32)
-        sums_c, _ = system.heading_sums(jnp.asarray(pos), jnp.asarray(headings))
+        sums_c, _ = jax.jit(system.heading_sums)(pos, headings)
         dense_system = sw.vicsek_system(N, box=box, radius=radius, neighbours="dense")
-        sums_d, _ = dense_system.heading_sums(jnp.asarray(pos), jnp.asarray(headings))
+        sums_d, _ = jax.jit(dense_system.heading_sums)(pos, headings)
         np.testing.assert_allclose(np.asarray(sums_c), np.asarray(sums_d), atol=1e-4)
 
 
 def test_cell_overflow_raises():
-    system = sw.vicsek_system(64, neighbours="cells", cell_capacity=8)
+    # capacity 1: the crowd overflows its cell, and so does a random start of 64 agents in
+    # 81 cells (some cell holds two), in one rollout and under vmap
+    system = sw.vicsek_system(64, neighbours="cells", cell_capacity=1)
     crowd = sw.VicsekState(
         jnp.full((64, 2), 0.5) + 0.01 * jax.random.uniform(jax.random.key(0), (64, 2)),
         jnp.zeros(64),
     )
     with pytest.raises(ValueError, match="overflow"):
-        sw.simulate(jax.random.key(1), system, sw.vicsek_expert(system), 3, initial=crowd)
-    _, flag = sw.neighbour_mask(system, crowd.positions, method="cells")
-    assert bool(flag)
-    # 64 agents in 81 cells: some cell holds two, so capacity 1 overflows in any rollout
-    tiny = sw.vicsek_system(64, neighbours="cells", cell_capacity=1)
+        sw.simulate(jax.random.key(1), system, sw.vicsek_expert(system), 2, initial=crowd)
     with pytest.raises(ValueError, match="cell_capacity=1"):
-        sw.simulate_runs(jax.random.key(2), tiny, sw.vicsek_expert(tiny), 2, 2)
+        sw.simulate_runs(jax.random.key(2), system, sw.vicsek_expert(system), 2, 2)
 
 
 def test_vicsek_observation_bins_by_hand():

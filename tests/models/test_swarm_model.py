@@ -10,14 +10,15 @@ from behaviorzoo.inference import swarm as irl
 from behaviorzoo.models import swarm as sm
 
 BETA = 3.0
-NUM_DATASETS = 8
-NUM_STEPS = 120  # observed expert actions per data set
+NUM_DATASETS = 30
+NUM_WEIGHTS = 9  # 3 x 3 blocks: 0..8 disagreeing neighbours
+NUM_STEPS = 60  # observed expert actions per data set
 
 
 @pytest.fixture(scope="module")
 def ising_psi():
-    """Successor features of the majority-vote expert on an 8 x 8 Ising swarm."""
-    system = sw.ising_system(8)
+    """Successor features of the majority-vote expert on an 8 x 8 Ising swarm, 3 x 3 blocks."""
+    system = sw.ising_system(8, block=3)
     expert = sw.ising_expert(system)
     psi, counts = irl.successor_features(
         jax.random.key(0), system, expert, num_steps=60, num_runs=4, explore_fraction=0.2
@@ -36,14 +37,24 @@ def _planted(psi, obs_pool, key):
 
 
 def _posterior(psi, observations, actions, beta, key):
-    mcmc = MCMC(NUTS(sm.swarm_reward_model), num_warmup=200, num_samples=300, progress_bar=False)
+    mcmc = MCMC(NUTS(sm.swarm_reward_model), num_warmup=300, num_samples=300, progress_bar=False)
     mcmc.run(key, psi, observations, actions, beta=beta)
     return np.asarray(mcmc.get_samples()["w"][:, :, 0])  # [S, B, K]
 
 
-def _coverage(samples, truth, level=0.9):
+def _coverage_by_dataset(samples, truth, level=0.9):
+    """Fraction of the 90 % central intervals that cover the truth, per data set ``[B]``."""
     lo, hi = np.quantile(samples, [(1 - level) / 2, (1 + level) / 2], axis=0)
-    return float(np.mean((lo <= truth) & (truth <= hi)))
+    return np.mean((lo <= truth) & (truth <= hi), axis=-1)
+
+
+def _calibrated(cov_b, level=0.9):
+    """Mean coverage within 4 standard errors of ``level``.  The data sets are independent,
+    so the standard error is that of a mean over them (intervals within one data set are
+    dependent); floored at the binomial error of independent intervals."""
+    B, J = len(cov_b), NUM_WEIGHTS
+    se = max(cov_b.std(ddof=1) / np.sqrt(B), np.sqrt(level * (1 - level) / (B * J)))
+    return abs(cov_b.mean() - level) <= 4 * se
 
 
 @pytest.mark.slow
@@ -51,24 +62,18 @@ def test_posterior_intervals_are_calibrated(ising_psi):
     psi, counts, obs_pool = ising_psi
     observations, w_true, actions = _planted(psi, obs_pool, jax.random.key(2))
     samples = _posterior(psi, observations, actions, BETA, jax.random.key(3))
-
-    # binomial Monte Carlo error of a coverage over n intervals; 4 sd (intervals of one data
-    # set are dependent, which widens the true spread a little; 4 sd leaves room for it)
-    def tolerance(n):
-        return 4 * np.sqrt(0.9 * 0.1 / n)
-
-    assert abs(_coverage(samples, w_true) - 0.9) <= tolerance(w_true.size)  # 200 weights
-    # The action contrasts (ψ(o, flip) − ψ(o, keep))ᵀw at the observations seen are what the
-    # data inform: calibrated too, and with a posterior sd well below the prior's ‖d_o‖.
-    d = (psi[:, 1] - psi[:, 0])[np.unique(observations)]  # [O_seen, K]
+    assert _calibrated(_coverage_by_dataset(samples, w_true))
+    # The action contrasts (ψ(o, flip) − ψ(o, keep))ᵀw are what the data inform: calibrated
+    # too, and with a posterior sd well below the prior's ‖ψ(o, flip) − ψ(o, keep)‖.
+    d = psi[:, 1] - psi[:, 0]  # [O, K]
     c_true, c_post = w_true @ d.T, np.einsum("ok,sbk->sbo", d, samples)
-    assert abs(_coverage(c_post, c_true) - 0.9) <= tolerance(c_true.size)
+    assert _calibrated(_coverage_by_dataset(c_post, c_true))
     assert c_post.std(0).mean() < 0.7 * np.linalg.norm(d, axis=1).mean()
     # A mis-specified fit (β twice too large) is not calibrated: the check has power.
     wrong = np.einsum(
         "ok,sbk->sbo", d, _posterior(psi, observations, actions, 2 * BETA, jax.random.key(4))
     )
-    assert abs(_coverage(wrong, c_true) - 0.9) > tolerance(c_true.size)
+    assert not _calibrated(_coverage_by_dataset(wrong, c_true))
 
 
 def test_reward_policy_and_bad_inputs(ising_psi):
@@ -77,12 +82,12 @@ def test_reward_policy_and_bad_inputs(ising_psi):
     np.testing.assert_allclose(np.asarray(sm.reward_policy(psi, w)), 0.5)
     w[0] = 5.0  # a reward for zero local energy: flipping a fully disagreeing spin is good
     pol = np.asarray(sm.reward_policy(psi, w))
-    if counts[24].sum(-1).min() > 0:
-        assert pol[24, 1] > 0.5
+    if counts[8].sum(-1).min() > 0:
+        assert pol[8, 1] > 0.5
     with pytest.raises(ValueError, match="psi"):
         sm.swarm_reward_model(psi[0], np.array([0]))
     with pytest.raises(ValueError, match="observations: expected values"):
-        sm.swarm_reward_model(psi, np.array([25]))
+        sm.swarm_reward_model(psi, np.array([9]))
     with pytest.raises(ValueError, match="actions: expected the shape"):
         sm.swarm_reward_model(psi, np.array([0, 1]), np.array([0]))
     with pytest.raises(ValueError, match="beta"):
