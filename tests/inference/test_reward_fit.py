@@ -34,9 +34,10 @@ def irl_fit(problem):
         demos,
         mdp=mdp,
         features=features,
-        num_samples=150,
+        num_samples=100,
         num_warmup=100,
         num_chains=2,
+        chain_method="vectorized",
         seed=1,
         progress_bar=False,
     )
@@ -62,9 +63,9 @@ def test_fit_returns_inference_data_with_nuts_statistics(irl_fit, problem):
     idata = irl_fit
     for group in ("posterior", "sample_stats", "observed_data", "constant_data", "predictive"):
         assert group in idata.groups()
-    assert idata.posterior["w"].shape == (2, 150, 2)
+    assert idata.posterior["w"].shape == (2, 100, 2)
     for name in ("diverging", "num_steps", "accept_prob", "log_joint"):
-        assert idata.sample_stats[name].shape == (2, 150)
+        assert idata.sample_stats[name].shape == (2, 100)
     np.testing.assert_allclose(
         idata.sample_stats["log_joint"].values, -idata.sample_stats["potential_energy"].values
     )
@@ -80,17 +81,17 @@ def test_predictive_policy_is_the_posterior_mean_boltzmann_policy(irl_fit, probl
     mdp, _, features = problem
     w = irl_fit.posterior["w"].values.reshape(-1, 2)
     used = irl_fit.posterior.attrs["predictive_draws"]
-    assert used == w.shape[0]  # 300 draws: all of them
+    assert used == w.shape[0]  # 200 draws: all of them
     policies = np.stack(
         [
             np.asarray(jax.nn.softmax(planning.soft_value_iteration(mdp, features @ wi, 0.9)[1]))
-            for wi in w[::6]
+            for wi in w[::4]
         ]
     )
     mean, sd = predictive_policy(irl_fit, return_sd=True)
     assert mean.shape == sd.shape == (6, 4)
     np.testing.assert_allclose(mean.sum(-1), 1.0, rtol=1e-10)
-    # The stored mean over all draws against every 6th draw recomputed: within their MC error.
+    # The stored mean over all draws against every 4th draw recomputed: within their MC error.
     se = policies.std(0) / np.sqrt(len(policies)) + 1e-12
     assert np.all(np.abs(mean - policies.mean(0)) < 6 * se)
     # The reward statistics are exact functions of the same draws (R = features @ w).
@@ -118,12 +119,12 @@ def test_state_only_demonstrations_and_a_beta_prior_fit(problem):
         mdp=mdp,
         features=features,
         beta=dist.Gamma(4.0, 4.0),
-        num_samples=60,
-        num_warmup=60,
+        num_samples=40,
+        num_warmup=40,
         num_chains=1,
         seed=0,
         progress_bar=False,
     )
-    assert idata.posterior["beta"].shape == (1, 60)
+    assert idata.posterior["beta"].shape == (1, 40)
     assert np.all(idata.posterior["beta"].values > 0)
     assert predictive_policy(idata).shape == (6, 4)

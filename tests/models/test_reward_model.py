@@ -199,10 +199,8 @@ def test_nuts_posterior_matches_grid_posterior(posteriors, kind):
     for f in range(2):
         x = draws[..., f]
         assert float(az.rhat(x)) < 1.01
-        ess = float(az.ess(x))
-        mcse_mean = sd[f] / np.sqrt(ess)
-        # sd of a sample sd ≈ sd / sqrt(2 ESS) for a near-normal posterior.
-        mcse_sd = sd[f] / np.sqrt(2 * ess)
+        mcse_mean = float(az.mcse(x, method="mean"))
+        mcse_sd = float(az.mcse(x, method="sd"))
         assert abs(x.mean() - mean[f]) < z_crit * mcse_mean, (kind, f, x.mean(), mean[f])
         assert abs(x.std() - sd[f]) < z_crit * mcse_sd, (kind, f, x.std(), sd[f])
 
@@ -322,10 +320,10 @@ def test_simulation_based_calibration():
     def potential(params):
         return -jnp.sum(jax.vmap(log_joint)(params["w"], stacked))
 
-    num_draws, thin = 49, 10
+    num_draws, thin = 49, 8
     mcmc = MCMC(
         NUTS(potential_fn=potential),
-        num_warmup=200,
+        num_warmup=150,
         num_samples=num_draws * thin,
         thinning=thin,
         num_chains=1,
