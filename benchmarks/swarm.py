@@ -216,7 +216,9 @@ def main(argv=None):
     irl_iteration(sw.vicsek_system(200), "Vicsek")
     irl_iteration(sw.ising_system(100), "Ising 100x100")
     for N in (2000, 10_000):
-        irl_iteration(sw.vicsek_system(N, box=math.sqrt(N / 200)), "Vicsek, constant density")
+        # 200 steps of Q-learning let flocks form: cells then hold up to ~40x the mean (2.5)
+        system = sw.vicsek_system(N, box=math.sqrt(N / 200), cell_capacity=128)
+        irl_iteration(system, "Vicsek, constant density, K = 128")
 
 
 if __name__ == "__main__":

@@ -314,8 +314,8 @@ def min_norm_point(points, *, tol: float = 1e-12, max_steps: int = 10_000):
 
     Example:
       >>> lam, p = min_norm_point(np.array([[1.0, 1.0], [1.0, -1.0]]))
-      >>> np.round(p, 6).tolist()
-      [1.0, 0.0]
+      >>> bool(np.allclose(p, [1.0, 0.0])), np.round(lam, 6).tolist()
+      (True, [0.5, 0.5])
     """
     P = np.asarray(points, dtype=float)
     if P.ndim != 2 or len(P) == 0 or not np.all(np.isfinite(P)):
