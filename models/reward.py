@@ -45,7 +45,7 @@ from behaviorzoo.inference import planning
 
 from . import priors
 
-__all__ = ["boltzmann_irl_model", "check_features", "one_hot_state_features"]
+__all__ = ["FEATURE_SETS", "boltzmann_irl_model", "check_features", "one_hot_state_features"]
 
 #: Default rationality: the soft-optimal expert of the planner at temperature 1.
 DEFAULT_BETA = 1.0
@@ -58,11 +58,28 @@ def one_hot_state_features(num_states: int) -> np.ndarray:
     return np.eye(int(num_states))
 
 
+#: Named feature sets (what the command line can pass as ``--set features=NAME``).
+FEATURE_SETS = ("one-hot", "coords")
+
+
 def check_features(features, mdp: MDP) -> np.ndarray:
-    """``features`` as a finite ``[S, F]`` or ``[S, A, F]`` array (``None``: one-hot states)."""
+    """``features`` as a finite ``[S, F]`` or ``[S, A, F]`` array.
+
+    ``None`` or ``"one-hot"``: one-hot state features; ``"coords"``: the state coordinates
+    ``mdp.coords [S, d]`` (a reward linear in position).
+    """
     S, A = mdp.num_states, mdp.num_actions
-    if features is None:
+    if features is None or (isinstance(features, str) and features == "one-hot"):
         return one_hot_state_features(S)
+    if isinstance(features, str):
+        if features != "coords":
+            raise ValueError(
+                f"features: expected an array [S, F] or [S, A, F] or one of {FEATURE_SETS}, "
+                f"got {features!r}"
+            )
+        if mdp.coords is None:
+            raise ValueError("features: 'coords' needs an MDP with coords")
+        return np.asarray(mdp.coords, dtype=float)
     if isinstance(features, jax.core.Tracer):
         raise ValueError("features: expected a concrete array, got one traced under JAX")
     try:
@@ -215,7 +232,8 @@ def boltzmann_irl_model(
         steps have their action summed out through the next state).
       mdp: the finite MDP (dense or sparse).
       features: ``[S, F]`` state features or ``[S, A, F]`` state-action features; the reward is
-        ``R = features @ w``.  Default (``None``): one-hot state features (``F = S``).
+        ``R = features @ w``.  Default (``None`` or ``"one-hot"``): one-hot state features
+        (``F = S``); ``"coords"``: the state coordinates of ``mdp``.
       weight_prior: a distribution with event shape ``(F,)`` (default ``N(0, I)``).
       beta: the rationality ``β > 0`` of ``π ∝ exp(β Q)``, or a scalar prior on ``(0, ∞)``
         (then sampled with ``w``).

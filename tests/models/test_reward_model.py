@@ -129,6 +129,12 @@ def test_sparse_mdp_and_one_hot_default_features():
     )
     np.testing.assert_allclose(got, ref, rtol=1e-12)
     np.testing.assert_allclose(got, want, rtol=1e-9)
+    named = _model_log_lik(demos, mdp, w, features="one-hot")
+    np.testing.assert_allclose(named, got, rtol=1e-12)
+    w2 = np.array([0.5, -1.0])
+    by_name = _model_log_lik(demos, mdp, w2, features="coords")
+    by_array = _model_log_lik(demos, mdp, w2, features=np.asarray(mdp.coords))
+    np.testing.assert_allclose(by_name, by_array, rtol=1e-12)
 
 
 def test_model_returns_policy_and_a_beta_prior_is_sampled(planted):
@@ -264,6 +270,8 @@ def test_fisher_information_of_actions_dominates_state_only(planted):
         ({"weight_prior": dist.Normal(0, 1).expand([3]).to_event(1)}, "weight_prior"),
         ({"weight_prior": "normal"}, "weight_prior"),
         ({"gradient": "exact"}, "gradient"),
+        ({"features": "pixels"}, "features: expected an array"),
+        ({"features": "coords"}, "features: 'coords' needs an MDP with coords"),
     ],
 )
 def test_bad_input_names_the_argument(planted, kwargs, match):
