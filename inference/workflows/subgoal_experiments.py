@@ -34,8 +34,13 @@ from . import report
 from .active import active_learning
 from .registry import get_model
 
+#: Method name -> (registered model, its settings).  ``bnirl`` is Michini & How's original:
+#: likelihood ``exp(α Q*)``, candidate subgoals = the visited states, a CRP over the
+#: observations.  ``bnirl_normalized`` is the ablation "CRP, normalised likelihood" (the
+#: thesis' normalised subgoal likelihood with all states as candidates, on BNIRL's CRP).
 MODEL_OF = {
-    "bnirl": ("bnirl", {}),
+    "bnirl": ("bnirl", {"likelihood": "bnirl", "candidates": "visited"}),
+    "bnirl_normalized": ("bnirl", {}),
     "ddbnirl_s": ("ddbnirl-s", {}),
     "ddbnirl_t": ("ddbnirl-t", {}),
     "ddbnirl_s_bnirl_likelihood": ("ddbnirl-s", {"likelihood": "bnirl"}),
@@ -502,7 +507,13 @@ def _example_sections(task, example):
     return out
 
 
-RANDOM_METHODS = ("bnirl", "ddbnirl_s", "maxent_irl", "ddbnirl_s_bnirl_likelihood")
+RANDOM_METHODS = (
+    "bnirl",
+    "bnirl_normalized",
+    "ddbnirl_s",
+    "maxent_irl",
+    "ddbnirl_s_bnirl_likelihood",
+)
 
 
 def reproduce_subgoal_random_mdp(
