@@ -13,6 +13,7 @@ from numpyro.infer import MCMC
 
 from behaviorzoo.datasets.core import MDP, Trajectories
 
+from .keys import seed_key
 from .mcmc import (
     COLLAPSED_SUBGOAL,
     CollapsedGibbs,
@@ -67,7 +68,8 @@ def fit(
       num_samples, num_warmup: draws kept and discarded per chain.
       num_chains: number of independent chains (run in parallel when there are enough
         devices, else one after another).
-      seed: integer seed; the same seed gives the same result.
+      seed: an integer in [0, 2**64 - 1], honoured in full; the same seed gives the same
+        result.
       thinning: keep every ``thinning``-th draw.
       chain_method: ``"sequential"``, ``"parallel"`` or ``"vectorized"`` (default: parallel
         if ``jax.local_device_count() >= num_chains``).
@@ -86,8 +88,7 @@ def fit(
     num_warmup = _positive_int("num_warmup", num_warmup, minimum=0)
     num_chains = _positive_int("num_chains", num_chains)
     thinning = _positive_int("thinning", thinning)
-    if isinstance(seed, bool) or not isinstance(seed, int | np.integer):
-        raise ValueError(f"seed: expected an integer, got {seed!r}")
+    seed_key(seed)  # validates: an integer in [0, 2**64 - 1]
     if not isinstance(data, Trajectories):
         raise ValueError(f"data: expected a Trajectories object, got {type(data).__name__}")
     _check_model_kwargs(model, model_kwargs)
@@ -108,7 +109,7 @@ def fit(
         chain_method=chain_method,
         progress_bar=progress_bar,
     )
-    mcmc.run(jax.random.PRNGKey(int(seed)), *args, extra_fields=extra_fields, **model_kwargs)
+    mcmc.run(seed_key(seed), *args, extra_fields=extra_fields, **model_kwargs)
     posterior = {k: np.asarray(v) for k, v in mcmc.get_samples(group_by_chain=True).items()}
     extras = mcmc.get_extra_fields(group_by_chain=True)
     sample_stats = {k: np.asarray(v) for k, v in extras.items()}

@@ -190,6 +190,25 @@ def test_seeds_are_honoured_to_64_bits():
             seed_key(bad)
 
 
+def test_fit_seeds_do_not_repeat_every_2_to_the_32():
+    from behaviorzoo.inference import fit
+
+    T = np.zeros((4, 2, 4))
+    for s in range(4):  # both actions step right: the latent actions stay uncertain
+        T[s, :, min(s + 1, 3)] = 1.0
+    demos = Trajectories(states=[[0, 1, 2, 3]])
+    kw = {"mdp": MDP(transitions=T), "num_samples": 20, "num_warmup": 0, "num_chains": 1}
+
+    def draws(seed):
+        idata = fit(pr.static_model, demos, seed=seed, progress_bar=False, **kw)
+        return np.asarray(idata.posterior["actions"])
+
+    np.testing.assert_array_equal(draws(0), draws(0))
+    assert not np.array_equal(draws(0), draws(2**32))
+    with pytest.raises(ValueError, match=r"seed: expected an integer in \[0, 2\*\*64 - 1\]"):
+        fit(pr.static_model, demos, seed=2**64, **kw)
+
+
 def test_decay_syntax():
     assert isinstance(parse_decay("exponential:2.0"), ExponentialDecay)
     assert parse_decay("window:3").width == 3.0
