@@ -28,12 +28,14 @@ def problem():
 
 @pytest.fixture(scope="module")
 def irl_fit(problem):
+    """State-only demonstrations, and a prior on β: both summed/sampled in one fit."""
     mdp, demos, features = problem
     return fit(
         boltzmann_irl_model,
-        demos,
+        Trajectories(states=demos.states, mask=demos.mask),
         mdp=mdp,
         features=features,
+        beta=dist.Gamma(4.0, 4.0),
         num_samples=100,
         num_warmup=100,
         num_chains=2,
@@ -64,6 +66,8 @@ def test_fit_returns_inference_data_with_nuts_statistics(irl_fit, problem):
     for group in ("posterior", "sample_stats", "observed_data", "constant_data", "predictive"):
         assert group in idata.groups()
     assert idata.posterior["w"].shape == (2, 100, 2)
+    assert idata.posterior["beta"].shape == (2, 100)
+    assert np.all(idata.posterior["beta"].values > 0)
     for name in ("diverging", "num_steps", "accept_prob", "log_joint"):
         assert idata.sample_stats[name].shape == (2, 100)
     np.testing.assert_allclose(
@@ -80,12 +84,15 @@ def test_fit_returns_inference_data_with_nuts_statistics(irl_fit, problem):
 def test_predictive_policy_is_the_posterior_mean_boltzmann_policy(irl_fit, problem):
     mdp, _, features = problem
     w = irl_fit.posterior["w"].values.reshape(-1, 2)
+    beta = irl_fit.posterior["beta"].values.reshape(-1)
     used = irl_fit.posterior.attrs["predictive_draws"]
     assert used == w.shape[0]  # 200 draws: all of them
     policies = np.stack(
         [
-            np.asarray(jax.nn.softmax(planning.soft_value_iteration(mdp, features @ wi, 0.9)[1]))
-            for wi in w[::4]
+            np.asarray(
+                jax.nn.softmax(b * planning.soft_value_iteration(mdp, features @ wi, 0.9)[1])
+            )
+            for wi, b in zip(w[::4], beta[::4], strict=True)
         ]
     )
     mean, sd = predictive_policy(irl_fit, return_sd=True)
@@ -109,22 +116,3 @@ def test_saved_posterior_predicts_and_reports(irl_fit, tmp_path):
     assert "Reward (posterior mean and sd per state)" in page
     assert "<td>w[0]</td>" in page and "<td>w[1]</td>" in page
     assert "Subgoals" not in page and "Partition" not in page
-
-
-def test_state_only_demonstrations_and_a_beta_prior_fit(problem):
-    mdp, demos, features = problem
-    idata = fit(
-        boltzmann_irl_model,
-        Trajectories(states=demos.states, mask=demos.mask),
-        mdp=mdp,
-        features=features,
-        beta=dist.Gamma(4.0, 4.0),
-        num_samples=40,
-        num_warmup=40,
-        num_chains=1,
-        seed=0,
-        progress_bar=False,
-    )
-    assert idata.posterior["beta"].shape == (1, 40)
-    assert np.all(idata.posterior["beta"].values > 0)
-    assert predictive_policy(idata).shape == (6, 4)
