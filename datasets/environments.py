@@ -83,8 +83,17 @@ def random_mdp(
     num_states: int = 100,
     num_actions: int = 4,
     num_successors: int | tuple[int, int] = (3, 5),
+    *,
+    locality: int | None = None,
 ) -> MDP:
     """A sparse random MDP (MODELS.md Part II): each ``(s, a)`` reaches a few random states.
+
+    With uniformly random successors (``locality=None``) the state graph is an expander: the
+    distance between states says little about where an expert goes, and no spatial prior can
+    carry a region to unvisited states.  ``locality=r`` places the states on a ring and draws
+    the successors of ``s`` among the ``2r + 1`` states within ``r`` steps of it (``s`` itself
+    included), so nearby states have similar dynamics; the MDP then has ``coords`` on the unit
+    circle for plots and geometric distances.
 
     Args:
       rng_key: JAX PRNG key.
@@ -92,6 +101,12 @@ def random_mdp(
       num_successors: ``K`` distinct successors per ``(s, a)``, or a range ``(lo, hi)``
         (inclusive) from which each ``(s, a)`` draws its own count; the lists are padded to
         ``hi`` with probability-0 entries.  Weights are Dirichlet(1).
+      locality: ring radius ``r >= 1`` of the successors (``2r + 1 >= hi``), or None.
+
+    Example:
+      >>> mdp = random_mdp(jax.random.PRNGKey(0), 50, 4, (3, 5), locality=4)
+      >>> int(abs((mdp.successors - jnp.arange(50)[:, None, None] + 25) % 50 - 25).max()) <= 4
+      True
     """
     lo, hi = (num_successors, num_successors) if np.isscalar(num_successors) else num_successors
     lo, hi = int(lo), int(hi)
@@ -101,10 +116,23 @@ def random_mdp(
         raise ValueError(
             f"num_successors: expected 1 <= lo <= hi <= num_states={num_states}, got ({lo}, {hi})"
         )
-    succ, w = _random_successors(rng_key, num_states, num_actions, lo, hi)
+    coords = None
+    if locality is None:
+        succ, w = _random_successors(rng_key, num_states, num_actions, lo, hi)
+    else:
+        if isinstance(locality, bool) or not isinstance(locality, int | np.integer):
+            raise ValueError(f"locality: expected an integer ring radius >= 1, got {locality!r}")
+        if not 1 <= locality or 2 * locality + 1 < hi or 2 * locality + 1 > num_states:
+            raise ValueError(
+                f"locality: expected a ring radius r >= 1 with hi <= 2r + 1 <= num_states "
+                f"(hi = {hi}, num_states = {num_states}), got {locality}"
+            )
+        succ, w = _local_successors(rng_key, num_states, num_actions, lo, hi, int(locality))
+        angle = 2 * np.pi * np.arange(num_states) / num_states
+        coords = np.stack([np.cos(angle), np.sin(angle)], axis=1)
     probs = np.asarray(w / w.sum(-1, keepdims=True), dtype=np.float64)
     probs = probs / probs.sum(-1, keepdims=True)
-    return MDP(successors=np.asarray(succ), probs=probs)
+    return MDP(successors=np.asarray(succ), probs=probs, coords=coords)
 
 
 @partial(jax.jit, static_argnums=(1, 2, 3, 4))
@@ -118,6 +146,20 @@ def _random_successors(rng_key, S, A, lo, hi):
     succ = (u + jnp.arange(hi) + shift) % S
     counts = jax.random.randint(k_count, (S, A), lo, hi + 1)
     gamma = jax.random.exponential(k_w, (S, A, hi))  # Gamma(1) draws: Dirichlet(1) weights
+    active = jnp.arange(hi)[None, None, :] < counts[..., None]
+    return succ, jnp.where(active, gamma, 0.0)
+
+
+@partial(jax.jit, static_argnums=(1, 2, 3, 4, 5))
+def _local_successors(rng_key, S, A, lo, hi, radius):
+    k_off, k_count, k_w = jax.random.split(rng_key, 3)
+    width = 2 * radius + 1
+    # Distinct offsets in [-r, r], by the same sorted-draws trick as _random_successors.
+    u = jnp.sort(jax.random.randint(k_off, (S, A, hi), 0, width - hi + 1), axis=-1)
+    offsets = u + jnp.arange(hi) - radius
+    succ = (jnp.arange(S)[:, None, None] + offsets) % S
+    counts = jax.random.randint(k_count, (S, A), lo, hi + 1)
+    gamma = jax.random.exponential(k_w, (S, A, hi))
     active = jnp.arange(hi)[None, None, :] < counts[..., None]
     return succ, jnp.where(active, gamma, 0.0)
 

@@ -105,17 +105,25 @@ def loop_task(length: int = 9, slip: float = 0.05) -> SubgoalTask:
 
 
 def random_subgoal_task(
-    rng_key, num_states: int = 100, num_actions: int = 4, num_subgoals: int = 3
+    rng_key,
+    num_states: int = 100,
+    num_actions: int = 4,
+    num_subgoals: int = 3,
+    *,
+    locality: int | None = None,
 ) -> SubgoalTask:
     """Random MDP (3-5 successors, Dirichlet(1) weights) with a K-subgoal expert.
 
     Subgoals are distinct random states; each state pursues the nearest subgoal by the
     hitting-time distance (ties to the first), so the regions follow the dynamics.
+    ``locality=r`` draws the successors within ``r`` steps on a ring (see
+    :func:`~behaviorzoo.datasets.environments.random_mdp`); None gives the expander family.
     """
     k_mdp, k_goal = jax.random.split(rng_key)
-    mdp = random_mdp(k_mdp, num_states, num_actions, (3, 5))
+    mdp = random_mdp(k_mdp, num_states, num_actions, (3, 5), locality=locality)
     goals = np.asarray(jax.random.choice(k_goal, num_states, (num_subgoals,), replace=False))
-    return _task(mdp, goals, nearest_subgoal(mdp, goals), f"random MDP, {num_subgoals} subgoals")
+    kind = "random MDP" if locality is None else f"local random MDP (ring radius {locality})"
+    return _task(mdp, goals, nearest_subgoal(mdp, goals), f"{kind}, {num_subgoals} subgoals")
 
 
 def robot_standin(size: int = 10, slip: float = 0.1) -> SubgoalTask:

@@ -15,6 +15,7 @@ import html
 import io
 import time
 from collections.abc import Callable
+from functools import partial
 from pathlib import Path
 
 import jax
@@ -526,6 +527,7 @@ def reproduce_subgoal_random_mdp(
     repetitions: int | None = None,
     sampling: dict | None = None,
     num_states: int = 100,
+    locality: int | None = None,
     log: Callable[[str], None] = print,
 ) -> list[dict]:
     """Random MDPs (thesis ch. 11): |S| = 100, |A| = 4, 3-5 successors with Dirichlet(1)
@@ -533,7 +535,10 @@ def reproduce_subgoal_random_mdp(
 
     Policy prediction error over all and over unvisited states against the number of
     demonstrations (trajectories of 10 steps; quick: 2, 10 × 2 random MDPs; full: 1, 2, 5, 10,
-    20, 50 × 10), for BNIRL, ddBNIRL-S, MaxEnt IRL and ddBNIRL-S with BNIRL's likelihood.
+    20, 50 × 10), for BNIRL (Michini & How's original), BNIRL's CRP with the normalised
+    likelihood, ddBNIRL-S, MaxEnt IRL and ddBNIRL-S with BNIRL's likelihood.  ``locality=r``
+    uses random MDPs whose successors lie within ``r`` steps on a ring
+    (``reproduce subgoal-random-mdp-local``: r = 3); None the expander family.
     """
     out = Path(out)
     unknown = sorted(set(methods) - set(RANDOM_METHODS))
@@ -545,7 +550,9 @@ def reproduce_subgoal_random_mdp(
     scores = {(m, n): [] for m in methods for n in sizes}
     root = seed_key(seed)
     for r in range(reps):
-        task = tasks.random_subgoal_task(jax.random.fold_in(root, 10_000 + r), num_states)
+        task = tasks.random_subgoal_task(
+            jax.random.fold_in(root, 10_000 + r), num_states, locality=locality
+        )
         mdp = task.mdp
         for n in sizes:
             k_data, k_fit = jax.random.split(jax.random.fold_in(jax.random.fold_in(root, n), r))
@@ -576,7 +583,15 @@ def reproduce_subgoal_random_mdp(
         full,
         rows,
         sections,
-        intro=f"|S| = {num_states}, |A| = 4, K = 3 subgoals; mean ± s.e. over random MDPs.",
+        intro=(
+            f"|S| = {num_states}, |A| = 4, K = 3 subgoals; "
+            + (
+                "uniformly random successors (expander)"
+                if locality is None
+                else f"successors within {locality} steps on a ring (locality)"
+            )
+            + "; mean ± s.e. over random MDPs."
+        ),
     )
     return rows
 
@@ -712,6 +727,7 @@ EXPERIMENTS = {
     "subgoal-gridworld": reproduce_subgoal_gridworld,
     "subgoal-loop": reproduce_subgoal_loop,
     "subgoal-random-mdp": reproduce_subgoal_random_mdp,
+    "subgoal-random-mdp-local": partial(reproduce_subgoal_random_mdp, locality=3),
     "subgoal-active": reproduce_subgoal_active,
     "subgoal-robot": reproduce_subgoal_robot,
 }

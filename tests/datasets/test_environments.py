@@ -50,6 +50,29 @@ def test_random_mdp_structure():
     np.testing.assert_array_equal(again.successors, mdp.successors)
 
 
+def test_random_mdp_with_locality():
+    """Successors within r ring steps, distinct, valid; hitting times grow with ring distance
+    (unlike the expander family)."""
+    from behaviorzoo.inference.planning import hitting_time_distance
+
+    mdp = random_mdp(jax.random.PRNGKey(0), 60, 4, (3, 5), locality=3)
+    succ = np.asarray(mdp.successors)
+    ring = (succ - np.arange(60)[:, None, None] + 30) % 60 - 30
+    assert np.abs(ring).max() <= 3 and mdp.coords.shape == (60, 2)
+    assert all(len(set(succ[s, a])) == 5 for s in range(60) for a in range(4))
+    d = np.asarray(hitting_time_distance(mdp))
+    near, far = (
+        d[np.arange(60), (np.arange(60) + 1) % 60],
+        d[np.arange(60), (np.arange(60) + 30) % 60],
+    )
+    assert np.median(far) > 3 * np.median(near)
+    again = random_mdp(jax.random.PRNGKey(0), 60, 4, (3, 5), locality=3)
+    np.testing.assert_array_equal(again.successors, mdp.successors)
+    for bad in (0, 1, 40, True):  # r = 1 allows only 3 < 5 distinct successors
+        with pytest.raises(ValueError, match="locality"):
+            random_mdp(jax.random.PRNGKey(0), 60, 4, (3, 5), locality=bad)
+
+
 def test_circular_task_grid_matches_specification():
     mdp = circular_task_grid()
     assert (mdp.num_states, mdp.num_actions) == (441, 8)
