@@ -248,8 +248,9 @@ def build_parser() -> argparse.ArgumentParser:
     e = sub.add_parser("reproduce", help="reproduce a thesis experiment (CSV, figure, report)")
     e.add_argument(
         "experiment",
-        help="circular-grid, circular-continuous, subgoal-gridworld, subgoal-loop, "
-        "subgoal-random-mdp, subgoal-active or subgoal-robot",
+        help="circular-grid, circular-continuous (Part I); subgoal-gridworld, subgoal-loop, "
+        "subgoal-random-mdp, subgoal-random-mdp-local, subgoal-active, subgoal-robot (Part II); "
+        "swarm-vicsek, swarm-ising (Part III)",
     )
     e.add_argument("--out", required=True)
     e.add_argument("--full", action="store_true", help="the thesis' full sizes (slow)")
