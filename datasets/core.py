@@ -451,14 +451,12 @@ class Trajectories(_Validated):
             return np.zeros((0, 2), np.int64)
         states = np.asarray(self.states)
         s, s_next = states[n, t], states[n, t + 1]
-        # T(s' | s, a) for all a: [K, A]
-        p = np.asarray(
-            mdp.transition_prob(
-                jnp.asarray(s)[:, None],
-                jnp.arange(mdp.num_actions)[None, :],
-                jnp.asarray(s_next)[:, None],
-            )
-        )
+        # T(s' | s, a) for all a: [K, A], in NumPy (this runs at set-up time, never traced).
+        if mdp.is_sparse:
+            succ, probs = np.asarray(mdp.successors)[s], np.asarray(mdp.probs)[s]
+            p = np.sum(np.where(succ == s_next[:, None, None], probs, 0.0), axis=-1)
+        else:
+            p = np.asarray(mdp.transitions)[s, :, s_next]
         if self.actions is None:
             possible = p.max(axis=1) > 0
         else:
@@ -476,7 +474,8 @@ class Trajectories(_Validated):
         A model that scores the transitions would give such data probability zero, so its
         posterior would be ``-inf`` everywhere and its sampler could not move.
         """
-        if self.is_continuous or not _is_concrete(self.states):
+        arrays = (mdp.successors, mdp.probs) if mdp.is_sparse else (mdp.transitions,)
+        if self.is_continuous or not all(_is_concrete(x) for x in (self.states, *arrays)):
             return
         bad = self.impossible_steps(mdp)
         if bad.size == 0:
