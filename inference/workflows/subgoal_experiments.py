@@ -9,10 +9,6 @@ demonstration visited.
 
 from __future__ import annotations
 
-import base64
-import csv
-import html
-import io
 import time
 from collections.abc import Callable
 from functools import partial
@@ -23,7 +19,6 @@ import numpy as np
 
 from behaviorzoo.datasets import sample_trajectories
 from behaviorzoo.datasets import subgoal_tasks as tasks
-from behaviorzoo.datasets.io import atomic_path
 from behaviorzoo.inference import baselines
 from behaviorzoo.inference.keys import seed_key
 from behaviorzoo.inference.metrics import adjusted_rand_index, policy_error
@@ -34,6 +29,7 @@ from behaviorzoo.models import subgoal as sg
 from . import report
 from .active import active_learning
 from .registry import get_model
+from .results import write_results
 
 #: Method name -> (registered model, its settings).  ``bnirl`` is Michini & How's original:
 #: likelihood ``exp(α Q*)``, candidate subgoals = the visited states, a CRP over the
@@ -134,51 +130,10 @@ def _curve_figure(rows, x, ys, title, xlabel, logx=True):
 
 def _write(out: Path, title: str, full: bool, rows, sections, extra_csv=None, intro=""):
     """``results.csv`` (+ extra CSVs), ``figure.png`` (the first figure) and ``report.html``."""
-    out.mkdir(parents=True, exist_ok=True)
-    text = io.StringIO()
-    w = csv.DictWriter(text, fieldnames=list(rows[0]))
-    w.writeheader()
-    w.writerows(rows)
-    head = "".join(f"<th>{html.escape(k)}</th>" for k in rows[0])
-    body = "".join(
-        "<tr>"
-        + "".join(
-            f"<td>{v:.3f}</td>" if isinstance(v, float) else f"<td>{html.escape(str(v))}</td>"
-            for v in r.values()
-        )
-        + "</tr>"
-        for r in rows
+    csvs = {"results.csv": rows, **(extra_csv or {})}
+    write_results(
+        out, title=title, full=full, table=rows, csvs=csvs, sections=sections, intro=intro
     )
-    parts = [
-        f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>",
-        f"<style>{report._CSS}</style></head><body><h1>{html.escape(title)}</h1>",
-        f"<p>{'full' if full else 'quick'} setting. {intro}</p>",
-        f"<table><tr>{head}</tr>{body}</table>",
-    ]
-    first_png = None
-    for caption, fig in sections:
-        buf = io.BytesIO()
-        fig.savefig(buf, format="png", dpi=100, bbox_inches="tight")
-        report._pyplot().close(fig)
-        png = buf.getvalue()
-        first_png = first_png or png
-        parts.append(f"<h2>{html.escape(caption)}</h2>")
-        parts.append("<img src='data:image/png;base64," + base64.b64encode(png).decode() + "'>")
-    parts.append("</body></html>")
-    with atomic_path(out / "results.csv") as tmp:
-        tmp.write_text(text.getvalue())
-    for name, extra_rows in (extra_csv or {}).items():
-        t = io.StringIO()
-        ww = csv.DictWriter(t, fieldnames=list(extra_rows[0]))
-        ww.writeheader()
-        ww.writerows(extra_rows)
-        with atomic_path(out / name) as tmp:
-            tmp.write_text(t.getvalue())
-    if first_png is not None:
-        with atomic_path(out / "figure.png") as tmp:
-            tmp.write_bytes(first_png)
-    with atomic_path(out / "report.html") as tmp:
-        tmp.write_text("\n".join(parts), encoding="utf-8")
 
 
 def _policy_section(name, pi, sd, mdp, visits):

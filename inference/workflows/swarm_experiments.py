@@ -17,10 +17,7 @@ Quick by default (a few minutes on two cores); ``full=True`` is the paper's 100 
 
 from __future__ import annotations
 
-import base64
-import csv
 import html
-import io
 import time
 from pathlib import Path
 
@@ -28,10 +25,10 @@ import jax
 import numpy as np
 
 from behaviorzoo.datasets import swarm as sw
-from behaviorzoo.datasets.io import atomic_path
 from behaviorzoo.inference import swarm as irl
 
 from . import report
+from .results import write_results
 
 METHODS = ("expert", "irl_swarm", "irl_single", "handcrafted", "random")
 DISCOUNT = 0.9
@@ -304,51 +301,13 @@ def _experiment(out, system, expert, cfg, seed, log, *, kind, full):
     return rows
 
 
-def _csv_text(rows):
-    text = io.StringIO()
-    w = csv.DictWriter(text, fieldnames=list(rows[0]))
-    w.writeheader()
-    w.writerows(rows)
-    return text.getvalue()
-
-
 def _write(out, title, full, rows, summary, runs, sections, intro):
     """results.csv (curves), summary.csv, irl_runs.csv, figure.png, report.html; each file
-    appears whole or not at all (``atomic_path``)."""
-    out.mkdir(parents=True, exist_ok=True)
-    head = "".join(f"<th>{html.escape(k)}</th>" for k in summary[0])
-    body = "".join(
-        "<tr>"
-        + "".join(
-            f"<td>{v:.3f}</td>" if isinstance(v, float) else f"<td>{html.escape(str(v))}</td>"
-            for v in r.values()
-        )
-        + "</tr>"
-        for r in summary
+    appears whole or not at all."""
+    csvs = {"results.csv": rows, "summary.csv": summary, "irl_runs.csv": runs}
+    write_results(
+        out, title=title, full=full, table=summary, csvs=csvs, sections=sections, intro=intro
     )
-    parts = [
-        f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>",
-        f"<style>{report._CSS}</style></head><body><h1>{html.escape(title)}</h1>",
-        f"<p>{'full' if full else 'quick'} setting. {intro}</p>",
-        f"<table><tr>{head}</tr>{body}</table>",
-    ]
-    first_png = None
-    for caption, fig in sections:
-        buf = io.BytesIO()
-        fig.savefig(buf, format="png", dpi=100, bbox_inches="tight")
-        report._pyplot().close(fig)
-        png = buf.getvalue()
-        first_png = first_png or png
-        parts.append(f"<h2>{html.escape(caption)}</h2>")
-        parts.append("<img src='data:image/png;base64," + base64.b64encode(png).decode() + "'>")
-    parts.append("</body></html>")
-    for name, table in (("results.csv", rows), ("summary.csv", summary), ("irl_runs.csv", runs)):
-        with atomic_path(out / name) as tmp:
-            tmp.write_text(_csv_text(table))
-    with atomic_path(out / "figure.png") as tmp:
-        tmp.write_bytes(first_png)
-    with atomic_path(out / "report.html") as tmp:
-        tmp.write_text("\n".join(parts), encoding="utf-8")
 
 
 def reproduce_swarm_vicsek(out, *, full: bool = False, seed: int = 0, log=print, **settings):

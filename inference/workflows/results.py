@@ -1,0 +1,87 @@
+"""The files every ``reproduce`` experiment writes: CSV tables, ``figure.png``, ``report.html``.
+
+One writer for all experiments, so their outputs look alike and each file appears whole or not
+at all (:func:`behaviorzoo.datasets.io.atomic_path`).
+"""
+
+from __future__ import annotations
+
+import base64
+import csv
+import html
+import io
+from pathlib import Path
+
+from behaviorzoo.datasets.io import atomic_path
+
+from . import report
+
+
+def csv_text(rows: list[dict]) -> str:
+    """``rows`` (dicts with the same keys) as CSV text with a header line."""
+    text = io.StringIO()
+    writer = csv.DictWriter(text, fieldnames=list(rows[0]))
+    writer.writeheader()
+    writer.writerows(rows)
+    return text.getvalue()
+
+
+def html_table(rows: list[dict]) -> str:
+    """An HTML table of ``rows``; floats with three decimals."""
+    head = "".join(f"<th>{html.escape(str(k))}</th>" for k in rows[0])
+    body = "".join(
+        "<tr>"
+        + "".join(
+            f"<td>{v:.3f}</td>" if isinstance(v, float) else f"<td>{html.escape(str(v))}</td>"
+            for v in r.values()
+        )
+        + "</tr>"
+        for r in rows
+    )
+    return f"<table><tr>{head}</tr>{body}</table>"
+
+
+def figure_png(fig) -> bytes:
+    """A matplotlib figure as PNG bytes (the figure is closed)."""
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=100, bbox_inches="tight")
+    report._pyplot().close(fig)
+    return buf.getvalue()
+
+
+def write_results(
+    out: str | Path,
+    *,
+    title: str,
+    full: bool,
+    table: list[dict],
+    csvs: dict[str, list[dict]],
+    sections=(),
+    intro: str = "",
+) -> None:
+    """Write the CSV files ``csvs`` (name -> rows), ``figure.png`` (the first section's
+    figure) and ``report.html`` (title, setting, ``intro``, ``table``, then every
+    ``(caption, figure)`` of ``sections``) into the folder ``out``."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    parts = [
+        f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>",
+        f"<style>{report._CSS}</style></head><body><h1>{html.escape(title)}</h1>",
+        f"<p>{'full' if full else 'quick'} setting. {intro}</p>",
+        html_table(table),
+    ]
+    first_png = None
+    for caption, fig in sections:
+        png = figure_png(fig)
+        first_png = first_png or png
+        parts.append(f"<h2>{html.escape(caption)}</h2>")
+        parts.append("<img src='data:image/png;base64," + base64.b64encode(png).decode() + "'>")
+    parts.append("</body></html>")
+    for name, rows in csvs.items():
+        with atomic_path(out / name) as tmp:
+            tmp.write_text(csv_text(rows))
+    if first_png is not None:
+        with atomic_path(out / "figure.png") as tmp:
+            tmp.write_bytes(first_png)
+    with atomic_path(out / "report.html") as tmp:
+        tmp.write_text("\n".join(parts), encoding="utf-8")
