@@ -1,5 +1,5 @@
 """Declarative NumPyro programs, one module per thesis model family."""
 
-from . import distributions, policy_recognition, subgoal
+from . import distributions, policy_recognition, reward, subgoal, swarm
 
-__all__ = ["distributions", "policy_recognition", "subgoal"]
+__all__ = ["distributions", "policy_recognition", "reward", "subgoal", "swarm"]
