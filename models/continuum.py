@@ -19,6 +19,7 @@ independent draws from the mean-field density is the N → ∞ approximation (ou
 
 from __future__ import annotations
 
+import contextlib
 import math
 
 import jax
@@ -36,9 +37,9 @@ TWO_PI = 2.0 * math.pi
 
 
 class PeriodicGridDensity(dist.Distribution):
-    """``n`` independent angles from each of ``K`` grid densities ``[K, M]``: the density at
+    """``n`` independent angles from each of ``K`` grid densities ``[..., K, M]``: the density at
     ``x`` is the periodic linear interpolation of the cell values between the centres
-    ``x_j = j·2π/M``.  ``event_shape = (K, n)``."""
+    ``x_j = j·2π/M``.  ``batch_shape = density.shape[:-2]``, ``event_shape = (K, n)``."""
 
     arg_constraints = {"density": constraints.positive}
     support = constraints.interval(0.0, TWO_PI)
@@ -47,9 +48,9 @@ class PeriodicGridDensity(dist.Distribution):
     def __init__(self, density, num_points: int, *, validate_args=None):
         self.density = jnp.asarray(density)
         self.num_points = int(num_points)
-        k, _ = self.density.shape
+        *batch, k, _ = self.density.shape
         super().__init__(
-            batch_shape=(), event_shape=(k, self.num_points), validate_args=validate_args
+            batch_shape=tuple(batch), event_shape=(k, self.num_points), validate_args=validate_args
         )
 
     def _left_right(self, value):
@@ -58,8 +59,9 @@ class PeriodicGridDensity(dist.Distribution):
         s = jnp.mod(value, TWO_PI) / h
         j = jnp.clip(jnp.floor(s).astype(jnp.int32), 0, m - 1)
         frac = s - j
-        left = jnp.take_along_axis(self.density, j, -1)
-        right = jnp.take_along_axis(self.density, (j + 1) % m, -1)
+        p = jnp.broadcast_to(self.density, j.shape[:-1] + self.density.shape[-1:])
+        left = jnp.take_along_axis(p, j, -1)
+        right = jnp.take_along_axis(p, (j + 1) % m, -1)
         return left, right, frac
 
     def log_prob(self, value):
@@ -70,11 +72,12 @@ class PeriodicGridDensity(dist.Distribution):
     def sample(self, key, sample_shape=()):
         m = self.density.shape[-1]
         h = TWO_PI / m
-        p = self.density  # [K, M]
+        p = self.density  # [..., K, M]
         mass = 0.5 * (p + jnp.roll(p, -1, -1))  # interval [x_j, x_{j+1}]
         kc, ku = jax.random.split(key)
-        shape = sample_shape + self.event_shape
-        j = jax.random.categorical(kc, jnp.log(jnp.maximum(mass, 1e-300))[:, None, :], shape=shape)
+        shape = sample_shape + self.batch_shape + self.event_shape
+        logits = jnp.log(jnp.maximum(mass, 1e-300))[..., None, :]  # [..., K, 1, M]
+        j = jax.random.categorical(kc, logits, shape=shape)
         a = jnp.take_along_axis(jnp.broadcast_to(p, sample_shape + p.shape), j, -1)
         b = jnp.take_along_axis(
             jnp.broadcast_to(jnp.roll(p, -1, -1), sample_shape + p.shape), j, -1
@@ -109,11 +112,16 @@ def continuum_model(
     diffusion_loc: float = 0.3,
     diffusion_scale: float = 0.75,
     infer_diffusion: bool = True,
+    num_swarms: int | None = None,
 ):
     """Angles observed at ``K`` snapshot times under the mean-field density.
 
     Args:
-      snapshots: ``[K, n]`` observed angles (``None``: draw them, for prior predictive / SBC).
+      snapshots: ``[K, n]`` observed angles (``None``: draw them, for prior predictive / SBC),
+        or ``[B, K, n]`` for ``B`` independent swarms, each with its own parameters (a plate
+        ``swarms``; the posterior factorises over swarms, which makes calibration checks over
+        many data sets one NUTS run).
+      num_swarms: ``B`` when ``snapshots`` is None (default: one swarm, no plate).
       system: a ``circle_system`` (its ``diffusion`` is replaced by the sampled ``D``).
       density0: ``[M]`` the known initial density.
       snapshot_steps: ``K`` increasing step indices (ints, static): snapshot ``k`` is at
@@ -144,25 +152,20 @@ def continuum_model(
         raise ValueError("num_points: needed when snapshots is None, got None")
     if snapshots is not None:
         snapshots = jnp.asarray(snapshots)
-        if snapshots.ndim != 2 or snapshots.shape[0] != len(steps):
+        if snapshots.ndim not in (2, 3) or snapshots.shape[-2] != len(steps):
             raise ValueError(
-                f"snapshots: expected shape [{len(steps)}, n] (one row per snapshot step), "
-                f"got {snapshots.shape}"
+                f"snapshots: expected shape [{len(steps)}, n] or [B, {len(steps)}, n] (one row "
+                f"per snapshot step), got {snapshots.shape}"
             )
-        num_points = snapshots.shape[1]
+        num_points = snapshots.shape[-1]
+        num_swarms = snapshots.shape[0] if snapshots.ndim == 3 else None
     if policy == "linear":
         limit = model_dt(system, max_speed=gain_max, dt_max=math.inf)
-        gain = numpyro.sample("gain", dist.Uniform(0.0, gain_max))
-        pol = dc.LinearPolicy(gain)
     elif policy == "rbf":
         if centers is None:
             raise ValueError("centers: the rbf policy needs its centres [C], got None")
         centers = jnp.asarray(centers, dtype=float)
         limit = model_dt(system, max_speed=u_max, dt_max=math.inf)
-        w = numpyro.sample(
-            "weights", dist.Normal(0.0, weight_scale).expand([centers.shape[0]]).to_event(1)
-        )
-        pol = dc.RBFPolicy(w, centers, jnp.asarray(width), jnp.asarray(u_max))
     else:
         raise ValueError(f"policy: expected 'linear' or 'rbf', got {policy!r}")
     if float(dt) > limit * (1 + 1e-9):
@@ -170,12 +173,35 @@ def continuum_model(
             f"dt: {dt} violates the CFL condition at the prior's largest speed; "
             f"the largest stable dt is {limit:.6g}"
         )
-    if infer_diffusion:
-        d = numpyro.sample("diffusion", dist.LogNormal(math.log(diffusion_loc), diffusion_scale))
-        sys_d = system.replace(diffusion=d)
-    else:
-        sys_d = system
     density0 = jnp.asarray(density0, dtype=float)
-    p_t = ic.propagate(sys_d, pol, density0, num_steps=max(steps), dt=dt)
-    snap = PeriodicGridDensity(p_t[jnp.array(steps)], num_points)
-    numpyro.sample("snapshots", snap, obs=snapshots)
+    plate = (
+        numpyro.plate("swarms", num_swarms) if num_swarms is not None else contextlib.nullcontext()
+    )
+    with plate:
+        if policy == "linear":
+            theta = numpyro.sample("gain", dist.Uniform(0.0, gain_max))
+        else:
+            theta = numpyro.sample(
+                "weights", dist.Normal(0.0, weight_scale).expand([centers.shape[0]]).to_event(1)
+            )
+        if infer_diffusion:
+            d = numpyro.sample(
+                "diffusion", dist.LogNormal(math.log(diffusion_loc), diffusion_scale)
+            )
+        else:
+            d = jnp.broadcast_to(
+                system.diffusion, jnp.shape(theta)[: jnp.ndim(theta) - (policy == "rbf")]
+            )
+
+    def densities(theta, d):
+        if policy == "linear":
+            pol = dc.LinearPolicy(theta)
+        else:
+            pol = dc.RBFPolicy(theta, centers, jnp.asarray(width), jnp.asarray(u_max))
+        p_t = ic.propagate(system.replace(diffusion=d), pol, density0, num_steps=max(steps), dt=dt)
+        return p_t[jnp.array(steps)]  # [K, M]
+
+    p_k = densities(theta, d) if num_swarms is None else jax.vmap(densities)(theta, d)
+    with plate:
+        snap = PeriodicGridDensity(p_k, num_points)
+        numpyro.sample("snapshots", snap, obs=snapshots)

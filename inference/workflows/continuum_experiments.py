@@ -314,12 +314,19 @@ def _summary(rows, key_cols):
 # --------------------------------------------------------------------------- experiments
 
 
-def reproduce_continuum_aggregation(out, *, full=False, seed=0, log=print, **overrides):
+def reproduce_continuum_aggregation(
+    out, *, full=False, seed=0, log=print, methods=None, **overrides
+):
     """ε = π: learn aggregation controllers through the PDE (Adam, OpenES) and from agent
-    simulations at N = 10, 100, 1000; evaluate each in the PDE and with N = 10⁴ agents."""
+    simulations at N = 10, 100, 1000; evaluate each in the PDE and with N = 10⁴ agents.
+    ``methods`` (default: all) names a subset such as ``("pde/gradient", "agents-N10/openes")``;
+    it must include ``"pde/gradient"``."""
     cfg = _settings(full, **overrides)
     task = _Task(cfg, math.pi)
-    rows, learned = _train_and_evaluate(task, _methods(cfg), seed_key(seed), log)
+    methods = list(methods or _methods(cfg))
+    if "pde/gradient" not in methods:
+        raise ValueError(f"methods: expected a list including 'pde/gradient', got {methods}")
+    rows, learned = _train_and_evaluate(task, methods, seed_key(seed), log)
     best = max(rows, key=lambda r: r["return_pde"] if r["method"] == "pde/gradient" else -1)
     w_best = learned["pde/gradient"][best["run"]]
     sections = [

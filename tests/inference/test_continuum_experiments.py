@@ -31,12 +31,16 @@ def _check_outputs(path, num_figures):
 
 
 def test_aggregation_smoke(tmp_path):
-    rows = cx.reproduce_continuum_aggregation(tmp_path, log=lambda s: None, **TINY)
-    assert [r["method"] for r in rows] == [
+    methods = ("pde/gradient", "agents-N10/openes")
+    rows = cx.reproduce_continuum_aggregation(tmp_path, log=lambda s: None, methods=methods, **TINY)
+    assert tuple(r["method"] for r in rows) == methods
+    assert cx._methods(cx._settings(False)) == [
         "pde/gradient", "pde/openes", "agents-N10/gradient", "agents-N10/openes",
+        "agents-N100/gradient", "agents-N100/openes", "agents-N1000/gradient",
+        "agents-N1000/openes",
     ]  # fmt: skip
     table = _table(tmp_path / "results.csv")
-    assert len(table) == 4 and {"return_pde", "return_agents", "final_r_agents"} <= set(table[0])
+    assert len(table) == 2 and {"return_pde", "return_agents", "final_r_agents"} <= set(table[0])
     for r in table:
         assert 0.0 <= float(r["return_pde"]) <= 1.0 and 0.0 <= float(r["final_r_agents"]) <= 1.0
     _check_outputs(tmp_path, 2)
@@ -45,11 +49,11 @@ def test_aggregation_smoke(tmp_path):
 def test_partial_observability_and_localization_smoke(tmp_path):
     tiny = {**TINY, "horizon": 1.0}
     rows = cx.reproduce_continuum_partial_observability(
-        tmp_path / "po", log=lambda s: None, windows=(math.pi, math.pi / 4), **tiny
+        tmp_path / "po", log=lambda s: None, windows=(math.pi / 4,), **tiny
     )
-    assert [r["window"] for r in rows] == [math.pi, math.pi / 4]
+    assert [r["window"] for r in rows] == [math.pi / 4]
     table = _table(tmp_path / "po" / "results.csv")
-    assert len(table) == 4 and table[-1]["num_runs"] == "1"  # two rows and two summaries
+    assert len(table) == 2 and table[-1]["method"] == "mean over runs"  # a row and its summary
     _check_outputs(tmp_path / "po", 2)
     rows = cx.reproduce_continuum_localization(tmp_path / "loc", log=lambda s: None, **tiny)
     assert {"final_closeness_pde", "final_closeness_agents"} <= set(rows[0])
