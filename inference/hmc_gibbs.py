@@ -1,0 +1,275 @@
+"""NUTS for the continuous sites of a collapsed model, the collapsed sweep as its Gibbs block.
+
+:func:`nuts_within_gibbs` builds a ``numpyro.infer.HMCGibbs`` kernel with two blocks:
+
+1. **collapsed Gibbs** (the sites that are discrete, or that the collapsed kernel integrates
+   out): the partition site (labels or ddCRP links), and
+
+   * Part II (subgoal models): the per-table subgoals ``g [T]``;
+   * Part I (Dirichlet-categorical): the latent actions ``a [N]`` and the table policies
+     ``θ [T, A]``.
+
+   Given the current values ``h`` of the continuous sites, the block rebuilds the collapsed
+   state (customer statistics at ``h``, tables from the labels or links, the latent actions)
+   and runs the blocks of :func:`behaviorzoo.inference.samplers.collapsed.step` *except the
+   slice block*: one partition sweep (+ split-merge for exchangeable priors), the latent
+   block, the table draws.  For Part I the table policies are then drawn from their exact
+   conditional ``θ_k | z, a, α ~ Dir(α c + n_k)`` (``n_k``: the table's action counts).
+2. **NUTS** on the remaining sites -- exactly the sites marked ``infer={"hyper": ...}``
+   (``beta``, ``alpha``, a prior's ``concentration`` ...) -- on the model's own joint density
+   with every site of block 1 held fixed.
+
+Why this targets ``p(h, z, g | D)`` (or ``p(h, z, a, θ | D)``): block 1 is the composition
+``K_z(z → z' | h) p(g' | z', h, D)``.  ``K_z`` leaves the *collapsed* conditional
+``p(z | h, D) = Σ_g p(z, g | h, D)`` invariant and ignores the old ``g``, so
+
+    Σ_{z, g} p(z, g | h) K_z(z → z') p(g' | z', h) = p(z' | h) p(g' | z', h) = p(z', g' | h),
+
+i.e. block 1 leaves the joint conditional of the discrete sites invariant, provided the table
+draws are fresh (a stale ``g`` paired with a new ``z`` is not a draw of ``p(g | z', h)``).  The
+same holds for the latent actions (their sweep is collapsed over ``θ``) followed by the exact
+``θ`` draw.  Block 2 is NUTS on ``p(h | z, g, D)``, read from the model's trace.  The two
+blocks alternate (``numpyro.infer.Gibbs``), so the chain targets the joint posterior, whose
+``h``-marginal is the one the slice block of :class:`~.mcmc.CollapsedGibbs` samples.
+
+Only one chain per key (``numpyro.infer.Gibbs`` refuses batched keys): run several chains with
+``chain_method="sequential"`` or ``"parallel"``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpyro.distributions as dist
+from numpyro.infer import NUTS, HMCGibbs
+from numpyro.infer.gibbs import GIBBS_SITES_KWARG, Gibbs
+from numpyro.infer.mcmc import MCMCKernel
+
+from .mcmc import COMPONENT_READERS, DIRICHLET_CATEGORICAL, HYPER, SPLIT_MERGE_MOVES, read_model
+from .samplers import collapsed
+from .samplers import partition as part
+
+__all__ = ["CollapsedBlockState", "collapsed_gibbs_sites", "nuts_within_gibbs"]
+
+
+def collapsed_gibbs_sites(model_trace) -> tuple[str, ...]:
+    """The sites the collapsed block owns, read from a model trace (a ``Gibbs`` selector).
+
+    The partition site (the one named by the collapsed likelihood's ``infer["partition"]``);
+    Part II: the per-table subgoal site (``infer["subgoal"]``); Part I: the latent action site
+    and its Dirichlet ``parent``.  Everything else latent must be a parameter site marked
+    ``infer={"hyper": ...}`` (left to NUTS).
+    """
+    names: list[str] = []
+    for name, site in model_trace.items():
+        if site["type"] != "sample" or site["infer"].get("collapsed") not in COMPONENT_READERS:
+            continue
+        infer = site["infer"]
+        extra = [infer.get("partition"), infer.get("subgoal")]
+        if not site["is_observed"]:
+            extra += [name, infer.get("parent")]
+        names += [n for n in extra if n is not None and n not in names]
+    if not names:
+        raise ValueError(
+            "model: expected a site marked infer={'collapsed': ...} (a collapsed behaviorzoo "
+            f"model); found none among {list(model_trace)}"
+        )
+    rest = [
+        n
+        for n, s in model_trace.items()
+        if s["type"] == "sample" and not s["is_observed"] and n not in names
+    ]
+    not_hyper = [n for n in rest if HYPER not in model_trace[n]["infer"]]
+    if not_hyper:
+        raise ValueError(
+            f"model: NUTS would sample the latent sites {not_hyper}, which the collapsed "
+            "block does not own and which are not parameter sites (infer={'hyper': ...})"
+        )
+    if not rest:
+        raise ValueError(
+            "model: no site for NUTS; give a parameter a prior (e.g. beta=dist.Gamma(2, 1)) "
+            "or use CollapsedGibbs"
+        )
+    return tuple(names)
+
+
+class CollapsedBlockState(NamedTuple):
+    z: dict  # the block's site values (constrained)
+    data: collapsed.CollapsedData  # the problem's arrays (travel in the state, not the kernel)
+    params: dict  # the fixed scalar parameters (sampled ones come from NUTS each step)
+    rng_key: jax.Array
+
+
+def _plain_kwargs(model_kwargs):
+    return {k: v for k, v in (model_kwargs or {}).items() if k != GIBBS_SITES_KWARG}
+
+
+def _no_slice(spec: collapsed.CollapsedSpec) -> collapsed.CollapsedSpec:
+    """The same problem with no sampled parameters: ``collapsed.step`` then runs partition,
+    split-merge, latent and table blocks only (the parameters are NUTS's)."""
+    return dataclasses.replace(spec, hyper_names=(), hyper_priors=())
+
+
+def collapsed_gibbs_update(problem_spec, info, rng_key, data, params, gibbs_sites, hmc_sites):
+    """One collapsed Gibbs update of the discrete sites given the continuous ones.
+
+    Args:
+      problem_spec: the model's :class:`~.samplers.collapsed.CollapsedSpec`.
+      info: ``CollapsedProblem.info`` (site names).
+      data: ``CollapsedData``; ``params``: the fixed scalar parameters.
+      gibbs_sites: current values of the block's sites; ``hmc_sites``: the others (the sampled
+        parameters ``h``, constrained).
+
+    Returns:
+      the new values of ``gibbs_sites`` (same keys), a draw that leaves
+      ``p(gibbs sites | h, D)`` invariant.
+    """
+    spec = _no_slice(problem_spec)
+    comp = spec.component
+    dtype = next(iter(params.values())).dtype if params else jnp.result_type(float)
+    params = dict(params)
+    for name in problem_spec.hyper_names:
+        params[name] = jnp.asarray(hmc_sites[name], dtype)
+    psite = info["partition_site"]
+    value = jnp.asarray(gibbs_sites[psite], jnp.int32)
+    M = spec.num_customers
+    if spec.sweep in (part.SWEEP_LINKS, part.SWEEP_LINKS_LOCAL):
+        labels, links = spec.prior.table_labels(value).astype(jnp.int32), value
+    else:
+        labels, links = value, jnp.arange(M, dtype=jnp.int32)
+    is_part1 = info["component_tag"] == DIRICHLET_CATEGORICAL
+    if is_part1:
+        d = data.component
+        action_site = info["action_site"]
+        latent = jnp.where(d["latent"], gibbs_sites[action_site], d["observed_actions"])
+        latent = latent.astype(jnp.int32)
+    else:
+        latent = comp.init_latent(None, data.component, params)
+    k_build, k_step, k_theta = jax.random.split(rng_key, 3)
+    # The collapsed state at the current h: statistics, tables, evidences (its table draw
+    # is overwritten by the step's own).
+    state = collapsed._finish(spec, k_build, data, params, labels, links, latent)
+    new, _ = collapsed.step(spec, k_step, state)
+    pst = new.partition
+    out = {
+        psite: (
+            pst.links if spec.sweep in (part.SWEEP_LINKS, part.SWEEP_LINKS_LOCAL) else pst.labels
+        ).astype(jnp.int32)
+    }
+    if is_part1:
+        out[action_site] = new.latent.astype(jnp.int32)
+        (parent,) = [n for n in gibbs_sites if n not in (psite, action_site)]
+        conc = params[comp.param_name] * data.component["concentration"]  # [A]
+        theta = dist.Dirichlet(conc + pst.table_stats).sample(k_theta)  # [T, A]
+        out[parent] = theta.astype(jnp.asarray(gibbs_sites[parent]).dtype)
+    else:
+        out[info["subgoal_infer"]["subgoal"]] = new.table_draws.astype(jnp.int32)
+    return out
+
+
+class _CollapsedBlock(MCMCKernel):
+    """The collapsed block of :func:`nuts_within_gibbs` (a ``numpyro.infer.Gibbs`` block).
+
+    It holds the model privately (not as ``.model``: the composite would wrap it) and reads the
+    problem from the model's trace; the arrays travel in :class:`CollapsedBlockState`.
+    """
+
+    sample_field = "z"
+
+    def __init__(self, model, split_merge_moves: int):
+        self._collapsed_model = model
+        self._split_merge_moves = split_merge_moves
+
+    def _problem(self, model_args, model_kwargs, with_data):
+        return read_model(
+            self._collapsed_model,
+            model_args,
+            _plain_kwargs(model_kwargs),
+            with_data=with_data,
+            split_merge_moves=self._split_merge_moves,
+        )
+
+    def init(self, rng_key, num_warmup, init_params, model_args, model_kwargs):
+        problem = self._problem(model_args, model_kwargs, True)
+        given = set((model_kwargs or {}).get(GIBBS_SITES_KWARG, {}))
+        missing = set(problem.spec.hyper_names) - given
+        if missing:
+            raise ValueError(f"model: the parameter sites {sorted(missing)} are not NUTS's")
+        params = {k: v for k, v in problem.params.items() if k not in problem.spec.hyper_names}
+        z = {k: jnp.asarray(v) for k, v in init_params.items()}
+        return CollapsedBlockState(z, problem.data, params, rng_key)
+
+    def sample(self, state, model_args, model_kwargs):
+        problem = self._problem(model_args, model_kwargs, False)
+        key, sub = jax.random.split(state.rng_key)
+        z = collapsed_gibbs_update(
+            problem.spec,
+            problem.info,
+            sub,
+            state.data,
+            state.params,
+            state.z,
+            (model_kwargs or {}).get(GIBBS_SITES_KWARG, {}),
+        )
+        z = {k: v.astype(jnp.asarray(state.z[k]).dtype) for k, v in z.items()}
+        return state._replace(z=z, rng_key=key)
+
+    def refresh(self, state, model_args, model_kwargs):
+        return state  # nothing cached depends on the other block
+
+    def wrap_model(self, wrapper):
+        return self
+
+    def get_constrain_fn(self, model_args, model_kwargs):
+        return lambda z: z
+
+
+class _CollapsedHMCGibbs(HMCGibbs):
+    """``HMCGibbs`` whose Gibbs block is :class:`_CollapsedBlock` (it needs the model's
+    arguments, which a plain ``gibbs_fn`` never sees, and its sites come from the trace)."""
+
+    def __init__(self, inner_kernel, block: _CollapsedBlock):
+        Gibbs.__init__(self, [(block, collapsed_gibbs_sites), (inner_kernel, None)])
+        self.inner_kernel = self._kernels[1]
+        self._gibbs_fn = collapsed_gibbs_update
+        self._gibbs_sites = ()  # resolved from the trace at init: see self.blocks
+
+
+def nuts_within_gibbs(
+    model, *, split_merge_moves: int = SPLIT_MERGE_MOVES, **nuts_kwargs
+) -> HMCGibbs:
+    """NUTS on a collapsed model's parameter sites within its collapsed Gibbs sweep.
+
+    An alternative to the slice block of :class:`~.mcmc.CollapsedGibbs` for the parameters
+    given priors (``beta`` of the subgoal models, ``alpha`` or a prior's ``concentration``
+    for Part I): NUTS moves them on the model's joint density given the discrete sites; the
+    Gibbs block runs the collapsed partition sweep, split-merge (exchangeable priors), latent
+    block and table draws at the current parameter values (see the module docstring for why
+    the pair targets the same posterior).
+
+    Args:
+      model: a collapsed model of the zoo (a site marked ``infer={"collapsed": ...}``) with at
+        least one parameter given a prior.
+      split_merge_moves: split-merge moves per iteration for exchangeable priors (>= 0).
+      **nuts_kwargs: passed to ``numpyro.infer.NUTS`` (e.g. ``target_accept_prob``).
+
+    Returns:
+      a ``numpyro.infer.HMCGibbs`` kernel; one chain per key.
+
+    Example:
+      >>> # from numpyro.infer import MCMC
+      >>> # mcmc = MCMC(nuts_within_gibbs(subgoal.bnirl_model), num_warmup=500,
+      >>> #             num_samples=2000)
+      >>> # mcmc.run(key, demos, mdp=mdp, beta=dist.Gamma(2, 1))
+      >>> # mcmc.get_samples()["beta"]
+    """
+    if isinstance(split_merge_moves, bool) or not isinstance(split_merge_moves, int):
+        raise ValueError(f"split_merge_moves: expected an integer >= 0, got {split_merge_moves!r}")
+    if split_merge_moves < 0:
+        raise ValueError(f"split_merge_moves: expected an integer >= 0, got {split_merge_moves}")
+    if not callable(model):
+        raise ValueError(f"model: expected a model function, got {type(model).__name__}")
+    return _CollapsedHMCGibbs(NUTS(model, **nuts_kwargs), _CollapsedBlock(model, split_merge_moves))

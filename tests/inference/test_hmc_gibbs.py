@@ -1,0 +1,187 @@
+"""NUTS within the collapsed Gibbs sweep (inference/hmc_gibbs.py) against the slice block.
+
+The parameter given a prior (β of BNIRL; α and the CRP concentration of the DPMM policy
+model) is sampled two ways -- NUTS-in-HMCGibbs (one long chain, thinned by its effective
+sample size so that the kept draws are close to independent) and the slice block of ``fit``
+(many independent short chains, one draw each) -- and the two samples are compared by a
+two-sample Kolmogorov-Smirnov test at a declared false-alarm rate (Bonferroni over the
+comparisons of a test).  β is also checked against numerical quadrature of its exact marginal.
+"""
+
+import jax
+import numpy as np
+import numpyro.distributions as dist
+import pytest
+from numpyro.diagnostics import effective_sample_size
+from numpyro.infer import MCMC, HMCGibbs
+from scipy.special import gammaln, logsumexp
+from scipy.stats import gamma as gamma_dist
+from scipy.stats import ks_2samp
+from stats_helpers import chi_square_pvalue, set_partitions
+
+from behaviorzoo.datasets import MDP, Trajectories
+from behaviorzoo.inference import fit
+from behaviorzoo.inference.hmc_gibbs import collapsed_gibbs_sites, nuts_within_gibbs
+from behaviorzoo.inference.mcmc import trace_model
+from behaviorzoo.models import policy_recognition as pr
+from behaviorzoo.models import subgoal as sg
+
+FALSE_ALARM = 1e-3
+GAMMA = 0.8  # discount of the subgoal MDPs
+ETA = 0.8  # CRP concentration of BNIRL
+STEPS = [(0, 0), (1, 1), (2, 1), (1, 0), (0, 0)]  # (s, a) of the observed steps, in order
+
+
+def tiny_subgoal():
+    """Three states, two actions, five observed steps (the subgoal models' test problem)."""
+    rng = np.random.default_rng(5)
+    T = rng.dirichlet(np.ones(3) * 0.6, size=(3, 2))
+    mdp = MDP(transitions=T, coords=np.array([[0.0, 0.0], [1.0, 0.0], [2.0, 0.0]]))
+    demos = Trajectories(
+        states=np.array([[0, 1, 2], [2, 1, 0]]),
+        actions=np.array([[0, 1, 1], [1, 0, 0]]),
+        mask=np.array([[True, True, False], [True, True, True]]),
+    )
+    return mdp, demos
+
+
+def tiny_policy():
+    """Three states, two actions, four latent actions (the policy models' test problem)."""
+    rng = np.random.default_rng(11)
+    T = rng.dirichlet(np.ones(3) * 0.7, size=(3, 2))
+    mdp = MDP(transitions=T, coords=np.array([[0.0, 0.0], [1.0, 0.0], [2.0, 0.0]]))
+    return mdp, Trajectories(states=np.array([[0, 1, 2], [2, 1, 0]]))
+
+
+def thinned(draws):
+    """Every ``ceil(n / ESS)``-th draw of one chain: approximately independent draws."""
+    draws = np.asarray(draws)
+    ess = float(effective_sample_size(draws[None]))
+    return draws[:: max(1, int(np.ceil(len(draws) / ess)))]
+
+
+def nuts_gibbs_draws(model, demos, mdp, *, seed, num_samples, **kwargs):
+    mcmc = MCMC(
+        nuts_within_gibbs(model), num_warmup=300, num_samples=num_samples, progress_bar=False
+    )
+    mcmc.run(jax.random.PRNGKey(seed), demos, mdp=mdp, **kwargs)
+    return {k: np.asarray(v) for k, v in mcmc.get_samples().items()}
+
+
+def slice_draws(model, demos, mdp, *, seed, num_chains, **kwargs):
+    idata = fit(
+        model,
+        demos,
+        mdp=mdp,
+        num_samples=1,
+        num_warmup=40,
+        num_chains=num_chains,
+        chain_method="vectorized",
+        seed=seed,
+        progress_bar=False,
+        **kwargs,
+    )
+    return idata.posterior
+
+
+def numpy_q(T, goal, gamma, iters=2000):
+    S, A, _ = T.shape
+    R = (np.arange(S) == goal).astype(float)
+    V = np.zeros(S)
+    for _ in range(iters):
+        Q = R[:, None] + gamma * T @ V
+        V = Q.max(1)
+    return Q
+
+
+def crp_log_prior(z, eta):
+    sizes = np.bincount(z)
+    return len(sizes) * np.log(eta) + gammaln(eta) - gammaln(eta + len(z)) + gammaln(sizes).sum()
+
+
+def beta_posterior_cdf(mdp, grid):
+    """CDF of p(β | D) on ``grid`` under BNIRL with β ~ Gamma(2, 1): every partition of the
+    five steps enumerated, the table subgoals summed out (plain NumPy)."""
+    qn = []
+    for g in range(3):
+        Q = numpy_q(np.asarray(mdp.transitions), g, GAMMA)
+        lo, hi = Q.min(1, keepdims=True), Q.max(1, keepdims=True)
+        qn.append(np.where(hi - lo > 1e-9, (Q - lo) / np.maximum(hi - lo, 1e-300), 0.0))
+    qn = np.stack([[qn[g][s] for g in range(3)] for s, _ in STEPS])  # [N, G, A]
+    acts = np.array([a for _, a in STEPS])
+    bq = grid[:, None, None, None] * qn[None]
+    ll = np.take_along_axis(bq, acts[None, :, None, None], -1)[..., 0] - logsumexp(bq, -1)
+    terms = []
+    for z in set_partitions(len(STEPS)):
+        oh = np.eye(max(z) + 1)[list(z)]
+        stats = np.einsum("nk,bng->bkg", oh, ll)
+        terms.append(crp_log_prior(np.array(z), ETA) + logsumexp(np.log(1 / 3) + stats, 2).sum(1))
+    log_post = gamma_dist.logpdf(grid, 2.0, scale=1.0) + logsumexp(np.stack(terms), axis=0)
+    w = np.exp(log_post - log_post.max())
+    return np.cumsum(w) / w.sum()
+
+
+def bnirl_beta_pvalues(seed=0):
+    """p-values of β by NUTS-in-Gibbs against the slice block (KS) and quadrature (χ²)."""
+    mdp, demos = tiny_subgoal()
+    kwargs = {"discount": GAMMA, "beta": dist.Gamma(2.0, 1.0), "concentration": ETA}
+    nuts = nuts_gibbs_draws(sg.bnirl_model, demos, mdp, seed=seed, num_samples=3000, **kwargs)
+    beta = thinned(nuts["beta"])
+    ref = slice_draws(sg.bnirl_model, demos, mdp, seed=seed + 4, num_chains=3000, **kwargs)
+    grid = np.linspace(1e-3, 12.0, 1200)
+    edges = np.interp(np.linspace(0, 1, 11)[1:-1], beta_posterior_cdf(mdp, grid), grid)
+    counts = np.bincount(np.searchsorted(edges, beta), minlength=10)
+    return (
+        ks_2samp(beta, ref["beta"].values.ravel()).pvalue,
+        chi_square_pvalue(counts, np.full(10, 0.1)),
+        nuts,
+    )
+
+
+@pytest.mark.slow
+def test_bnirl_beta_by_nuts_in_gibbs_matches_slice_block_and_quadrature():
+    p_slice, p_quad, nuts = bnirl_beta_pvalues()
+    assert p_slice > FALSE_ALARM / 2, p_slice
+    assert p_quad > FALSE_ALARM / 2, p_quad
+    # The model's sites hold consistent values: every subgoal is a candidate index and the
+    # partition labels are slots of the CRP.
+    assert nuts["subgoal"].min() >= 0 and nuts["subgoal"].max() < 3
+    assert nuts["partition"].min() >= 0 and nuts["partition"].max() < len(STEPS)
+
+
+@pytest.mark.slow
+def test_dpmm_alpha_and_concentration_by_nuts_in_gibbs_match_slice_block():
+    """Part I: α (Dirichlet policies) and η (CRP over states) both by NUTS, with the latent
+    actions, the partition (labels + split-merge) and the table policies θ in the Gibbs block."""
+    mdp, demos = tiny_policy()
+    kwargs = {"alpha": dist.Gamma(2.0, 2.0), "concentration": dist.Gamma(2.0, 2.0)}
+    nuts = nuts_gibbs_draws(pr.dpmm_model, demos, mdp, seed=1, num_samples=2000, **kwargs)
+    ref = slice_draws(pr.dpmm_model, demos, mdp, seed=3, num_chains=2000, **kwargs)
+    for name in ("alpha", "concentration"):
+        p = ks_2samp(thinned(nuts[name]), ref[name].values.ravel()).pvalue
+        assert p > FALSE_ALARM / 2, (name, p)
+    # θ rows are probability vectors (drawn from their Dirichlet conditional each sweep).
+    np.testing.assert_allclose(nuts["policy"].sum(-1), 1.0, rtol=1e-5)
+
+
+def test_gibbs_sites_read_from_the_trace():
+    mdp, demos = tiny_subgoal()
+    tr = trace_model(sg.bnirl_model, (demos,), {"mdp": mdp, "beta": dist.Gamma(2.0, 1.0)})
+    assert set(collapsed_gibbs_sites(tr)) == {"partition", "subgoal"}
+    mdp, demos = tiny_policy()
+    tr = trace_model(pr.ddcrp_model, (demos,), {"mdp": mdp, "alpha": dist.Gamma(2.0, 2.0)})
+    assert set(collapsed_gibbs_sites(tr)) == {"links", "actions", "policy"}
+    assert isinstance(nuts_within_gibbs(pr.ddcrp_model), HMCGibbs)
+
+
+def test_bad_input():
+    mdp, demos = tiny_subgoal()
+    tr = trace_model(sg.bnirl_model, (demos,), {"mdp": mdp})  # β fixed: nothing for NUTS
+    with pytest.raises(ValueError, match="no site for NUTS"):
+        collapsed_gibbs_sites(tr)
+    with pytest.raises(ValueError, match="split_merge_moves"):
+        nuts_within_gibbs(sg.bnirl_model, split_merge_moves=-1)
+    with pytest.raises(ValueError, match="split_merge_moves"):
+        nuts_within_gibbs(sg.bnirl_model, split_merge_moves=True)
+    with pytest.raises(ValueError, match="model"):
+        nuts_within_gibbs("bnirl")
