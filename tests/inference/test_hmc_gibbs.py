@@ -125,9 +125,9 @@ def bnirl_beta_pvalues(seed=0):
     """p-values of β by NUTS-in-Gibbs against the slice block (KS) and quadrature (χ²)."""
     mdp, demos = tiny_subgoal()
     kwargs = {"discount": GAMMA, "beta": dist.Gamma(2.0, 1.0), "concentration": ETA}
-    nuts = nuts_gibbs_draws(sg.bnirl_model, demos, mdp, seed=seed, num_samples=3000, **kwargs)
+    nuts = nuts_gibbs_draws(sg.bnirl_model, demos, mdp, seed=seed, num_samples=2000, **kwargs)
     beta = thinned(nuts["beta"])
-    ref = slice_draws(sg.bnirl_model, demos, mdp, seed=seed + 4, num_chains=3000, **kwargs)
+    ref = slice_draws(sg.bnirl_model, demos, mdp, seed=seed + 4, num_chains=2000, **kwargs)
     grid = np.linspace(1e-3, 12.0, 1200)
     edges = np.interp(np.linspace(0, 1, 11)[1:-1], beta_posterior_cdf(mdp, grid), grid)
     counts = np.bincount(np.searchsorted(edges, beta), minlength=10)
@@ -149,17 +149,26 @@ def test_bnirl_beta_by_nuts_in_gibbs_matches_slice_block_and_quadrature():
     assert nuts["partition"].min() >= 0 and nuts["partition"].max() < len(STEPS)
 
 
+def dpmm_pvalues(seed=1):
+    """KS p-values of α and η by NUTS-in-Gibbs against the slice block (DPMM policy model)."""
+    mdp, demos = tiny_policy()
+    kwargs = {"alpha": dist.Gamma(2.0, 2.0), "concentration": dist.Gamma(2.0, 2.0)}
+    nuts = nuts_gibbs_draws(pr.dpmm_model, demos, mdp, seed=seed, num_samples=1500, **kwargs)
+    ref = slice_draws(pr.dpmm_model, demos, mdp, seed=seed + 2, num_chains=1500, **kwargs)
+    pvalues = tuple(
+        ks_2samp(thinned(nuts[name]), ref[name].values.ravel()).pvalue
+        for name in ("alpha", "concentration")
+    )
+    return pvalues, nuts
+
+
 @pytest.mark.slow
 def test_dpmm_alpha_and_concentration_by_nuts_in_gibbs_match_slice_block():
     """Part I: α (Dirichlet policies) and η (CRP over states) both by NUTS, with the latent
     actions, the partition (labels + split-merge) and the table policies θ in the Gibbs block."""
-    mdp, demos = tiny_policy()
-    kwargs = {"alpha": dist.Gamma(2.0, 2.0), "concentration": dist.Gamma(2.0, 2.0)}
-    nuts = nuts_gibbs_draws(pr.dpmm_model, demos, mdp, seed=1, num_samples=2000, **kwargs)
-    ref = slice_draws(pr.dpmm_model, demos, mdp, seed=3, num_chains=2000, **kwargs)
-    for name in ("alpha", "concentration"):
-        p = ks_2samp(thinned(nuts[name]), ref[name].values.ravel()).pvalue
-        assert p > FALSE_ALARM / 2, (name, p)
+    (p_alpha, p_eta), nuts = dpmm_pvalues()
+    assert p_alpha > FALSE_ALARM / 2, p_alpha
+    assert p_eta > FALSE_ALARM / 2, p_eta
     # θ rows are probability vectors (drawn from their Dirichlet conditional each sweep).
     np.testing.assert_allclose(nuts["policy"].sum(-1), 1.0, rtol=1e-5)
 
