@@ -26,11 +26,14 @@ import importlib.util
 _LAZY = {
     # algorithms
     "planning": ".planning",
+    "continuum": ".continuum",
+    "swarm": ".swarm",
     "partition": ".samplers.partition",
     "gibbs": ".samplers.actions",
     # numpyro glue
     "CollapsedActionGibbs": ".mcmc:CollapsedActionGibbs",
     "kernel_for": ".mcmc:kernel_for",
+    "nuts_within_gibbs": ".hmc_gibbs:nuts_within_gibbs",
     "SubgoalGibbs": ".mcmc:SubgoalGibbs",
     "fit": ".runner:fit",
     "predictive_policy": ".runner:predictive_policy",
