@@ -3,7 +3,8 @@
 * datasets    -- ``behaviorzoo.datasets``: environments and data; may use the planning
   algorithms to build experts.
 * algorithms  -- ``inference/planning.py``, ``decay.py``, ``baselines.py``, ``metrics.py``,
-  ``swarm.py``, ``continuum.py`` and ``inference/samplers/``: jax/numpy/scipy/optax and the standard library only.
+  ``swarm.py``, ``continuum.py`` and ``inference/samplers/``: jax/numpy/scipy/optax and the
+  standard library only.
 * glue        -- every other module directly in ``inference/`` (the numpyro glue, diagnostics,
   the package ``__init__``): never imports ``models`` or the workflows.
 * models      -- ``behaviorzoo.models``: the stories and the priors; may use datasets, numpyro

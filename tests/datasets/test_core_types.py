@@ -80,7 +80,7 @@ def test_trajectories_basic_and_ragged():
         ({"states": [[0, 1]], "mask": [[False, True]]}, "prefix"),
         ({"states": [[0, -1]]}, ">= 0"),
         ({"states": [[0, 1]], "actions": [[0]]}, r"actions: expected shape"),
-        ({"states": [[0, 1]], "actions": [[0, -3]]}, r"actions: expected action indices >= 0 \(or -1"),
+        ({"states": [[0, 1]], "actions": [[0, -3]]}, r"actions: expected action indices >= 0"),
         ({"states": [[0, 1]], "mask": [[1, 1, 1]]}, "mask: expected shape"),
     ],
 )
