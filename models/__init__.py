@@ -1,5 +1,12 @@
 """Declarative NumPyro programs, one module per thesis model family."""
 
-from . import distributions, policy_recognition, reward, subgoal, swarm
+from . import continuum, distributions, policy_recognition, reward, subgoal, swarm
 
-__all__ = ["distributions", "policy_recognition", "reward", "subgoal", "swarm"]
+__all__ = [
+    "continuum",
+    "distributions",
+    "policy_recognition",
+    "reward",
+    "subgoal",
+    "swarm",
+]

@@ -250,7 +250,8 @@ def build_parser() -> argparse.ArgumentParser:
         "experiment",
         help="circular-grid, circular-continuous (Part I); subgoal-gridworld, subgoal-loop, "
         "subgoal-random-mdp, subgoal-random-mdp-local, subgoal-active, subgoal-robot (Part II); "
-        "swarm-vicsek, swarm-ising (Part III)",
+        "swarm-vicsek, swarm-ising (Part III); continuum-aggregation, "
+        "continuum-partial-observability, continuum-localization (Part IV)",
     )
     e.add_argument("--out", required=True)
     e.add_argument("--full", action="store_true", help="the thesis' full sizes (slow)")

@@ -283,7 +283,9 @@ EXPERIMENTS = {
 }
 
 from .subgoal_experiments import EXPERIMENTS as _SUBGOAL_EXPERIMENTS  # noqa: E402
+from .continuum_experiments import EXPERIMENTS as _CONTINUUM_EXPERIMENTS  # noqa: E402
 from .swarm_experiments import EXPERIMENTS as _SWARM_EXPERIMENTS  # noqa: E402
 
 EXPERIMENTS.update(_SUBGOAL_EXPERIMENTS)
 EXPERIMENTS.update(_SWARM_EXPERIMENTS)
+EXPERIMENTS.update(_CONTINUUM_EXPERIMENTS)
