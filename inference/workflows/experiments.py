@@ -282,8 +282,8 @@ EXPERIMENTS = {
     "circular-continuous": reproduce_circular_continuous,
 }
 
-from .subgoal_experiments import EXPERIMENTS as _SUBGOAL_EXPERIMENTS  # noqa: E402
 from .continuum_experiments import EXPERIMENTS as _CONTINUUM_EXPERIMENTS  # noqa: E402
+from .subgoal_experiments import EXPERIMENTS as _SUBGOAL_EXPERIMENTS  # noqa: E402
 from .swarm_experiments import EXPERIMENTS as _SWARM_EXPERIMENTS  # noqa: E402
 
 EXPERIMENTS.update(_SUBGOAL_EXPERIMENTS)
