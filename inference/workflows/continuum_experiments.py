@@ -15,10 +15,6 @@ PDE, OpenES, pathwise gradients of agent simulations), ``D``, the RBF layout, ``
 
 from __future__ import annotations
 
-import base64
-import csv
-import html
-import io
 import math
 import time
 from pathlib import Path
@@ -28,11 +24,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from behaviorzoo.datasets import continuum as dc
-from behaviorzoo.datasets.io import atomic_path
 from behaviorzoo.inference import continuum as ic
 from behaviorzoo.inference.keys import seed_key
 
 from . import report
+from .results import write_results
 
 #: Defaults (ours): noise, controller bound, RBF layout, start r_G(0).
 DIFFUSION = 0.1
@@ -204,47 +200,10 @@ def _train_and_evaluate(task, methods, key, log, extra=None):
 
 def _write(out: Path, title: str, full: bool, rows, sections, intro=""):
     """``results.csv``, ``figure.png`` (the first figure) and ``report.html``, each atomic."""
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    fields = list(dict.fromkeys(k for r in rows for k in r))
-    text = io.StringIO()
-    w = csv.DictWriter(text, fieldnames=fields, restval="")
-    w.writeheader()
-    w.writerows(rows)
-    head = "".join(f"<th>{html.escape(k)}</th>" for k in fields)
-    body = "".join(
-        "<tr>"
-        + "".join(
-            f"<td>{r[k]:.3f}</td>" if isinstance(r.get(k), float)
-            else f"<td>{html.escape(str(r.get(k, '')))}</td>"
-            for k in fields
-        )
-        + "</tr>"
-        for r in rows
-    )  # fmt: skip
-    parts = [
-        f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>",
-        f"<style>{report._CSS}</style></head><body><h1>{html.escape(title)}</h1>",
-        f"<p>{'full' if full else 'quick'} setting. {intro}</p>",
-        f"<table><tr>{head}</tr>{body}</table>",
-    ]
-    first_png = None
-    for caption, fig in sections:
-        buf = io.BytesIO()
-        fig.savefig(buf, format="png", dpi=100, bbox_inches="tight")
-        report._pyplot().close(fig)
-        png = buf.getvalue()
-        first_png = first_png or png
-        parts.append(f"<h2>{html.escape(caption)}</h2>")
-        parts.append("<img src='data:image/png;base64," + base64.b64encode(png).decode() + "'>")
-    parts.append("</body></html>")
-    with atomic_path(out / "results.csv") as tmp:
-        tmp.write_text(text.getvalue())
-    if first_png is not None:
-        with atomic_path(out / "figure.png") as tmp:
-            tmp.write_bytes(first_png)
-    with atomic_path(out / "report.html") as tmp:
-        tmp.write_text("\n".join(parts), encoding="utf-8")
+    csvs = {"results.csv": rows}
+    write_results(
+        out, title=title, full=full, table=rows, csvs=csvs, sections=sections, intro=intro
+    )
 
 
 def _controller_figure(task, learned):

@@ -17,10 +17,15 @@ from behaviorzoo.datasets.io import atomic_path
 from . import report
 
 
+def _fields(rows: list[dict]) -> list[str]:
+    """Every key of ``rows``, in order of first appearance (rows may lack some)."""
+    return list(dict.fromkeys(k for r in rows for k in r))
+
+
 def csv_text(rows: list[dict]) -> str:
-    """``rows`` (dicts with the same keys) as CSV text with a header line."""
+    """``rows`` as CSV text with a header line; a key a row lacks is an empty cell."""
     text = io.StringIO()
-    writer = csv.DictWriter(text, fieldnames=list(rows[0]))
+    writer = csv.DictWriter(text, fieldnames=_fields(rows), restval="")
     writer.writeheader()
     writer.writerows(rows)
     return text.getvalue()
@@ -28,16 +33,13 @@ def csv_text(rows: list[dict]) -> str:
 
 def html_table(rows: list[dict]) -> str:
     """An HTML table of ``rows``; floats with three decimals."""
-    head = "".join(f"<th>{html.escape(str(k))}</th>" for k in rows[0])
-    body = "".join(
-        "<tr>"
-        + "".join(
-            f"<td>{v:.3f}</td>" if isinstance(v, float) else f"<td>{html.escape(str(v))}</td>"
-            for v in r.values()
-        )
-        + "</tr>"
-        for r in rows
-    )
+    fields = _fields(rows)
+    head = "".join(f"<th>{html.escape(str(k))}</th>" for k in fields)
+
+    def cell(v):
+        return f"<td>{v:.3f}</td>" if isinstance(v, float) else f"<td>{html.escape(str(v))}</td>"
+
+    body = "".join("<tr>" + "".join(cell(r.get(k, "")) for k in fields) + "</tr>" for r in rows)
     return f"<table><tr>{head}</tr>{body}</table>"
 
 
