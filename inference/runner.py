@@ -146,13 +146,7 @@ def fit(
         coords = np.zeros((num_customers, flat.shape[1]), flat.dtype)
         coords[cust[counted]] = flat[counted]
         constant["customer_coords"] = coords
-    mdp = model_kwargs.get("mdp")
-    if isinstance(mdp, MDP):
-        constant["num_states"] = np.asarray(mdp.num_states)
-        constant["num_actions"] = np.asarray(mdp.num_actions)
-        if mdp.coords is not None:
-            constant["coords"] = np.asarray(mdp.coords)
-            constant["action_displacement"] = np.asarray(mdp.action_displacement())
+    _add_mdp_constants(constant, model_kwargs.get("mdp"))
     attrs = {
         "model": getattr(model, "__name__", str(model)),
         "kernel": type(kernel).__name__,
@@ -227,13 +221,7 @@ def _gradient_fit_data(
         policy, reward, num_used = _model_outputs(model, args, model_kwargs, posterior)
         predictive = {"policy": policy.mean(0), "policy_sd": policy.std(0)}
         reward_stats = {"reward_mean": reward.mean(0), "reward_sd": reward.std(0)}
-    mdp = model_kwargs.get("mdp")
-    if isinstance(mdp, MDP):
-        constant["num_states"] = np.asarray(mdp.num_states)
-        constant["num_actions"] = np.asarray(mdp.num_actions)
-        if mdp.coords is not None:
-            constant["coords"] = np.asarray(mdp.coords)
-            constant["action_displacement"] = np.asarray(mdp.action_displacement())
+    _add_mdp_constants(constant, model_kwargs.get("mdp"))
     attrs = {
         "model": getattr(model, "__name__", str(model)),
         "kernel": type(kernel).__name__,
@@ -262,6 +250,16 @@ def _gradient_fit_data(
         dims = ("state",) if value.ndim == 1 else ("state", "action")
         idata.predictive[name] = (dims, value)
     return idata
+
+
+def _add_mdp_constants(constant: dict, mdp) -> None:
+    """Sizes, coordinates and action displacements of a finite MDP, for predictions/plots."""
+    if isinstance(mdp, MDP):
+        constant["num_states"] = np.asarray(mdp.num_states)
+        constant["num_actions"] = np.asarray(mdp.num_actions)
+        if mdp.coords is not None:
+            constant["coords"] = np.asarray(mdp.coords)
+            constant["action_displacement"] = np.asarray(mdp.action_displacement())
 
 
 def _plain(x):
