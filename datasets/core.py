@@ -467,27 +467,50 @@ class Trajectories(_Validated):
             )
         return np.stack([n[~possible], t[~possible]], axis=1).astype(np.int64)
 
-    def check_transitions(self, mdp: MDP, *, argument: str = "demos", warn: bool = False):
-        """Raise (or, with ``warn=True``, warn with :class:`ImpossibleTransitionWarning`) if a
-        step of these trajectories is impossible under ``mdp``; see :meth:`impossible_steps`.
+    def check_transitions(
+        self, mdp: MDP, *, argument: str = "demos", scored: str = "all", warn: bool = False
+    ):
+        """Raise if a step of these trajectories is impossible under ``mdp`` (see
+        :meth:`impossible_steps`) and the model scores that move; warn with
+        :class:`ImpossibleTransitionWarning` where it does not.
 
-        A model that scores the transitions would give such data probability zero, so its
-        posterior would be ``-inf`` everywhere and its sampler could not move.
+        Args:
+          scored: which moves the model scores -- ``"all"`` (Part I's policy models),
+            ``"state-only"`` (only steps whose action is missing, e.g. a Boltzmann expert
+            that scores observed actions by ``π(a|s)`` alone) or ``"none"`` (subgoal models).
+          warn: warn instead of raising even for scored moves.
+
+        A scored impossible move has probability zero, so the posterior would be ``-inf``
+        everywhere and a sampler could not move; an unscored one leaves the posterior defined
+        but means the data disagree with the MDP the model plans in.
         """
+        if scored not in ("all", "state-only", "none"):
+            raise ValueError(f"scored: expected 'all', 'state-only' or 'none', got {scored!r}")
         arrays = (mdp.successors, mdp.probs) if mdp.is_sparse else (mdp.transitions,)
         if self.is_continuous or not all(_is_concrete(x) for x in (self.states, *arrays)):
             return
         bad = self.impossible_steps(mdp)
         if bad.size == 0:
             return
-        n, t = (int(v) for v in bad[0])
+        actions = (
+            np.full(len(bad), MISSING_ACTION)
+            if self.actions is None
+            else np.asarray(self.actions)[bad[:, 0], bad[:, 1]]
+        )
+        fatal = {"all": np.ones(len(bad), bool), "none": np.zeros(len(bad), bool)}.get(
+            scored, actions == MISSING_ACTION
+        )
+        if warn:
+            fatal[:] = False
+        group = bad[fatal] if fatal.any() else bad
+        n, t = (int(v) for v in group[0])
         s, s_next = int(self.states[n, t]), int(self.states[n, t + 1])
         a = MISSING_ACTION if self.actions is None else int(self.actions[n, t])
         if a == MISSING_ACTION:
             what = f"no action can produce it (T({s_next} | {s}, a) = 0 for every action a)"
         else:
             what = f"the observed action {a} cannot produce it (T({s_next} | {s}, {a}) = 0)"
-        more = f"; {len(bad)} such steps in all" if len(bad) > 1 else ""
+        more = f"; {len(group)} such steps in all" if len(group) > 1 else ""
         where = (
             f"{argument}: trajectory {n} moves from state {s} at t = {t} to state {s_next} at "
             f"t = {t + 1}, but {what}{more}"
@@ -496,19 +519,18 @@ class Trajectories(_Validated):
             "Fix the data (drop the step or split the trajectory there) or give the MDP a "
             "noise/slip model that allows the move"
         )
-        if warn:
-            import warnings
-
-            warnings.warn(
-                f"{where}. This model does not score moves, so the fit goes on, but the data "
-                f"disagree with the MDP its plans are made in. {fix}",
-                ImpossibleTransitionWarning,
-                stacklevel=3,
+        if fatal.any():
+            raise ValueError(
+                f"{where}; the model would give these data probability 0 (a posterior of -inf "
+                f"everywhere). {fix}"
             )
-            return
-        raise ValueError(
-            f"{where}; the model would give these data probability 0 (a posterior of -inf "
-            f"everywhere). {fix}"
+        import warnings
+
+        warnings.warn(
+            f"{where}. This model does not score such moves, so the fit goes on, but the data "
+            f"disagree with the MDP its plans are made in. {fix}",
+            ImpossibleTransitionWarning,
+            stacklevel=3,
         )
 
     def __repr__(self) -> str:

@@ -147,29 +147,9 @@ def _check_demos(demos, mdp) -> None:
     demos.validate_for(mdp)
     if any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves((demos, mdp))):
         return
-    # State-only steps need a transition that some action makes possible (NumPy: this runs
-    # while NumPyro traces the model, where JAX operations would be traced too).
-    mask = np.asarray(demos.mask, bool)
-    states = np.asarray(demos.states)
-    actions = None if demos.actions is None else np.asarray(demos.actions)
-    unobserved = mask if actions is None else mask & (actions == MISSING_ACTION)
-    n, t = np.nonzero(unobserved[:, :-1] & mask[:, 1:])
-    if n.size == 0:
-        return
-    s, s_next = states[n, t], states[n, t + 1]
-    if mdp.is_sparse:
-        succ, probs = np.asarray(mdp.successors)[s], np.asarray(mdp.probs)[s]
-        p = np.sum(np.where(succ == s_next[:, None, None], probs, 0.0), axis=-1)
-    else:
-        p = np.asarray(mdp.transitions)[s, :, s_next]
-    impossible = ~np.any(p > 0, axis=1)
-    if impossible.any():
-        i = int(np.flatnonzero(impossible)[0])
-        raise ValueError(
-            f"demos: {int(impossible.sum())} state-only step(s) move between states that no "
-            f"action connects, the first at trajectory {n[i]}, t = {t[i]}, from state {s[i]} "
-            f"to {s_next[i]}"
-        )
+    # The moves of state-only steps are scored (Σ_a π(a|s) T(s'|s, a)): an impossible one is an
+    # error; a move that contradicts an observed action is not scored (only π(a|s) is): a warning.
+    demos.check_transitions(mdp, scored="state-only")
 
 
 class _Steps(NamedTuple):

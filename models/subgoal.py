@@ -81,7 +81,7 @@ def observed_steps(demos: Trajectories, mdp: MDP) -> ObservedSteps:
     demos.validate_for(mdp)
     # The subgoal likelihood scores actions, never moves: a move the MDP cannot make leaves
     # the posterior defined, so it is a warning (the user may know the MDP is approximate).
-    demos.check_transitions(mdp, warn=True)
+    demos.check_transitions(mdp, scored="none")
     if demos.actions is None:
         raise ValueError(
             "demos: subgoal models need state-action demonstrations, got states only "

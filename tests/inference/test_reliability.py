@@ -158,7 +158,7 @@ def test_observed_action_contradicting_its_move_is_an_error():
 
 def test_subgoal_models_warn_about_impossible_moves():
     demos = Trajectories(states=[[0, 3, 2]], actions=[[0, 1, 1]])
-    with pytest.warns(ImpossibleTransitionWarning, match="does not score moves"):
+    with pytest.warns(ImpossibleTransitionWarning, match="does not score such moves"):
         trace(sg.bnirl_model, demos, mdp=chain_mdp())
     with warnings.catch_warnings():  # and the user can silence it
         warnings.simplefilter("error")

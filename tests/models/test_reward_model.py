@@ -13,7 +13,13 @@ from numpyro.infer.util import log_density
 from scipy.stats import norm
 from stats_helpers import chi_square_pvalue
 
-from behaviorzoo.datasets import MDP, MISSING_ACTION, Trajectories, gridworld
+from behaviorzoo.datasets import (
+    MDP,
+    MISSING_ACTION,
+    ImpossibleTransitionWarning,
+    Trajectories,
+    gridworld,
+)
 from behaviorzoo.models.reward import boltzmann_irl_model, one_hot_state_features
 
 FALSE_ALARM = 1e-3
@@ -285,8 +291,15 @@ def test_impossible_state_only_step_is_reported():
     T = np.zeros((3, 1, 3))
     T[0, 0, 1] = T[1, 0, 2] = T[2, 0, 0] = 1.0
     demos = Trajectories(states=[[0, 2]])
-    with pytest.raises(ValueError, match="demos: 1 state-only step"):
+    with pytest.raises(ValueError, match="trajectory 0 moves from state 0 at t = 0 to state 2"):
         handlers.seed(boltzmann_irl_model, rng_seed=0)(demos, mdp=MDP(transitions=T))
+    # With the action observed the move is not scored (only π(a|s) is): a warning.
+    T2 = np.zeros((3, 2, 3))
+    T2[:, 0] = T[:, 0]
+    T2[:, 1, 0] = 1.0
+    observed = Trajectories(states=[[0, 2]], actions=[[1, -1]])
+    with pytest.warns(ImpossibleTransitionWarning, match="does not score such moves"):
+        handlers.seed(boltzmann_irl_model, rng_seed=0)(observed, mdp=MDP(transitions=T2))
 
 
 # -- simulation-based calibration -----------------------------------------------------------
