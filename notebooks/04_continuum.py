@@ -379,6 +379,7 @@ if not INFER_D:  # D known: the intervals of K per swarm
     axes[1].errorbar(mid, np.arange(NUM_SWARMS), xerr=[mid - k_lo, k_hi - mid], fmt="o",
                      capsize=3)  # fmt: skip
     axes[1].axvline(K_TRUE, color="k", ls="--", label="planted K")
+    axes[1].set_yticks(range(NUM_SWARMS))
 axes[0].axvline(K_TRUE, color="k", ls="--", label="planted K")
 axes[0].axhline(1 / 3, color="grey", ls=":", label="prior")
 axes[0].set(xlabel="gain K", ylabel="posterior density")
