@@ -435,7 +435,7 @@ def geweke_subgoal(name, sweep_fn=partition.step, *, n=6000, rounds=12):
         def body(carry, key):
             labels, links, goals, _ = carry
             k_a, k_s, k_d = jax.random.split(key, 3)
-            actions = SubgoalPolicyLike(lik, goals[labels[cust]]).sample(k_a)
+            actions = SubgoalPolicyLike(lik, goals[labels[cust]]).sample(k_a).astype(jnp.int32)
             stats_ = jax.ops.segment_sum(lik.goal_log_prob(actions), cust, M)
             pst = partition.init(labels, links, stats_, T, ev)
             pst, _ = sweep_fn(kind, k_s, pst, stats_, ev, **inputs)
