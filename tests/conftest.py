@@ -23,4 +23,3 @@ def _free_compiled_programs():
     process, and the executables of earlier modules are never needed again."""
     yield
     jax.clear_caches()
-
