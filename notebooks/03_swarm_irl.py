@@ -57,7 +57,6 @@
 # %%
 import base64
 import html
-import io
 import os
 import time
 from pathlib import Path
@@ -72,6 +71,7 @@ from behaviorzoo.datasets import swarm as sw
 from behaviorzoo.datasets.io import atomic_path
 from behaviorzoo.inference import swarm as irl
 from behaviorzoo.inference.workflows import swarm_experiments as sx
+from behaviorzoo.inference.workflows.results import figure_png
 from behaviorzoo.models import swarm as sm
 
 TOY = os.environ.get("BEHAVIORZOO_TOY") == "1"
@@ -298,10 +298,7 @@ figures["snapshots from one start: expert vs IRL (swarm estimator)"] = sx._snaps
 
 
 def png(fig):
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=90, bbox_inches="tight")
-    plt.close(fig)
-    return base64.b64encode(buf.getvalue()).decode("ascii")
+    return base64.b64encode(figure_png(fig)).decode("ascii")
 
 
 rows = "".join(

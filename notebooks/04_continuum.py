@@ -44,7 +44,6 @@
 # %%
 import base64
 import html
-import io
 import math
 import os
 import time
@@ -65,6 +64,7 @@ from behaviorzoo.datasets import continuum as dc  # noqa: E402
 from behaviorzoo.datasets.io import atomic_path  # noqa: E402
 from behaviorzoo.inference import continuum as ic  # noqa: E402
 from behaviorzoo.inference.workflows import continuum_experiments as cx  # noqa: E402
+from behaviorzoo.inference.workflows.results import figure_png
 from behaviorzoo.models import continuum as mc  # noqa: E402
 
 TOY = os.environ.get("BEHAVIORZOO_TOY") == "1"
@@ -425,10 +425,7 @@ figures["Behavioural inference: posteriors of K and D against the planted values
 
 
 def png(fig):
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=80, bbox_inches="tight")
-    plt.close(fig)
-    return base64.b64encode(buf.getvalue()).decode("ascii")
+    return base64.b64encode(figure_png(fig)).decode("ascii")
 
 
 rows = "".join(
