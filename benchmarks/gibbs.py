@@ -11,7 +11,11 @@ Printed, all measured in this one run:
 * effective samples per second of the log joint: our collapsed partition+action kernel
   against numpyro's ``DiscreteHMCGibbs`` (NUTS on the continuous sites, Gibbs on the
   discrete ones) on the finite-K clustering model, written as the uncollapsed NumPyro program
-  a user would write for it.
+  a user would write for it;
+* compile once: two fits of the demo model on different data of the same shapes, wall time
+  and XLA compile time of each;
+* the demo's mixing: bulk/tail ESS, R-hat and ESS/s of the log joint with one latent-action
+  sweep per iteration and with the kernel's default (``components.LATENT_SWEEPS``).
 """
 
 from __future__ import annotations
@@ -51,7 +55,9 @@ def random_stats(M, seed=0):
 
 def jax_sweeper(prior, stats, num_sweeps):
     """The fitting kernel's partition sweep for ``prior`` (its own choice of sweep)."""
-    ev = partition.dirichlet_multinomial_evidence(jnp.full(A, ALPHA))
+    # As in the fitting kernel: log-gamma values read from a table (a table's total count is
+    # at most every customer's three actions).
+    ev = partition.dirichlet_multinomial_evidence(jnp.full(A, ALPHA), 3 * stats.shape[0])
     kind, inputs = prior.sampler_sweep(), partition.sweep_inputs(prior)
 
     @jax.jit
@@ -231,6 +237,82 @@ def bench_vs_discrete_hmc_gibbs(num_samples):
     )
 
 
+# -- the demo's mixing: latent-action sweeps per iteration ---------------------------------------
+def bench_demo_mixing(num_samples):
+    """ESS/s of the log joint on the demo problem (ddCRP, circular grid), with one latent-action
+    sweep per iteration (the kernel before this change) and with the default; same seed."""
+    import arviz as az
+
+    from behaviorzoo.datasets import load_dataset
+    from behaviorzoo.inference import fit
+    from behaviorzoo.inference.samplers.components import LATENT_SWEEPS
+
+    ds = load_dataset("circular-grid")
+    print(f"\n[demo mixing: ddCRP on circular-grid, 2 chains x {num_samples} draws, 200 warm-up]")
+    for sweeps in (1, LATENT_SWEEPS):
+        from behaviorzoo.inference import mcmc
+
+        defaults = mcmc.CollapsedGibbs.__init__.__kwdefaults__
+        old = defaults["latent_sweeps"]
+        defaults["latent_sweeps"] = sweeps
+        try:
+            fit(
+                pr_ddcrp(), ds.demos, mdp=ds.mdp, num_samples=200, num_warmup=20, progress_bar=False
+            )  # compile (the timed fit below reads the compiled sampler)
+            t0 = time.perf_counter()
+            idata = fit(
+                pr_ddcrp(),
+                ds.demos,
+                mdp=ds.mdp,
+                num_samples=num_samples,
+                num_warmup=200,
+                progress_bar=False,
+                seed=0,
+            )
+            wall = time.perf_counter() - t0
+        finally:
+            defaults["latent_sweeps"] = old
+        lj = idata.sample_stats["log_joint"].values
+        ess = float(az.ess(lj))
+        print(
+            f"  latent sweeps {sweeps:2d}: {wall:6.1f} s, log joint R-hat "
+            f"{float(az.rhat(lj)):.4f}, bulk ESS {ess:6.0f}, tail ESS "
+            f"{float(az.ess(lj, method='tail')):6.0f}, ESS/s {ess / wall:6.1f}"
+        )
+
+
+def pr_ddcrp():
+    return policy_recognition.ddcrp_model
+
+
+# -- compile once: a second fit of the same shapes ------------------------------------------------
+def bench_compile_once():
+    from jax import monitoring
+
+    from behaviorzoo.datasets import load_dataset
+    from behaviorzoo.datasets.core import Trajectories
+    from behaviorzoo.inference import fit
+
+    compile_s = []
+    monitoring.register_event_duration_secs_listener(
+        lambda name, dur, **kw: compile_s.append(dur) if "backend_compile" in name else None
+    )
+    ds = load_dataset("circular-grid")
+    perm = np.random.default_rng(1).permutation(ds.demos.num_trajectories)
+    other = Trajectories(
+        states=np.asarray(ds.demos.states)[perm], mask=np.asarray(ds.demos.mask)[perm]
+    )
+    print("\n[compile once: two fits of the demo model, other data of the same shapes]")
+    for k, demos in enumerate((ds.demos, other)):
+        compile_s.clear()
+        t0 = time.perf_counter()
+        fit(pr_ddcrp(), demos, mdp=ds.mdp, num_samples=300, num_warmup=50, progress_bar=False)
+        print(
+            f"  fit {k + 1}: {time.perf_counter() - t0:6.1f} s, of which XLA compilation "
+            f"{sum(compile_s):5.1f} s ({len(compile_s)} programs)"
+        )
+
+
 def main():
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true", help="smaller sizes (a smoke run)")
@@ -253,9 +335,12 @@ def main():
         t_np = bench_numpy_reference(441, decay)
         print(
             f"  NumPy/Python reference, M = 441: {t_np:.2f} s/sweep -> speed-up "
-            f"{t_np / times[0]:.0f}x   (target >= 20)"
+            f"{t_np / times[0]:.0f}x   (target >= 20; the reference calls scipy's gammaln, "
+            "the kernel reads a log-gamma table)"
         )
     bench_vs_discrete_hmc_gibbs(400 if args.quick else 2000)
+    bench_compile_once()
+    bench_demo_mixing(300 if args.quick else 1000)
 
 
 if __name__ == "__main__":

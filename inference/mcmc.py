@@ -143,7 +143,9 @@ def _read_dirichlet_categorical(model, model_args, model_kwargs, tr, with_data=T
         "dirichlet_concentration": concentration.reshape(-1, num_actions),
     }
     return {
-        "make": lambda param: components.DirichletCategorical(param, latent_name),
+        "make": lambda param, latent_sweeps=components.LATENT_SWEEPS: (
+            components.DirichletCategorical(param, latent_name, latent_sweeps)
+        ),
         "default_param": ("alpha", jnp.asarray(1.0, concentration.dtype)),
         # A sampled parameter of the Dirichlet site is its symmetric concentration α itself.
         "data_if_sampled": {"concentration": jnp.ones(num_actions, concentration.dtype)},
@@ -197,7 +199,7 @@ def _read_subgoal(model, model_args, model_kwargs, tr, with_data=True):
         constant["step_trajectory"] = jnp.asarray(infer["trajectory"])
         constant["step_time"] = jnp.asarray(infer["time"])
     return {
-        "make": components.SubgoalEvidence,
+        "make": lambda param, latent_sweeps=None: components.SubgoalEvidence(param),
         "default_param": ("beta", jnp.asarray(lik.beta, scores.dtype)),
         "data": data,
         "partition_site": infer["partition"],
@@ -233,18 +235,22 @@ def read_model(
     *,
     with_data: bool = True,
     split_merge_moves: int = SPLIT_MERGE_MOVES,
+    latent_sweeps: int | None = None,
 ) -> CollapsedProblem:
     """Read the collapsed problem of ``model`` from its trace (concrete, even under ``pmap``).
 
     ``with_data=False`` skips the arrays that only ``init`` needs (the kernel's ``sample``
-    reads the static spec alone).
+    reads the static spec alone).  ``latent_sweeps`` (Part I: latent-action sweeps per
+    iteration) defaults to ``components.LATENT_SWEEPS``.
     """
-    key = (model, tuple(model_args), tuple(sorted(model_kwargs.items())), split_merge_moves)
+    latent_sweeps = components.LATENT_SWEEPS if latent_sweeps is None else latent_sweeps
+    options = (split_merge_moves, latent_sweeps)
+    key = (model, tuple(model_args), tuple(sorted(model_kwargs.items())), options)
     for entry_key, entry in _READ_CACHE:
         if _same_call(entry_key, key) and (entry[1] or not with_data):
             return entry[0]
     with jax.ensure_compile_time_eval():
-        problem = _read_model(model, model_args, model_kwargs, with_data, split_merge_moves)
+        problem = _read_model(model, model_args, model_kwargs, with_data, *options)
     _READ_CACHE.insert(0, (key, (problem, with_data)))
     del _READ_CACHE[_READ_CACHE_SIZE:]
     return problem
@@ -270,7 +276,12 @@ def _same_call(a, b) -> bool:
 
 
 def _read_model(
-    model, model_args, model_kwargs, with_data=True, split_merge_moves=SPLIT_MERGE_MOVES
+    model,
+    model_args,
+    model_kwargs,
+    with_data=True,
+    split_merge_moves=SPLIT_MERGE_MOVES,
+    latent_sweeps=None,
 ) -> CollapsedProblem:
     tr = trace_model(model, model_args, model_kwargs)
     tag = _component_tag(tr)
@@ -343,7 +354,7 @@ def _read_model(
         params[comp_param] = value
     spec = collapsed.CollapsedSpec(
         prior=prior,
-        component=comp["make"](comp_param),
+        component=comp["make"](comp_param, latent_sweeps),
         prior_params=prior_params,
         hyper_names=tuple(hyper_names),
         hyper_priors=tuple(hyper_priors),
@@ -398,8 +409,9 @@ class CollapsedGibbs(MCMCKernel):
     trace at ``init`` and runs :func:`behaviorzoo.inference.samplers.collapsed.step`; see that
     module for the blocks (``read_model(...).spec.blocks`` lists them for a given model, and
     ``fit`` stores them in the posterior's ``blocks`` attribute).  Nothing but the model and
-    the number of split-merge moves (for exchangeable priors) is stored on the kernel: a
-    second ``run``, ``pmap`` or ``vmap`` sees only the state.
+    two numbers is stored on the kernel -- ``split_merge_moves`` (per iteration, exchangeable
+    priors) and ``latent_sweeps`` (Part I latent-action sweeps per iteration) -- so a second
+    ``run``, ``pmap`` or ``vmap`` sees only the state.
 
     Example:
       >>> # mcmc = MCMC(CollapsedGibbs(ddcrp_model), num_warmup=200, num_samples=1000,
@@ -410,26 +422,31 @@ class CollapsedGibbs(MCMCKernel):
 
     sample_field = "z"
 
-    def __init__(self, model, *, split_merge_moves: int = SPLIT_MERGE_MOVES):
-        if isinstance(split_merge_moves, bool) or not isinstance(split_merge_moves, int):
-            raise ValueError(
-                f"split_merge_moves: expected an integer >= 0, got {split_merge_moves!r}"
-            )
-        if split_merge_moves < 0:
-            raise ValueError(
-                f"split_merge_moves: expected an integer >= 0, got {split_merge_moves}"
-            )
+    def __init__(
+        self,
+        model,
+        *,
+        split_merge_moves: int = SPLIT_MERGE_MOVES,
+        latent_sweeps: int = components.LATENT_SWEEPS,
+    ):
+        for name, value, least in (
+            ("split_merge_moves", split_merge_moves, 0),
+            ("latent_sweeps", latent_sweeps, 1),
+        ):
+            if isinstance(value, bool) or not isinstance(value, int):
+                raise ValueError(f"{name}: expected an integer >= {least}, got {value!r}")
+            if value < least:
+                raise ValueError(f"{name}: expected an integer >= {least}, got {value}")
         self._model = model
-        self._split_merge_moves = split_merge_moves  # configuration, fixed at construction
+        # Configuration, fixed at construction.
+        self._options = {"split_merge_moves": split_merge_moves, "latent_sweeps": latent_sweeps}
 
     @property
     def model(self):
         return self._model
 
     def init(self, rng_key, num_warmup, init_params, model_args, model_kwargs):
-        problem = read_model(
-            self._model, model_args, model_kwargs, split_merge_moves=self._split_merge_moves
-        )
+        problem = read_model(self._model, model_args, model_kwargs, **self._options)
         spec = problem.spec
 
         def one(key):
@@ -444,11 +461,7 @@ class CollapsedGibbs(MCMCKernel):
         # The static spec (which prior, which component, which parameters) is read from the
         # model again -- the arrays travel in the state -- so the kernel object holds nothing.
         spec = read_model(
-            self._model,
-            model_args,
-            model_kwargs,
-            with_data=False,
-            split_merge_moves=self._split_merge_moves,
+            self._model, model_args, model_kwargs, with_data=False, **self._options
         ).spec
 
         def one(s):

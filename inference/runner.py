@@ -13,6 +13,7 @@ from numpyro.infer import MCMC
 
 from behaviorzoo.datasets.core import MDP, Trajectories
 
+from .compile_cache import use_process_cache
 from .keys import seed_key
 from .mcmc import (
     COLLAPSED_SUBGOAL,
@@ -61,6 +62,9 @@ def fit(
     The model's own keyword arguments (``mdp=``, ``alpha=``, ...) pass through unchanged;
     the kernel is chosen from the model's trace (:func:`behaviorzoo.inference.mcmc.kernel_for`)
     and run by ``numpyro.infer.MCMC`` (its progress bar, ``num_chains`` and thinning).
+    Compiled once per process: a second ``fit`` with the same shapes (other data, seed or
+    parameter values) reads the sampler's executable from a per-process compilation cache
+    (:mod:`behaviorzoo.inference.compile_cache`) instead of compiling it again.
 
     Args:
       model: a behaviorzoo model, e.g. ``policy_recognition.static_model``.
@@ -99,6 +103,7 @@ def fit(
             f"chain_method: expected 'sequential', 'parallel' or 'vectorized', got {chain_method!r}"
         )
     args = (data,)
+    use_process_cache()  # a later fit of the same shapes reuses the compiled sampler
     kernel, extra_fields = kernel_for(model, args, model_kwargs)
     mcmc = MCMC(
         kernel,

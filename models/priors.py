@@ -605,6 +605,7 @@ class DistanceDependentCRP(_PartitionPrior):
     def with_params(self, params: dict):
         new = object.__new__(type(self))
         new.__dict__.update(self.__dict__)
+        new.__dict__.pop("_allowed_cache", None)  # the kept links depend on the parameters
         new._sampled = frozenset(getattr(self, "_sampled", ())) | frozenset(params)
         if "self_weight" in params:
             new.self_weight = params["self_weight"]
@@ -655,7 +656,13 @@ class DistanceDependentCRP(_PartitionPrior):
     RESOLUTION = 2.0**-24
 
     def _allowed(self) -> np.ndarray:
-        """``[M, M]`` links a sampler considers (NumPy, at set-up time)."""
+        """``[M, M]`` links a sampler considers (NumPy, at set-up time; computed once)."""
+        cached = self.__dict__.get("_allowed_cache")
+        if cached is None:
+            cached = self.__dict__["_allowed_cache"] = self._compute_allowed()
+        return cached
+
+    def _compute_allowed(self) -> np.ndarray:
         d = np.asarray(self.distances)
         allowed = self.decay.allowed(d)
         np.fill_diagonal(allowed, True)
@@ -688,16 +695,20 @@ class DistanceDependentCRP(_PartitionPrior):
         unchanged and lets in-links be found among a customer's own candidates.
         """
         d = np.asarray(self.distances)
-        allowed = self._allowed()
+        allowed = self._allowed().copy()
         M = self.num_customers
-        width = int(allowed.sum(1).max())
+        np.fill_diagonal(allowed, False)
+        rows, cols = np.nonzero(allowed)  # row-major: each row's candidates in index order
+        counts = np.bincount(rows, minlength=M)
+        starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        pos = np.arange(len(rows)) - starts[rows] + 1  # position 0 holds the self link
+        width = int(counts.max()) + 1
         idx = np.full((M, width), NO_NEIGHBOUR, np.int32)
         dist = np.full((M, width), np.inf, d.dtype)
-        for i in range(M):
-            cand = np.flatnonzero(allowed[i])
-            cand = np.concatenate([[i], cand[cand != i]])
-            idx[i, : len(cand)] = cand
-            dist[i, : len(cand)] = d[i, cand]
+        idx[:, 0] = np.arange(M)
+        dist[:, 0] = np.diagonal(d)
+        idx[rows, pos] = cols
+        dist[rows, pos] = d[rows, cols]
         return _partition.symmetrise_candidates(idx, dist, fill=np.inf)
 
     def sampler_data(self):

@@ -26,6 +26,9 @@ import jax.numpy as jnp
 from . import actions as _actions
 from .partition import dirichlet_multinomial_evidence
 
+#: Latent-action sweeps per iteration of the Part I kernels (see :class:`DirichletCategorical`).
+LATENT_SWEEPS = 10
+
 
 class DirichletCategorical:
     """Part I: a table is a Dirichlet policy ``θ ~ Dir(α c)`` over ``A`` actions; its
@@ -35,16 +38,34 @@ class DirichletCategorical:
     ``data``: ``customer [N]`` (the customer of every step), ``log_lik [N, A]`` (everything
     else that depends on ``a_n``, e.g. ``log T(s_{n+1} | s_n, a)``), ``latent [N]``,
     ``counted [N]``, ``observed_actions [N]``, ``concentration [A]`` (the base vector ``c``);
-    ``params[param_name]`` is the scalar ``α``.  Latent actions are resampled by the collapsed
-    sweep of :mod:`.actions` with every step's row set to its customer's table.
+    ``params[param_name]`` is the scalar ``α``.  Latent actions are resampled by
+    ``latent_sweeps`` collapsed sweeps of :mod:`.actions` per iteration, with every step's row
+    set to its customer's table.
+
+    Why several sweeps: on the demo's data (circular grid, 900 latent actions, ddCRP) the
+    latent actions, not the partition, limit the mixing of the log joint -- one action sweep
+    costs about a tenth of a dense link sweep, and three of them per iteration more than
+    double the log joint's effective sample size per second, while extra partition sweeps do
+    not help (``benchmarks/gibbs.py``, "mixing").
     """
 
     latent_blocks = ("latent actions",)
     table_blocks = ()
 
-    def __init__(self, param_name: str = "alpha", action_site: str = "actions"):
+    def __init__(
+        self,
+        param_name: str = "alpha",
+        action_site: str = "actions",
+        latent_sweeps: int = LATENT_SWEEPS,
+    ):
+        if isinstance(latent_sweeps, bool) or not isinstance(latent_sweeps, int):
+            raise ValueError(f"latent_sweeps: expected an integer >= 1, got {latent_sweeps!r}")
+        if latent_sweeps < 1:
+            raise ValueError(f"latent_sweeps: expected an integer >= 1, got {latent_sweeps}")
         self.param_name = param_name
         self.action_site = action_site
+        self.latent_sweeps = latent_sweeps
+        self.latent_blocks = (f"latent actions ({latent_sweeps} sweeps)",)
 
     def _concentration(self, data, params):
         return params[self.param_name] * data["concentration"]
@@ -64,7 +85,10 @@ class DirichletCategorical:
         return _actions.action_counts(problem, latent)
 
     def log_evidence_fn(self, data, params):
-        return dirichlet_multinomial_evidence(self._concentration(data, params))
+        # A table holds at most every counted step: the evidence is read from a table of
+        # log-gamma values (exact for the whole-number counts of Part I).
+        max_count = data["log_lik"].shape[0]
+        return dirichlet_multinomial_evidence(self._concentration(data, params), max_count)
 
     def init_latent(self, rng_key, data, params):
         problem = self._problem(data, params, data["customer"], 1)
@@ -73,8 +97,13 @@ class DirichletCategorical:
     def update_latent(self, rng_key, data, params, labels, latent):
         problem = self._problem(data, params, labels[data["customer"]], labels.shape[0])
         state = _actions.ActionGibbsState(latent, _actions.action_counts(problem, latent), 0.0)
-        new, info = _actions.step(rng_key, state, problem, with_log_joint=False)
-        return new.actions, info.num_changed
+
+        def sweep(st, key):
+            return _actions.step(key, st, problem, with_log_joint=False)[0], None
+
+        keys = jax.random.split(rng_key, self.latent_sweeps)
+        new, _ = jax.lax.scan(sweep, state, keys)
+        return new.actions, jnp.sum(new.actions != latent).astype(jnp.int32)
 
     def log_likelihood(self, data, params, latent):
         chosen = jnp.take_along_axis(data["log_lik"], latent[:, None], axis=1)[:, 0]

@@ -143,15 +143,45 @@ class PartitionInfo(NamedTuple):
     num_tables: jax.Array
 
 
-def dirichlet_multinomial_evidence(alpha: jax.Array) -> Callable[[jax.Array], jax.Array]:
-    """``E(n) = log B(α + n) − log B(α)`` for count vectors ``n [..., A]``."""
+def dirichlet_multinomial_evidence(
+    alpha: jax.Array, max_count: int | None = None
+) -> Callable[[jax.Array], jax.Array]:
+    """``E(n) = log B(α + n) − log B(α)`` for count vectors ``n [..., A]``.
+
+    With ``max_count`` (static: the largest total count a table can hold), the counts must be
+    whole numbers in ``[0, max_count]`` and ``E`` is read from a table of
+    ``log Γ(α_a + n) − log Γ(α_a)`` and ``log Γ(Σα + n) − log Γ(Σα)``, ``n = 0..max_count``,
+    built once per call of this function: the same values as the direct formula (to
+    rounding) for ``A + 1`` gathers instead of ``A + 1`` ``log Γ`` evaluations per table, which
+    is what the partition sweeps spend most of their time on.  Counts outside that range are
+    clipped, so pass the true bound (Part I: the number of counted steps).
+    """
     alpha = jnp.asarray(alpha)
+    if max_count is not None:
+        return _lookup_evidence(alpha, int(max_count))
 
     def log_beta(x):
         return jnp.sum(gammaln(x), -1) - gammaln(jnp.sum(x, -1))
 
     def log_evidence_fn(counts):
         return log_beta(alpha + counts) - log_beta(alpha)
+
+    return log_evidence_fn
+
+
+def _lookup_evidence(alpha: jax.Array, max_count: int) -> Callable[[jax.Array], jax.Array]:
+    A = alpha.shape[-1]
+    n = jnp.arange(max_count + 1, dtype=alpha.dtype)
+    per_action = gammaln(alpha[:, None] + n) - gammaln(alpha)[:, None]  # [A, max_count + 1]
+    a0 = jnp.sum(alpha)
+    total = gammaln(a0 + n) - gammaln(a0)  # [max_count + 1]
+    flat = per_action.reshape(-1)
+    offset = jnp.arange(A, dtype=jnp.int32) * (max_count + 1)
+
+    def log_evidence_fn(counts):
+        c = jnp.clip(jnp.round(counts).astype(jnp.int32), 0, max_count)
+        num = jnp.clip(jnp.sum(c, -1), 0, max_count)
+        return jnp.sum(flat[c + offset], -1) - total[num]
 
     return log_evidence_fn
 
@@ -182,10 +212,37 @@ def refresh(state: PartitionState, stats: jax.Array, log_evidence_fn) -> Partiti
     return init(state.labels, state.links, stats, state.table_sizes.shape[0], log_evidence_fn)
 
 
-def _label_sweep(rng_key, state, stats, label_log_weights_fn, log_evidence_fn):
+#: Label sweeps evaluate the table evidences ``E(T_k + x_i)`` only at the slots customer ``i``
+#: may join -- those with a finite prior weight: the occupied tables and (CRP, Pitman-Yor)
+#: one empty slot -- while there are at most this many of them, and at every slot otherwise.
+#: The draw is the same either way (the other slots have probability 0); the cost per
+#: customer drops from O(T D) to O(K D) for K occupied tables (BNIRL: D = G candidate
+#: subgoals, T = N observations).
+LABEL_CANDIDATES = 64
+
+
+def _label_sweep(
+    rng_key, state, stats, label_log_weights_fn, log_evidence_fn, candidates=LABEL_CANDIDATES
+):
     M = stats.shape[0]
     T = state.table_sizes.shape[0]
     gumbel = jax.random.gumbel(rng_key, (M, T), stats.dtype)
+    compact = candidates is not None and T > int(candidates)
+
+    def draw_all(ts, tev, x, prior_lw, g):
+        ev_with = log_evidence_fn(ts + x)  # [T]
+        k = jnp.argmax(prior_lw + ev_with - tev + g).astype(jnp.int32)
+        return k, ev_with[k]
+
+    def draw_few(ts, tev, x, prior_lw, g):
+        C = int(candidates)
+        ok = prior_lw > -jnp.inf
+        idx = jnp.nonzero(ok, size=C, fill_value=0)[0]  # ascending, like the full argmax
+        ev_with = log_evidence_fn(ts[idx] + x)  # [C]
+        valid = jnp.arange(C) < jnp.sum(ok)
+        logits = jnp.where(valid, prior_lw[idx] + ev_with - tev[idx], -jnp.inf)
+        j = jnp.argmax(logits + g[idx])
+        return idx[j].astype(jnp.int32), ev_with[j]
 
     def update(carry, inp):
         labels, ts, sizes, tev = carry
@@ -194,12 +251,16 @@ def _label_sweep(rng_key, state, stats, label_log_weights_fn, log_evidence_fn):
         ts = ts.at[k_old].add(-x)
         sizes = sizes.at[k_old].add(-1)
         tev = tev.at[k_old].set(log_evidence_fn(ts[k_old]))
-        ev_with = log_evidence_fn(ts + x)  # [T]
-        logits = label_log_weights_fn(i, labels, sizes) + ev_with - tev
-        k = jnp.argmax(logits + g).astype(jnp.int32)
+        prior_lw = label_log_weights_fn(i, labels, sizes)  # [T]
+        args = (ts, tev, x, prior_lw, g)
+        if compact:
+            few = jnp.sum(prior_lw > -jnp.inf) <= int(candidates)
+            k, ev_k = lax.cond(few, draw_few, draw_all, *args)
+        else:
+            k, ev_k = draw_all(*args)
         ts = ts.at[k].add(x)
         sizes = sizes.at[k].add(1)
-        tev = tev.at[k].set(ev_with[k])
+        tev = tev.at[k].set(ev_k)
         return (labels.at[i].set(k), ts, sizes, tev), None
 
     carry = (state.labels, state.table_stats, state.table_sizes, state.table_log_evidence)
@@ -374,39 +435,47 @@ def _link_sweep_local(rng_key, state, stats, links_arrays, log_evidence_fn):
     return PartitionState(labels, links, ts, sizes, tev)
 
 
+def _candidate_pairs(candidates) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Rows, columns and flat positions of the valid entries of padded lists ``[M, Kn]``."""
+    c = np.asarray(candidates)
+    flat = np.flatnonzero(c.ravel() >= 0)
+    rows = flat // c.shape[1]
+    return rows, c.ravel()[flat].astype(np.int64), flat
+
+
 def symmetric_candidates(candidates) -> bool:
     """True if ``j`` is a candidate of ``i`` exactly when ``i`` is one of ``j`` (NumPy check)."""
-    c = np.asarray(candidates)
-    M = c.shape[0]
-    rows = np.repeat(np.arange(M), c.shape[1])
-    cols = c.ravel()
-    keep = cols >= 0
-    pairs = set(zip(rows[keep].tolist(), cols[keep].tolist(), strict=True))
-    return all((j, i) in pairs for i, j in pairs)
+    M = np.asarray(candidates).shape[0]
+    rows, cols, _ = _candidate_pairs(candidates)
+    return bool(np.all(np.isin(cols * M + rows, rows * M + cols)))
 
 
 def symmetrise_candidates(candidates, values, fill=-np.inf) -> tuple[np.ndarray, np.ndarray]:
     """Add ``i`` to ``j``'s list (with ``values`` entry ``fill``: a log weight ``-inf`` or a
     distance ``inf``) wherever ``j`` is a candidate of ``i`` but not vice versa; the link
-    distribution is unchanged (NumPy, at set-up time)."""
+    distribution is unchanged (NumPy, vectorised: set-up of 10^4 customers with thousands of
+    candidates each takes seconds).  Each list keeps its own entries first, in their order."""
     c = np.asarray(candidates)
     lw = np.asarray(values)
-    if symmetric_candidates(c):
-        return c, lw
     M = c.shape[0]
-    lists = [
-        dict(zip(c[i][c[i] >= 0].tolist(), lw[i][c[i] >= 0].tolist(), strict=True))
-        for i in range(M)
-    ]
-    for i in range(M):
-        for j in c[i][c[i] >= 0].tolist():
-            lists[j].setdefault(i, fill)
-    width = max(len(d) for d in lists)
+    rows, cols, flat = _candidate_pairs(c)
+    missing = ~np.isin(cols * M + rows, rows * M + cols)
+    if not missing.any():
+        return c, lw
+    all_rows = np.concatenate([rows, cols[missing]])
+    all_cols = np.concatenate([cols, rows[missing]])
+    all_vals = np.concatenate([lw.ravel()[flat], np.full(int(missing.sum()), fill, lw.dtype)])
+    # Stable by row: a row's own entries (in list order) come before the added ones.
+    order = np.argsort(all_rows, kind="stable")
+    all_rows, all_cols, all_vals = all_rows[order], all_cols[order], all_vals[order]
+    counts = np.bincount(all_rows, minlength=M)
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    pos = np.arange(len(all_rows)) - starts[all_rows]
+    width = int(counts.max())
     out_c = np.full((M, width), -1, c.dtype)
     out_w = np.full((M, width), fill, lw.dtype)
-    for i, d in enumerate(lists):
-        out_c[i, : len(d)] = list(d)
-        out_w[i, : len(d)] = list(d.values())
+    out_c[all_rows, pos] = all_cols
+    out_w[all_rows, pos] = all_vals
     return out_c, out_w
 
 
@@ -419,19 +488,23 @@ def step(
     *,
     label_log_weights_fn=None,
     links: LinkArrays | None = None,
+    label_candidates: int | None = LABEL_CANDIDATES,
 ) -> tuple[PartitionState, PartitionInfo]:
     """One sweep of the partition block (``sweep`` is static: one of :data:`SWEEPS`).
 
     Label sweeps need ``label_log_weights_fn(i, labels, sizes) -> [T]`` (a prior's
     ``label_log_weights`` with its data and parameters bound); link sweeps need the candidate
-    ``links``.  ``SWEEP_FIXED`` leaves the partition as it is.
+    ``links``.  ``SWEEP_FIXED`` leaves the partition as it is.  ``label_candidates`` (static):
+    see :data:`LABEL_CANDIDATES` (None: always every slot).
     """
     if sweep == SWEEP_LINKS:
         new = _link_sweep(rng_key, state, stats, links, log_evidence_fn)
     elif sweep == SWEEP_LINKS_LOCAL:
         new = _link_sweep_local(rng_key, state, stats, links, log_evidence_fn)
     elif sweep == SWEEP_LABELS:
-        new = _label_sweep(rng_key, state, stats, label_log_weights_fn, log_evidence_fn)
+        new = _label_sweep(
+            rng_key, state, stats, label_log_weights_fn, log_evidence_fn, label_candidates
+        )
     elif sweep == SWEEP_FIXED:
         new = state
     else:

@@ -46,13 +46,21 @@ def components(links):
 
 
 def run_chains(
-    prior, init_labels, init_links, sweep=None, data=None, num_chains=5000, sweeps=15, seed=0
+    prior,
+    init_labels,
+    init_links,
+    sweep=None,
+    data=None,
+    num_chains=5000,
+    sweeps=15,
+    seed=0,
+    **step_kwargs,
 ):
     """Chains of the partition sweep of ``prior`` (its own sweep, or ``sweep`` with ``data``)."""
     stats = jnp.asarray(STATS)
     ev = part.dirichlet_multinomial_evidence(jnp.asarray(ALPHA))
     sweep = prior.sampler_sweep() if sweep is None else sweep
-    inputs = part.sweep_inputs(prior, data)
+    inputs = {**part.sweep_inputs(prior, data), **step_kwargs}
     num_slots = prior.num_slots
 
     def one(key):
@@ -109,6 +117,50 @@ def test_crp_matches_enumeration():
         part.dirichlet_multinomial_evidence(jnp.asarray(ALPHA)),
     )
     assert float(part.log_prior(crp, st)) == pytest.approx(want)
+
+
+def test_label_sweep_over_occupied_slots_matches_enumeration():
+    """With room for only two joinable slots the sweep switches between the compact draw
+    (occupied tables + the CRP's empty slot) and the full one; still the exact posterior."""
+    eta = 0.8
+    exact = {}
+    for z in set_partitions(M):
+        sizes = np.bincount(z)
+        lp = len(sizes) * np.log(eta) + gammaln(eta) - gammaln(eta + M) + gammaln(sizes).sum()
+        exact[z] = lp + partition_evidence(z)
+    crp = priors.ChineseRestaurantProcess(M, eta)
+    labels, _, _ = run_chains(crp, jnp.arange(M), jnp.arange(M), label_candidates=2)
+    check([canon(z) for z in labels], normalise(exact))
+
+
+def test_label_sweep_compact_draw_equals_the_full_one():
+    """Same key, same draws: evaluating only the joinable slots changes the cost, not the
+    sampler (200 customers, 2 actions each, a CRP with some 10-20 tables)."""
+    n = 200
+    rng = np.random.default_rng(4)
+    stats = jnp.asarray(rng.multinomial(2, [0.7, 0.2, 0.1], size=n), float)
+    ev = part.dirichlet_multinomial_evidence(jnp.asarray(ALPHA))
+    crp = priors.ChineseRestaurantProcess(n, 2.0)
+    inputs = part.sweep_inputs(crp)
+
+    def run(cap):
+        @jax.jit
+        def go(key):
+            st = part.init(jnp.arange(n), jnp.arange(n), stats, n, ev)
+
+            def body(st, k):
+                return part.step("labels", k, st, stats, ev, label_candidates=cap, **inputs)[
+                    0
+                ], None
+
+            return jax.lax.scan(body, st, jax.random.split(key, 4))[0]
+
+        return go(jax.random.PRNGKey(7))
+
+    full, compact = run(None), run(part.LABEL_CANDIDATES)
+    assert 1 < int(jnp.sum(full.table_sizes > 0)) < part.LABEL_CANDIDATES
+    np.testing.assert_array_equal(np.asarray(full.labels), np.asarray(compact.labels))
+    np.testing.assert_allclose(full.table_log_evidence, compact.table_log_evidence, rtol=1e-12)
 
 
 def test_pitman_yor_matches_enumeration():

@@ -2,14 +2,9 @@
 
 import csv
 
-import jax
-import numpy as np
 import pytest
 
-from behaviorzoo.datasets import subgoal_tasks as tasks
-from behaviorzoo.inference import active_learning
 from behaviorzoo.inference.workflows import subgoal_experiments as sx
-from behaviorzoo.models import subgoal as sg
 
 TOY = {"num_samples": 20, "num_warmup": 5, "num_chains": 1}
 COLUMNS = [
@@ -84,47 +79,54 @@ def test_subgoal_random_mdp_smoke(tmp_path):
         sx.reproduce_subgoal_random_mdp(tmp_path, methods=("nope",))
 
 
-def test_active_learning_queries_the_most_uncertain_state_and_records_the_curve():
-    task = tasks.random_subgoal_task(jax.random.PRNGKey(3), 15)
-    res = active_learning(
-        jax.random.PRNGKey(0),
-        sg.ddbnirl_s_model,
-        task.mdp,
-        task.expert,
-        2,
-        "entropy",
-        fit_kwargs=TOY,
+def test_subgoal_active_pairs_strategies_and_resumes_from_its_cells(tmp_path):
+    """The active-learning experiment: paired strategies (identical curves before any
+    query), paired-difference intervals in results.csv, and a rerun that keeps the cells it
+    finds and recomputes a missing one to the same numbers."""
+    kw = dict(
+        environments=("local",),
+        num_queries=1,
+        repetitions=2,
+        answer_lengths=(3,),
+        initial_length=3,
+        sampling=TOY,
+        num_states=15,
+        # Data sizes 3 and 6 steps on 15 states, as in tests/inference/test_active.py: with
+        # fit's process cache neither compiles again when that module ran first.
     )
-    assert res.queried_states.shape == (2,) and res.errors.shape == (3,)
-    assert np.all((res.errors >= 0) & (res.errors <= 1))
-    assert res.demos.num_trajectories == 3  # one start query + two queries
-    # The second query is the argmax of the predictive entropy of the posterior after one.
-    rnd = active_learning(
-        jax.random.PRNGKey(0),
-        sg.ddbnirl_s_model,
-        task.mdp,
-        task.expert,
-        1,
-        "random",
-        fit_kwargs=TOY,
-    )
-    assert rnd.queried_states.shape == (1,)
-    with pytest.raises(ValueError, match="strategy: expected one of"):
-        active_learning(jax.random.PRNGKey(0), sg.ddbnirl_s_model, task.mdp, task.expert, 1, "x")
-    with pytest.raises(ValueError, match="expert: expected a callable"):
-        active_learning(jax.random.PRNGKey(0), sg.ddbnirl_s_model, task.mdp, np.ones((3, 3)), 1)
+    lines = []
+    rows = sx.reproduce_subgoal_active(tmp_path / "run", log=lines.append, **kw)
+    assert len(lines) == 6 and not any("kept" in line for line in lines)
+    table = _table(tmp_path / "run" / "results.csv")
+    assert {"diff_vs_random_all_ci_low", "diff_vs_random_unvisited_ci_high"} <= set(table[0])
+    for r in rows:
+        if r["strategy"] != "random":
+            if r["num_queries"] == 0:  # the same MDP, start demonstration and fit seed
+                assert r["diff_vs_random_all"] == 0.0 == r["diff_vs_random_unvisited"]
+            else:
+                lo, m, hi = (r[f"diff_vs_random_all{k}"] for k in ("_ci_low", "", "_ci_high"))
+                assert lo <= m <= hi
+    paired = _table(tmp_path / "run" / "paired.csv")
+    assert {p["comparison"] for p in paired} == {
+        "entropy - random",
+        "information - random",
+        "entropy - information",
+    }
+    cells = _table(tmp_path / "run" / "cells.csv")
+    assert len(cells) == 3 * 2 * 2  # strategies x repetitions x (before + after the query)
+    # Resume: drop one cell; the rerun keeps five and recomputes that one identically.
+    kept = [c for c in cells if not (c["strategy"] == "entropy" and c["mdp"] == "1")]
+    with open(tmp_path / "run" / "cells.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(cells[0]))
+        writer.writeheader()
+        writer.writerows(kept)
+    lines.clear()
+    again = sx.reproduce_subgoal_active(tmp_path / "run", log=lines.append, **kw)
+    assert sum("kept from cells.csv" in line for line in lines) == 5
+    assert [line for line in lines if "kept" not in line][0].startswith("  local L=3 mdp=1 entropy")
+    assert str(again) == str(rows)  # the same numbers (str: NaN == NaN)
 
+    def values(rows):  # the cell tables without the wall times
+        return sorted(tuple(v for k, v in r.items() if k != "seconds") for r in rows)
 
-def test_active_learning_with_a_callable_expert():
-    task = tasks.loop_task(length=4)
-    asked = []
-
-    def expert(key, state):
-        asked.append(state)
-        return 1  # always "east"
-
-    res = active_learning(
-        jax.random.PRNGKey(1), sg.ddbnirl_s_model, task.mdp, expert, 1, fit_kwargs=TOY
-    )
-    assert len(asked) == 2 and np.isnan(res.errors).all()  # no truth given: no curve
-    assert np.all(np.asarray(res.demos.actions)[np.asarray(res.demos.mask)] == 1)
+    assert values(_table(tmp_path / "run" / "cells.csv")) == values(cells)

@@ -1,0 +1,166 @@
+"""Active learning: no state asked twice, paired random numbers across strategies, trajectory
+answers that the MDP can produce, and argument errors that name the argument."""
+
+import jax
+import numpy as np
+import pytest
+
+from behaviorzoo.datasets import subgoal_tasks as tasks
+from behaviorzoo.inference import active_learning
+from behaviorzoo.inference.workflows import subgoal_experiments as sx
+from behaviorzoo.inference.workflows.active import STRATEGIES
+from behaviorzoo.models import subgoal as sg
+
+TOY = {"num_samples": 20, "num_warmup": 5, "num_chains": 1}
+POOL = (1, 4, 7, 9)  # the first query and three more use up every candidate
+LENGTH = 3
+
+
+@pytest.fixture(scope="module")
+def task():
+    return tasks.random_subgoal_task(jax.random.PRNGKey(3), 15, locality=3)
+
+
+@pytest.fixture(scope="module")
+def runs(task):
+    """Every strategy with one key.  Round q has the same data size in each, so with fit's
+    process compilation cache only the first one compiles."""
+    out = {}
+    for s in STRATEGIES:
+        out[s] = active_learning(
+            jax.random.PRNGKey(0),
+            sg.ddbnirl_s_model,
+            task.mdp,
+            task.expert,
+            len(POOL) - 1,
+            s,
+            candidates_to_query=POOL,
+            answer_length=LENGTH,
+            fit_kwargs=TOY,
+        )
+    asked = []
+
+    def expert(key, state):
+        asked.append(state)
+        return 1
+
+    out["callable"] = active_learning(
+        jax.random.PRNGKey(1),
+        sg.ddbnirl_s_model,
+        task.mdp,
+        expert,
+        1,
+        "random",
+        candidates_to_query=POOL,
+        answer_length=LENGTH,
+        fit_kwargs=TOY,
+    )
+    out["asked"] = asked
+    return out
+
+
+def _first_state(res):
+    return int(np.asarray(res.demos.states)[0, 0])
+
+
+@pytest.mark.parametrize("strategy", STRATEGIES)
+def test_no_state_is_queried_twice(runs, strategy):
+    res = runs[strategy]
+    asked = [_first_state(res), *res.queried_states.tolist()]
+    assert sorted(asked) == sorted(POOL)  # every candidate once: none twice
+    assert np.isnan(res.max_entropy[-1])  # no candidate left after the last query
+    assert np.all(np.isfinite(res.max_entropy[:-1]))
+
+
+def test_strategies_share_the_start_the_fit_seeds_and_the_answers(runs):
+    ref = runs["entropy"]
+    ref_answers = {
+        int(state): (ref.answer_states[q], ref.answer_actions[q])
+        for q, state in enumerate(ref.queried_states)
+    }
+    first = ref.demos.num_trajectories
+    for s in ("information", "random"):
+        res = runs[s]
+        # The same first query and answer, and the same seed for the first fit.
+        np.testing.assert_array_equal(res.demos.states[0], ref.demos.states[0])
+        np.testing.assert_array_equal(res.demos.actions[0], ref.demos.actions[0])
+        assert res.errors[0] == ref.errors[0] and res.errors_unvisited[0] == ref.errors_unvisited[0]
+        # The expert's answer at a state does not depend on when (or by whom) it was asked.
+        assert res.demos.num_trajectories == first
+        for q, state in enumerate(res.queried_states.tolist()):
+            states, actions = ref_answers[state]
+            np.testing.assert_array_equal(res.answer_states[q], states)
+            np.testing.assert_array_equal(res.answer_actions[q], actions)
+    # The strategies did not all ask in the same order (else the pairing test is empty).
+    orders = {tuple(runs[s].queried_states.tolist()) for s in STRATEGIES}
+    assert len(orders) > 1
+
+
+def test_trajectory_answers_have_the_requested_length_and_are_moves_of_the_mdp(runs, task):
+    T = np.asarray(task.mdp.to_dense())
+    Q = len(POOL) - 1
+    for s in STRATEGIES:
+        res = runs[s]
+        assert res.answer_states.shape == res.answer_actions.shape == (Q, LENGTH)
+        np.testing.assert_array_equal(res.answer_states[:, 0], res.queried_states)
+        np.testing.assert_array_equal(res.answer_actions[:, 0], res.answers)
+        for st, at in zip(res.answer_states, res.answer_actions, strict=True):
+            assert np.all(T[st[:-1], at[:-1], st[1:]] > 0)  # each move is possible
+        # The demonstrations: the first query's answer, then one trajectory per query.
+        assert res.demos.num_trajectories == Q + 1
+        assert np.all(np.asarray(res.demos.lengths) == LENGTH)
+        np.testing.assert_array_equal(np.asarray(res.demos.states)[1:], res.answer_states)
+        assert res.errors.shape == res.errors_unvisited.shape == (Q + 1,)
+        assert np.all((res.errors >= 0) & (res.errors <= 1))
+
+
+def test_a_callable_expert_is_asked_along_the_answer_trajectory(runs):
+    res, asked = runs["callable"], runs["asked"]
+    assert len(asked) == 2 * LENGTH and asked[0] == _first_state(res)
+    assert np.all(np.asarray(res.demos.actions)[np.asarray(res.demos.mask)] == 1)
+    assert np.isnan(res.errors).all() and np.isnan(res.errors_unvisited).all()  # no truth
+
+
+def test_bad_arguments_name_the_argument(task):
+    def run(*args, **kw):
+        defaults = dict(candidates_to_query=None, fit_kwargs=TOY)
+        args = args or (task.expert, 1)
+        return active_learning(
+            jax.random.PRNGKey(0), sg.ddbnirl_s_model, task.mdp, *args, **{**defaults, **kw}
+        )
+
+    with pytest.raises(ValueError, match="strategy: expected one of"):
+        run(task.expert, 1, "x")
+    with pytest.raises(ValueError, match="expert: expected a callable"):
+        run(np.ones((3, 3)), 1)
+    with pytest.raises(ValueError, match="num_queries: 3 queries and the first one need 4"):
+        run(task.expert, 3, candidates_to_query=[0, 1, 2])
+    with pytest.raises(ValueError, match="num_queries: expected an integer"):
+        run(task.expert, 0)
+    for bad in (0, True, 2.0):
+        with pytest.raises(ValueError, match="answer_length: expected an integer >= 1"):
+            run(answer_length=bad)
+    for bad in ([0, 0, 1], [0, 15], [], [0.5]):
+        with pytest.raises(ValueError, match="candidates_to_query: expected distinct"):
+            run(candidates_to_query=bad)
+    with pytest.raises(ValueError, match="initial: expected Trajectories"):
+        run(initial=np.zeros((1, 3), int))
+    for kw, match in (
+        ({"environments": ("grid", "maze")}, "environments: unknown"),
+        ({"answer_lengths": (1, 0)}, "answer_lengths: expected integers"),
+        ({"num_queries": -2}, "num_queries: expected an integer"),
+        ({"repetitions": 1.5}, "repetitions: expected an integer"),
+    ):
+        with pytest.raises(ValueError, match=match):
+            sx.reproduce_subgoal_active("unused", **kw)
+
+
+def test_paired_interval_matches_the_t_distribution():
+    st = pytest.importorskip("scipy.stats")
+    for df in (1, 2, 9, 29):
+        assert sx._t_quantile(0.975, df) == pytest.approx(st.t.ppf(0.975, df), rel=1e-6)
+    d = np.array([0.03, -0.01, 0.05, 0.02, 0.00, np.nan])
+    m, lo, hi = sx._paired_interval(d)
+    ref = st.t.interval(0.95, 4, loc=np.nanmean(d), scale=st.sem(d[:-1]))
+    assert m == pytest.approx(np.nanmean(d)) and (lo, hi) == pytest.approx(ref, rel=1e-6)
+    assert np.isnan(sx._paired_interval([0.1])[1])
