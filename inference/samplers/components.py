@@ -123,6 +123,41 @@ def subgoal_log_lik(scores, beta, state, action) -> jax.Array:
     return jnp.take_along_axis(per_goal, jnp.asarray(action)[None, :, None], -1)[..., 0].T
 
 
+class LogSumExpEvidence:
+    """``E(ℓ) = logsumexp_g(log p(g) + ℓ(g))`` for table statistics ``ℓ [..., G]``, with
+    merges by rows for the dense ddCRP link sweep (:mod:`.partition`).
+
+    ``rows(ℓ)`` keeps every table as ``(P = exp(ℓ − m), m = max_g ℓ)``; the merged evidences
+    of customer ``i``'s table ``x`` with every slot are then one matrix-vector product,
+    ``E(ℓ_t + x) = m_t + m_x + log Σ_g P_tg · exp(log p(g) + x_g − m_x)``: ``T G``
+    multiply-adds instead of ``T G`` exponentials.  A term below the floating-point range
+    underflows to 0 (a merge with probability below ~1e-38 relative to the others is then
+    never proposed: exact to float32 resolution); the sweep evaluates the chosen merge
+    directly, so the table evidences it keeps are exact.
+    """
+
+    def __init__(self, log_prior_g):
+        self.log_prior_g = log_prior_g
+
+    def __call__(self, stats):
+        return jax.nn.logsumexp(self.log_prior_g + stats, axis=-1)
+
+    @staticmethod
+    def _shift(v):
+        m = jnp.max(v, axis=-1)
+        return jnp.where(jnp.isfinite(m), m, 0.0)
+
+    def rows(self, stats):
+        m = self._shift(stats)
+        return jnp.exp(stats - m[..., None]), m
+
+    def merge_all(self, rows, x):
+        p, m = rows
+        a = self.log_prior_g + x
+        ma = self._shift(a)
+        return jnp.log(p @ jnp.exp(a - ma)) + m + ma
+
+
 class SubgoalEvidence:
     """Part II: a table pursues one subgoal ``g ~ p(g)`` among ``G`` candidates; integrated out,
     its evidence is ``logsumexp_g(log p(g) + ℓ(g))`` with ``ℓ(g) = Σ_members log p(a | s, g)``.
@@ -147,12 +182,7 @@ class SubgoalEvidence:
         return jax.ops.segment_sum(self.step_log_lik(data, params), data["customer"], num_customers)
 
     def log_evidence_fn(self, data, params):
-        log_prior_g = data["log_prior_g"]
-
-        def log_evidence(stats):
-            return jax.nn.logsumexp(log_prior_g + stats, axis=-1)
-
-        return log_evidence
+        return LogSumExpEvidence(data["log_prior_g"])
 
     def init_latent(self, rng_key, data, params):
         return jnp.zeros((0,), jnp.int32)

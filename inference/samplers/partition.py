@@ -284,15 +284,42 @@ def _split_off(ts, sizes, tev, lab, target, split, side_stats, side_size, log_ev
     return ts, sizes, tev
 
 
-def _propose_link(i, g, labels, ts, tev, lab_i, links_arrays, log_evidence_fn):
-    """Draw ``c_i`` among i's candidates: ``log w_ij + Δ_j`` (Δ = 0 within i's own table)."""
+def _propose_link(i, g, labels, ts, tev, lab_i, links_arrays, log_evidence_fn, rows=None):
+    """Draw ``c_i`` among i's candidates: ``log w_ij + Δ_j`` (Δ = 0 within i's own table).
+
+    With ``rows`` (the evidence's per-table row cache, see :func:`_row_cache`) the merged
+    evidences of every slot come from one matrix-vector product, and only the chosen merge
+    is evaluated directly (so the table evidences in the state stay exact).
+    """
     c_i = links_arrays.candidates[i]
     t_j = labels[jnp.clip(c_i, 0)]
-    merged = log_evidence_fn(ts[lab_i] + ts[t_j])
+    if rows is None:
+        merged = log_evidence_fn(ts[lab_i] + ts[t_j])
+    else:
+        merged = log_evidence_fn.merge_all(rows, ts[lab_i])[t_j]
     delta = jnp.where(t_j == lab_i, 0.0, merged - tev[lab_i] - tev[t_j])
     logits = jnp.where(c_i >= 0, links_arrays.log_weights[i] + delta, -jnp.inf)
     pick = jnp.argmax(logits + g)
-    return c_i[pick], t_j[pick], merged[pick]
+    if rows is None:
+        return c_i[pick], t_j[pick], merged[pick]
+    return c_i[pick], t_j[pick], log_evidence_fn(ts[lab_i] + ts[t_j[pick]])
+
+
+def _row_cache(log_evidence_fn):
+    """True if the evidence offers merges by rows: ``rows(table_stats) -> R`` (a per-table
+    cache, a pytree with leading axis T) and ``merge_all(R, x) -> [T]``, the evidences
+    ``E(T_t + x)`` of every slot (e.g. one matrix-vector product for a log-sum-exp evidence,
+    :class:`~.components.LogSumExpEvidence`)."""
+    return hasattr(log_evidence_fn, "rows") and hasattr(log_evidence_fn, "merge_all")
+
+
+def _update_rows(log_evidence_fn, rows, ts, slots):
+    """Refresh the row cache at ``slots`` (a few table slots whose statistics changed), one
+    in-place row update each."""
+    for k in slots:
+        fresh = log_evidence_fn.rows(ts[k])
+        rows = jax.tree.map(lambda r, f, k=k: r.at[k].set(f), rows, fresh)
+    return rows
 
 
 def _merge_into(ts, sizes, tev, t_new, lab_i, merge, merged_ev, ev_empty):
@@ -314,8 +341,10 @@ def _link_sweep(rng_key, state, stats, links_arrays, log_evidence_fn):
     idx = jnp.arange(M)
     ev_empty = log_evidence_fn(jnp.zeros_like(stats[0]))
 
+    by_rows = _row_cache(log_evidence_fn)
+
     def update(carry, inp):
-        labels, links, ts, sizes, tev = carry
+        labels, links, ts, sizes, tev, rows = carry
         i, g = inp
         links = links.at[i].set(i)
         # Customers whose links lead to i now form i's table (pointer doubling).
@@ -330,7 +359,7 @@ def _link_sweep(rng_key, state, stats, links_arrays, log_evidence_fn):
         rest = (labels == lab) & ~side
         split = jnp.any(rest)
         new_slot = jnp.argmin(sizes > 0).astype(labels.dtype)
-        side_stats = jnp.sum(jnp.where(side[:, None], stats, 0), 0)
+        side_stats = jnp.dot(side.astype(stats.dtype), stats)  # Σ over i's side (BLAS)
         side_size = jnp.sum(side)
         # Apply the split (a no-op when nothing splits off).
         target = jnp.where(split, new_slot, lab).astype(labels.dtype)
@@ -338,16 +367,22 @@ def _link_sweep(rng_key, state, stats, links_arrays, log_evidence_fn):
         ts, sizes, tev = _split_off(
             ts, sizes, tev, lab, target, split, side_stats, side_size, log_evidence_fn
         )
+        if by_rows:
+            rows = _update_rows(log_evidence_fn, rows, ts, (lab, target))
         j, t_new, merged_ev = _propose_link(
-            i, g, labels, ts, tev, target, links_arrays, log_evidence_fn
+            i, g, labels, ts, tev, target, links_arrays, log_evidence_fn, rows
         )
         links = links.at[i].set(j)
         merge = t_new != target
         labels = jnp.where(merge & (labels == target), t_new, labels)
         ts, sizes, tev = _merge_into(ts, sizes, tev, t_new, target, merge, merged_ev, ev_empty)
-        return (labels, links, ts, sizes, tev), None
+        if by_rows:
+            rows = _update_rows(log_evidence_fn, rows, ts, (t_new, target))
+        return (labels, links, ts, sizes, tev, rows), None
 
-    (labels, links, ts, sizes, tev), _ = lax.scan(update, tuple(state), (idx, gumbel))
+    rows = log_evidence_fn.rows(state.table_stats) if by_rows else None
+    carry = (*state, rows)
+    (labels, links, ts, sizes, tev, _), _ = lax.scan(update, carry, (idx, gumbel))
     return PartitionState(labels, links, ts, sizes, tev)
 
 
