@@ -264,7 +264,9 @@ def _label_sweep(
         return (labels.at[i].set(k), ts, sizes, tev), None
 
     carry = (state.labels, state.table_stats, state.table_sizes, state.table_log_evidence)
-    (labels, ts, sizes, tev), _ = lax.scan(update, carry, (jnp.arange(M), gumbel))
+    (labels, ts, sizes, tev), _ = lax.scan(
+        update, carry, (jnp.arange(M, dtype=state.labels.dtype), gumbel)
+    )
     return PartitionState(labels, state.links, ts, sizes, tev)
 
 
@@ -338,7 +340,7 @@ def _link_sweep(rng_key, state, stats, links_arrays, log_evidence_fn):
     steps = _doubling_steps(M)
     cand = links_arrays.candidates
     gumbel = jax.random.gumbel(rng_key, cand.shape, stats.dtype)
-    idx = jnp.arange(M)
+    idx = jnp.arange(M, dtype=state.labels.dtype)
     ev_empty = log_evidence_fn(jnp.zeros_like(stats[0]))
 
     by_rows = _row_cache(log_evidence_fn)
@@ -466,7 +468,9 @@ def _link_sweep_local(rng_key, state, stats, links_arrays, log_evidence_fn):
         return (labels, links, ts, sizes, tev, free, num_free, stamp, queue), None
 
     carry = (*state, free, num_free, stamp, queue)
-    (labels, links, ts, sizes, tev, *_), _ = lax.scan(update, carry, (jnp.arange(M), gumbel))
+    (labels, links, ts, sizes, tev, *_), _ = lax.scan(
+        update, carry, (jnp.arange(M, dtype=i32), gumbel)
+    )
     return PartitionState(labels, links, ts, sizes, tev)
 
 
