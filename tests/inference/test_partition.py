@@ -94,20 +94,24 @@ def normalise(logp):
     return dict(zip(keys, np.exp(v - logsumexp(v)), strict=True))
 
 
+def crp_log_prior(z, eta):
+    """The CRP's EPPF: ``K log η + log Γ(η) − log Γ(η + M) + Σ_k log Γ(n_k)``."""
+    sizes = np.bincount(z)
+    return len(sizes) * np.log(eta) + gammaln(eta) - gammaln(eta + M) + gammaln(sizes).sum()
+
+
+def crp_posterior(eta):
+    return normalise({z: crp_log_prior(z, eta) + partition_evidence(z) for z in set_partitions(M)})
+
+
 def test_crp_matches_enumeration():
     eta = 0.8
-    exact = {}
-    for z in set_partitions(M):
-        sizes = np.bincount(z)
-        lp = len(sizes) * np.log(eta) + gammaln(eta) - gammaln(eta + M) + gammaln(sizes).sum()
-        exact[z] = lp + partition_evidence(z)
     crp = priors.ChineseRestaurantProcess(M, eta)
     labels, _, states = run_chains(crp, jnp.arange(M), jnp.arange(M))
-    check([canon(z) for z in labels], normalise(exact))
+    check([canon(z) for z in labels], crp_posterior(eta))
     # The prior's own log_prob agrees with the sampler's log prior and the enumeration.
     z = (0, 0, 1, 2, 1)
-    sizes = np.bincount(z)
-    want = len(sizes) * np.log(eta) + gammaln(eta) - gammaln(eta + M) + gammaln(sizes).sum()
+    want = crp_log_prior(z, eta)
     assert float(crp.log_prob(jnp.array(z))) == pytest.approx(want)
     st = part.init(
         jnp.array(z),
@@ -123,14 +127,9 @@ def test_label_sweep_over_occupied_slots_matches_enumeration():
     """With room for only two joinable slots the sweep switches between the compact draw
     (occupied tables + the CRP's empty slot) and the full one; still the exact posterior."""
     eta = 0.8
-    exact = {}
-    for z in set_partitions(M):
-        sizes = np.bincount(z)
-        lp = len(sizes) * np.log(eta) + gammaln(eta) - gammaln(eta + M) + gammaln(sizes).sum()
-        exact[z] = lp + partition_evidence(z)
     crp = priors.ChineseRestaurantProcess(M, eta)
     labels, _, _ = run_chains(crp, jnp.arange(M), jnp.arange(M), label_candidates=2)
-    check([canon(z) for z in labels], normalise(exact))
+    check([canon(z) for z in labels], crp_posterior(eta))
 
 
 def test_label_sweep_compact_draw_equals_the_full_one():
