@@ -218,3 +218,41 @@ def plot_rank(idata, var_name: str, group: str = "sample_stats"):
 def effective_sample_size(values: np.ndarray) -> float:
     """Bulk ESS of a ``[chain, draw]`` array (ArviZ's rank-normalised estimator)."""
     return float(az.ess(np.asarray(values), method="bulk"))
+
+
+def draw_diagnostics(values) -> dict[str, np.ndarray]:
+    """Rank-normalised split R-hat and bulk / tail ESS of every element of draws
+    ``[chain, draw, *shape]`` (Vehtari et al. 2021), e.g. one parameter of many independent fits
+    ``[chain, draw, num_fits]``.
+
+    With a single chain, R-hat compares the chain's two halves (ArviZ splits each half again,
+    so four quarter-chains enter it); ESS is that of the whole chain.  Constant draws (a stuck
+    chain) give NaN for all three, not ArviZ's ESS of the full draw count.
+
+    Returns:
+      ``{"r_hat", "ess_bulk", "ess_tail"}``, each an array of ``shape``.
+
+    Example:
+      >>> d = draw_diagnostics(np.random.default_rng(0).normal(size=(1, 400, 3)))
+      >>> d["r_hat"].shape
+      (3,)
+    """
+    values = np.asarray(values, dtype=float)
+    if values.ndim < 2 or values.shape[1] < 8:
+        raise ValueError(f"values: expected draws [chain, draw ≥ 8, ...], got shape {values.shape}")
+    halves = values
+    if values.shape[0] == 1:
+        half = values.shape[1] // 2
+        halves = values[0, : 2 * half].reshape(2, half, *values.shape[2:])
+    with warnings.catch_warnings():
+        # constant draws: ArviZ warns of a zero variance; they are set to NaN below
+        warnings.simplefilter("ignore", RuntimeWarning)
+        r_hat = az.rhat(az.convert_to_dataset({"x": halves}), method="rank")["x"].values
+        ds = az.convert_to_dataset({"x": values})
+        ess_bulk = az.ess(ds, method="bulk")["x"].values
+        ess_tail = az.ess(ds, method="tail")["x"].values
+    constant = np.ptp(values, axis=(0, 1)) == 0
+    return {
+        name: np.where(constant, np.nan, np.asarray(v, dtype=float))
+        for name, v in (("r_hat", r_hat), ("ess_bulk", ess_bulk), ("ess_tail", ess_tail))
+    }

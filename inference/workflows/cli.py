@@ -251,7 +251,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="circular-grid, circular-continuous (Part I); subgoal-gridworld, subgoal-loop, "
         "subgoal-random-mdp, subgoal-random-mdp-local, subgoal-active, subgoal-robot (Part II); "
         "swarm-vicsek, swarm-ising (Part III); continuum-aggregation, "
-        "continuum-partial-observability, continuum-localization (Part IV)",
+        "continuum-partial-observability, continuum-localization, continuum-sbc (Part IV)",
     )
     e.add_argument("--out", required=True)
     e.add_argument("--full", action="store_true", help="the thesis' full sizes (slow)")

@@ -11,21 +11,37 @@ the observation, the order-parameter reward, ``T = 20`` for the partial-observab
 the 100 Monte Carlo runs are the paper's; the solver, the learning algorithms (Adam through the
 PDE, OpenES, pathwise gradients of agent simulations), ``D``, the RBF layout, ``u_max``, the
 ε grid and the localisation reward ``r cos(ψ − x*)`` are ours.
+
+``continuum-sbc`` (beyond the paper, ours throughout) checks the behavioural-inference model
+``behaviorzoo.models.continuum`` by simulation-based calibration (Talts et al. 2018): gains and
+noises drawn from the prior, snapshots drawn from the model's own PDE density (or, with
+``simulator="agents"``, from agent simulations), one NUTS fit per data set, rank statistics of
+the truth among the posterior draws.
 """
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from pathlib import Path
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax import lax
+from numpyro import handlers
+from numpyro.distributions.transforms import biject_to
+from numpyro.infer import Predictive, init_to_median
+from numpyro.infer.hmc import hmc
+from numpyro.infer.util import initialize_model, log_density
 
 from behaviorzoo.datasets import continuum as dc
 from behaviorzoo.inference import continuum as ic
+from behaviorzoo.inference import diagnostics
 from behaviorzoo.inference.keys import seed_key
+from behaviorzoo.models import continuum as mc
 
 from . import report
 from .results import write_results
@@ -376,8 +392,515 @@ def reproduce_continuum_localization(out, *, full=False, seed=0, log=print, targ
     return rows
 
 
+# --------------------------------------------------------------------------- behavioural inference
+
+
+def sbc_settings(full=False, **overrides):
+    """Settings of :func:`run_sbc` (all ours): the quick or ``full`` number of data sets, the
+    observation design, the model's priors, the NUTS run per data set and the rank binning.
+
+    ``prior_width ≠ 1`` simulates from a deliberately wrong prior — gains from
+    ``Uniform(0, w·gain_max)`` and ``log D`` with ``w`` times the model's scale — to show that
+    the check can fail.  ``dt=None`` picks the CFL step at the largest simulated gain.
+    ``chunk_size`` data sets share one vectorised NUTS program (``vmap`` over data sets)."""
+    base = {
+        "num_datasets": 100 if full else 20,
+        "simulator": "pde",  # or "agents": N = num_points agents per swarm
+        "num_cells": 32,
+        "num_points": 500,  # angles per snapshot
+        "snapshot_times": (0.5, 1.0, 2.0),
+        "start_concentration": 1.0,  # von Mises start at angle 0, r_G(0) = 0.45
+        "gain_max": 3.0,
+        "diffusion_loc": 0.3,
+        "diffusion_scale": 0.75,
+        "infer_diffusion": True,
+        "prior_width": 1.0,
+        "dt": None,
+        # ESS is about a third of the draws on the ridge of (K, D): thin to near independence
+        "num_warmup": 300 if full else 200,
+        "num_samples": 600 if full else 400,
+        "thinning": 6 if full else 4,  # L = num_samples / thinning = 100 draws enter a rank
+        "max_tree_depth": (8, 10),  # (warmup, sampling)
+        "chart": "linear",  # NUTS's coordinates: "linear" (K, D bent near bounds) or "numpyro"
+        "chart_bend": 0.1,
+        "chart_jacobian": True,  # False: a deliberately broken sampler (log-Jacobian dropped)
+        "chunk_size": 10,  # measured best of 1, 5, 10, 25 (vmap lanes wait for the longest tree)
+        "num_bins": 10,
+    }
+    unknown = set(overrides) - set(base)
+    if unknown:
+        raise ValueError(f"overrides: unknown settings {sorted(unknown)}; known {sorted(base)}")
+    base.update(overrides)
+    if base["simulator"] not in ("pde", "agents"):
+        raise ValueError(f"simulator: expected 'pde' or 'agents', got {base['simulator']!r}")
+    if base["chart"] not in ("linear", "numpyro"):
+        raise ValueError(f"chart: expected 'linear' or 'numpyro', got {base['chart']!r}")
+    if not base["prior_width"] > 0:
+        raise ValueError(f"prior_width: expected a positive number, got {base['prior_width']}")
+    if base["num_samples"] % base["thinning"]:
+        raise ValueError(
+            f"thinning: expected a divisor of num_samples={base['num_samples']}, "
+            f"got {base['thinning']}"
+        )
+    base["snapshot_times"] = tuple(float(t) for t in base["snapshot_times"])
+    if base["dt"] is None:  # the CFL step at the largest simulated gain
+        system = dc.circle_system(num_cells=base["num_cells"], diffusion=base["diffusion_loc"])
+        widest = base["gain_max"] * max(1.0, base["prior_width"])
+        base["dt"] = mc.model_dt(system, max_speed=widest)
+    if isinstance(base["max_tree_depth"], list):
+        base["max_tree_depth"] = tuple(base["max_tree_depth"])
+    return base
+
+
+def _sbc_params(cfg):
+    return ("gain", "diffusion") if cfg["infer_diffusion"] else ("gain",)
+
+
+def _sbc_model_kwargs(cfg):
+    """The model's keyword arguments: system, known start, snapshot steps, step, priors."""
+    m = cfg["num_cells"]
+    system = dc.circle_system(num_cells=m, diffusion=cfg["diffusion_loc"])
+    dt = cfg["dt"]
+    return {
+        "system": system,
+        "density0": ic.von_mises_density(m, 0.0, cfg["start_concentration"]),
+        "snapshot_steps": tuple(round(t / dt) for t in cfg["snapshot_times"]),
+        "dt": dt,
+        "gain_max": cfg["gain_max"],
+        "diffusion_loc": cfg["diffusion_loc"],
+        "diffusion_scale": cfg["diffusion_scale"],
+        "infer_diffusion": cfg["infer_diffusion"],
+    }
+
+
+@functools.lru_cache(maxsize=4)
+def _prior_predictive_program(sim_key):
+    """``key -> {site: [1, B, ...]}``: the model's prior predictive under the simulation prior,
+    compiled once per setting (run eagerly, each of its many small operations would compile
+    on its own)."""
+    cfg = dict(sim_key)
+    w = cfg["prior_width"]
+    sim_kw = {
+        **_sbc_model_kwargs(cfg),
+        "gain_max": w * cfg["gain_max"],
+        "diffusion_scale": w * cfg["diffusion_scale"],
+    }
+    model = functools.partial(
+        mc.continuum_model, num_points=cfg["num_points"], num_swarms=cfg["num_datasets"], **sim_kw
+    )
+    return jax.jit(Predictive(model, num_samples=1))
+
+
+def simulate_sbc_datasets(key, cfg):
+    """Parameters from the (simulation) prior and snapshots ``[B, K, n]`` given them.
+
+    ``simulator="pde"``: the model's own prior predictive, angles i.i.d. from the PDE density
+    at each snapshot time (what calibration of the model as written needs).  ``"agents"``: the
+    same parameters, snapshots of an ``n``-agent swarm started from an ``n``-sample of
+    ``p_0`` (the model is then only the ``N → ∞`` approximation of the data).
+
+    Returns:
+      ``(truth, snapshots)``: ``{name: [B]}`` and ``[B, K, n]``.
+    """
+    kw = _sbc_model_kwargs(cfg)
+    k_prior, k_agents = jax.random.split(key)
+    draws = _prior_predictive_program(tuple((k, cfg[k]) for k in _SIMULATION_KEYS))(k_prior)
+    truth = {name: np.asarray(draws[name][0]) for name in _sbc_params(cfg)}
+    if cfg["simulator"] == "pde":
+        return truth, jnp.asarray(draws["snapshots"][0])
+    steps = jnp.array(kw["snapshot_steps"])
+    snaps = []
+    for b, k in enumerate(jax.random.split(k_agents, cfg["num_datasets"])):
+        d = truth["diffusion"][b] if cfg["infer_diffusion"] else cfg["diffusion_loc"]
+        traj = dc.simulate_agents(
+            k, kw["system"].replace(diffusion=jnp.asarray(d)),
+            dc.linear_policy(jnp.asarray(truth["gain"][b])), cfg["num_points"],
+            kw["snapshot_steps"][-1], kw["dt"], initial_density=kw["density0"],
+        )  # fmt: skip
+        snaps.append(traj.positions_t[steps])
+    return truth, jnp.stack(snaps)
+
+
+#: the settings that shape the compiled simulation
+_SIMULATION_KEYS = ("num_datasets", "num_cells", "num_points", "snapshot_times",
+                    "start_concentration", "gain_max", "diffusion_loc", "diffusion_scale",
+                    "infer_diffusion", "dt", "prior_width")  # fmt: skip
+#: the settings that shape the compiled NUTS program (the rest only choose data)
+_FIT_KEYS = ("num_cells", "num_points", "snapshot_times", "start_concentration", "gain_max",
+             "diffusion_loc", "diffusion_scale", "infer_diffusion", "dt",
+             "num_warmup", "num_samples", "max_tree_depth", "chunk_size", "chart",
+             "chart_bend", "chart_jacobian")  # fmt: skip
+
+
+def _soft_interval(w, low, high, bend):
+    """A smooth bijection ``ℝ → (low, high)`` that is the identity to within ``e^{−d/bend}`` at
+    a distance ``d`` from both ends, and its log-derivative
+    ``log σ((w − low)/bend) + log σ((high − w)/bend) + log(1 − e^{−(high − low)/bend})``."""
+    a, b = (w - low) / bend, (w - high) / bend
+    value = low + bend * (jax.nn.softplus(a) - jax.nn.softplus(b))
+    log_slope = (
+        jax.nn.log_sigmoid(a) + jax.nn.log_sigmoid(-b) + jnp.log1p(-jnp.exp(-(high - low) / bend))
+    )
+    return value, log_slope
+
+
+def _soft_positive(w, bend):
+    """``ℝ → (0, ∞)``: ``bend · softplus(w / bend)`` (the identity for ``w ≫ bend``), and its
+    log-derivative ``log σ(w / bend)``."""
+    return bend * jax.nn.softplus(w / bend), jax.nn.log_sigmoid(w / bend)
+
+
+def _linear_chart(cfg):
+    """The sampler's coordinates ``w`` for ``chart="linear"``: ``K`` and ``D`` themselves away
+    from their bounds (bent within ``chart_bend`` of them), so that the posterior ridge along
+    ``K/2 − D ≈ const`` (the growth rate of the first mode) stays straight; in NumPyro's own
+    chart (``logit K``, ``log D``) it is a banana.  Returns ``to_params(w) -> (params,
+    log|∂params/∂w|)`` and the starting point (the prior median, mapped)."""
+    bend, gain_max = cfg["chart_bend"], cfg["gain_max"]
+
+    def to_params(w):
+        gain, log_jac = _soft_interval(w["gain"], 0.0, gain_max, bend)
+        params = {"gain": gain}
+        if cfg["infer_diffusion"]:
+            params["diffusion"], log_jac_d = _soft_positive(w["diffusion"], bend)
+            log_jac = log_jac + log_jac_d
+        return params, log_jac
+
+    start = {"gain": jnp.asarray(0.5 * gain_max)}  # the chart is the identity there
+    if cfg["infer_diffusion"]:  # the inverse of bend·softplus(w/bend) at the median D
+        start["diffusion"] = jnp.asarray(bend * math.log(math.expm1(cfg["diffusion_loc"] / bend)))
+    return to_params, start
+
+
+@functools.lru_cache(maxsize=4)
+def _nuts_program(fit_key):
+    """``(keys [C], snapshots [C, K, n]) -> per-iteration draws and statistics``: ``C``
+    independent single-chain NUTS runs, ``vmap``-ed so that ``C`` PDE solves share every
+    vectorised operation, compiled once per setting (``lru_cache``) and reused for every chunk.
+
+    The target is the model's log joint density (``numpyro.infer.util.log_density``) in the
+    chart ``cfg["chart"]``: ``"numpyro"`` (NumPyro's unconstrained ``logit``/``log``
+    coordinates) or ``"linear"`` (:func:`_linear_chart`, plus its log-Jacobian); the
+    posterior of ``(K, D)`` is the same in both, only NUTS's geometry differs."""
+    cfg = dict(fit_key)
+    kw = _sbc_model_kwargs(cfg)
+    model = functools.partial(mc.continuum_model, **kw)
+    names = _sbc_params(cfg)
+    dummy = jnp.zeros((len(kw["snapshot_steps"]), cfg["num_points"]))
+    if cfg["chart"] == "linear":
+        to_params, w_init = _linear_chart(cfg)
+        use_jacobian = cfg["chart_jacobian"]
+
+        def potential_fn_gen(snapshots):
+            def potential(w):
+                params, log_jac = to_params(w)
+                log_joint, _ = log_density(model, (snapshots,), {}, params)
+                return -(log_joint + (log_jac if use_jacobian else 0.0))
+
+            return potential
+
+    else:
+        info = initialize_model(
+            jax.random.PRNGKey(0), model, init_strategy=init_to_median(num_samples=101),
+            model_args=(dummy,), dynamic_args=True,
+        )  # fmt: skip
+        w_init = info.param_info.z  # the prior median (unconstrained)
+        potential_fn_gen = info.potential_fn
+        trace = handlers.trace(handlers.seed(model, 0)).get_trace(dummy)
+        constrain = {n: biject_to(trace[n]["fn"].support) for n in names}
+
+        def to_params(z):
+            return {n: constrain[n](z[n]) for n in names}, None
+
+    init_kernel, sample_kernel = hmc(potential_fn_gen=potential_fn_gen, algo="NUTS")
+    num_warmup, num_samples = cfg["num_warmup"], cfg["num_samples"]
+
+    def fit_one(key, snapshots):
+        state = init_kernel(
+            w_init, num_warmup, dense_mass=True, max_tree_depth=cfg["max_tree_depth"],
+            find_heuristic_step_size=True, model_args=(snapshots,), rng_key=key,
+        )  # fmt: skip
+
+        def body(state, _):
+            state = sample_kernel(state, model_args=(snapshots,))
+            return state, (to_params(state.z)[0], state.diverging, state.num_steps)
+
+        _, out = lax.scan(body, state, None, length=num_warmup + num_samples)
+        return out
+
+    return jax.jit(jax.vmap(fit_one))
+
+
+class SBCResult(NamedTuple):
+    """One calibration run over ``B`` data sets: ``truth {name: [B]}``, post-warmup draws
+    ``{name: [B, S]}``, ranks ``{name: [B]}`` in ``0..L`` (``L`` thinned draws below the
+    truth), ``divergences [B]`` after warmup, ``leapfrogs [B, W + S]`` per iteration,
+    ``diagnostics {name: {"r_hat", "ess_bulk", "ess_tail": [B]}}`` and the fit's wall time."""
+
+    truth: dict
+    draws: dict
+    ranks: dict
+    num_ranks: int  # L + 1 possible rank values
+    divergences: np.ndarray
+    leapfrogs: np.ndarray
+    diagnostics: dict
+    seconds: float
+
+
+def run_sbc(key, cfg, log=print) -> SBCResult:
+    """Simulate ``cfg["num_datasets"]`` data sets (:func:`simulate_sbc_datasets`), fit each with
+    its own NUTS chain (dense mass matrix, started at the prior median), and rank every true
+    parameter among ``L = num_samples / thinning`` thinned draws of its posterior.
+
+    If the model, the sampler and the simulator agree, each rank is uniform on ``0..L``
+    (Talts et al. 2018, Theorem 1).  Example (small): ``run_sbc(jax.random.key(0),
+    sbc_settings(num_datasets=4))``."""
+    k_sim, k_fit = jax.random.split(key)
+    truth, snapshots = simulate_sbc_datasets(k_sim, cfg)
+    program = _nuts_program(tuple((k, cfg[k]) for k in _FIT_KEYS))
+    num = cfg["num_datasets"]
+    chunk = min(cfg["chunk_size"], num)
+    # pad the last chunk with copies of data set 0 (one compiled shape), dropped afterwards
+    index = np.concatenate([np.arange(num), np.zeros(-num % chunk, int)])
+    keys = jax.random.split(k_fit, num)
+    outs = []
+    t0 = time.perf_counter()
+    for start in range(0, index.size, chunk):
+        sel = index[start : start + chunk]
+        outs.append(jax.device_get(program(keys[sel], snapshots[sel])))
+        log(f"SBC: fitted {min(start + chunk, num)} of {num} data sets "
+            f"({time.perf_counter() - t0:.1f} s)")  # fmt: skip
+    seconds = time.perf_counter() - t0
+    draws_t, diverging, leapfrogs = jax.tree.map(lambda *a: np.concatenate(a)[:num], *outs)
+    w = cfg["num_warmup"]
+    draws = {n: np.asarray(draws_t[n][:, w:], dtype=float) for n in _sbc_params(cfg)}
+    thinned = {n: v[:, :: cfg["thinning"]] for n, v in draws.items()}
+    ranks = {n: np.sum(thinned[n] < truth[n][:, None], axis=1) for n in draws}
+    diag = {n: diagnostics.draw_diagnostics(v.T[None]) for n, v in draws.items()}
+    return SBCResult(
+        truth, draws, ranks, cfg["num_samples"] // cfg["thinning"] + 1,
+        np.asarray(diverging[:, w:]).sum(1), np.asarray(leapfrogs), diag, seconds,
+    )  # fmt: skip
+
+
+def _chi2_sf(x, dof):
+    """``P(χ²_dof > x)`` for an integer ``dof`` ≥ 1, in closed form (no SciPy at run time)."""
+    x = max(float(x), 0.0)
+    if dof % 2 == 0:  # exp(−x/2) Σ_{i<dof/2} (x/2)^i / i!
+        term, total = 1.0, 1.0
+        for i in range(1, dof // 2):
+            term *= (x / 2) / i
+            total += term
+        return math.exp(-x / 2) * total
+    total = math.erfc(math.sqrt(x / 2))  # odd: erfc + √(2x/π) e^{−x/2} Σ x^{i−1}/(2i−1)!!
+    term = math.sqrt(2 * x / math.pi) * math.exp(-x / 2)
+    for i in range(1, (dof + 1) // 2):
+        total += term
+        term *= x / (2 * i + 1)
+    return min(total, 1.0)
+
+
+def rank_histogram(ranks, num_ranks, num_bins):
+    """Counts of ``ranks`` (values ``0..num_ranks − 1``) in ``num_bins`` bins of consecutive
+    values, and each bin's probability under uniform ranks (exact when bins are unequal)."""
+    ranks = np.asarray(ranks, dtype=int)
+    if ranks.size and (ranks.min() < 0 or ranks.max() >= num_ranks):
+        raise ValueError(f"ranks: expected values in 0..{num_ranks - 1}, got {ranks.min()}..")
+    bin_of = np.arange(num_ranks) * num_bins // num_ranks
+    probs = np.bincount(bin_of, minlength=num_bins) / num_ranks
+    return np.bincount(bin_of[ranks], minlength=num_bins), probs
+
+
+def rank_uniformity_pvalue(ranks, num_ranks, num_bins) -> float:
+    """Pearson χ² p-value of the binned ranks against uniform (``num_bins − 1`` degrees of
+    freedom; keep ``len(ranks)·p_bin ≥ 5``)."""
+    counts, probs = rank_histogram(ranks, num_ranks, num_bins)
+    expected = probs * counts.sum()
+    return _chi2_sf(float(np.sum((counts - expected) ** 2 / expected)), num_bins - 1)
+
+
+def _binom_cdf(k, n, p):
+    return sum(math.comb(n, i) * p**i * (1 - p) ** (n - i) for i in range(k + 1))
+
+
+def _bisect(f, lo=0.0, hi=1.0):
+    """The root of ``f`` increasing on ``[lo, hi]``."""
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if f(mid) < 0 else (lo, mid)
+    return 0.5 * (lo + hi)
+
+
+def clopper_pearson(k, n, level=0.95):
+    """The exact (Clopper–Pearson) ``level`` interval of a binomial proportion ``k / n``."""
+    a = (1 - level) / 2
+    lo = 0.0 if k == 0 else _bisect(lambda p: (1 - _binom_cdf(k - 1, n, p)) - a)
+    hi = 1.0 if k == n else _bisect(lambda p: a - _binom_cdf(k, n, p))
+    return lo, hi
+
+
+def _binom_quantile(q, n, p):
+    k = 0
+    while _binom_cdf(k, n, p) < q:
+        k += 1
+    return k
+
+
+def sbc_summary(result: SBCResult, cfg, level=0.9):
+    """Per parameter: the χ² uniformity p-value of the ranks, the coverage of the central
+    ``level`` posterior intervals with its 95 % Clopper–Pearson interval, and the sampler
+    diagnostics over data sets; and per data set: truth, posterior summaries, rank,
+    coverage, R-hat, ESS and divergences."""
+    lo_q, hi_q = (1 - level) / 2, (1 + level) / 2
+    summary, per_dataset = [], []
+    num = len(result.divergences)
+    min_ess = diagnostics.MIN_ESS_PER_CHAIN
+    for name, draws in result.draws.items():
+        t = result.truth[name]
+        q_lo, q_hi = np.quantile(draws, [lo_q, hi_q], axis=1)
+        covered = (q_lo <= t) & (t <= q_hi)
+        k = int(covered.sum())
+        c_lo, c_hi = clopper_pearson(k, num)
+        d = result.diagnostics[name]
+        summary.append({
+            "parameter": name,
+            "num_datasets": num,
+            "num_ranks": result.num_ranks,
+            "uniformity_pvalue": rank_uniformity_pvalue(
+                result.ranks[name], result.num_ranks, cfg["num_bins"]),
+            "coverage_90": k / num,
+            "coverage_ci_low": c_lo,
+            "coverage_ci_high": c_hi,
+            "median_r_hat": float(np.nanmedian(d["r_hat"])),
+            "max_r_hat": float(np.nanmax(d["r_hat"])),
+            "num_r_hat_above_1.01": int(np.sum(~(d["r_hat"] <= diagnostics.RHAT_THRESHOLD))),
+            "min_ess_bulk": float(np.nanmin(d["ess_bulk"])),
+            "median_ess_bulk": float(np.nanmedian(d["ess_bulk"])),
+            "min_ess_tail": float(np.nanmin(d["ess_tail"])),
+            f"num_ess_below_{min_ess}": int(np.sum(~(np.minimum(d["ess_bulk"], d["ess_tail"])
+                                                     >= min_ess))),
+            "divergences": int(result.divergences.sum()),
+            "num_datasets_with_divergences": int(np.sum(result.divergences > 0)),
+        })  # fmt: skip
+        for b in range(num):
+            per_dataset.append({
+                "dataset": b, "parameter": name, "truth": float(t[b]),
+                "posterior_mean": float(draws[b].mean()), "posterior_sd": float(draws[b].std()),
+                "q05": float(q_lo[b]), "q95": float(q_hi[b]), "rank": int(result.ranks[name][b]),
+                "covered_90": bool(covered[b]), "r_hat": float(d["r_hat"][b]),
+                "ess_bulk": float(d["ess_bulk"][b]), "ess_tail": float(d["ess_tail"][b]),
+                "divergences": int(result.divergences[b]),
+                "leapfrogs_per_iteration": float(result.leapfrogs[b].mean()),
+            })  # fmt: skip
+    return summary, per_dataset
+
+
+def _rank_figure(result, cfg, summary):
+    plt = report._pyplot()
+    names = list(result.ranks)
+    fig, axes = plt.subplots(1, len(names), figsize=(5.5 * len(names), 3.8), squeeze=False)
+    num, nb = len(result.divergences), cfg["num_bins"]
+    for ax, name, row in zip(axes[0], names, summary, strict=True):
+        counts, probs = rank_histogram(result.ranks[name], result.num_ranks, nb)
+        edges = np.searchsorted(np.arange(result.num_ranks) * nb // result.num_ranks,
+                                np.arange(nb + 1))  # fmt: skip
+        widths = np.diff(edges)
+        lo = [_binom_quantile(0.005, num, p) for p in probs]
+        hi = [_binom_quantile(0.995, num, p) for p in probs]
+        ax.stairs(hi, edges, baseline=lo, fill=True, color="grey", alpha=0.35, zorder=0,
+                  label="99 % band per bin if uniform")  # fmt: skip
+        ax.bar(edges[:-1], counts, width=widths, align="edge", color="C0", edgecolor="w",
+               alpha=0.8, zorder=1, label="data sets per rank bin")  # fmt: skip
+        ax.stairs(num * probs, edges, color="k", lw=1, zorder=2, label="expected")
+        ax.set(xlabel=f"rank of the true {name} among {result.num_ranks - 1} draws",
+               ylabel="data sets", title=f"{name}: χ² p = {row['uniformity_pvalue']:.3f}, "
+               f"90 % coverage {row['coverage_90']:.2f} "
+               f"[{row['coverage_ci_low']:.2f}, {row['coverage_ci_high']:.2f}]")  # fmt: skip
+        ax.legend(fontsize=7)
+    return fig
+
+
+def _recovery_figure(result):
+    plt = report._pyplot()
+    names = list(result.draws)
+    fig, axes = plt.subplots(1, len(names), figsize=(5 * len(names), 4.2), squeeze=False)
+    for ax, name in zip(axes[0], names, strict=True):
+        t, d = result.truth[name], result.draws[name]
+        mid = np.median(d, 1)
+        lo, hi = np.quantile(d, [0.05, 0.95], axis=1)
+        inside = (lo <= t) & (t <= hi)
+        for mask, colour, label in ((inside, "C0", "90 % interval covers"),
+                                    (~inside, "C3", "misses")):  # fmt: skip
+            ax.errorbar(t[mask], mid[mask], yerr=[mid[mask] - lo[mask], hi[mask] - mid[mask]],
+                        fmt="o", ms=3, color=colour, elinewidth=0.8, label=label)  # fmt: skip
+        span = [min(t.min(), lo.min()), max(t.max(), hi.max())]
+        ax.plot(span, span, "k--", lw=0.8)
+        ax.set(
+            xlabel=f"planted {name}",
+            ylabel="posterior median, 90 % interval",
+            title=f"recovery of the planted {name}",
+        )
+        if name == "diffusion":
+            ax.set(xscale="log", yscale="log")
+        ax.legend(fontsize=7)
+    return fig
+
+
+def reproduce_continuum_sbc(out, *, full=False, seed=0, log=print, **overrides):
+    """Simulation-based calibration of the behavioural-inference model (``--full``: 100 data
+    sets, quick: 20): rank histograms with χ² uniformity p-values, coverage of 90 % posterior
+    intervals with a Clopper–Pearson interval, recovery of the planted gains and noises, and
+    ArviZ diagnostics (split R-hat, bulk / tail ESS) and divergences of every NUTS fit.
+    ``overrides`` are :func:`sbc_settings`.  Writes ``results.csv`` (per parameter),
+    ``datasets.csv`` (per data set and parameter), ``figure.png`` (rank histograms) and
+    ``report.html``."""
+    cfg = sbc_settings(full, **overrides)
+    t0 = time.perf_counter()
+    result = run_sbc(seed_key(seed), cfg, log=log)
+    summary, per_dataset = sbc_summary(result, cfg)
+    for row in summary:
+        row["fit_seconds"] = result.seconds
+        row["total_seconds"] = time.perf_counter() - t0
+        row["seed"] = seed
+        log(f"SBC {row['parameter']}: χ² p = {row['uniformity_pvalue']:.3f}, 90 % coverage "
+            f"{row['coverage_90']:.2f} [{row['coverage_ci_low']:.2f}, "
+            f"{row['coverage_ci_high']:.2f}], max R-hat {row['max_r_hat']:.3f}, min bulk ESS "
+            f"{row['min_ess_bulk']:.0f}, divergences {row['divergences']}")  # fmt: skip
+    kw = _sbc_model_kwargs(cfg)
+    wrong = "" if cfg["prior_width"] == 1 else (
+        f" <b>Deliberately wrong:</b> the data sets come from a prior {cfg['prior_width']} "
+        "times as wide as the model's.")  # fmt: skip
+    source = ("the model's own PDE density (i.i.d. angles per snapshot)"
+              if cfg["simulator"] == "pde" else
+              f"simulations of {cfg['num_points']} agents per swarm")  # fmt: skip
+    intro = (
+        f"{cfg['num_datasets']} data sets: K ~ Uniform(0, {cfg['gain_max']}), "
+        + (f"D ~ LogNormal(log {cfg['diffusion_loc']}, {cfg['diffusion_scale']}²)"
+           if cfg["infer_diffusion"] else f"D = {cfg['diffusion_loc']} known")
+        + f"; {cfg['num_points']} angles at t = {cfg['snapshot_times']} from {source}, "
+        f"von Mises start (κ = {cfg['start_concentration']}), {cfg['num_cells']} cells, "
+        f"dt = {kw['dt']:.4g}. One NUTS chain per data set (dense mass matrix, start at the "
+        f"prior median, {cfg['num_warmup']} warmup + {cfg['num_samples']} draws, tree depth "
+        f"{cfg['max_tree_depth']} in warmup / sampling), ranks among every "
+        f"{cfg['thinning']}-th draw; {cfg['chunk_size']} data sets per vectorised NUTS "
+        f"program; fits {result.seconds:.0f} s. R-hat compares each chain's halves. "
+        f"Per-data-set numbers: datasets.csv.{wrong}"
+    )  # fmt: skip
+    sections = [
+        ("Rank histograms (uniform if the inference is calibrated)",
+         _rank_figure(result, cfg, summary)),
+        ("Recovery of the planted parameters", _recovery_figure(result)),
+    ]  # fmt: skip
+    write_results(out, title="Continuum: simulation-based calibration of behavioural inference",
+                  full=full, table=summary,
+                  csvs={"results.csv": summary, "datasets.csv": per_dataset},
+                  sections=sections, intro=intro)  # fmt: skip
+    return summary
+
+
 EXPERIMENTS = {
     "continuum-aggregation": reproduce_continuum_aggregation,
     "continuum-partial-observability": reproduce_continuum_partial_observability,
     "continuum-localization": reproduce_continuum_localization,
+    "continuum-sbc": reproduce_continuum_sbc,
 }
