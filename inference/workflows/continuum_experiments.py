@@ -423,7 +423,7 @@ def sbc_settings(full=False, **overrides):
         "max_tree_depth": (8, 10),  # (warmup, sampling)
         "chart": "linear",  # NUTS's coordinates: "linear" (K, D bent near bounds) or "numpyro"
         "chart_bend": 0.1,
-        "chart_jacobian": True,  # False: a deliberately broken sampler (log-Jacobian dropped)
+        "chart_jacobian": True,  # False: a deliberately broken sampler (see _nuts_program)
         "chunk_size": 10,  # measured best of 1, 5, 10, 25 (vmap lanes wait for the longest tree)
         "num_bins": 10,
     }
@@ -589,13 +589,17 @@ def _nuts_program(fit_key):
     dummy = jnp.zeros((len(kw["snapshot_steps"]), cfg["num_points"]))
     if cfg["chart"] == "linear":
         to_params, w_init = _linear_chart(cfg)
-        use_jacobian = cfg["chart_jacobian"]
+        bend = cfg["chart_bend"]
 
         def potential_fn_gen(snapshots):
             def potential(w):
                 params, log_jac = to_params(w)
+                if not cfg["chart_jacobian"] and cfg["infer_diffusion"]:
+                    # deliberately broken: D's log-Jacobian dropped (K's kept, or the target
+                    # would be improper beyond K's bounds), a wrong but proper density
+                    log_jac = log_jac - jax.nn.log_sigmoid(w["diffusion"] / bend)
                 log_joint, _ = log_density(model, (snapshots,), {}, params)
-                return -(log_joint + (log_jac if use_jacobian else 0.0))
+                return -(log_joint + log_jac)
 
             return potential
 
