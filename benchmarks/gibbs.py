@@ -241,10 +241,9 @@ def bench_vs_discrete_hmc_gibbs(num_samples):
 def bench_demo_mixing(num_samples):
     """ESS/s of the log joint on the demo problem (ddCRP, circular grid), with one latent-action
     sweep per iteration (the kernel before this change) and with the default; same seed."""
-    import arviz as az
-
     from behaviorzoo.datasets import load_dataset
     from behaviorzoo.inference import fit
+    from behaviorzoo.inference.diagnostics import draw_diagnostics
     from behaviorzoo.inference.samplers.components import LATENT_SWEEPS
 
     ds = load_dataset("circular-grid")
@@ -272,12 +271,12 @@ def bench_demo_mixing(num_samples):
             wall = time.perf_counter() - t0
         finally:
             defaults["latent_sweeps"] = old
-        lj = idata.sample_stats["log_joint"].values
-        ess = float(az.ess(lj))
+        diag = draw_diagnostics(idata.sample_stats["log_joint"].values)
+        ess = float(diag["ess_bulk"])
         print(
             f"  latent sweeps {sweeps:2d}: {wall:6.1f} s, log joint R-hat "
-            f"{float(az.rhat(lj)):.4f}, bulk ESS {ess:6.0f}, tail ESS "
-            f"{float(az.ess(lj, method='tail')):6.0f}, ESS/s {ess / wall:6.1f}"
+            f"{float(diag['r_hat']):.4f}, bulk ESS {ess:6.0f}, tail ESS "
+            f"{float(diag['ess_tail']):6.0f}, ESS/s {ess / wall:6.1f}"
         )
 
 

@@ -61,7 +61,6 @@ import os
 import time
 from pathlib import Path
 
-import arviz as az
 import jax
 import matplotlib.pyplot as plt
 import numpy as np
@@ -70,6 +69,7 @@ from numpyro.infer import MCMC, NUTS
 from behaviorzoo.datasets import swarm as sw
 from behaviorzoo.datasets.io import atomic_path
 from behaviorzoo.inference import swarm as irl
+from behaviorzoo.inference.diagnostics import draw_diagnostics
 from behaviorzoo.inference.workflows import swarm_experiments as sx
 from behaviorzoo.inference.workflows.results import figure_png
 from behaviorzoo.models import swarm as sm
@@ -236,9 +236,8 @@ mcmc = MCMC(
     progress_bar=False,
 )
 mcmc.run(k_mcmc, psi, obs_all[pick], act_all[pick], beta=1.0)
-idata = az.from_numpyro(mcmc)
-summary = az.summary(idata, var_names=["w"], kind="diagnostics")
-print(f"max R-hat {summary['r_hat'].max():.3f}, min bulk ESS {summary['ess_bulk'].min():.0f}")
+diag = draw_diagnostics(np.asarray(mcmc.get_samples(group_by_chain=True)["w"]))
+print(f"max R-hat {np.nanmax(diag['r_hat']):.3f}, min bulk ESS {np.nanmin(diag['ess_bulk']):.0f}")
 draws = np.asarray(mcmc.get_samples()["w"])  # [S, 36]
 
 
@@ -312,7 +311,7 @@ parts = [
     f"{DEMO_STEPS} steps, {IRL_ITERATIONS} IRL iterations at most, {Q_ITERATIONS} Q-learning "
     f"steps, {ROLLOUTS} rollouts of {EVAL_STEPS} steps, γ = {GAMMA}. NUTS: 2 chains × "
     f"{NUM_DRAWS} draws on {NUM_PAIRS} expert (observation, action) pairs; max R-hat "
-    f"{summary['r_hat'].max():.3f}, min bulk ESS {summary['ess_bulk'].min():.0f}; the "
+    f"{np.nanmax(diag['r_hat']):.3f}, min bulk ESS {np.nanmin(diag['ess_bulk']):.0f}; the "
     f"max-margin reward lies inside the 90 % posterior band in {inside:.0%} of the bins.</p>",
     f"<table border='1'><tr><th>policy</th><th>ω, last {tail} steps</th></tr>{rows}</table>",
 ]

@@ -53,7 +53,6 @@ import jax
 
 jax.config.update("jax_enable_x64", True)  # the physics checks below are at the 1e-3 level
 
-import arviz as az  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
@@ -63,6 +62,7 @@ from scipy import optimize, special  # noqa: E402
 from behaviorzoo.datasets import continuum as dc  # noqa: E402
 from behaviorzoo.datasets.io import atomic_path  # noqa: E402
 from behaviorzoo.inference import continuum as ic  # noqa: E402
+from behaviorzoo.inference.diagnostics import draw_diagnostics  # noqa: E402
 from behaviorzoo.inference.workflows import continuum_experiments as cx  # noqa: E402
 from behaviorzoo.inference.workflows.results import figure_png
 from behaviorzoo.models import continuum as mc  # noqa: E402
@@ -330,19 +330,22 @@ mcmc.run(k_mcmc, snapshots, system=snap_system, density0=snap_p0, snapshot_steps
          dt=snap_dt, gain_max=3.0, infer_diffusion=INFER_D)  # fmt: skip
 samples = jax.block_until_ready(mcmc.get_samples())  # dispatch is asynchronous: wait
 t_mcmc = time.perf_counter() - t0
-# ArviZ straight from the draws [chains, draws, B] (az.from_numpyro re-traces the model, slowly)
-idata = az.from_dict(posterior=mcmc.get_samples(group_by_chain=True),
-                     dims={name: ["swarm"] for name in samples})  # fmt: skip
-if NUM_CHAINS > 1:
-    summary = az.summary(idata, hdi_prob=0.9)
-else:  # R-hat needs two chains: the statistics and the effective sample sizes only
-    summary = az.summary(idata, kind="stats", hdi_prob=0.9)
-    for method in ("bulk", "tail"):
-        ess = az.ess(idata, method=method)
-        summary[f"ess_{method}"] = np.round(
-            np.concatenate([ess[v].values.ravel() for v in ess.data_vars])
-        )
-print(summary.to_string())
+# diagnostics straight from the draws [chains, draws, B] (all ArviZ calls live in diagnostics)
+summary_rows = []
+for name, draws in mcmc.get_samples(group_by_chain=True).items():
+    draws = np.asarray(draws)  # [chains, draws, B]
+    diag = draw_diagnostics(draws)  # with one chain, R-hat compares its two halves
+    q5, q95 = np.quantile(draws, [0.05, 0.95], axis=(0, 1))
+    for b in range(draws.shape[-1]):
+        summary_rows.append({
+            "variable": f"{name}[{b}]", "mean": draws[..., b].mean(), "sd": draws[..., b].std(),
+            "q5": q5[b], "q95": q95[b], "r_hat": diag["r_hat"][b],
+            "ess_bulk": diag["ess_bulk"][b], "ess_tail": diag["ess_tail"][b],
+        })  # fmt: skip
+columns = list(summary_rows[0])
+print(" ".join(f"{c:>9}" for c in columns))
+for row in summary_rows:
+    print(f"{row['variable']:>9} " + " ".join(f"{row[c]:9.3f}" for c in columns[1:]))
 k_draws = np.asarray(samples["gain"])  # [S, B]
 d_draws = np.asarray(samples["diffusion"]) if INFER_D else np.full_like(k_draws, D_TRUE)
 k_lo, k_hi = np.quantile(k_draws, [0.05, 0.95], axis=0)
@@ -441,8 +444,17 @@ parts = [
     f"{SNAP_AGENTS} agents at t = {SNAP_TIMES}, D {'inferred' if INFER_D else 'known'}, "
     f"{SNAP_CELLS} cells, NUTS {NUM_CHAINS} chain(s) × {NUM_DRAWS} draws.</p>",
     f"<table border='1'><tr><th>quantity</th><th>value</th></tr>{rows}</table>",
-    "<h2>ArviZ summary</h2>",
-    summary.to_html(float_format=lambda v: f"{v:.3f}"),
+    "<h2>Posterior summary (rank-normalised R-hat and ESS)</h2>",
+    "<table border='1'><tr>"
+    + "".join(f"<th>{c}</th>" for c in columns)
+    + "</tr>"
+    + "".join(
+        f"<tr><td>{r['variable']}</td>"
+        + "".join(f"<td>{r[c]:.3f}</td>" for c in columns[1:])
+        + "</tr>"
+        for r in summary_rows
+    )
+    + "</table>",
 ]
 for caption, fig in figures.items():
     parts.append(f"<h2>{html.escape(caption)}</h2><img src='data:image/png;base64,{png(fig)}'>")
