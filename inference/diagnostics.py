@@ -131,56 +131,114 @@ def label_invariant_variables(idata) -> list[str]:
     return out
 
 
+#: A vector parameter with more elements than this gets one row (its worst element) in
+#: :func:`summary_table`, not one row per element.
+MAX_ELEMENT_ROWS = 12
+
+#: Per-draw float variables that are summaries, not parameters (listed by the label-invariant
+#: rows already, or derived).
+_NOT_PARAMETERS = ("policy_entropy",)
+
+
+def _continuous_parameters(idata) -> list[str]:
+    """The posterior's float-valued variables (β, α, reward weights ``w`` ...): identifiable
+    parameters whose R-hat and ESS are reported alongside the label-invariant scalars.  Integer
+    variables (partitions, links, latent actions, subgoal indices) are never among them."""
+    post = idata.posterior
+    return [
+        name
+        for name in post.data_vars
+        if name not in _NOT_PARAMETERS and np.issubdtype(post[name].dtype, np.floating)
+    ]
+
+
+def _diagnostic_row(name, values, num_chains, min_ess) -> dict[str, Any]:
+    """One row of :func:`summary_table` for draws ``[chain, draw]``."""
+    finite = np.all(np.isfinite(values))
+    if finite and np.ptp(values) == 0:
+        return {
+            "name": name,
+            "mean": float(values.flat[0]),
+            "sd": 0.0,
+            "r_hat": float("nan"),
+            "ess_bulk": float("nan"),
+            "ess_tail": float("nan"),
+            "flags": [],
+            "note": "constant",
+        }
+    r_hat = float(az.rhat(values)) if num_chains > 1 and finite else float("nan")
+    ess_bulk = float(az.ess(values, method="bulk")) if finite else float("nan")
+    ess_tail = float(az.ess(values, method="tail")) if finite else float("nan")
+    flags = []
+    if not finite:
+        flags.append("non-finite draws")
+    if num_chains < 2:
+        flags.append("R-hat needs >= 2 chains")
+    elif not r_hat <= RHAT_THRESHOLD:
+        flags.append(f"R-hat > {RHAT_THRESHOLD}")
+    if not min(ess_bulk, ess_tail) >= min_ess:
+        flags.append(f"ESS < {min_ess}")
+    return {
+        "name": name,
+        "mean": float(np.mean(values)),
+        "sd": float(np.std(values)),
+        "r_hat": r_hat,
+        "ess_bulk": ess_bulk,
+        "ess_tail": ess_tail,
+        "flags": flags,
+    }
+
+
 def summary_table(idata) -> list[dict[str, Any]]:
-    """R-hat and ESS of the label-invariant quantities, with flags.
+    """R-hat and ESS of the label-invariant quantities and of the continuous parameters, with
+    flags.
+
+    The label-invariant scalars (log joint, mean policy entropy, number of tables) come first,
+    then every float-valued posterior variable (β, α, η, reward weights ``w``): a scalar gets
+    one row; a vector one row per element (``w[3]``) up to :data:`MAX_ELEMENT_ROWS` elements,
+    and beyond that one row for its worst element (largest R-hat, its own smallest ESS; ``mean``
+    and ``sd`` then NaN, ``note`` says how many elements).
 
     Returns:
-      One dict per variable: ``name, mean, sd, r_hat, ess_bulk, ess_tail, flags``.
+      One dict per row: ``name, mean, sd, r_hat, ess_bulk, ess_tail, flags`` (and ``note``).
     """
-    rows = []
     num_chains = idata.posterior.sizes["chain"]
     min_ess = MIN_ESS_PER_CHAIN * num_chains
-    for group, name in label_invariant_variables(idata):
-        values = getattr(idata, group)[name].values
-        finite = np.all(np.isfinite(values))
-        if finite and np.ptp(values) == 0:
-            rows.append(
-                {
-                    "name": name,
-                    "mean": float(values.flat[0]),
-                    "sd": 0.0,
-                    "r_hat": float("nan"),
-                    "ess_bulk": float("nan"),
-                    "ess_tail": float("nan"),
-                    "flags": [],
-                    "note": "constant",
-                }
-            )
+    rows = [
+        _diagnostic_row(name, getattr(idata, group)[name].values, num_chains, min_ess)
+        for group, name in label_invariant_variables(idata)
+    ]
+    for name in _continuous_parameters(idata):
+        values = idata.posterior[name].values
+        flat = values.reshape(values.shape[:2] + (-1,))
+        element_shape = values.shape[2:]
+        labels = [
+            name + ("" if not element_shape else f"[{', '.join(map(str, ix))}]")
+            for ix in np.ndindex(*element_shape)
+        ]
+        element_rows = [
+            _diagnostic_row(label, flat[..., i], num_chains, min_ess)
+            for i, label in enumerate(labels)
+        ]
+        if len(element_rows) <= MAX_ELEMENT_ROWS:
+            rows += element_rows
             continue
-        if num_chains > 1 and finite:
-            r_hat = float(az.rhat(values))
-        else:
-            r_hat = float("nan")
-        ess_bulk = float(az.ess(values, method="bulk")) if finite else float("nan")
-        ess_tail = float(az.ess(values, method="tail")) if finite else float("nan")
-        flags = []
-        if num_chains < 2:
-            flags.append("R-hat needs >= 2 chains")
-        elif not r_hat <= RHAT_THRESHOLD:
-            flags.append(f"R-hat > {RHAT_THRESHOLD}")
-        if not min(ess_bulk, ess_tail) >= min_ess:
-            flags.append(f"ESS < {min_ess}")
-        rows.append(
-            {
-                "name": name,
-                "mean": float(np.mean(values)),
-                "sd": float(np.std(values)),
-                "r_hat": r_hat,
-                "ess_bulk": ess_bulk,
-                "ess_tail": ess_tail,
-                "flags": flags,
-            }
+
+        def badness(row):
+            r = row["r_hat"]
+            return (np.isnan(r) and not row.get("note"), -np.inf if np.isnan(r) else r)
+
+        worst = dict(max(element_rows, key=badness))
+        worst.update(
+            name=f"{name} (worst of {len(element_rows)})",
+            mean=float("nan"),
+            sd=float("nan"),
+            ess_bulk=min(r["ess_bulk"] for r in element_rows),
+            ess_tail=min(r["ess_tail"] for r in element_rows),
+            note=f"worst element {worst['name']}; smallest ESS over all elements",
         )
+        worst["flags"] = sorted({f for r in element_rows for f in r["flags"]})
+        rows.append(worst)
     return rows
 
 

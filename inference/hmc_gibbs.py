@@ -2,8 +2,8 @@
 
 :func:`nuts_within_gibbs` builds a ``numpyro.infer.HMCGibbs`` kernel with two blocks:
 
-1. **collapsed Gibbs** (the sites that are discrete, or that the collapsed kernel integrates
-   out): the partition site (labels or ddCRP links), and
+1. **collapsed Gibbs**, run second (the sites that are discrete, or that the collapsed kernel
+   integrates out): the partition site (labels or ddCRP links), and
 
    * Part II (subgoal models): the per-table subgoals ``g [T]``;
    * Part I (Dirichlet-categorical): the latent actions ``a [N]`` and the table policies
@@ -15,7 +15,7 @@
    slice block*: one partition sweep (+ split-merge for exchangeable priors), the latent
    block, the table draws.  For Part I the table policies are then drawn from their exact
    conditional ``θ_k | z, a, α ~ Dir(α c + n_k)`` (``n_k``: the table's action counts).
-2. **NUTS** on the remaining sites -- exactly the sites marked ``infer={"hyper": ...}``
+2. **NUTS**, run first, on the remaining sites -- exactly the sites marked ``infer={"hyper": ...}``
    (``beta``, ``alpha``, a prior's ``concentration`` ...) -- on the model's own joint density
    with every site of block 1 held fixed.
 
@@ -29,8 +29,10 @@ i.e. block 1 leaves the joint conditional of the discrete sites invariant, provi
 draws are fresh (a stale ``g`` paired with a new ``z`` is not a draw of ``p(g | z', h)``).  The
 same holds for the latent actions (their sweep is collapsed over ``θ``) followed by the exact
 ``θ`` draw.  Block 2 is NUTS on ``p(h | z, g, D)``, read from the model's trace.  The two
-blocks alternate (``numpyro.infer.Gibbs``), so the chain targets the joint posterior, whose
-``h``-marginal is the one the slice block of :class:`~.mcmc.CollapsedGibbs` samples.
+blocks alternate (``numpyro.infer.Gibbs``; NUTS first, so that a step ends with the collapsed
+block and its derived draws and log joint describe the reported ``h``), so the chain targets
+the joint posterior, whose ``h``-marginal is the one the slice block of
+:class:`~.mcmc.CollapsedGibbs` samples.
 
 Only one chain per key (``numpyro.infer.Gibbs`` refuses batched keys): run several chains with
 ``chain_method="sequential"`` or ``"parallel"``.
@@ -48,7 +50,14 @@ from numpyro.infer import NUTS, HMCGibbs
 from numpyro.infer.gibbs import GIBBS_SITES_KWARG, Gibbs
 from numpyro.infer.mcmc import MCMCKernel
 
-from .mcmc import COMPONENT_READERS, DIRICHLET_CATEGORICAL, HYPER, SPLIT_MERGE_MOVES, read_model
+from .mcmc import (
+    COMPONENT_READERS,
+    DIRICHLET_CATEGORICAL,
+    HYPER,
+    SPLIT_MERGE_MOVES,
+    _draws,
+    read_model,
+)
 from .samplers import collapsed
 from .samplers import partition as part
 
@@ -101,6 +110,10 @@ class CollapsedBlockState(NamedTuple):
     data: collapsed.CollapsedData  # the problem's arrays (travel in the state, not the kernel)
     params: dict  # the fixed scalar parameters (sampled ones come from NUTS each step)
     rng_key: jax.Array
+    # What ``CollapsedGibbs`` would report of the state the block left (extra fields
+    # ``block_states.1.draws`` / ``block_states.1.log_joint``; NUTS moved ``h`` before it):
+    draws: dict  # partition (canonical labels), num_tables, links, component outputs
+    log_joint: jax.Array  # collapsed log joint + the sampled parameters' log priors
 
 
 def _plain_kwargs(model_kwargs):
@@ -111,6 +124,64 @@ def _no_slice(spec: collapsed.CollapsedSpec) -> collapsed.CollapsedSpec:
     """The same problem with no sampled parameters: ``collapsed.step`` then runs partition,
     split-merge, latent and table blocks only (the parameters are NUTS's)."""
     return dataclasses.replace(spec, hyper_names=(), hyper_priors=())
+
+
+def _current_state(problem_spec, info, rng_key, data, params, gibbs_sites, hmc_sites):
+    """The collapsed state at the block's site values and the current ``h`` (statistics,
+    tables, evidences; its table draw is overwritten by a step's own), with the spec that has
+    no slice block and the fixed and sampled parameters merged."""
+    spec = _no_slice(problem_spec)
+    comp = spec.component
+    dtype = next(iter(params.values())).dtype if params else jnp.result_type(float)
+    params = dict(params)
+    for name in problem_spec.hyper_names:
+        params[name] = jnp.asarray(hmc_sites[name], dtype)
+    value = jnp.asarray(gibbs_sites[info["partition_site"]], jnp.int32)
+    M = spec.num_customers
+    if spec.sweep in (part.SWEEP_LINKS, part.SWEEP_LINKS_LOCAL):
+        labels, links = spec.prior.table_labels(value).astype(jnp.int32), value
+    else:
+        labels, links = value, jnp.arange(M, dtype=jnp.int32)
+    if info["component_tag"] == DIRICHLET_CATEGORICAL:
+        d = data.component
+        latent = jnp.where(d["latent"], gibbs_sites[info["action_site"]], d["observed_actions"])
+        latent = latent.astype(jnp.int32)
+    else:
+        latent = comp.init_latent(None, data.component, params)
+    return spec, collapsed._finish(spec, rng_key, data, params, labels, links, latent)
+
+
+def _log_joint(problem_spec, state) -> jax.Array:
+    """The collapsed log joint with the sampled parameters' log priors, as the slice-block
+    kernel reports it (``CollapsedGibbs``'s ``log_joint``)."""
+    lj = state.log_joint
+    for name, prior in zip(problem_spec.hyper_names, problem_spec.hyper_priors, strict=True):
+        lj = lj + prior.log_prob(state.params[name])
+    return lj
+
+
+def _update(problem_spec, info, rng_key, data, params, gibbs_sites, hmc_sites):
+    """:func:`collapsed_gibbs_update`, also returning the new collapsed state."""
+    k_build, k_step, k_theta = jax.random.split(rng_key, 3)
+    spec, state = _current_state(problem_spec, info, k_build, data, params, gibbs_sites, hmc_sites)
+    new, _ = collapsed.step(spec, k_step, state)
+    pst = new.partition
+    psite = info["partition_site"]
+    out = {
+        psite: (
+            pst.links if spec.sweep in (part.SWEEP_LINKS, part.SWEEP_LINKS_LOCAL) else pst.labels
+        ).astype(jnp.int32)
+    }
+    if info["component_tag"] == DIRICHLET_CATEGORICAL:
+        action_site = info["action_site"]
+        out[action_site] = new.latent.astype(jnp.int32)
+        (parent,) = [n for n in gibbs_sites if n not in (psite, action_site)]
+        conc = new.params[spec.component.param_name] * data.component["concentration"]  # [A]
+        theta = dist.Dirichlet(conc + pst.table_stats).sample(k_theta)  # [T, A]
+        out[parent] = theta.astype(jnp.asarray(gibbs_sites[parent]).dtype)
+    else:
+        out[info["subgoal_infer"]["subgoal"]] = new.table_draws.astype(jnp.int32)
+    return out, new
 
 
 def collapsed_gibbs_update(problem_spec, info, rng_key, data, params, gibbs_sites, hmc_sites):
@@ -127,47 +198,7 @@ def collapsed_gibbs_update(problem_spec, info, rng_key, data, params, gibbs_site
       the new values of ``gibbs_sites`` (same keys), a draw that leaves
       ``p(gibbs sites | h, D)`` invariant.
     """
-    spec = _no_slice(problem_spec)
-    comp = spec.component
-    dtype = next(iter(params.values())).dtype if params else jnp.result_type(float)
-    params = dict(params)
-    for name in problem_spec.hyper_names:
-        params[name] = jnp.asarray(hmc_sites[name], dtype)
-    psite = info["partition_site"]
-    value = jnp.asarray(gibbs_sites[psite], jnp.int32)
-    M = spec.num_customers
-    if spec.sweep in (part.SWEEP_LINKS, part.SWEEP_LINKS_LOCAL):
-        labels, links = spec.prior.table_labels(value).astype(jnp.int32), value
-    else:
-        labels, links = value, jnp.arange(M, dtype=jnp.int32)
-    is_part1 = info["component_tag"] == DIRICHLET_CATEGORICAL
-    if is_part1:
-        d = data.component
-        action_site = info["action_site"]
-        latent = jnp.where(d["latent"], gibbs_sites[action_site], d["observed_actions"])
-        latent = latent.astype(jnp.int32)
-    else:
-        latent = comp.init_latent(None, data.component, params)
-    k_build, k_step, k_theta = jax.random.split(rng_key, 3)
-    # The collapsed state at the current h: statistics, tables, evidences (its table draw
-    # is overwritten by the step's own).
-    state = collapsed._finish(spec, k_build, data, params, labels, links, latent)
-    new, _ = collapsed.step(spec, k_step, state)
-    pst = new.partition
-    out = {
-        psite: (
-            pst.links if spec.sweep in (part.SWEEP_LINKS, part.SWEEP_LINKS_LOCAL) else pst.labels
-        ).astype(jnp.int32)
-    }
-    if is_part1:
-        out[action_site] = new.latent.astype(jnp.int32)
-        (parent,) = [n for n in gibbs_sites if n not in (psite, action_site)]
-        conc = params[comp.param_name] * data.component["concentration"]  # [A]
-        theta = dist.Dirichlet(conc + pst.table_stats).sample(k_theta)  # [T, A]
-        out[parent] = theta.astype(jnp.asarray(gibbs_sites[parent]).dtype)
-    else:
-        out[info["subgoal_infer"]["subgoal"]] = new.table_draws.astype(jnp.int32)
-    return out
+    return _update(problem_spec, info, rng_key, data, params, gibbs_sites, hmc_sites)[0]
 
 
 class _CollapsedBlock(MCMCKernel):
@@ -200,12 +231,24 @@ class _CollapsedBlock(MCMCKernel):
             raise ValueError(f"model: the parameter sites {sorted(missing)} are not NUTS's")
         params = {k: v for k, v in problem.params.items() if k not in problem.spec.hyper_names}
         z = {k: jnp.asarray(v) for k, v in init_params.items()}
-        return CollapsedBlockState(z, problem.data, params, rng_key)
+        rng_key, k_state = jax.random.split(rng_key)
+        _, st = _current_state(
+            problem.spec,
+            problem.info,
+            k_state,
+            problem.data,
+            params,
+            z,
+            model_kwargs[GIBBS_SITES_KWARG],
+        )
+        return CollapsedBlockState(
+            z, problem.data, params, rng_key, _draws(problem.spec, st), _log_joint(problem.spec, st)
+        )
 
     def sample(self, state, model_args, model_kwargs):
         problem = self._problem(model_args, model_kwargs, False)
         key, sub = jax.random.split(state.rng_key)
-        z = collapsed_gibbs_update(
+        z, new = _update(
             problem.spec,
             problem.info,
             sub,
@@ -215,7 +258,9 @@ class _CollapsedBlock(MCMCKernel):
             (model_kwargs or {}).get(GIBBS_SITES_KWARG, {}),
         )
         z = {k: v.astype(jnp.asarray(state.z[k]).dtype) for k, v in z.items()}
-        return state._replace(z=z, rng_key=key)
+        draws = jax.tree.map(lambda a, b: a.astype(b.dtype), _draws(problem.spec, new), state.draws)
+        log_joint = _log_joint(problem.spec, new).astype(state.log_joint.dtype)
+        return state._replace(z=z, rng_key=key, draws=draws, log_joint=log_joint)
 
     def refresh(self, state, model_args, model_kwargs):
         return state  # nothing cached depends on the other block
@@ -232,8 +277,10 @@ class _CollapsedHMCGibbs(HMCGibbs):
     arguments, which a plain ``gibbs_fn`` never sees, and its sites come from the trace)."""
 
     def __init__(self, inner_kernel, block: _CollapsedBlock):
-        Gibbs.__init__(self, [(block, collapsed_gibbs_sites), (inner_kernel, None)])
-        self.inner_kernel = self._kernels[1]
+        # NUTS first, then the collapsed block: the state a step ends in is then the one the
+        # block's derived draws and log joint describe (same h).
+        Gibbs.__init__(self, [(inner_kernel, None), (block, collapsed_gibbs_sites)])
+        self.inner_kernel = self._kernels[0]
         self._gibbs_fn = collapsed_gibbs_update
         self._gibbs_sites = ()  # resolved from the trace at init: see self.blocks
 

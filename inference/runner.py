@@ -55,6 +55,7 @@ def fit(
     thinning: int = 1,
     chain_method: str | None = None,
     progress_bar: bool = True,
+    parameter_sampler: str = "slice",
     **model_kwargs,
 ):
     """Run the kernel that belongs to ``model`` and return an ``arviz.InferenceData``.
@@ -78,6 +79,14 @@ def fit(
       chain_method: ``"sequential"``, ``"parallel"`` or ``"vectorized"`` (default: parallel
         if ``jax.local_device_count() >= num_chains``).
       progress_bar: show numpyro's progress bar.
+      parameter_sampler: how a collapsed model's parameters given a prior (β of the subgoal
+        models; α, η or a decay scale in Part I) move: ``"slice"`` (the slice block of
+        :class:`~.mcmc.CollapsedGibbs`, the default) or ``"nuts"`` (NUTS on the model's joint
+        density within the collapsed sweep, :func:`~.hmc_gibbs.nuts_within_gibbs`; one chain
+        per key, so not ``chain_method="vectorized"``).  Both target the same posterior; the
+        posterior and ``sample_stats`` have the same variables either way, plus NUTS's
+        ``diverging``, ``accept_prob`` and ``num_steps`` with ``"nuts"``.  Models without a
+        collapsed site always run NUTS.
 
     Returns:
       ``InferenceData`` with groups ``posterior`` (sampled latent sites and label-invariant
@@ -102,9 +111,16 @@ def fit(
         raise ValueError(
             f"chain_method: expected 'sequential', 'parallel' or 'vectorized', got {chain_method!r}"
         )
+    if parameter_sampler not in ("slice", "nuts"):
+        raise ValueError(
+            f"parameter_sampler: expected 'slice' or 'nuts', got {parameter_sampler!r}"
+        )
     args = (data,)
     use_process_cache()  # a later fit of the same shapes reuses the compiled sampler
     kernel, extra_fields = kernel_for(model, args, model_kwargs)
+    nuts_block = parameter_sampler == "nuts" and isinstance(kernel, CollapsedGibbs)
+    if nuts_block:
+        kernel, extra_fields = _nuts_within_gibbs_kernel(model, args, model_kwargs, chain_method)
     mcmc = MCMC(
         kernel,
         num_warmup=num_warmup,
@@ -117,8 +133,10 @@ def fit(
     mcmc.run(seed_key(seed), *args, extra_fields=extra_fields, **model_kwargs)
     posterior = {k: np.asarray(v) for k, v in mcmc.get_samples(group_by_chain=True).items()}
     extras = mcmc.get_extra_fields(group_by_chain=True)
+    if nuts_block:
+        posterior, extras = _nuts_block_draws(posterior, extras)
     sample_stats = {k: np.asarray(v) for k, v in extras.items()}
-    if not isinstance(kernel, CollapsedGibbs):
+    if not isinstance(kernel, CollapsedGibbs) and not nuts_block:
         return _gradient_fit_data(
             model, args, model_kwargs, kernel, posterior, sample_stats, seed, num_warmup, thinning
         )
@@ -154,8 +172,10 @@ def fit(
     _add_mdp_constants(constant, model_kwargs.get("mdp"))
     attrs = {
         "model": getattr(model, "__name__", str(model)),
-        "kernel": type(kernel).__name__,
-        "blocks": ", ".join(problem.spec.blocks),
+        "kernel": "NUTS within collapsed Gibbs" if nuts_block else type(kernel).__name__,
+        "blocks": ", ".join(
+            b.replace("(slice)", "(NUTS)") if nuts_block else b for b in problem.spec.blocks
+        ),
         "seed": int(seed),
         "num_warmup": num_warmup,
         "thinning": thinning,
@@ -175,6 +195,46 @@ def fit(
         attrs=attrs,
         predictive=predictive,
     )
+
+
+#: NUTS's per-draw fields kept by ``fit(..., parameter_sampler="nuts")`` (the HMC block's).
+NUTS_BLOCK_FIELDS = ("diverging", "accept_prob", "num_steps")
+
+
+def _nuts_within_gibbs_kernel(model, args, model_kwargs, chain_method):
+    """The ``parameter_sampler="nuts"`` kernel of a collapsed model and the extra fields that
+    give ``fit`` the same draws and ``log_joint`` as the slice-block kernel."""
+    from .hmc_gibbs import nuts_within_gibbs
+
+    if chain_method == "vectorized":
+        raise ValueError(
+            "chain_method: parameter_sampler='nuts' runs one chain per key (numpyro's Gibbs "
+            "composite refuses batched keys); use 'sequential' or 'parallel', got 'vectorized'"
+        )
+    spec = read_model(model, args, model_kwargs).spec
+    if not spec.hyper_names:
+        raise ValueError(
+            f"parameter_sampler: 'nuts' needs a parameter with a prior (e.g. beta=dist.Gamma(2, "
+            f"1)); model {getattr(model, '__name__', model)!r} samples none with these arguments"
+        )
+    fields = ("block_states.1.draws", "block_states.1.log_joint") + tuple(
+        f"block_states.0.{name}" for name in NUTS_BLOCK_FIELDS
+    )
+    return nuts_within_gibbs(model), fields
+
+
+def _nuts_block_draws(samples, extras):
+    """Posterior and sample statistics of a NUTS-within-Gibbs run in the layout of
+    ``CollapsedGibbs``: the collapsed block's derived draws (canonical partition, tables,
+    component outputs) and the parameters' NUTS draws; the model's raw discrete sites (slot
+    labels, per-table subgoals, Part I's table policies) are dropped, as the slice kernel does
+    not report them either."""
+    draws = {k: np.asarray(v) for k, v in extras["block_states.1.draws"].items()}
+    hyper = [k for k in draws if k in samples and np.issubdtype(samples[k].dtype, np.floating)]
+    posterior = {**draws, **{k: np.asarray(samples[k]) for k in hyper}}
+    stats = {"log_joint": np.asarray(extras["block_states.1.log_joint"])}
+    stats.update({n: np.asarray(extras[f"block_states.0.{n}"]) for n in NUTS_BLOCK_FIELDS})
+    return posterior, stats
 
 
 #: Posterior draws (evenly spaced) at which a NUTS model is re-run for its predictions.

@@ -53,8 +53,54 @@ def _parse_decay(text: str):
     return parse_decay(text)
 
 
+#: Priors a ``--set`` parameter may be given by name, with their numbers of arguments.
+PRIORS = {"Gamma": 2, "LogNormal": 2, "Exponential": 1, "HalfNormal": 1, "Uniform": 2}
+
+
+def _parse_number_or_prior(key: str):
+    """A parameter given a number (``beta=2``) or a prior (``beta=Gamma(2, 1)``)."""
+
+    def parse(text: str):
+        import re
+
+        import numpyro.distributions as dist
+
+        value = _parse_value(text)
+        if not isinstance(value, str):
+            return value
+        m = re.fullmatch(r"\s*([A-Za-z]+)\s*\((.*)\)\s*", text)
+        expected = ", ".join(f"{n}({', '.join('x' * k)})" for n, k in PRIORS.items())
+        if m is None or m.group(1) not in PRIORS:
+            raise ValueError(
+                f"--set {key}: expected a number or a prior ({expected}), got {text!r}"
+            )
+        name, body = m.group(1), m.group(2)
+        try:
+            numbers = [float(x) for x in body.split(",")] if body.strip() else []
+        except ValueError:
+            numbers = None
+        if numbers is None or len(numbers) != PRIORS[name]:
+            raise ValueError(
+                f"--set {key}: {name} takes {PRIORS[name]} numbers, got {body.strip()!r}"
+            )
+        if not all(np.isfinite(numbers)):
+            raise ValueError(f"--set {key}: {name}'s arguments must be finite, got {numbers}")
+        if name == "Uniform" and not numbers[0] < numbers[1]:
+            raise ValueError(f"--set {key}: Uniform(low, high) needs low < high, got {numbers}")
+        try:
+            return getattr(dist, name)(*numbers, validate_args=True)
+        except ValueError as err:
+            raise ValueError(f"--set {key}: {text.strip()} is not a valid prior ({err})") from None
+
+    return parse
+
+
 #: ``--set`` arguments whose value is not a plain number or word, and how to read them.
-SPECIAL_VALUES = {"decay": _parse_decay, "candidates": _parse_candidates}
+SPECIAL_VALUES = {
+    "decay": _parse_decay,
+    "candidates": _parse_candidates,
+    **{k: _parse_number_or_prior(k) for k in ("beta", "alpha", "concentration")},
+}
 
 
 def _model_kwargs(pairs: list[str]) -> dict:
@@ -174,6 +220,7 @@ def cmd_fit(args) -> None:
         seed=seed,
         thinning=args.thinning,
         progress_bar=not args.no_progress,
+        parameter_sampler=getattr(args, "parameter_sampler", "slice"),
         **kwargs,
     )
     manifest = {"data": args.data, "mdp": args.mdp, "set": args.set or [], "seed": seed}
@@ -239,6 +286,13 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--data", required=True, help="bundled dataset name, or a .npz/.csv file")
     f.add_argument("--mdp", help="MDP .npz file or bundled dataset name (for a data file)")
     f.add_argument("--set", action="append", metavar="NAME=VALUE", help="model argument")
+    f.add_argument(
+        "--parameter-sampler",
+        choices=("slice", "nuts"),
+        default="slice",
+        help="how a collapsed model's parameters with a prior (e.g. --set 'beta=Gamma(2, 1)') "
+        "move: the slice block (default) or NUTS within the collapsed Gibbs sweep",
+    )
     sampling(f)
     f.set_defaults(fn=cmd_fit)
     r = sub.add_parser("report", help="write report.html for a saved posterior")

@@ -379,7 +379,7 @@ def render_report(idata, *, title: str = "behaviorzoo posterior report") -> str:
             f"<tr><th>{html.escape(k)}</th><td>{html.escape(str(v))}</td></tr>"
             for k, v in meta.items()
         ),
-        "</table><h2>Convergence (label-invariant quantities)</h2>",
+        "</table><h2>Convergence (label-invariant quantities and continuous parameters)</h2>",
         _table_html(rows),
         f"<p>Flags: R-hat &gt; {diagnostics.RHAT_THRESHOLD}, or bulk/tail ESS below "
         f"{diagnostics.MIN_ESS_PER_CHAIN} per chain.</p>",

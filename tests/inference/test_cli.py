@@ -166,10 +166,11 @@ def test_usage_errors(argv):
 def test_fit_subgoal_model_from_the_cli_and_report(tmp_path, capsys):
     out = tmp_path / "t"
     argv = ["fit", "ddbnirl-t", "--data", "subgoal-loop", "--chains", "1", "--samples", "30"]
-    argv += ["--warmup", "5", "--out", str(out), "--no-progress", "--set", "beta=3.0"]
-    assert cli.main(argv) == 0, capsys.readouterr().err
+    argv += ["--warmup", "5", "--out", str(out), "--no-progress", "--set", "beta=Gamma(6, 2)"]
+    assert cli.main([*argv, "--parameter-sampler", "nuts"]) == 0, capsys.readouterr().err
     html = (out / "report.html").read_text()
     assert "Subgoals" in html and "Current intention" in html
+    assert "NUTS within collapsed Gibbs" in html and "<td>beta</td>" in html
     assert cli.main(["report", str(out / "posterior.nc"), "--out", str(tmp_path / "r")]) == 0
     assert cli.main(["list"]) == 0
     listing = capsys.readouterr().out
@@ -182,6 +183,12 @@ def test_fit_subgoal_model_from_the_cli_and_report(tmp_path, capsys):
         (["ddbnirl-s", "--data", "circular-grid"], "demos: subgoal models need state-action"),
         (["bnirl", "--data", "subgoal-grid", "--set", "beta=-1"], "beta: expected a finite"),
         (["bnirl", "--data", "subgoal-grid", "--set", "likelihood=x"], "likelihood: expected"),
+        (["bnirl", "--data", "subgoal-grid", "--set", "beta=Gamma(2)"], "Gamma takes 2 numbers"),
+        (["bnirl", "--data", "subgoal-grid", "--set", "beta=Gama(2, 1)"], "expected a number or"),
+        (
+            ["bnirl", "--data", "subgoal-grid", "--parameter-sampler", "nuts"],
+            "parameter_sampler: 'nuts' needs a parameter with a prior",
+        ),
     ],
 )
 def test_subgoal_bad_input_exits_2_without_output(tmp_path, capsys, extra, message):

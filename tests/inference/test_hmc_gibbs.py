@@ -20,7 +20,7 @@ from scipy.stats import ks_2samp
 from stats_helpers import chi_square_pvalue, set_partitions
 
 from behaviorzoo.datasets import MDP, Trajectories
-from behaviorzoo.inference import fit
+from behaviorzoo.inference import fit, predictive_policy, summary_table
 from behaviorzoo.inference.hmc_gibbs import collapsed_gibbs_sites, nuts_within_gibbs
 from behaviorzoo.inference.mcmc import trace_model
 from behaviorzoo.models import policy_recognition as pr
@@ -194,3 +194,121 @@ def test_bad_input():
         nuts_within_gibbs(sg.bnirl_model, split_merge_moves=True)
     with pytest.raises(ValueError, match="model"):
         nuts_within_gibbs("bnirl")
+
+
+def step_log_lik(mdp, beta):
+    """``log p(a_n | s_n, g)`` of the five steps under normalised-Q BNIRL, ``[B, N, G]``."""
+    qn = []
+    for g in range(3):
+        Q = numpy_q(np.asarray(mdp.transitions), g, GAMMA)
+        lo, hi = Q.min(1, keepdims=True), Q.max(1, keepdims=True)
+        qn.append(np.where(hi - lo > 1e-9, (Q - lo) / np.maximum(hi - lo, 1e-300), 0.0))
+    qn = np.stack([[qn[g][s] for g in range(3)] for s, _ in STEPS])  # [N, G, A]
+    acts = np.array([a for _, a in STEPS])
+    bq = np.asarray(beta)[:, None, None, None] * qn[None]
+    return np.take_along_axis(bq, acts[None, :, None, None], -1)[..., 0] - logsumexp(bq, -1)
+
+
+def collapsed_log_joint(z, ll):
+    """``log p(z, D, β)`` with the table subgoals summed out, for log likelihoods ``ll [B, N, G]``
+    of the β values and Gamma(2, 1) priors (without β's prior: added by the caller)."""
+    oh = np.eye(max(z) + 1)[list(z)]
+    stats = np.einsum("nk,bng->bkg", oh, ll)
+    return crp_log_prior(np.array(z), ETA) + logsumexp(np.log(1 / 3) + stats, 2).sum(1)
+
+
+def exact_num_tables(mdp, grid):
+    """``P(number of tables = k | D)`` under BNIRL with β ~ Gamma(2, 1), β integrated out on
+    ``grid`` (every partition of the five steps enumerated)."""
+    ll = step_log_lik(mdp, grid)
+    log_prior_beta = gamma_dist.logpdf(grid, 2.0, scale=1.0)
+    by_k = {}
+    for z in set_partitions(len(STEPS)):
+        lp = collapsed_log_joint(z, ll) + log_prior_beta
+        by_k.setdefault(max(z) + 1, []).append(logsumexp(lp))
+    ks = sorted(by_k)
+    logp = np.array([logsumexp(by_k[k]) for k in ks])
+    return np.array(ks), np.exp(logp - logsumexp(logp))
+
+
+@pytest.fixture(scope="module")
+def nuts_fit():
+    """``fit(..., parameter_sampler="nuts")`` and a short slice-block ``fit`` of tiny BNIRL."""
+    mdp, demos = tiny_subgoal()
+    kwargs = {"discount": GAMMA, "beta": dist.Gamma(2.0, 1.0), "concentration": ETA}
+    common = {"mdp": mdp, "progress_bar": False, "num_chains": 2, **kwargs}
+    nuts = fit(
+        sg.bnirl_model,
+        demos,
+        num_samples=1000,
+        num_warmup=200,
+        chain_method="sequential",
+        seed=3,
+        parameter_sampler="nuts",
+        **common,
+    )
+    ref = fit(sg.bnirl_model, demos, num_samples=20, num_warmup=5, seed=7, **common)
+    return mdp, nuts, ref
+
+
+def test_fit_with_nuts_parameter_sampler_has_the_slice_layout(nuts_fit):
+    mdp, nuts, ref = nuts_fit
+    assert set(nuts.posterior.data_vars) == set(ref.posterior.data_vars)
+    assert set(nuts.sample_stats.data_vars) >= {"log_joint", "diverging", "accept_prob"}
+    assert nuts.posterior.attrs["kernel"] == "NUTS within collapsed Gibbs"
+    assert "hyper beta (NUTS)" in nuts.posterior.attrs["blocks"]
+    for name in ("partition", "subgoal", "num_tables"):
+        assert nuts.posterior[name].dtype == ref.posterior[name].dtype, name
+    # Canonical labels (first appearance order), as the slice kernel reports them.
+    z = nuts.posterior["partition"].values.reshape(-1, len(STEPS))
+    assert np.all(z[:, 0] == 0) and np.all(np.diff(np.maximum.accumulate(z, 1), axis=1) <= 1)
+    # The reported log joint is the collapsed log joint (+ β's log prior) of the reported draw.
+    beta = nuts.posterior["beta"].values.ravel()
+    lj = nuts.sample_stats["log_joint"].values.ravel()
+    pick = np.linspace(0, len(beta) - 1, 25).astype(int)
+    exact = [
+        collapsed_log_joint(tuple(z[i]), step_log_lik(mdp, beta[i : i + 1]))[0]
+        + gamma_dist.logpdf(beta[i], 2.0)
+        for i in pick
+    ]
+    np.testing.assert_allclose(lj[pick], exact, rtol=1e-5, atol=1e-4)
+    pi = predictive_policy(nuts)
+    np.testing.assert_allclose(pi.sum(-1), 1.0, rtol=1e-5)
+    names = [r["name"] for r in summary_table(nuts)]
+    assert names[:2] == ["log_joint", "num_tables"] and "beta" in names
+
+
+def test_fit_with_nuts_parameter_sampler_targets_the_posterior(nuts_fit):
+    """β against quadrature and the number of tables against enumeration, from ``fit``."""
+    mdp, nuts, _ = nuts_fit
+    tests = {}
+    beta = np.concatenate([thinned(c) for c in nuts.posterior["beta"].values])
+    grid = np.linspace(1e-3, 12.0, 1200)
+    edges = np.interp(np.linspace(0, 1, 11)[1:-1], beta_posterior_cdf(mdp, grid), grid)
+    counts = np.bincount(np.searchsorted(edges, beta), minlength=10)
+    tests["beta vs quadrature"] = chi_square_pvalue(counts, np.full(10, 0.1))
+    ks, probs = exact_num_tables(mdp, grid)
+    tables = np.concatenate([thinned(c) for c in nuts.posterior["num_tables"].values])
+    observed = np.array([np.sum(tables == k) for k in ks])
+    assert observed.sum() == len(tables)
+    tests["tables vs enumeration"] = chi_square_pvalue(observed, probs)
+    print(tests)
+    for name, p in tests.items():
+        assert p > FALSE_ALARM / len(tests), (name, p, tests)
+
+
+def test_fit_parameter_sampler_bad_input():
+    mdp, demos = tiny_subgoal()
+    with pytest.raises(ValueError, match="parameter_sampler: expected 'slice' or 'nuts'"):
+        fit(sg.bnirl_model, demos, mdp=mdp, parameter_sampler="hmc")
+    with pytest.raises(ValueError, match="parameter_sampler: 'nuts' needs a parameter"):
+        fit(sg.bnirl_model, demos, mdp=mdp, parameter_sampler="nuts", num_samples=5)
+    with pytest.raises(ValueError, match="chain_method: parameter_sampler='nuts'"):
+        fit(
+            sg.bnirl_model,
+            demos,
+            mdp=mdp,
+            beta=dist.Gamma(2.0, 1.0),
+            parameter_sampler="nuts",
+            chain_method="vectorized",
+        )

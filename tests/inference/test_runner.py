@@ -158,6 +158,35 @@ def test_report_flags_unconverged_chains(small_fit):
     assert 'class="flag"' in render_report(idata)
 
 
+def test_summary_table_reports_continuous_parameters():
+    """β-like scalars get a row, short vectors one row per element, long vectors one row for
+    their worst element; integer variables (partitions) never get one."""
+    from behaviorzoo.inference.diagnostics import MAX_ELEMENT_ROWS, to_inference_data
+
+    rng = np.random.default_rng(0)
+    n = MAX_ELEMENT_ROWS + 8
+    w = rng.normal(size=(2, 400, n))
+    w[1, :, 5] += 3.0  # one element's chains disagree
+    idata = to_inference_data(
+        posterior={
+            "beta": rng.gamma(2.0, size=(2, 400)),
+            "v": rng.normal(size=(2, 400, 3)),
+            "w": w,
+            "partition": rng.integers(0, 3, size=(2, 400, 4)),
+        },
+        sample_stats={"log_joint": rng.normal(size=(2, 400))},
+        observed_data={"states": np.zeros((1, 2), np.int64), "mask": np.ones((1, 2), bool)},
+        constant_data={},
+        attrs={},
+    )
+    rows = {r["name"]: r for r in summary_table(idata)}
+    assert list(rows) == ["log_joint", "beta", "v[0]", "v[1]", "v[2]", f"w (worst of {n})"]
+    assert not rows["beta"]["flags"] and rows["v[1]"]["r_hat"] < 1.01
+    worst = rows[f"w (worst of {n})"]
+    assert worst["r_hat"] > 1.5 and "w[5]" in worst["note"] and "R-hat > 1.01" in worst["flags"]
+    assert np.isnan(worst["mean"]) and worst["ess_bulk"] < 50
+
+
 def test_netcdf_roundtrip_is_atomic(small_fit, tmp_path, monkeypatch):
     path = tmp_path / "posterior.nc"
     save_posterior(small_fit, path)
