@@ -37,7 +37,8 @@ smallest estimated ``‖μ_E − μ_j‖``).
 :mod:`behaviorzoo.models.swarm`: ``ψ(o, a) = φ(o) + γ Σ_o' P(o'|o, a) ψ_E(o')`` with
 ``ψ_E = (I − γ P_E)⁻¹ Φ`` under the expert's policy, the transition frequencies ``P(o'|o, a)``
 counted in one swarm run in which a few agents try random actions among expert neighbours; then
-``Q_w(o, a) = wᵀψ(o, a)``.
+``Q_w(o, a) = wᵀψ(o, a)``.  The posterior's data enter through the action counts ``n(o, a)`` of
+a demonstration (:func:`action_counts`).
 """
 
 from __future__ import annotations
@@ -54,6 +55,7 @@ from jax import lax
 __all__ = [
     "IRLResult",
     "QLearningResult",
+    "action_counts",
     "feature_expectations",
     "greedy_policy",
     "heterogeneous_q_learning",
@@ -505,6 +507,31 @@ def swarm_irl(
 
 
 # --------------------------------------------------------------------------- successor features
+
+
+def action_counts(observations, actions, num_observations: int, num_actions: int):
+    """How often each action was taken at each observation: ``n [O, A]`` (int64).
+
+    ``observations`` and ``actions`` are integer arrays of one shape (e.g. ``[T, N]``: the
+    observations at t = 0…T−1 of a rollout and the actions taken there); the counts are the
+    sufficient statistic of the Boltzmann likelihood of
+    :func:`behaviorzoo.models.swarm.swarm_reward_count_model`.
+
+    Example:
+      >>> action_counts(np.array([[0, 1], [1, 1]]), np.array([[1, 0], [0, 1]]), 2, 2).tolist()
+      [[0, 1], [2, 1]]
+    """
+    obs, act = np.asarray(observations), np.asarray(actions)
+    if obs.shape != act.shape:
+        raise ValueError(
+            f"actions: expected the shape of observations {obs.shape}, got {act.shape}"
+        )
+    for name, x, size in (("observations", obs, num_observations), ("actions", act, num_actions)):
+        if not np.issubdtype(x.dtype, np.integer) or (x.size and (x.min() < 0 or x.max() >= size)):
+            raise ValueError(f"{name}: expected integers in 0..{size - 1}")
+    flat = obs.ravel().astype(np.int64) * num_actions + act.ravel()
+    counts = np.bincount(flat, minlength=num_observations * num_actions)
+    return counts.reshape(num_observations, num_actions).astype(np.int64)
 
 
 @partial(jax.jit, static_argnames=("system", "num_steps"))

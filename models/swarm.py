@@ -17,6 +17,14 @@ is log-concave in ``w``, so NUTS handles it well.
 
 Several independent data sets can be fitted at once: ``observations``/``actions`` of shape
 ``[B, M]`` give weights ``[B, K]`` under a ``"datasets"`` plate (used to check calibration).
+
+The likelihood depends on the data only through the action counts ``n(o, a)`` (how often the
+expert took ``a`` at ``o``).  :func:`swarm_reward_count_model` tells the same story grouped by
+observation -- the ``n(o) = Σ_a n(o, a)`` actions taken at ``o`` are multinomial,
+``n(o, ·) | w ~ Multinomial(n(o), softmax(β wᵀψ(o, ·)))`` -- so its posterior is the same,
+while one gradient costs ``O·A·K`` instead of ``M·A·K`` (a swarm run gives ``M = N·T``
+actions: 1.25 · 10⁵ for a 50 × 50 Ising grid over 50 steps).  Its log density differs from the
+per-step model's by the log multinomial coefficients, a constant in ``w``.
 """
 
 from __future__ import annotations
@@ -29,7 +37,7 @@ import numpy as np
 import numpyro
 import numpyro.distributions as dist
 
-__all__ = ["reward_policy", "swarm_reward_model"]
+__all__ = ["reward_policy", "swarm_reward_count_model", "swarm_reward_model"]
 
 
 def reward_policy(psi, w, beta=1.0):
@@ -100,3 +108,66 @@ def swarm_reward_model(psi, observations, actions=None, *, beta=1.0, prior_scale
         q = jnp.einsum("mak,k->ma", psi[obs], w)
     with datasets, numpyro.plate("steps", obs.shape[-1], dim=-1):
         numpyro.sample("actions", dist.Categorical(logits=beta * q), obs=actions)
+
+
+def _check_counts(psi, action_counts, beta, prior_scale):
+    psi = np.asarray(psi)
+    if psi.ndim != 3 or not np.all(np.isfinite(psi)):
+        raise ValueError(f"psi: expected finite successor features [O, A, K], got {psi.shape}")
+    n = np.asarray(action_counts)
+    if (
+        n.ndim not in (2, 3)
+        or n.shape[-2:] != psi.shape[:2]
+        or not np.issubdtype(n.dtype, np.integer)
+    ):
+        raise ValueError(
+            f"action_counts: expected integers of shape ({psi.shape[0]}, {psi.shape[1]}) or "
+            f"(B, {psi.shape[0]}, {psi.shape[1]}) (one count per observation and action), "
+            f"got {n.shape} {n.dtype}"
+        )
+    if n.size and n.min() < 0:
+        raise ValueError("action_counts: expected non-negative counts")
+    for name, v in (("beta", beta), ("prior_scale", prior_scale)):
+        if not (np.isfinite(v) and v > 0):
+            raise ValueError(f"{name}: expected a positive finite number, got {v}")
+
+
+def swarm_reward_count_model(psi, action_counts, *, beta=1.0, prior_scale=1.0):
+    """The story of :func:`swarm_reward_model` grouped by observation (module docstring).
+
+    Args:
+      psi: successor features ``[O, A, K]``.
+      action_counts: ``[O, A]`` (or ``[B, O, A]``: B independent data sets) integer counts
+        ``n(o, a)`` of the expert's actions, the observed site ``"action_counts"``.
+      beta: rationality (inverse temperature) β.
+      prior_scale: σ of the Gaussian prior on each weight.
+
+    The weights ``"w"`` have shape ``[K]`` (``[B, 1, K]`` batched, like the per-step model).
+
+    Example:
+      >>> import jax, numpy as np
+      >>> from numpyro.infer.util import log_density
+      >>> psi = np.random.default_rng(0).normal(size=(4, 2, 3))
+      >>> counts = np.array([[3, 0], [1, 1], [0, 0], [0, 2]])
+      >>> lp, _ = log_density(swarm_reward_count_model, (psi, counts), {}, {"w": np.zeros(3)})
+      >>> bool(np.isfinite(lp))
+      True
+    """
+    if not isinstance(action_counts, jax.core.Tracer):
+        _check_counts(psi, action_counts, beta, prior_scale)
+    psi = jnp.asarray(psi)
+    counts = jnp.asarray(action_counts)
+    K = psi.shape[-1]
+    batched = counts.ndim == 3
+    datasets = (
+        numpyro.plate("datasets", counts.shape[0], dim=-2) if batched else contextlib.nullcontext()
+    )
+    with datasets:
+        w = numpyro.sample("w", dist.Normal(0.0, prior_scale).expand((K,)).to_event(1))
+    q = jnp.einsum("oak,bk->boa", psi, w[:, 0]) if batched else jnp.einsum("oak,k->oa", psi, w)
+    with datasets, numpyro.plate("observations", psi.shape[0], dim=-1):
+        numpyro.sample(
+            "action_counts",
+            dist.Multinomial(total_count=counts.sum(-1), logits=beta * q),
+            obs=counts,
+        )

@@ -11,6 +11,26 @@ rollout) pairs: the order parameter ``ω_t`` (Vicsek) or the global energy norma
 t = 0 (Ising).  IRL policies are the *best* policy of each learning run (the smallest
 estimated ``‖μ_E − μ_j‖``, Abbeel & Ng's selection); ``irl_runs.csv`` also scores the last one.
 
+**Beyond the paper: the Bayesian reward posterior** (row ``bayesian_posterior``,
+:func:`behaviorzoo.models.swarm.swarm_reward_count_model`).  Successor features ``ψ`` are
+estimated once per experiment under the expert's swarm (``psi_runs`` runs of ``psi_steps``
+steps in which 10 % of the agents try random actions,
+:func:`behaviorzoo.inference.swarm.successor_features`), so the posteriors of all learning runs
+share its estimation error (the model takes ψ as known); each learning run's
+expert demonstration (the one its IRL rows learn from) gives the action counts ``n(o, a)``, and
+NUTS draws the reward weights ``w`` under the Gaussian prior and the Boltzmann likelihood
+``softmax_a(β wᵀψ(o, a))`` (β = 1, σ = 1); ArviZ's split R-hat and bulk / tail ESS of every
+weight are in ``posterior.csv`` and ``posterior_runs.csv``.  The posterior predictive of a
+draw ``w`` is the policy the model's likelihood assigns to the expert, the Boltzmann policy
+``softmax_a(β wᵀψ(o, a))``; ``posterior_draws`` draws per learning run are each rolled out
+once, so the band mixes posterior and rollout spread.  (``posterior_policy="q_learning"``
+instead runs heterogeneous Q-learning on each drawn reward, as the IRL rows do for theirs.)
+Rewards are defined up to shift and scale (the greedy policies of ``w`` and ``c·w + b`` agree
+for ``c > 0``, up to the never-tried pairs of ``ψ``; the max-margin reward has unit norm by
+construction, the posterior's scale is set by the prior and β), so the posterior draws and the
+max-margin reward are compared after the same normalisation: subtract the mean over
+observations, divide by the Euclidean norm.
+
 Quick by default (a few minutes on two cores); ``full=True`` is the paper's 100 learning runs
 × 100 Monte Carlo rollouts at the paper's sizes.  Deterministic given ``seed``.
 """
@@ -19,19 +39,35 @@ from __future__ import annotations
 
 import html
 import time
+from functools import partial
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import numpy as np
+from jax import lax
+from numpyro.infer.hmc import hmc
+from numpyro.infer.util import log_density
 
 from behaviorzoo.datasets import swarm as sw
+from behaviorzoo.inference import diagnostics
 from behaviorzoo.inference import swarm as irl
+from behaviorzoo.models import swarm as sm
 
 from . import report
 from .results import write_results
 
-METHODS = ("expert", "irl_swarm", "irl_single", "handcrafted", "random")
+#: the paper's five rows: a policy each, learned per learning run
+PAPER_METHODS = ("expert", "irl_swarm", "irl_single", "handcrafted", "random")
+#: every row of results.csv
+METHODS = (*PAPER_METHODS, "bayesian_posterior")
 DISCOUNT = 0.9
+#: rationality β and prior scale σ of the reward posterior (only β σ matters for its policy)
+BETA = 1.0
+PRIOR_SCALE = 1.0
+#: fraction of agents trying random actions in the successor-feature run
+PSI_EXPLORE = 0.1
+POSTERIOR_POLICIES = ("boltzmann", "q_learning")
 
 
 def _settings(full, system_kind, overrides):
@@ -45,6 +81,7 @@ def _settings(full, system_kind, overrides):
             "learning_runs": 100 if full else 4,
             "rollouts": 100 if full else 10,
         }
+        base.update(_posterior_settings(full, base["rollouts"]))
     else:
         base = {
             "side": 100 if full else 50,
@@ -55,11 +92,29 @@ def _settings(full, system_kind, overrides):
             "learning_runs": 100 if full else 4,
             "rollouts": 100 if full else 8,
         }
+        base.update(_posterior_settings(full, base["rollouts"]))
     unknown = set(overrides) - set(base)
     if unknown:
         raise ValueError(f"unknown setting(s) {sorted(unknown)}; expected some of {sorted(base)}")
     base.update(overrides)
+    if base["posterior_policy"] not in POSTERIOR_POLICIES:
+        raise ValueError(
+            f"posterior_policy: expected one of {POSTERIOR_POLICIES}, "
+            f"got {base['posterior_policy']!r}"
+        )
     return base
+
+
+def _posterior_settings(full, rollouts):
+    return {
+        "psi_steps": 200,
+        "psi_runs": 10 if full else 1,
+        "posterior_chains": 4,
+        "posterior_warmup": 1000 if full else 500,
+        "posterior_samples": 1000 if full else 500,
+        "posterior_draws": rollouts,  # predictive rollouts per learning run, one per draw
+        "posterior_policy": "boltzmann",
+    }
 
 
 def _quantile_rows(method, curves):
@@ -82,7 +137,7 @@ def _learn(key, system, expert, cfg, log):
     """One learning run: demonstration, IRL (swarm and single), hand-crafted Q-learning."""
     k_demo, k_swarm, k_single, k_hand = jax.random.split(key, 4)
     demo = sw.simulate(k_demo, system, expert, cfg["demo_steps"], keep="observations")
-    out = {}
+    out = {"demo": demo}
     qkw = {"num_iterations": cfg["q_iterations"]}
     for name, k, est in (("irl_swarm", k_swarm, "swarm"), ("irl_single", k_single, "single")):
         out[name] = irl.swarm_irl(
@@ -110,7 +165,7 @@ def _metric_curves(key, system, policy, cfg, normalise):
 
 def _run(system, expert, cfg, seed, log, normalise):
     key = jax.random.key(seed)
-    curves = {m: [] for m in METHODS}
+    curves = {m: [] for m in PAPER_METHODS}
     runs, learned = [], []
     for r in range(cfg["learning_runs"]):
         t0 = time.perf_counter()
@@ -125,7 +180,7 @@ def _run(system, expert, cfg, seed, log, normalise):
             "handcrafted": np.asarray(res["handcrafted"].policy),
             "random": sw.random_policy(system),
         }
-        for k, m in zip(keys, METHODS, strict=False):
+        for k, m in zip(keys, PAPER_METHODS, strict=False):
             curves[m].append(_metric_curves(k, system, policies[m], cfg, normalise))
         for est in ("irl_swarm", "irl_single"):
             ir = res[est]
@@ -144,8 +199,262 @@ def _run(system, expert, cfg, seed, log, normalise):
             )
         log(f"learning run {r + 1}/{cfg['learning_runs']}: {time.perf_counter() - t0:.1f} s")
     curves = {m: np.concatenate(c, 0) for m, c in curves.items()}
-    rows = [row for m in METHODS for row in _quantile_rows(m, curves[m])]
-    return rows, curves, runs, learned
+    return curves, runs, learned
+
+
+# --------------------------------------------------------------------------- reward posterior
+
+
+def normalised_reward(w):
+    """Rewards up to shift and scale: ``(w − mean_o w) / ‖w − mean_o w‖`` over the last axis
+    (a constant reward maps to zeros)."""
+    w = np.asarray(w, dtype=float)
+    centred = w - w.mean(-1, keepdims=True)
+    norm = np.linalg.norm(centred, axis=-1, keepdims=True)
+    return np.where(norm > 0, centred / np.where(norm > 0, norm, 1.0), 0.0)
+
+
+def _potential_fn_gen(psi, counts):
+    def potential(w):
+        kw = {"beta": BETA, "prior_scale": PRIOR_SCALE}
+        return -log_density(sm.swarm_reward_count_model, (psi, counts), kw, {"w": w})[0]
+
+    return potential
+
+
+@partial(jax.jit, static_argnames=("num_warmup", "num_samples"))
+def _nuts_chains(keys, psi, counts, num_warmup, num_samples):
+    """Independent NUTS chains in one compiled program, chain ``i`` on the counts
+    ``counts[i]`` (each adapts its own step size and diagonal mass matrix; starts uniform in
+    ``[−2, 2]^K`` like NumPyro's default): draws ``[I, S, K]``, divergences ``[I, S]``.
+
+    ``lax.map``, not ``vmap``: the gradient is tiny (``O·A·K``), so running the chains one
+    after another costs little, and the program compiles in half the time of the ``vmap``-ed
+    one (5 s against 10 s for an Ising posterior on the loaded 2-core machine)."""
+    init_kernel, sample_kernel = hmc(potential_fn_gen=_potential_fn_gen, algo="NUTS")
+
+    def chain(key, n):
+        k_init, k_run = jax.random.split(key)
+        w0 = jax.random.uniform(k_init, psi.shape[-1:], psi.dtype, -2.0, 2.0)
+        state = init_kernel(w0, num_warmup, model_args=(psi, n), rng_key=k_run)
+
+        def body(state, _):
+            state = sample_kernel(state, model_args=(psi, n))
+            return state, (state.z, state.diverging)
+
+        _, (z, diverging) = lax.scan(body, state, None, length=num_warmup + num_samples)
+        return z[num_warmup:], diverging[num_warmup:]
+
+    return lax.map(lambda a: chain(*a), (keys, counts))
+
+
+def _fit_posteriors(key, psi, counts, cfg):
+    """One posterior per learning run, ``C`` chains each, all in one compiled NUTS program:
+    draws ``[R, C, S, K]``, divergences ``[R]`` and ArviZ diagnostics
+    ``{"r_hat", "ess_bulk", "ess_tail": [R, K]}``.
+
+    Separate chains per data set, not one NUTS run over the ``"datasets"`` plate: each
+    posterior of a deterministic expert is a Gaussian cut by a steep exponential wall (the
+    expert's actions win everywhere, so the likelihood saturates), and one NUTS run over
+    several such walls adapted its step size to zero (the 50 × 50 Ising grid: every tree at the
+    maximal depth, R-hat 3) where each alone mixed in about 15 leapfrog steps."""
+    R, C = len(counts), cfg["posterior_chains"]
+    z, diverging = _nuts_chains(
+        jax.random.split(key, R * C),
+        jnp.asarray(psi),
+        jnp.asarray(np.repeat(counts, C, axis=0)),
+        cfg["posterior_warmup"],
+        cfg["posterior_samples"],
+    )
+    draws = np.asarray(z, dtype=float).reshape(R, C, *z.shape[1:])  # [R, C, S, K]
+    divergences = np.asarray(diverging).reshape(R, -1).sum(1)
+    diag = diagnostics.draw_diagnostics(np.moveaxis(draws, 0, 2))  # [C, S, R, K] -> [R, K]
+    return draws, divergences, diag
+
+
+def _predictive_policy(key, system, psi, w, cfg):
+    if cfg["posterior_policy"] == "boltzmann":
+        return np.asarray(sm.reward_policy(psi, w, BETA), dtype=float)
+    res = irl.heterogeneous_q_learning(
+        key, system, w, discount=DISCOUNT, num_iterations=cfg["q_iterations"]
+    )
+    return np.asarray(res.policy)
+
+
+def _reward_posterior(key, system, expert, learned, cfg, log, normalise):
+    """The ``bayesian_posterior`` row: ψ once, one posterior per learning run's
+    demonstration, ``posterior_draws`` predictive rollouts per posterior (module docstring)."""
+    t0 = time.perf_counter()
+    O, A = system.num_observations, system.num_actions
+    k_psi, k_fit, k_pred = jax.random.split(key, 3)
+    psi, psi_counts = irl.successor_features(
+        k_psi,
+        system,
+        expert,
+        discount=DISCOUNT,
+        num_steps=cfg["psi_steps"],
+        num_runs=cfg["psi_runs"],
+        explore_fraction=PSI_EXPLORE,
+    )
+    counts = np.stack(
+        [
+            irl.action_counts(res["demo"].observations[:-1], res["demo"].actions, O, A)
+            for res in learned
+        ]
+    )
+    draws, divergences, diag = _fit_posteriors(k_fit, psi, counts, cfg)
+    log(f"reward posterior: {len(counts)} NUTS fits, {time.perf_counter() - t0:.1f} s")
+    flat = draws.reshape(len(draws), -1, O)  # [R, C·S, K]
+    D = cfg["posterior_draws"]
+    # evenly spaced over the chains' draws: a thinned sample of each posterior
+    picks = np.linspace(0, flat.shape[1] - 1, D).round().astype(int)
+    curves = []
+    for r, k_run in enumerate(jax.random.split(k_pred, len(flat))):
+        for j, k in enumerate(jax.random.split(k_run, D)):
+            k_pol, k_sim = jax.random.split(k)
+            policy = _predictive_policy(k_pol, system, psi, flat[r, picks[j]], cfg)
+            curves.append(_metric_curves(k_sim, system, policy, {**cfg, "rollouts": 1}, normalise))
+    log(f"reward posterior, all fits and predictive rollouts: {time.perf_counter() - t0:.1f} s")
+    return {
+        "psi": psi,
+        "psi_tried": float(np.mean(psi_counts.sum(-1) > 0)),
+        "counts": counts,
+        "draws": flat,
+        "divergences": divergences,
+        "diagnostics": diag,
+        "curves": np.concatenate(curves, 0),
+    }
+
+
+def _posterior_tables(post, learned, cfg):
+    """``posterior.csv`` (per learning run and observation: the raw and the normalised
+    posterior, the normalised max-margin reward, inside the 90 % band?, R-hat, ESS) and
+    ``posterior_runs.csv`` (per learning run)."""
+    rows, runs = [], []
+    num_draws = cfg["posterior_chains"] * cfg["posterior_samples"]
+    min_ess = diagnostics.MIN_ESS_PER_CHAIN * cfg["posterior_chains"]
+    for r, (w, res) in enumerate(zip(post["draws"], learned, strict=True)):
+        wn = normalised_reward(w)
+        mm = normalised_reward(res["irl_swarm"].best_weights)
+        lo, hi = np.quantile(wn, [0.05, 0.95], axis=0)
+        raw_lo, raw_hi = np.quantile(w, [0.05, 0.95], axis=0)
+        inside = (lo <= mm) & (mm <= hi)
+        d = {name: v[r] for name, v in post["diagnostics"].items()}
+        n_obs = post["counts"][r].sum(-1)
+        for o in range(w.shape[1]):
+            rows.append(
+                {
+                    "run": r,
+                    "observation": o,
+                    "num_actions_observed": int(n_obs[o]),
+                    "w_mean": float(w[:, o].mean()),
+                    "w_q05": float(raw_lo[o]),
+                    "w_q95": float(raw_hi[o]),
+                    "normalised_mean": float(wn[:, o].mean()),
+                    "normalised_q05": float(lo[o]),
+                    "normalised_q95": float(hi[o]),
+                    "max_margin_normalised": float(mm[o]),
+                    "max_margin_inside_90": bool(inside[o]),
+                    "r_hat": float(d["r_hat"][o]),
+                    "ess_bulk": float(d["ess_bulk"][o]),
+                    "ess_tail": float(d["ess_tail"][o]),
+                }
+            )
+        mean_n = wn.mean(0)
+        runs.append(
+            {
+                "run": r,
+                "num_draws": num_draws,
+                "divergences": int(post["divergences"][r]),
+                "r_hat_max": float(np.nanmax(d["r_hat"])),
+                "ess_bulk_min": float(np.nanmin(d["ess_bulk"])),
+                "ess_tail_min": float(np.nanmin(d["ess_tail"])),
+                "num_flagged": int(
+                    np.sum(
+                        ~(d["r_hat"] <= diagnostics.RHAT_THRESHOLD)
+                        | ~(np.minimum(d["ess_bulk"], d["ess_tail"]) >= min_ess)
+                    )
+                ),
+                "max_margin_inside_90": float(inside.mean()),
+                "cosine_mean_vs_max_margin": float(
+                    mean_n @ mm / max(np.linalg.norm(mean_n) * np.linalg.norm(mm), 1e-300)
+                ),
+            }
+        )
+    return rows, runs
+
+
+def _posterior_text(post_runs, post, cfg):
+    r_hat = max(r["r_hat_max"] for r in post_runs)
+    ess_b = min(r["ess_bulk_min"] for r in post_runs)
+    ess_t = min(r["ess_tail_min"] for r in post_runs)
+    flagged = sum(r["num_flagged"] for r in post_runs)
+    inside = np.mean([r["max_margin_inside_90"] for r in post_runs])
+    cosine = np.mean([r["cosine_mean_vs_max_margin"] for r in post_runs])
+    K = post["draws"].shape[-1]
+    policy = (
+        "the Boltzmann policy softmax(β wᵀψ) of each draw (the model's predictive of the expert)"
+        if cfg["posterior_policy"] == "boltzmann"
+        else "heterogeneous Q-learning on each drawn reward (as the IRL rows)"
+    )
+    return (
+        f"Bayesian reward posterior: one NUTS fit per learning run on its demonstration "
+        f"({cfg['posterior_chains']} chains × {cfg['posterior_samples']} draws after "
+        f"{cfg['posterior_warmup']} warm-up; β = {BETA}, prior σ = {PRIOR_SCALE}; ψ from "
+        f"{cfg['psi_runs']} × {cfg['psi_steps']} steps with {PSI_EXPLORE:.0%} exploring agents, "
+        f"{post['psi_tried']:.0%} of the (o, a) pairs tried). Over the {len(post_runs)} "
+        f"posteriors × {K} weights: R-hat ≤ {r_hat:.3f}, bulk ESS ≥ {ess_b:.0f}, tail ESS ≥ "
+        f"{ess_t:.0f}, {int(post['divergences'].sum())} divergences, {flagged} weights flagged "
+        f"(R-hat > {diagnostics.RHAT_THRESHOLD} or ESS < "
+        f"{diagnostics.MIN_ESS_PER_CHAIN * cfg['posterior_chains']}). After centring and unit "
+        f"norm, the max-margin (best IRL, swarm estimator) reward lies inside the 90 % "
+        f"credible band in {inside:.0%} of the bins (cosine to the posterior mean {cosine:.2f}). "
+        f"Predictive row bayesian_posterior: {policy}, {cfg['posterior_draws']} draws per "
+        "learning run, one rollout each; posterior.csv and posterior_runs.csv hold the details."
+    )
+
+
+def _posterior_figure(post, learned, curves, system, vicsek, ylabel):
+    plt = report._pyplot()
+    fig, (ax_w, ax_m) = plt.subplots(1, 2, figsize=(13, 4.5))
+    O = system.num_observations
+    wn = normalised_reward(post["draws"][0])
+    mm = normalised_reward(learned[0]["irl_swarm"].best_weights)
+    if vicsek:  # misalignment in degrees, -170 ... 180
+        x = np.arange(O) * 360.0 / O
+        x = np.where(x > 180.0, x - 360.0, x)
+        order = np.argsort(x)
+        xlabel = "misalignment (degrees)"
+    else:
+        x, order = np.arange(O), np.arange(O)
+        xlabel = "local energy (disagreeing neighbours)"
+    lo, hi = np.quantile(wn, [0.05, 0.95], axis=0)
+    ax_w.fill_between(x[order], lo[order], hi[order], alpha=0.3, label="posterior 90 % band")
+    ax_w.plot(x[order], wn.mean(0)[order], color="C0", label="posterior mean")
+    ax_w.plot(x[order], mm[order], "o-", color="C3", ms=3, label="max margin (best IRL)")
+    ax_w.axhline(0, color="k", lw=0.5)
+    ax_w.set(
+        xlabel=xlabel,
+        ylabel="(R − mean R) / ‖R − mean R‖",
+        title="reward, learning run 1: posterior vs max margin",
+    )
+    ax_w.legend(fontsize=8)
+    logx = not vicsek
+    for m, style in (("expert", "-"), ("bayesian_posterior", "-"), ("random", "--")):
+        c = curves[m]
+        t = np.arange(c.shape[1]) + (1 if logx else 0)
+        q10, q90 = np.quantile(c, [0.1, 0.9], axis=0)
+        ax_m.plot(t, c.mean(0), style, label=m)
+        ax_m.fill_between(t, q10, q90, alpha=0.2)
+    if logx:
+        ax_m.set_xscale("log")
+    ax_m.set(
+        xlabel="t + 1" if logx else "t",
+        ylabel=ylabel,
+        title="posterior predictive (mean, 10/90 % band over draws)",
+    )
+    ax_m.legend(fontsize=8)
+    return fig
 
 
 def _summary(curves, higher_is_better, tail):
@@ -257,7 +566,21 @@ def _ranking_text(summary, paper):
 
 def _experiment(out, system, expert, cfg, seed, log, *, kind, full):
     vicsek = kind == "vicsek"
-    rows, curves, runs, learned = _run(system, expert, cfg, seed, log, normalise=not vicsek)
+    curves, runs, learned = _run(system, expert, cfg, seed, log, normalise=not vicsek)
+    # its own key stream: the paper's rows stay those of the same seed without the posterior
+    post = _reward_posterior(
+        jax.random.fold_in(jax.random.key(seed), 1),
+        system,
+        expert,
+        learned,
+        cfg,
+        log,
+        normalise=not vicsek,
+    )
+    curves["bayesian_posterior"] = post["curves"]
+    rows = [row for m in METHODS for row in _quantile_rows(m, curves[m])]
+    post_rows, post_runs = _posterior_tables(post, learned, cfg)
+    log(_posterior_text(post_runs, post, cfg))
     summary = _summary(curves, higher_is_better=vicsek, tail=100 if vicsek else 1)
     paper = "expert ≳ irl_swarm ≫ irl_single ≫ handcrafted > random"
     log(_ranking_text(summary, paper))
@@ -287,6 +610,15 @@ def _experiment(out, system, expert, cfg, seed, log, *, kind, full):
             ),
         ),
         ("IRL iterations: feature distance of each iteration's policy", _margin_figure(learned)),
+        (
+            "Bayesian reward posterior: the normalised reward (90 % band) with the max-margin "
+            "reward, and the posterior-predictive "
+            + ("order parameter" if vicsek else "normalised energy")
+            + " beside the expert's",
+            _posterior_figure(
+                post, learned, curves, system, vicsek, "ω_t" if vicsek else "E_t / E_0"
+            ),
+        ),
     ]
     settings = ", ".join(f"{k} = {v}" for k, v in cfg.items())
     intro = (
@@ -294,17 +626,24 @@ def _experiment(out, system, expert, cfg, seed, log, *, kind, full):
         "The first table summarises the end of the runs "
         + ("(ω averaged over the last 100 steps)" if vicsek else "(E_T / E_0)")
         + "; results.csv holds the curves (method, t, metric_mean, metric_q10, metric_q90); "
-        "irl_runs.csv scores the best and the last IRL policy of each learning run."
+        "irl_runs.csv scores the best and the last IRL policy of each learning run. "
+        + html.escape(_posterior_text(post_runs, post, cfg))
     )
     title = "Swarm IRL: " + ("Vicsek" if vicsek else "Ising") + " (Šošić et al., AAMAS 2017)"
-    _write(Path(out), title, full, rows, summary, runs, sections, intro)
+    csvs = {
+        "results.csv": rows,
+        "summary.csv": summary,
+        "irl_runs.csv": runs,
+        "posterior.csv": post_rows,
+        "posterior_runs.csv": post_runs,
+    }
+    _write(Path(out), title, full, summary, csvs, sections, intro)
     return rows
 
 
-def _write(out, title, full, rows, summary, runs, sections, intro):
-    """results.csv (curves), summary.csv, irl_runs.csv, figure.png, report.html; each file
-    appears whole or not at all."""
-    csvs = {"results.csv": rows, "summary.csv": summary, "irl_runs.csv": runs}
+def _write(out, title, full, summary, csvs, sections, intro):
+    """The CSV files ``csvs``, figure.png, report.html; each file appears whole or not at
+    all."""
     write_results(
         out, title=title, full=full, table=summary, csvs=csvs, sections=sections, intro=intro
     )
@@ -314,9 +653,12 @@ def reproduce_swarm_vicsek(out, *, full: bool = False, seed: int = 0, log=print,
     """Vicsek swarm IRL (paper Fig. 3): ω_t for t = 0…500 for the five methods.
 
     Writes ``results.csv`` (``method, t, metric_mean, metric_q10, metric_q90``),
-    ``summary.csv`` (the ranking), ``irl_runs.csv``, ``figure.png`` and ``report.html`` to
-    ``out``.  ``settings`` override the sizes (``num_agents, num_steps, demo_steps,
-    irl_iterations, q_iterations, learning_runs, rollouts``).  Returns the rows of results.csv.
+    ``summary.csv`` (the ranking), ``irl_runs.csv``, ``posterior.csv``,
+    ``posterior_runs.csv``, ``figure.png`` and ``report.html`` to ``out``.  ``settings``
+    override the sizes (``num_agents, num_steps, demo_steps, irl_iterations, q_iterations,
+    learning_runs, rollouts``) and the reward posterior's (``psi_steps, psi_runs, posterior_chains,
+    posterior_warmup, posterior_samples, posterior_draws, posterior_policy``).  Returns the
+    rows of results.csv.
     """
     cfg = _settings(full, "vicsek", settings)
     system = sw.vicsek_system(cfg["num_agents"])

@@ -1,9 +1,13 @@
 """Part III experiments end to end at toy size (seconds; the quick setting takes minutes)."""
 
 import csv
+import math
 
+import jax
+import numpy as np
 import pytest
 
+from behaviorzoo.datasets import swarm as sw
 from behaviorzoo.inference.workflows import swarm_experiments as se
 
 TINY = {
@@ -12,9 +16,15 @@ TINY = {
     "irl_iterations": 2,
     "q_iterations": 10,
     "learning_runs": 2,
-    "rollouts": 2,
+    "rollouts": 1,  # the predictive's one rollout per draw: one compiled rollout for all rows
+    "psi_steps": 20,
+    "posterior_chains": 2,
+    "posterior_warmup": 100,
+    "posterior_samples": 100,
+    "posterior_draws": 2,
 }
 COLUMNS = ["method", "t", "metric_mean", "metric_q10", "metric_q90"]
+ISING_SIDE = 10
 
 
 def _table(path):
@@ -23,28 +33,85 @@ def _table(path):
 
 
 @pytest.mark.parametrize(
-    ("name", "size"), [("swarm-vicsek", {"num_agents": 20}), ("swarm-ising", {"side": 6})]
+    ("name", "size"), [("swarm-vicsek", {"num_agents": 20}), ("swarm-ising", {"side": ISING_SIDE})]
 )
 def test_swarm_experiment_writes_its_outputs(tmp_path, name, size):
     rows = se.EXPERIMENTS[name](tmp_path, seed=1, log=lambda s: None, **TINY, **size)
     table = _table(tmp_path / "results.csv")
-    assert list(table[0]) == COLUMNS and len(table) == len(rows) == 5 * (TINY["num_steps"] + 1)
+    assert list(table[0]) == COLUMNS and len(table) == len(rows) == 6 * (TINY["num_steps"] + 1)
     assert {r["method"] for r in table} == set(se.METHODS)
+    assert "bayesian_posterior" in se.METHODS
     for r in table:
+        assert all(math.isfinite(float(r[c])) for c in COLUMNS[2:])
         assert float(r["metric_q10"]) <= float(r["metric_mean"]) + 1e-9
         assert float(r["metric_mean"]) <= float(r["metric_q90"]) + 1e-9
     if name == "swarm-ising":  # energy normalised to 1 at the start
         assert all(float(r["metric_mean"]) == 1.0 for r in table if r["t"] == "0")
     summary = _table(tmp_path / "summary.csv")
-    assert sorted(int(r["rank"]) for r in summary) == [1, 2, 3, 4, 5]
+    assert sorted(int(r["rank"]) for r in summary) == [1, 2, 3, 4, 5, 6]
+    assert {r["method"] for r in summary} == set(se.METHODS)
     runs = _table(tmp_path / "irl_runs.csv")
     assert len(runs) == 2 * TINY["learning_runs"]
+    # the reward posterior: one row per learning run and observation, diagnostics per run
+    num_obs = 36 if name == "swarm-vicsek" else 25
+    post = _table(tmp_path / "posterior.csv")
+    assert len(post) == TINY["learning_runs"] * num_obs
+    for r in post:
+        assert float(r["normalised_q05"]) <= float(r["normalised_mean"])
+        assert float(r["normalised_mean"]) <= float(r["normalised_q95"])
+        assert math.isfinite(float(r["r_hat"])) and float(r["ess_bulk"]) > 0
+    post_runs = _table(tmp_path / "posterior_runs.csv")
+    assert len(post_runs) == TINY["learning_runs"]
+    for r in post_runs:
+        assert int(r["num_draws"]) == TINY["posterior_chains"] * TINY["posterior_samples"]
+        assert 0 <= float(r["max_margin_inside_90"]) <= 1
+        assert math.isfinite(float(r["r_hat_max"])) and int(r["divergences"]) >= 0
     html = (tmp_path / "report.html").read_text()
-    assert html.count("data:image/png;base64,") == 4 and (tmp_path / "figure.png").exists()
-    assert "paper" in html and "Measured ranking" in html
+    assert html.count("data:image/png;base64,") == 5 and (tmp_path / "figure.png").exists()
+    assert "paper" in html and "Measured ranking" in html and "R-hat" in html
     assert not list(tmp_path.glob(".*.tmp*"))  # atomic writes leave no temporaries
+
+
+def test_posterior_predictive_of_an_expert_swarm_beats_random():
+    """The posterior of a majority-vote swarm's actions predicts a swarm that orders itself.
+
+    Two learning runs' demonstrations on the 10 × 10 Ising grid of the test above (same sizes,
+    so its compiled programs are reused), four predictive draws each, one rollout per draw,
+    against eight rollouts of the random policy: every predictive E_T / E_0 must lie below
+    every random one.  Were the predictive no better than random (exchangeable rollouts), that
+    would happen with probability 1 / C(16, 8) = 7.8e-5 (a rank test, U = 0).  Measured over
+    12 seeds: predictive maxima 0.12 … 0.64, random minima 0.91 … 0.97.  Fitted to the demo's
+    actions shuffled among its observations (checked by hand), the predictive ends at 0.2 … 1.07
+    and the test fails (6 of 6 seeds).  (Negating the drawn rewards is *not* a broken model
+    here: synchronous anti-majority is majority followed by a global spin flip, which leaves
+    the energy unchanged.)"""
+    system = sw.ising_system(ISING_SIDE)
+    expert = sw.ising_expert(system)
+    cfg = se._settings(False, "ising", {**TINY, "side": ISING_SIDE, "posterior_draws": 4})
+    keys = jax.random.split(jax.random.key(0), 4)
+    learned = [
+        {"demo": sw.simulate(k, system, expert, cfg["demo_steps"], keep="observations")}
+        for k in keys[:2]
+    ]
+    post = se._reward_posterior(keys[2], system, expert, learned, cfg, lambda s: None, True)
+    assert post["curves"].shape == (2 * 4, cfg["num_steps"] + 1)
+    random_end = [
+        se._metric_curves(k, system, sw.random_policy(system), cfg, True)[0, -1]
+        for k in jax.random.split(keys[3], 8)
+    ]
+    assert post["curves"][:, -1].max() < min(random_end)
+
+
+def test_normalised_reward_removes_shift_and_scale():
+    w = np.array([[1.0, 2.0, 4.0], [3.0, 3.0, 3.0]])
+    n = se.normalised_reward(w)
+    np.testing.assert_allclose(n[0], se.normalised_reward(5.0 * w[0] - 7.0))
+    np.testing.assert_allclose([n[0].sum(), np.linalg.norm(n[0])], [0.0, 1.0], atol=1e-12)
+    np.testing.assert_array_equal(n[1], 0.0)  # a constant reward says nothing
 
 
 def test_unknown_setting_is_an_error(tmp_path):
     with pytest.raises(ValueError, match="unknown setting"):
         se.reproduce_swarm_vicsek(tmp_path, num_agent=10)
+    with pytest.raises(ValueError, match="posterior_policy"):
+        se.reproduce_swarm_vicsek(tmp_path, posterior_policy="greedy")

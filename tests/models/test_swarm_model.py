@@ -1,9 +1,12 @@
 """The Bayesian swarm reward posterior: calibrated recovery of planted rewards (NUTS)."""
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from numpyro.infer import MCMC, NUTS, Predictive
+from numpyro.infer.util import log_density
+from scipy.special import gammaln
 
 from behaviorzoo.datasets import swarm as sw
 from behaviorzoo.inference import swarm as irl
@@ -89,3 +92,51 @@ def test_reward_policy_and_bad_inputs(ising_psi):
         sm.swarm_reward_model(psi, np.array([0, 1]), np.array([0]))
     with pytest.raises(ValueError, match="beta"):
         sm.swarm_reward_model(psi, np.array([0]), beta=-1.0)
+
+
+def test_count_model_is_the_per_step_model_grouped_by_observation(ising_psi):
+    """Same posterior: the two log joints differ by a constant in w (the log multinomial
+    coefficients), for one data set and for a batch of them."""
+    psi, _, obs_pool = ising_psi
+    rng = np.random.default_rng(4)
+    obs = obs_pool[rng.integers(0, len(obs_pool), (3, 50))]
+    act = rng.integers(0, 2, obs.shape)
+    counts = np.stack([irl.action_counts(o, a, 9, 2) for o, a in zip(obs, act, strict=True)])
+    assert counts.sum() == obs.size and counts[0, obs[0, 0], act[0, 0]] >= 1
+
+    @jax.jit
+    def gaps(w):
+        """``[one data set each (3), the batch]`` of grouped minus per-step log joints."""
+
+        def gap(o, a, n, ww):
+            kw = {"beta": BETA}
+            step = log_density(sm.swarm_reward_model, (psi, o, a), kw, {"w": ww})[0]
+            return log_density(sm.swarm_reward_count_model, (psi, n), kw, {"w": ww})[0] - step
+
+        single = [gap(obs[b], act[b], counts[b], w[b]) for b in range(3)]
+        return jnp.stack([*single, gap(obs, act, counts, w[:, None])])
+
+    w1, w2 = rng.normal(size=(2, 3, NUM_WEIGHTS))
+    g1, g2 = np.asarray(gaps(w1)), np.asarray(gaps(w2))
+    np.testing.assert_allclose(g1, g2, rtol=0, atol=1e-9)
+    # the constant is the sum of the log multinomial coefficients
+    coef = gammaln(counts.sum(-1) + 1).sum(-1) - gammaln(counts + 1).sum((-2, -1))
+    np.testing.assert_allclose(g1, [*coef, coef.sum()], rtol=1e-10)
+
+
+def test_count_model_bad_inputs(ising_psi):
+    psi = ising_psi[0]
+    with pytest.raises(ValueError, match="action_counts: expected integers of shape"):
+        sm.swarm_reward_count_model(psi, np.zeros((9, 3), int))
+    with pytest.raises(ValueError, match="action_counts: expected integers"):
+        sm.swarm_reward_count_model(psi, np.zeros((9, 2)))
+    with pytest.raises(ValueError, match="non-negative"):
+        sm.swarm_reward_count_model(psi, -np.ones((9, 2), int))
+    with pytest.raises(ValueError, match="psi"):
+        sm.swarm_reward_count_model(psi[0], np.zeros((9, 2), int))
+    with pytest.raises(ValueError, match="prior_scale"):
+        sm.swarm_reward_count_model(psi, np.zeros((9, 2), int), prior_scale=0.0)
+    with pytest.raises(ValueError, match="actions: expected the shape"):
+        irl.action_counts(np.zeros((2, 3), int), np.zeros((3, 2), int), 9, 2)
+    with pytest.raises(ValueError, match="observations: expected integers in 0..8"):
+        irl.action_counts(np.full(4, 9), np.zeros(4, int), 9, 2)
