@@ -13,13 +13,14 @@ Updates (one systematic sweep over the customers each):
   prior's own ``label_log_weights`` (e.g. ``m_k + γ/K`` finite, ``m_k`` or ``η`` for the first
   empty slot under the CRP): the formulas live with the priors (``models.priors``);
 * links (distance-dependent CRP -- Blei & Frazier 2011): remove ``c_i`` (i's table may split
-  into the customers whose links lead to ``i`` and the rest, found by pointer doubling on the
-  link graph), then ``p(c_i = j | ·) ∝ w_ij · exp(Δ_j)`` with
+  into the customers whose links lead to ``i`` and the rest, found by traversing i's in-links),
+  then ``p(c_i = j | ·) ∝ w_ij · exp(Δ_j)`` with
   ``Δ_j = E(T_i ∪ T_j) − E(T_i) − E(T_j)`` if ``j`` sits at another table, else 0.
 """
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from typing import Any, NamedTuple, Protocol, runtime_checkable
 
@@ -31,8 +32,8 @@ from jax.scipy.special import gammaln
 
 #: How a prior's partition is updated (:meth:`PartitionPriorProtocol.sampler_sweep`).
 SWEEP_LABELS = "labels"  # table labels, one customer at a time (Neal 2000, algorithm 3)
-SWEEP_LINKS = "links"  # ddCRP customer links, dense candidate lists
-SWEEP_LINKS_LOCAL = "links-local"  # ddCRP links by in-link traversal (symmetric sparse lists)
+SWEEP_LINKS = "links"  # ddCRP customer links, dense candidate lists [M, M]
+SWEEP_LINKS_LOCAL = "links-local"  # ddCRP customer links, padded sparse lists [M, Kn]
 SWEEP_FIXED = "fixed"  # a partition that is not sampled (e.g. every customer alone)
 SWEEPS = (SWEEP_LABELS, SWEEP_LINKS, SWEEP_LINKS_LOCAL, SWEEP_FIXED)
 
@@ -270,41 +271,89 @@ def _label_sweep(
     return PartitionState(labels, state.links, ts, sizes, tev)
 
 
-def _doubling_steps(M: int) -> int:
-    return max(1, int(np.ceil(np.log2(max(M, 2)))) + 1)
+def _set_rows(x, slots, values):
+    """``x[slots[k]] = values[k]`` as one scatter.  (Two separate row updates of a ``[T, D]``
+    carry whose new values derive from its own rows make XLA copy the whole array each time;
+    one scatter of all rows is done in place.)  Equal slots must carry equal values."""
+    return x.at[jnp.stack(slots)].set(jnp.stack(values))
 
 
 def _split_off(ts, sizes, tev, lab, target, split, side_stats, side_size, log_evidence_fn):
     """Move ``side_stats`` / ``side_size`` from table ``lab`` to ``target`` when ``split``."""
     side_size = side_size.astype(sizes.dtype)
-    ts = ts.at[lab].add(jnp.where(split, -side_stats, 0))
-    ts = ts.at[target].set(jnp.where(split, side_stats, ts[target]))
-    sizes = sizes.at[lab].add(jnp.where(split, -side_size, 0))
-    sizes = sizes.at[target].set(jnp.where(split, side_size, sizes[target]))
-    tev = tev.at[lab].set(log_evidence_fn(ts[lab]))
-    tev = tev.at[target].set(log_evidence_fn(ts[target]))
+    new_lab = ts[lab] - jnp.where(split, side_stats, 0)
+    new_target = jnp.where(split, side_stats, ts[target])  # = new_lab when nothing splits
+    size_lab = sizes[lab] - jnp.where(split, side_size, 0)
+    size_target = jnp.where(split, side_size, sizes[target])
+    ts = _set_rows(ts, (lab, target), (new_lab, new_target))
+    sizes = _set_rows(sizes, (lab, target), (size_lab, size_target))
+    # The evidences from the written rows, read back (computing them from ``new_lab`` /
+    # ``new_target`` directly makes XLA keep the old ``ts`` alive: a full copy per customer).
+    slots = jnp.stack([lab, target])
+    tev = tev.at[slots].set(log_evidence_fn(ts[slots]))
     return ts, sizes, tev
 
 
-def _propose_link(i, g, labels, ts, tev, lab_i, links_arrays, log_evidence_fn, rows=None):
-    """Draw ``c_i`` among i's candidates: ``log w_ij + Δ_j`` (Δ = 0 within i's own table).
+#: Table tiers of the link proposal: with more candidates than a tier and at most that many
+#: occupied tables, the customer's table is merged with each occupied table once instead of
+#: once per candidate.
+LINK_TABLES = (64, 1024)
 
-    With ``rows`` (the evidence's per-table row cache, see :func:`_row_cache`) the merged
-    evidences of every slot come from one matrix-vector product, and only the chosen merge
-    is evaluated directly (so the table evidences in the state stay exact).
+
+def _propose_link(i, u, labels, ts, tev, sizes, lab_i, links_arrays, log_evidence_fn, rows=None):
+    """Draw ``c_i`` among i's candidates: ``log w_ij + Δ_j`` (Δ = 0 within i's own table), by
+    the uniform ``u``.
+
+    The merged evidences ``E(T_i + T_t)`` are needed per candidate's table ``t``, not per
+    candidate: with more candidates than a tier of :data:`LINK_TABLES` and at most that many
+    occupied tables, each occupied table is merged once and candidates read their table's
+    value.
+    Otherwise every candidate is merged, or, with ``rows`` (the evidence's per-table row cache,
+    see :func:`_row_cache`), every slot's merge comes from one matrix-vector product.  The
+    chosen merge is evaluated directly, so the table evidences in the state stay exact.
     """
     c_i = links_arrays.candidates[i]
     t_j = labels[jnp.clip(c_i, 0)]
-    if rows is None:
-        merged = log_evidence_fn(ts[lab_i] + ts[t_j])
-    else:
-        merged = log_evidence_fn.merge_all(rows, ts[lab_i])[t_j]
+    x = ts[lab_i]
+
+    def per_candidate():
+        if rows is None:
+            return log_evidence_fn(x + ts[t_j])
+        return log_evidence_fn.merge_all(rows, x)[t_j]
+
+    def per_table(cap):
+        def merge():
+            occupied = sizes > 0
+            slots = jnp.nonzero(occupied, size=cap, fill_value=0)[0]
+            merged_few = log_evidence_fn(ts[slots] + x)  # [cap]
+            position = jnp.cumsum(occupied) - 1  # slot -> its index among the occupied slots
+            return merged_few[position[t_j]]
+
+        return merge
+
+    # The cheapest exact route: the smallest table tier that holds every occupied table.
+    merged = per_candidate
+    num_occupied = jnp.sum(sizes > 0)
+    for cap in sorted((c for c in LINK_TABLES if c < c_i.shape[0]), reverse=True):
+        merged = functools.partial(lax.cond, num_occupied <= cap, per_table(cap), merged)
+    merged = merged()
     delta = jnp.where(t_j == lab_i, 0.0, merged - tev[lab_i] - tev[t_j])
     logits = jnp.where(c_i >= 0, links_arrays.log_weights[i] + delta, -jnp.inf)
-    pick = jnp.argmax(logits + g)
-    if rows is None:
-        return c_i[pick], t_j[pick], merged[pick]
-    return c_i[pick], t_j[pick], log_evidence_fn(ts[lab_i] + ts[t_j[pick]])
+    pick = _categorical_by_cdf(logits, u)
+    return c_i[pick], t_j[pick]
+
+
+def _categorical_by_cdf(logits: jax.Array, u: jax.Array) -> jax.Array:
+    """A draw from ``softmax(logits)`` by inverting its cumulative sum at ``u ~ U[0, 1)``: one
+    uniform per draw instead of a Gumbel variate per entry.  Entries below float32 resolution
+    of the total are never drawn (as with Gumbel-max in float32).  ``logits`` must have a
+    finite maximum (a candidate list always holds the self link)."""
+    p = jnp.exp(logits - jnp.max(logits))
+    c = jnp.cumsum(p)
+    k = jnp.sum(c <= u * c[-1])  # the first index whose cumulative weight exceeds u * total
+    k = jnp.minimum(k, logits.shape[0] - 1)
+    # Rounding can put u * total on the last step of the sum; never return a zero-weight entry.
+    return jnp.where(p[k] > 0, k, jnp.argmax(logits)).astype(jnp.int32)
 
 
 def _row_cache(log_evidence_fn):
@@ -317,100 +366,91 @@ def _row_cache(log_evidence_fn):
 
 def _update_rows(log_evidence_fn, rows, ts, slots):
     """Refresh the row cache at ``slots`` (a few table slots whose statistics changed), one
-    in-place row update each."""
-    for k in slots:
-        fresh = log_evidence_fn.rows(ts[k])
-        rows = jax.tree.map(lambda r, f, k=k: r.at[k].set(f), rows, fresh)
-    return rows
+    scatter per cache array."""
+    fresh = [log_evidence_fn.rows(ts[k]) for k in slots]
+    return jax.tree.map(lambda r, *f: _set_rows(r, slots, f), rows, *fresh)
 
 
-def _merge_into(ts, sizes, tev, t_new, lab_i, merge, merged_ev, ev_empty):
-    """Join table ``lab_i`` into ``t_new`` when ``merge`` (statistics add up)."""
-    ts = ts.at[t_new].add(jnp.where(merge, ts[lab_i], 0))
-    ts = ts.at[lab_i].set(jnp.where(merge, 0, ts[lab_i]))
-    sizes = sizes.at[t_new].add(jnp.where(merge, sizes[lab_i], 0))
-    sizes = sizes.at[lab_i].set(jnp.where(merge, 0, sizes[lab_i]))
-    tev = tev.at[t_new].set(jnp.where(merge, merged_ev, tev[t_new]))
-    tev = tev.at[lab_i].set(jnp.where(merge, ev_empty, tev[lab_i]))
+def _merge_into(ts, sizes, tev, t_new, lab_i, merge, log_evidence_fn, ev_empty):
+    """Join table ``lab_i`` into ``t_new`` when ``merge`` (statistics add up); the merged
+    table's evidence is evaluated directly from its written row."""
+    zeros = jnp.zeros_like(ts[lab_i])
+    new_t = ts[t_new] + jnp.where(merge, ts[lab_i], 0)
+    new_i = jnp.where(merge, zeros, ts[lab_i])  # = new_t when t_new == lab_i (no merge)
+    ts = _set_rows(ts, (t_new, lab_i), (new_t, new_i))
+    size_t = sizes[t_new] + jnp.where(merge, sizes[lab_i], 0)
+    size_i = jnp.where(merge, 0, sizes[lab_i]).astype(sizes.dtype)
+    sizes = _set_rows(sizes, (t_new, lab_i), (size_t, size_i))
+    ev_t = jnp.where(merge, log_evidence_fn(ts[t_new]), tev[t_new])  # read back (see _split_off)
+    ev_i = jnp.where(merge, ev_empty, tev[lab_i])
+    tev = _set_rows(tev, (t_new, lab_i), (ev_t, ev_i))
     return ts, sizes, tev
 
 
+def _child_lists(links: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Doubly linked lists of every customer's in-links: ``first[v]`` (the first ``u`` with
+    ``links[u] = v ≠ u``, or -1), ``next_[u]`` and ``prev[u]`` (u's siblings under ``links[u]``,
+    -1 at the ends).  Built in O(M log M) by one sort of the customers by link target."""
+    M = links.shape[0]
+    i32 = links.dtype
+    idx = jnp.arange(M, dtype=i32)
+    is_child = links != idx
+    key = jnp.where(is_child, links, M)  # self-links sort last and belong to no list
+    order = jnp.argsort(key, stable=True).astype(i32)
+    k_sorted = key[order]
+    same = (k_sorted[1:] == k_sorted[:-1]) & (k_sorted[1:] < M)  # neighbours in one list
+    same_next = jnp.concatenate([same, jnp.zeros(1, bool)])
+    same_prev = jnp.concatenate([jnp.zeros(1, bool), same])
+    nxt_sorted = jnp.where(same_next, jnp.roll(order, -1), -1).astype(i32)
+    prv_sorted = jnp.where(same_prev, jnp.roll(order, 1), -1).astype(i32)
+    next_ = jnp.full(M, -1, i32).at[order].set(nxt_sorted)
+    prev = jnp.full(M, -1, i32).at[order].set(prv_sorted)
+    first_pos = jnp.where(~same_prev & (k_sorted < M), k_sorted, M)
+    first = jnp.full(M, -1, i32).at[first_pos].set(order, mode="drop")
+    return first, next_, prev
+
+
+def _unlink_child(first, next_, prev, u, parent):
+    """Remove ``u`` from ``parent``'s in-link list (a no-op when ``u`` links to itself)."""
+    live = parent != u
+    p, n = prev[u], next_[u]
+    first = first.at[jnp.where(live & (p < 0), parent, first.shape[0])].set(n, mode="drop")
+    next_ = next_.at[jnp.where(live & (p >= 0), p, next_.shape[0])].set(n, mode="drop")
+    prev = prev.at[jnp.where(live & (n >= 0), n, prev.shape[0])].set(p, mode="drop")
+    return first, next_, prev
+
+
+def _link_child(first, next_, prev, u, parent):
+    """Put ``u`` at the head of ``parent``'s in-link list (a no-op when ``parent == u``)."""
+    live = parent != u
+    M = first.shape[0]
+    head = first[parent]
+    next_ = next_.at[u].set(jnp.where(live, head, -1))
+    prev = prev.at[u].set(-1)
+    prev = prev.at[jnp.where(live & (head >= 0), head, M)].set(u, mode="drop")
+    first = first.at[jnp.where(live, parent, M)].set(u, mode="drop")
+    return first, next_, prev
+
+
 def _link_sweep(rng_key, state, stats, links_arrays, log_evidence_fn):
-    M = stats.shape[0]
-    steps = _doubling_steps(M)
-    cand = links_arrays.candidates
-    gumbel = jax.random.gumbel(rng_key, cand.shape, stats.dtype)
-    idx = jnp.arange(M, dtype=state.labels.dtype)
-    ev_empty = log_evidence_fn(jnp.zeros_like(stats[0]))
+    """The ddCRP link sweep (dense or sparse candidate lists), one customer at a time.
 
-    by_rows = _row_cache(log_evidence_fn)
-
-    def update(carry, inp):
-        labels, links, ts, sizes, tev, rows = carry
-        i, g = inp
-        links = links.at[i].set(i)
-        # Customers whose links lead to i now form i's table (pointer doubling).
-        side, ptr = idx == i, links
-
-        def hop(_, c):
-            h, p = c
-            return h | h[p], p[p]
-
-        side, _ = lax.fori_loop(0, steps, hop, (side, ptr))
-        lab = labels[i]
-        rest = (labels == lab) & ~side
-        split = jnp.any(rest)
-        new_slot = jnp.argmin(sizes > 0).astype(labels.dtype)
-        side_stats = jnp.dot(side.astype(stats.dtype), stats)  # Σ over i's side (BLAS)
-        side_size = jnp.sum(side)
-        # Apply the split (a no-op when nothing splits off).
-        target = jnp.where(split, new_slot, lab).astype(labels.dtype)
-        labels = jnp.where(side, target, labels)
-        ts, sizes, tev = _split_off(
-            ts, sizes, tev, lab, target, split, side_stats, side_size, log_evidence_fn
-        )
-        if by_rows:
-            rows = _update_rows(log_evidence_fn, rows, ts, (lab, target))
-        j, t_new, merged_ev = _propose_link(
-            i, g, labels, ts, tev, target, links_arrays, log_evidence_fn, rows
-        )
-        links = links.at[i].set(j)
-        merge = t_new != target
-        labels = jnp.where(merge & (labels == target), t_new, labels)
-        ts, sizes, tev = _merge_into(ts, sizes, tev, t_new, target, merge, merged_ev, ev_empty)
-        if by_rows:
-            rows = _update_rows(log_evidence_fn, rows, ts, (t_new, target))
-        return (labels, links, ts, sizes, tev, rows), None
-
-    rows = log_evidence_fn.rows(state.table_stats) if by_rows else None
-    carry = (*state, rows)
-    (labels, links, ts, sizes, tev, _), _ = lax.scan(update, carry, (idx, gumbel))
-    return PartitionState(labels, links, ts, sizes, tev)
-
-
-def _relabel(labels, queue, count, value):
-    """``labels[queue[:count]] = value`` in ``count`` scalar steps (no pass over all of M)."""
-
-    def body(k, lab):
-        return lab.at[queue[k]].set(value)
-
-    return lax.fori_loop(0, count, body, labels)
-
-
-def _link_sweep_local(rng_key, state, stats, links_arrays, log_evidence_fn):
-    """The ddCRP link sweep with work proportional to table sizes, not to M.
-
+    Work per customer is proportional to its table's size and its candidate list, not to M.
     When customer ``i``'s link is removed, its table becomes the set of customers whose links
-    lead to ``i``; with symmetric candidate lists (``j`` may link to ``i`` iff ``i`` may link
-    to ``j``, as for a symmetric distance and any decay) every in-link of ``v`` comes from
-    ``v``'s own candidates, so a breadth-first traversal over in-links finds that set while
-    touching only its members and their candidates.  The table splits iff the old link
-    target is outside it.  Free table slots are kept on a stack; relabelling visits only the
-    traversed customers.  Exactly the same conditional distribution as ``_link_sweep``.
+    lead to ``i``: the subtree under ``i`` of the in-link forest.  The sweep keeps every
+    customer's in-links as a doubly linked list (rebuilt once per sweep in O(M log M), then
+    updated in O(1) per link change), so a traversal of that subtree touches only its
+    members, one scalar step per member.  The table splits iff the old link target is outside
+    it.  Free table slots are kept on a stack; the side is relabelled by one vector pass over
+    the traversal's marks.  Then the new link is drawn among i's candidates
+    (:func:`_propose_link`: one evidence merge per candidate or per occupied table, or a
+    row-cache matrix-vector product).  The
+    conditional of each link is exact (Blei & Frazier 2011, eq. for ``p(c_i | c_{-i}, x)``).
+    (An earlier sweep found i's side by pointer doubling over all M customers, O(M log M) per
+    customer, and drew links by Gumbel-max.)
     """
     M = stats.shape[0]
-    cand = links_arrays.candidates
-    gumbel = jax.random.gumbel(rng_key, cand.shape, stats.dtype)
+    uniforms = jax.random.uniform(rng_key, (M,), stats.dtype)
     ev_empty = log_evidence_fn(jnp.zeros_like(stats[0]))
     i32 = state.labels.dtype
     empty = state.table_sizes == 0
@@ -418,58 +458,78 @@ def _link_sweep_local(rng_key, state, stats, links_arrays, log_evidence_fn):
     num_free = jnp.sum(empty).astype(i32)
     stamp = jnp.full(M, -1, i32)
     queue = jnp.zeros(M, i32)
+    first, next_, prev = _child_lists(state.links.astype(i32))
+    by_rows = _row_cache(log_evidence_fn)
 
     def update(carry, inp):
-        labels, links, ts, sizes, tev, free, num_free, stamp, queue = carry
-        i, g = inp
+        labels, links, ts, sizes, tev, free, num_free, stamp, queue, first, next_, prev, rows = (
+            carry
+        )
+        i, u = inp
         c_old = links[i]
+        first, next_, prev = _unlink_child(first, next_, prev, i, c_old)
         links = links.at[i].set(i)
         queue = queue.at[0].set(i)
         stamp = stamp.at[i].set(i)
 
+        # Breadth-first over in-links: pop a customer, then push its children one by one.
         def cond(c):
-            return c[0] < c[1]
+            head, tail, cur = c[0], c[1], c[2]
+            return (head < tail) | (cur >= 0)
 
         def body(c):
-            head, tail, queue, stamp, side_stats = c
-            v = queue[head]
-            u = cand[v]
-            uu = jnp.clip(u, 0)
-            ok = (u >= 0) & (links[uu] == v) & (uu != v) & (stamp[uu] != i)
-            pos = jnp.where(ok, tail + jnp.cumsum(ok) - 1, M)
-            queue = queue.at[pos].set(uu, mode="drop")
-            stamp = stamp.at[jnp.where(ok, uu, M)].set(i, mode="drop")
-            side_stats = side_stats + jnp.sum(jnp.where(ok[:, None], stats[uu], 0), 0)
-            return head + 1, tail + jnp.sum(ok).astype(i32), queue, stamp, side_stats
+            head, tail, cur, queue, stamp, side_stats = c
+            push = cur >= 0
+            u = jnp.maximum(cur, 0)
+            queue = queue.at[jnp.where(push, tail, M)].set(u, mode="drop")
+            stamp = stamp.at[jnp.where(push, u, M)].set(i, mode="drop")
+            side_stats = side_stats + jnp.where(push, stats[u], 0)
+            v = queue[jnp.minimum(head, M - 1)]
+            cur = jnp.where(push, next_[u], first[v])
+            return (
+                head + (~push).astype(i32),
+                tail + push.astype(i32),
+                cur,
+                queue,
+                stamp,
+                side_stats,
+            )
 
-        init = (jnp.asarray(0, i32), jnp.asarray(1, i32), queue, stamp, stats[i])
-        _, side_size, queue, stamp, side_stats = lax.while_loop(cond, body, init)
+        init = (jnp.asarray(0, i32), jnp.asarray(1, i32), jnp.asarray(-1, i32), queue, stamp)
+        _, side_size, _, queue, stamp, side_stats = lax.while_loop(cond, body, (*init, stats[i]))
         lab = labels[i]
         split = stamp[c_old] != i
         target = jnp.where(split, free[jnp.maximum(num_free - 1, 0)], lab).astype(i32)
         num_free = num_free - split.astype(i32)
-        labels = lax.cond(
-            split, lambda lb: _relabel(lb, queue, side_size, target), lambda lb: lb, labels
-        )
+        side = stamp == i  # i's side, marked by the traversal (one vector pass)
+        labels = jnp.where(side & split, target, labels)
         ts, sizes, tev = _split_off(
             ts, sizes, tev, lab, target, split, side_stats, side_size, log_evidence_fn
         )
-        j, t_new, merged_ev = _propose_link(
-            i, g, labels, ts, tev, target, links_arrays, log_evidence_fn
+        if by_rows:
+            rows = _update_rows(log_evidence_fn, rows, ts, (lab, target))
+        j, t_new = _propose_link(
+            i, u, labels, ts, tev, sizes, target, links_arrays, log_evidence_fn, rows
         )
+        j = j.astype(i32)
         links = links.at[i].set(j)
+        first, next_, prev = _link_child(first, next_, prev, i, j)
         merge = t_new != target
-        labels = lax.cond(
-            merge, lambda lb: _relabel(lb, queue, side_size, t_new), lambda lb: lb, labels
+        labels = jnp.where(side & merge, t_new, labels)
+        ts, sizes, tev = _merge_into(
+            ts, sizes, tev, t_new, target, merge, log_evidence_fn, ev_empty
         )
-        ts, sizes, tev = _merge_into(ts, sizes, tev, t_new, target, merge, merged_ev, ev_empty)
         free = free.at[num_free].set(jnp.where(merge, target, free[num_free]), mode="drop")
         num_free = num_free + merge.astype(i32)
-        return (labels, links, ts, sizes, tev, free, num_free, stamp, queue), None
+        if by_rows:
+            rows = _update_rows(log_evidence_fn, rows, ts, (t_new, target))
+        lists = (first, next_, prev)
+        return (labels, links, ts, sizes, tev, free, num_free, stamp, queue, *lists, rows), None
 
-    carry = (*state, free, num_free, stamp, queue)
+    rows = log_evidence_fn.rows(state.table_stats) if by_rows else None
+    carry = (*state, free, num_free, stamp, queue, first, next_, prev, rows)
     (labels, links, ts, sizes, tev, *_), _ = lax.scan(
-        update, carry, (jnp.arange(M, dtype=i32), gumbel)
+        update, carry, (jnp.arange(M, dtype=i32), uniforms)
     )
     return PartitionState(labels, links, ts, sizes, tev)
 
@@ -536,10 +596,8 @@ def step(
     ``links``.  ``SWEEP_FIXED`` leaves the partition as it is.  ``label_candidates`` (static):
     see :data:`LABEL_CANDIDATES` (None: always every slot).
     """
-    if sweep == SWEEP_LINKS:
+    if sweep in (SWEEP_LINKS, SWEEP_LINKS_LOCAL):  # one algorithm; the lists differ
         new = _link_sweep(rng_key, state, stats, links, log_evidence_fn)
-    elif sweep == SWEEP_LINKS_LOCAL:
-        new = _link_sweep_local(rng_key, state, stats, links, log_evidence_fn)
     elif sweep == SWEEP_LABELS:
         new = _label_sweep(
             rng_key, state, stats, label_log_weights_fn, log_evidence_fn, label_candidates
