@@ -7,11 +7,14 @@ import jax.numpy as jnp
 from jax import lax
 
 
-def slice_step_positive(rng_key, x, log_density_fn, *, width: float = 1.0, max_steps: int = 16):
+def slice_step_positive(rng_key, x, log_density_fn, *, width: float = 1.0, max_steps: int = 32):
     """One slice-sampling update of ``x > 0`` targeting ``log_density_fn(x)``.
 
-    Works on ``u = log x`` (density ``p(e^u) e^u``) with stepping out (at most ``max_steps``
-    steps each way) and shrinkage; the update leaves the target invariant.
+    Works on ``u = log x`` (density ``p(e^u) e^u``) with stepping out and shrinkage (Neal 2003,
+    figs. 3 and 5).  Stepping out takes at most ``max_steps`` steps of ``width`` in all, split
+    at random between the two sides (``J = ⌊m V⌋`` to the left, ``m − 1 − J`` to the right,
+    ``V ~ U(0, 1)``): that random split is what keeps the update exact when the limit is
+    reached (a fixed limit per side is not, for slices wider than it).
     """
 
     def logp_u(u):
@@ -20,23 +23,34 @@ def slice_step_positive(rng_key, x, log_density_fn, *, width: float = 1.0, max_s
         # so the slice never contains it and the shrinkage loop ends.
         return jnp.where(jnp.isnan(lp), -jnp.inf, lp)
 
-    k_level, k_pos, k_shrink = jax.random.split(rng_key, 3)
+    k_level, k_pos, k_split, k_shrink = jax.random.split(rng_key, 4)
     u0 = jnp.log(x)
     level = logp_u(u0) + jnp.log(jax.random.uniform(k_level, dtype=u0.dtype))
     left = u0 - width * jax.random.uniform(k_pos, dtype=u0.dtype)
     right = left + width
+    steps_left = jnp.floor(max_steps * jax.random.uniform(k_split, dtype=u0.dtype))
+    steps_left = steps_left.astype(jnp.int32)
+    steps_right = max_steps - 1 - steps_left
 
-    def step_out(carry):
-        lo, hi, n = carry
-        lo = jnp.where(logp_u(lo) > level, lo - width, lo)
-        hi = jnp.where(logp_u(hi) > level, hi + width, hi)
-        return lo, hi, n + 1
+    def step_left(carry):
+        lo, n = carry
+        return lo - width, n - 1
 
-    def keep_stepping(carry):
-        lo, hi, n = carry
-        return ((logp_u(lo) > level) | (logp_u(hi) > level)) & (n < max_steps)
+    def more_left(carry):
+        lo, n = carry
+        return (n > 0) & (logp_u(lo) > level)
 
-    left, right, _ = lax.while_loop(keep_stepping, step_out, (left, right, 0))
+    left, _ = lax.while_loop(more_left, step_left, (left, steps_left))
+
+    def step_right(carry):
+        hi, n = carry
+        return hi + width, n - 1
+
+    def more_right(carry):
+        hi, n = carry
+        return (n > 0) & (logp_u(hi) > level)
+
+    right, _ = lax.while_loop(more_right, step_right, (right, steps_right))
 
     def shrink(carry):
         lo, hi, _, key, _ = carry

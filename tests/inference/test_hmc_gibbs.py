@@ -102,20 +102,8 @@ def crp_log_prior(z, eta):
 def beta_posterior_cdf(mdp, grid):
     """CDF of p(β | D) on ``grid`` under BNIRL with β ~ Gamma(2, 1): every partition of the
     five steps enumerated, the table subgoals summed out (plain NumPy)."""
-    qn = []
-    for g in range(3):
-        Q = numpy_q(np.asarray(mdp.transitions), g, GAMMA)
-        lo, hi = Q.min(1, keepdims=True), Q.max(1, keepdims=True)
-        qn.append(np.where(hi - lo > 1e-9, (Q - lo) / np.maximum(hi - lo, 1e-300), 0.0))
-    qn = np.stack([[qn[g][s] for g in range(3)] for s, _ in STEPS])  # [N, G, A]
-    acts = np.array([a for _, a in STEPS])
-    bq = grid[:, None, None, None] * qn[None]
-    ll = np.take_along_axis(bq, acts[None, :, None, None], -1)[..., 0] - logsumexp(bq, -1)
-    terms = []
-    for z in set_partitions(len(STEPS)):
-        oh = np.eye(max(z) + 1)[list(z)]
-        stats = np.einsum("nk,bng->bkg", oh, ll)
-        terms.append(crp_log_prior(np.array(z), ETA) + logsumexp(np.log(1 / 3) + stats, 2).sum(1))
+    ll = step_log_lik(mdp, grid)
+    terms = [collapsed_log_joint(z, ll) for z in set_partitions(len(STEPS))]
     log_post = gamma_dist.logpdf(grid, 2.0, scale=1.0) + logsumexp(np.stack(terms), axis=0)
     w = np.exp(log_post - log_post.max())
     return np.cumsum(w) / w.sum()
