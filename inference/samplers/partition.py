@@ -387,6 +387,28 @@ def _merge_into(ts, sizes, tev, t_new, lab_i, merge, log_evidence_fn, ev_empty):
     return ts, sizes, tev
 
 
+#: Sides with fewer than ``M / RELABEL_LOOP_RATIO`` customers are relabelled one by one; larger
+#: ones by one vector pass over all M (a scalar loop step costs about that many vector lanes).
+RELABEL_LOOP_RATIO = 256
+
+
+def _relabel(labels, when, value, queue, count, stamp, mark):
+    """``labels[queue[:count]] = value`` if ``when``: a scalar loop over the side for a small
+    side, one vector pass (``stamp == mark`` marks the side) for a large one."""
+    M = labels.shape[0]
+
+    def loop(lab):
+        return lax.fori_loop(0, count, lambda k, lb: lb.at[queue[k]].set(value), lab)
+
+    def vector(lab):
+        return jnp.where(stamp == mark, value, lab)
+
+    def apply(lab):
+        return lax.cond(count * RELABEL_LOOP_RATIO < M, loop, vector, lab)
+
+    return lax.cond(when, apply, lambda lab: lab, labels)
+
+
 def _child_lists(links: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
     """Doubly linked lists of every customer's in-links: ``first[v]`` (the first ``u`` with
     ``links[u] = v ≠ u``, or -1), ``next_[u]`` and ``prev[u]`` (u's siblings under ``links[u]``,
@@ -441,10 +463,10 @@ def _link_sweep(rng_key, state, stats, links_arrays, log_evidence_fn):
     customer's in-links as a doubly linked list (rebuilt once per sweep in O(M log M), then
     updated in O(1) per link change), so a traversal of that subtree touches only its
     members, one scalar step per member.  The table splits iff the old link target is outside
-    it.  Free table slots are kept on a stack; the side is relabelled by one vector pass over
-    the traversal's marks.  Then the new link is drawn among i's candidates
-    (:func:`_propose_link`: one evidence merge per candidate or per occupied table, or a
-    row-cache matrix-vector product).  The
+    it.  Free table slots are kept on a stack; the side is relabelled customer by customer, or
+    by one vector pass over the traversal's marks when it is large.  Then the new link is
+    drawn among i's candidates (:func:`_propose_link`: one evidence merge per candidate or per
+    occupied table, or a row-cache matrix-vector product).  The
     conditional of each link is exact (Blei & Frazier 2011, eq. for ``p(c_i | c_{-i}, x)``).
     (An earlier sweep found i's side by pointer doubling over all M customers, O(M log M) per
     customer, and drew links by Gumbel-max.)
@@ -501,8 +523,7 @@ def _link_sweep(rng_key, state, stats, links_arrays, log_evidence_fn):
         split = stamp[c_old] != i
         target = jnp.where(split, free[jnp.maximum(num_free - 1, 0)], lab).astype(i32)
         num_free = num_free - split.astype(i32)
-        side = stamp == i  # i's side, marked by the traversal (one vector pass)
-        labels = jnp.where(side & split, target, labels)
+        labels = _relabel(labels, split, target, queue, side_size, stamp, i)
         ts, sizes, tev = _split_off(
             ts, sizes, tev, lab, target, split, side_stats, side_size, log_evidence_fn
         )
@@ -515,7 +536,7 @@ def _link_sweep(rng_key, state, stats, links_arrays, log_evidence_fn):
         links = links.at[i].set(j)
         first, next_, prev = _link_child(first, next_, prev, i, j)
         merge = t_new != target
-        labels = jnp.where(side & merge, t_new, labels)
+        labels = _relabel(labels, merge, t_new, queue, side_size, stamp, i)
         ts, sizes, tev = _merge_into(
             ts, sizes, tev, t_new, target, merge, log_evidence_fn, ev_empty
         )
