@@ -27,8 +27,20 @@ from behaviorzoo.models import priors
 
 from . import report
 from .registry import get_model
+from .results import csv_text, html_table
+from .subgoal_experiments import _fit as subgoal_fit
+from .subgoal_experiments import nuts_convergence, nuts_log_text
 
-GRID_METHODS = ("static", "clustering", "dpmm", "ddcrp", "map_em", "maxent_irl", "max_margin_irl")
+GRID_METHODS = (
+    "static",
+    "clustering",
+    "dpmm",
+    "ddcrp",
+    "map_em",
+    "maxent_irl",
+    "max_margin_irl",
+    "bayesian_irl",
+)
 
 
 def _mean_se(values):
@@ -51,8 +63,29 @@ def _settings(full, sizes, repetitions, sampling):
     return sizes, reps, sampling
 
 
-def _grid_policy(method, key, demos, mdp, sampling):
+#: Features of the ``bayesian_irl`` row on the circular grid: the state coordinates, a reward
+#: linear in position (F = 2).  Every NUTS gradient solves the soft Bellman equation on the
+#: dense 441 × 8 × 441 transition tensor (about 75 ms on the 2-core development machine),
+#: and one-hot features (F = 441) need about 16 leapfrog steps per draw against about 5 for
+#: the coordinates: a one-hot fit of 2 × (150 + 150) draws took about 13 min, so the quick
+#: setting's four fits alone would take close to an hour (``bayesian_irl_features="one-hot"``
+#: runs them).
+GRID_BAYESIAN_IRL_FEATURES = "coords"
+#: NUTS settings of the circular grid's ``bayesian_irl`` row when ``nuts_sampling`` is None
+#: (two weights: 100 warm-up iterations adapt them; see GRID_BAYESIAN_IRL_FEATURES for the cost).
+GRID_NUTS_SAMPLING = {
+    "quick": {"num_samples": 100, "num_warmup": 100, "num_chains": 2},
+    "full": {"num_samples": 1000, "num_warmup": 500, "num_chains": 2},
+}
+
+
+def _grid_policy(method, key, demos, mdp, sampling, nuts_sampling, irl_features):
     """Predicted policy ``[S, A]`` of one method (and the posterior, for Bayesian ones)."""
+    if method == "bayesian_irl":
+        # The demonstrations are state-only: the model sums the action out of every move,
+        # p(s'|s) = Σ_a π(a|s) T(s'|s, a).  Seed randint(key), as for the collapsed models.
+        idata = subgoal_fit(method, key, demos, mdp, nuts_sampling, features=irl_features)
+        return predictive_policy(idata), idata
     if method in ("static", "clustering", "dpmm", "ddcrp"):
         extra = {"num_clusters": 8} if method == "clustering" else {}
         seed = int(jax.random.randint(key, (), 0, 2**30))
@@ -79,6 +112,8 @@ def reproduce_circular_grid(
     sizes=None,
     repetitions: int | None = None,
     sampling: dict | None = None,
+    nuts_sampling: dict | None = None,
+    bayesian_irl_features=GRID_BAYESIAN_IRL_FEATURES,
     log: Callable[[str], None] = print,
 ) -> list[dict]:
     """Thesis ch. 6.2: EMD of predicted local policies on the finite circular task.
@@ -90,14 +125,23 @@ def reproduce_circular_grid(
     averaged over all 441 states.  Writes ``results.csv`` (``method, num_trajectories,
     emd_mean, emd_se, num_repetitions``), ``emd.png`` and ``report.html``.
 
-    ``methods``, ``sizes``, ``repetitions`` and ``sampling`` (``fit`` settings) override the
-    defaults, e.g. for a smoke run.
+    ``bayesian_irl`` is Bayesian IRL (``boltzmann-irl``: ``N(0, 1)`` weights of the features
+    ``bayesian_irl_features``, default the state coordinates, see
+    :data:`GRID_BAYESIAN_IRL_FEATURES`; the actions summed out of every move) by NUTS with
+    ``nuts_sampling`` (default :data:`GRID_NUTS_SAMPLING`); each of its fits' R-hat / ESS goes
+    to ``nuts_diagnostics.csv``.  Every method's fit key is the same ``k_fit`` of the data
+    set, so runs with different ``methods`` share data and seeds.
+
+    ``methods``, ``sizes``, ``repetitions``, ``sampling`` (``fit`` settings of the collapsed
+    samplers) and ``nuts_sampling`` override the defaults, e.g. for a smoke run.
     """
     out = Path(out)
     unknown = sorted(set(methods) - set(GRID_METHODS))
     if unknown:
         raise ValueError(f"methods: unknown {unknown}; expected some of {list(GRID_METHODS)}")
     sizes, reps, sampling = _settings(full, sizes, repetitions, sampling)
+    if nuts_sampling is None:
+        nuts_sampling = dict(GRID_NUTS_SAMPLING["full" if full else "quick"])
     mdp = circular_task_grid()
     expert = np.asarray(circular_grid_expert(mdp))
 
@@ -105,17 +149,25 @@ def reproduce_circular_grid(
         return sample_trajectories(key, mdp, expert, n, 10).replace(actions=None)
 
     def predict(m, key, demos):
-        return _grid_policy(m, key, demos, mdp, sampling)
+        return _grid_policy(m, key, demos, mdp, sampling, nuts_sampling, bayesian_irl_features)
 
-    rows, example = _emd_sweep(methods, sizes, reps, seed, make_demos, predict, expert, log)
-    _write_outputs(out, rows, example, mdp, full, "finite circular task (thesis ch. 6.2)")
+    rows, example, nuts_rows = _emd_sweep(
+        methods, sizes, reps, seed, make_demos, predict, expert, log
+    )
+    _write_outputs(
+        out, rows, example, mdp, full, "finite circular task (thesis ch. 6.2)", nuts_rows
+    )
     return rows
 
 
 def _emd_sweep(methods, sizes, reps, seed, make_demos, predict, truth, log):
-    """Mean EMD of each method's predicted policy to ``truth`` over sizes and repetitions."""
+    """Mean EMD of each method's predicted policy to ``truth`` over sizes and repetitions.
+
+    Returns ``(rows, example, nuts_rows)``: the summary rows, the posteriors of the largest
+    data set's first repetition, and one convergence row per NUTS fit."""
     scores = {(m, n): [] for m in methods for n in sizes}
     example = {}
+    nuts_rows = []
     root = seed_key(seed)
     for n in sizes:
         for r in range(reps):
@@ -124,9 +176,25 @@ def _emd_sweep(methods, sizes, reps, seed, make_demos, predict, truth, log):
             for m in methods:
                 t0 = time.perf_counter()
                 pi, idata = predict(m, k_fit, demos)
+                seconds = time.perf_counter() - t0
                 emd = float(circular_emd(pi, truth).mean())
                 scores[(m, n)].append(emd)
-                log(f"  n={n:3d} rep={r} {m:<15} EMD {emd:.3f}  ({time.perf_counter() - t0:.1f} s)")
+                note = ""
+                if idata is not None and idata.posterior.attrs.get("kernel") == "NUTS":
+                    conv = nuts_convergence(idata)
+                    note = "  " + nuts_log_text(conv)
+                    nuts_rows.append(
+                        {
+                            "method": m,
+                            "num_trajectories": n,
+                            "repetition": r,
+                            "seed": int(idata.posterior.attrs["seed"]),
+                            "emd": emd,
+                            **conv,
+                            "seconds": round(seconds, 1),
+                        }
+                    )
+                log(f"  n={n:3d} rep={r} {m:<15} EMD {emd:.3f}  ({seconds:.1f} s){note}")
                 if r == 0 and n == sizes[-1] and idata is not None:
                     example[m] = idata
     rows = []
@@ -142,7 +210,7 @@ def _emd_sweep(methods, sizes, reps, seed, make_demos, predict, truth, log):
                     "num_repetitions": reps,
                 }
             )
-    return rows, example
+    return rows, example, nuts_rows
 
 
 CONTINUOUS_METHODS = ("static", "clustering", "dpmm", "ddcrp")
@@ -204,13 +272,13 @@ def reproduce_circular_continuous(
         idata = fit(get_model(m), demos, mdp=env, **common, **extra)
         return predictive_policy(idata, query_points=test_points), idata
 
-    rows, example = _emd_sweep(methods, sizes, reps, seed, make_demos, predict, truth, log)
+    rows, example, _ = _emd_sweep(methods, sizes, reps, seed, make_demos, predict, truth, log)
     example = {k: v for k, v in example.items() if k == "static"}  # grid maps only
     _write_outputs(out, rows, example, grid, full, "continuous circular task (thesis ch. 6.1)")
     return rows
 
 
-def _write_outputs(out: Path, rows, example, mdp, full, title):
+def _write_outputs(out: Path, rows, example, mdp, full, title, nuts_rows=()):
     plt = report._pyplot()
     fig, ax = plt.subplots(figsize=(7, 4.5))
     for m in dict.fromkeys(r["method"] for r in rows):
@@ -255,6 +323,9 @@ def _write_outputs(out: Path, rows, example, mdp, full, title):
         table,
         "</table>",
     ]
+    if nuts_rows:
+        parts.append("<h2>NUTS fits: R-hat and ESS of the reward weights w</h2>")
+        parts.append(html_table(list(nuts_rows)))
     for m, idata in example.items():
         pi, sd = predictive_policy(idata, return_sd=True)
         coords = np.asarray(mdp.coords)
@@ -271,6 +342,9 @@ def _write_outputs(out: Path, rows, example, mdp, full, title):
     parts.append("</body></html>")
     with atomic_path(out / "results.csv") as tmp:
         tmp.write_text(text.getvalue())
+    if nuts_rows:
+        with atomic_path(out / "nuts_diagnostics.csv") as tmp:
+            tmp.write_text(csv_text(list(nuts_rows)))
     with atomic_path(out / "emd.png") as tmp:
         tmp.write_bytes(png)
     with atomic_path(out / "report.html") as tmp:

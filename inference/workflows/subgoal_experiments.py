@@ -43,6 +43,18 @@ MODEL_OF = {
     "ddbnirl_s": ("ddbnirl-s", {}),
     "ddbnirl_t": ("ddbnirl-t", {}),
     "ddbnirl_s_bnirl_likelihood": ("ddbnirl-s", {"likelihood": "bnirl"}),
+    # Bayesian IRL (issue #11): a N(0, 1) prior on a free reward per state (one-hot state
+    # features, the hypothesis class of the MaxEnt IRL baseline), soft value iteration, a
+    # Boltzmann expert (β = 1); fitted by NUTS with BAYESIAN_IRL_SAMPLING.
+    "bayesian_irl": ("boltzmann-irl", {"features": "one-hot"}),
+}
+
+#: NUTS settings of the ``bayesian_irl`` rows when an experiment's ``nuts_sampling`` is None.
+#: Two chains, so that R-hat compares chains; NUTS adapts its step size and mass matrix in the
+#: warm-up, so it gets more of it than the collapsed Gibbs samplers' 50 / 200.
+BAYESIAN_IRL_SAMPLING = {
+    "quick": {"num_samples": 150, "num_warmup": 150, "num_chains": 2},
+    "full": {"num_samples": 1000, "num_warmup": 500, "num_chains": 2},
 }
 
 
@@ -62,11 +74,55 @@ def _sampling(full, sampling):
     return {"num_samples": 150, "num_warmup": 50, "num_chains": 1}
 
 
+def _nuts_sampling(full, nuts_sampling):
+    if nuts_sampling is not None:
+        return nuts_sampling
+    return dict(BAYESIAN_IRL_SAMPLING["full" if full else "quick"])
+
+
+def nuts_convergence(idata) -> dict:
+    """Convergence of a NUTS fit (``bayesian_irl``): rank-normalised split R-hat and bulk /
+    tail ESS of every reward weight ``w_f`` (the largest R-hat, the smallest and the median
+    ESS over ``f``) and of the log joint, the number of divergent transitions and the mean
+    number of leapfrog steps per draw."""
+    from behaviorzoo.inference import diagnostics  # ArviZ is loaded only here
+
+    w = np.asarray(idata.posterior["w"].values)  # [chain, draw, F]
+    d = diagnostics.draw_diagnostics(w)
+    lp = diagnostics.draw_diagnostics(np.asarray(idata.sample_stats["log_joint"].values))
+    stats = idata.sample_stats
+    return {
+        "num_chains": int(w.shape[0]),
+        "num_draws": int(w.shape[1]),
+        "num_weights": int(w.shape[2]),
+        "w_rhat_max": float(np.nanmax(d["r_hat"])),
+        "w_ess_bulk_min": float(np.nanmin(d["ess_bulk"])),
+        "w_ess_bulk_median": float(np.nanmedian(d["ess_bulk"])),
+        "w_ess_tail_min": float(np.nanmin(d["ess_tail"])),
+        "log_joint_rhat": float(lp["r_hat"]),
+        "log_joint_ess_bulk": float(lp["ess_bulk"]),
+        "num_divergences": int(np.asarray(stats["diverging"].values).sum()),
+        "leapfrog_steps_mean": float(np.asarray(stats["num_steps"].values).mean()),
+    }
+
+
+def nuts_log_text(conv: dict) -> str:
+    """One log line's worth of :func:`nuts_convergence`."""
+    return (
+        f"[NUTS {conv['num_chains']}x{conv['num_draws']}: R-hat(w) max {conv['w_rhat_max']:.3f}, "
+        f"ESS(w) min {conv['w_ess_bulk_min']:.0f} / median {conv['w_ess_bulk_median']:.0f}, "
+        f"log joint R-hat {conv['log_joint_rhat']:.3f}, {conv['num_divergences']} divergences, "
+        f"{conv['leapfrog_steps_mean']:.0f} leapfrog steps/draw]"
+    )
+
+
 def _seed(key) -> int:
     return int(jax.random.randint(key, (), 0, 2**30))
 
 
 def _fit(method, key, demos, mdp, sampling, **extra):
+    """Fit ``method``'s model (:data:`MODEL_OF`; ``extra`` adds to or overrides its settings)
+    with the seed drawn from ``key``."""
     name, kw = MODEL_OF[method]
     return fit(
         get_model(name),
@@ -75,8 +131,7 @@ def _fit(method, key, demos, mdp, sampling, **extra):
         seed=_seed(key),
         progress_bar=False,
         **sampling,
-        **kw,
-        **extra,
+        **{**kw, **extra},
     )
 
 
@@ -279,18 +334,27 @@ def reproduce_subgoal_gridworld(
     return rows
 
 
-def _time_varying_sweep(task, methods, sizes, reps, seed, length, sampling, log, t_kwargs):
+def _time_varying_sweep(
+    task, methods, allowed, sizes, reps, seed, length, sampling, nuts_sampling, log, t_kwargs
+):
     """The policy field of the expert's *current* intention, for a time-varying expert.
 
     The truth is ``p(a | s, g)`` over all states for the intention the expert holds at the
     last step of each demonstration.  ddBNIRL-T predicts each trajectory's current-intention
-    policy (``Σ_g p(g | D_k(last)) p(a | s, g)``, averaged over draws); per-state models and
-    MaxEnt IRL can only predict one policy for every trajectory.
+    policy (``Σ_g p(g | D_k(last)) p(a | s, g)``, averaged over draws); per-state models,
+    Bayesian IRL and MaxEnt IRL can only predict one policy for every trajectory.
+
+    A method's fit key is ``fold_in(k_fit, allowed.index(method))``: the same whichever
+    subset of ``allowed`` runs, so rows of separate runs share data *and* seeds.
+
+    Returns ``(rows, example, nuts_rows)``; ``nuts_rows`` holds one
+    :func:`nuts_convergence` row per NUTS fit.
     """
     mdp = task.mdp
     S = mdp.num_states
     scores = {(m, n): [] for m in methods for n in sizes}
     example = {}
+    nuts_rows = []
     root = seed_key(seed)
     for n in sizes:
         for r in range(reps):
@@ -298,30 +362,51 @@ def _time_varying_sweep(task, methods, sizes, reps, seed, length, sampling, log,
             demos, intent = tasks.sample_intention_trajectories(k_data, task, n, length)
             truth = task.policies[intent[:, -1]]  # [n, S, A]
             unvisited = ~_visited(demos, S)
-            for i, m in enumerate(methods):
+            for m in methods:
+                key = jax.random.fold_in(k_fit, allowed.index(m))
                 t0 = time.perf_counter()
                 idata = None
+                note = ""
                 if m == "maxent_irl":
                     pred = np.broadcast_to(
                         np.asarray(baselines.maxent_irl(demos, mdp).policy), truth.shape
                     )
+                elif m == "bayesian_irl":
+                    fitted = _fit(m, key, demos, mdp, nuts_sampling)
+                    pred = np.broadcast_to(predictive_policy(fitted), truth.shape)
+                    conv = nuts_convergence(fitted)
+                    note = "  " + nuts_log_text(conv)
                 else:
                     extra = t_kwargs if m == "ddbnirl_t" else {}
-                    idata = _fit(m, jax.random.fold_in(k_fit, i), demos, mdp, sampling, **extra)
+                    idata = _fit(m, key, demos, mdp, sampling, **extra)
                     if m == "ddbnirl_t":
                         pred = np.asarray(idata.predictive["current_policy"].values)
                     else:
                         pred = np.broadcast_to(predictive_policy(idata), truth.shape)
+                seconds = time.perf_counter() - t0
                 ea = float(np.mean([policy_error(pred[j], truth[j]) for j in range(n)]))
                 eu = float(np.mean([policy_error(pred[j], truth[j], unvisited) for j in range(n)]))
                 scores[(m, n)].append((ea, eu))
                 log(
                     f"  n={n:3d} rep={r} {m:<12} error all {ea:.3f} unvisited {eu:.3f} "
-                    f"({time.perf_counter() - t0:.1f} s)"
+                    f"({seconds:.1f} s){note}"
                 )
+                if m == "bayesian_irl":
+                    nuts_rows.append(
+                        {
+                            "method": m,
+                            "num_demonstrations": n,
+                            "repetition": r,
+                            "seed": int(fitted.posterior.attrs["seed"]),
+                            "error_all": ea,
+                            **conv,
+                            "seconds": round(seconds, 1),
+                        }
+                    )
                 if r == 0 and n == sizes[-1]:
+                    # idata only for the subgoal models: the report draws their subgoals.
                     example[m] = (idata, pred, truth, demos, intent)
-    return _summarise(scores, methods, sizes, reps), example
+    return _summarise(scores, methods, sizes, reps), example, nuts_rows
 
 
 def _segmentation_rows(example, mdp):
@@ -345,7 +430,7 @@ def _segmentation_rows(example, mdp):
     return out
 
 
-LOOP_METHODS = ("ddbnirl_t", "ddbnirl_s", "bnirl", "maxent_irl")
+LOOP_METHODS = ("ddbnirl_t", "ddbnirl_s", "bnirl", "maxent_irl", "bayesian_irl")
 
 
 def reproduce_subgoal_loop(
@@ -357,6 +442,7 @@ def reproduce_subgoal_loop(
     sizes=None,
     repetitions: int | None = None,
     sampling: dict | None = None,
+    nuts_sampling: dict | None = None,
     log: Callable[[str], None] = print,
 ) -> list[dict]:
     """The loop task (thesis ch. 11): a corridor walked back and forth, so every state is
@@ -364,7 +450,10 @@ def reproduce_subgoal_loop(
 
     Metric: error of the current intention's policy field (mean TV over all / unvisited
     states, see :func:`_time_varying_sweep`) against the number of demonstrations (quick:
-    2, 6 × 2 repetitions; full: 1, 2, 5, 10, 20 × 10).
+    2, 6 × 2 repetitions; full: 1, 2, 5, 10, 20 × 10).  ``bayesian_irl`` is Bayesian IRL
+    (``boltzmann-irl``, one-hot state features, the observed actions scored) by NUTS with
+    ``nuts_sampling`` (default :data:`BAYESIAN_IRL_SAMPLING`); its R-hat / ESS per fit go to
+    ``nuts_diagnostics.csv``.
     """
     sizes = sizes or ((1, 2, 5, 10, 20) if full else (2, 6))
     reps = repetitions or (10 if full else 2)
@@ -384,6 +473,7 @@ def reproduce_subgoal_loop(
         "loop task",
         "Trajectories of 20 steps; the truth is the policy field of the intention the expert "
         "holds at the last step of each demonstration.",
+        nuts_sampling=nuts_sampling,
     )
 
 
@@ -413,6 +503,7 @@ def _time_varying_experiment(
     title,
     plot_title,
     intro,
+    nuts_sampling=None,
 ):
     """Shared body of the loop and robot experiments (see :func:`_time_varying_sweep`)."""
     out = Path(out)
@@ -420,15 +511,26 @@ def _time_varying_experiment(
     if unknown:
         raise ValueError(f"methods: unknown {unknown}; expected some of {list(allowed)}")
     sampling = _sampling(full, sampling)
-    rows, example = _time_varying_sweep(
-        task, methods, sizes, reps, seed, length, sampling, log, TIME_VARYING_SETTINGS
+    rows, example, nuts_rows = _time_varying_sweep(
+        task,
+        methods,
+        allowed,
+        sizes,
+        reps,
+        seed,
+        length,
+        sampling,
+        _nuts_sampling(full, nuts_sampling),
+        log,
+        TIME_VARYING_SETTINGS,
     )
     seg = _segmentation_rows(example, task.mdp)
     sections = [_error_curves(rows, plot_title, "current-intention policy error")]
     sections += _example_sections(task, example)
-    _write(
-        out, title, full, rows, sections, {"segmentation.csv": seg} if seg else None, intro=intro
-    )
+    extra = {"segmentation.csv": seg} if seg else {}
+    if nuts_rows:
+        extra["nuts_diagnostics.csv"] = nuts_rows
+    _write(out, title, full, rows, sections, extra or None, intro=intro)
     return rows
 
 
@@ -471,6 +573,7 @@ RANDOM_METHODS = (
     "ddbnirl_s",
     "maxent_irl",
     "ddbnirl_s_bnirl_likelihood",
+    "bayesian_irl",
 )
 
 
@@ -483,6 +586,7 @@ def reproduce_subgoal_random_mdp(
     sizes=None,
     repetitions: int | None = None,
     sampling: dict | None = None,
+    nuts_sampling: dict | None = None,
     num_states: int = 100,
     locality: int | None = None,
     log: Callable[[str], None] = print,
@@ -493,9 +597,13 @@ def reproduce_subgoal_random_mdp(
     Policy prediction error over all and over unvisited states against the number of
     demonstrations (trajectories of 10 steps; quick: 2, 10 × 2 random MDPs; full: 1, 2, 5, 10,
     20, 50 × 10), for BNIRL (Michini & How's original), BNIRL's CRP with the normalised
-    likelihood, ddBNIRL-S, MaxEnt IRL and ddBNIRL-S with BNIRL's likelihood.  ``locality=r``
-    uses random MDPs whose successors lie within ``r`` steps on a ring
-    (``reproduce subgoal-random-mdp-local``: r = 3); None the expander family.
+    likelihood, ddBNIRL-S, MaxEnt IRL, ddBNIRL-S with BNIRL's likelihood and Bayesian IRL
+    (``bayesian_irl``: ``boltzmann-irl`` with one-hot state features by NUTS with
+    ``nuts_sampling``, default :data:`BAYESIAN_IRL_SAMPLING`; R-hat / ESS per fit in
+    ``nuts_diagnostics.csv``).  ``locality=r`` uses random MDPs whose successors lie within
+    ``r`` steps on a ring (``reproduce subgoal-random-mdp-local``: r = 3); None the expander
+    family.  A method's fit key depends on its place in :data:`RANDOM_METHODS`, not in
+    ``methods``, so rows of runs with different ``methods`` share data and seeds.
     """
     out = Path(out)
     unknown = sorted(set(methods) - set(RANDOM_METHODS))
@@ -504,7 +612,9 @@ def reproduce_subgoal_random_mdp(
     sizes = sizes or ((1, 2, 5, 10, 20, 50) if full else (2, 10))
     reps = repetitions or (10 if full else 2)
     sampling = _sampling(full, sampling)
+    nuts_sampling = _nuts_sampling(full, nuts_sampling)
     scores = {(m, n): [] for m in methods for n in sizes}
+    nuts_rows = []
     root = seed_key(seed)
     for r in range(reps):
         task = tasks.random_subgoal_task(
@@ -516,22 +626,40 @@ def reproduce_subgoal_random_mdp(
             uniform = np.full(mdp.num_states, 1.0 / mdp.num_states)
             demos = sample_trajectories(k_data, mdp, task.expert, n, 10, initial=uniform)
             unvisited = ~_visited(demos, mdp.num_states)
-            for i, m in enumerate(methods):
+            for m in methods:
+                key = jax.random.fold_in(k_fit, RANDOM_METHODS.index(m))
                 t0 = time.perf_counter()
+                note = ""
                 if m == "maxent_irl":
                     pi = np.asarray(baselines.maxent_irl(demos, mdp).policy)
+                elif m == "bayesian_irl":
+                    idata = _fit(m, key, demos, mdp, nuts_sampling)
+                    pi = predictive_policy(idata)
+                    conv = nuts_convergence(idata)
+                    note = "  " + nuts_log_text(conv)
                 else:
                     extra = {"self_weight": RANDOM_MDP_SELF_WEIGHT} if "ddbnirl_s" in m else {}
-                    pi = predictive_policy(
-                        _fit(m, jax.random.fold_in(k_fit, i), demos, mdp, sampling, **extra)
-                    )
+                    pi = predictive_policy(_fit(m, key, demos, mdp, sampling, **extra))
+                seconds = time.perf_counter() - t0
                 ea = policy_error(pi, task.expert)
                 eu = policy_error(pi, task.expert, unvisited)
                 scores[(m, n)].append((ea, eu))
                 log(
                     f"  mdp={r} n={n:3d} {m:<27} error all {ea:.3f} unvisited {eu:.3f} "
-                    f"({time.perf_counter() - t0:.1f} s)"
+                    f"({seconds:.1f} s){note}"
                 )
+                if m == "bayesian_irl":
+                    nuts_rows.append(
+                        {
+                            "method": m,
+                            "num_demonstrations": n,
+                            "mdp": r,
+                            "seed": int(idata.posterior.attrs["seed"]),
+                            "error_all": float(ea),
+                            **conv,
+                            "seconds": round(seconds, 1),
+                        }
+                    )
     rows = _summarise(scores, methods, sizes, reps)
     sections = [_error_curves(rows, "random MDPs", "policy prediction error")]
     _write(
@@ -540,6 +668,7 @@ def reproduce_subgoal_random_mdp(
         full,
         rows,
         sections,
+        {"nuts_diagnostics.csv": nuts_rows} if nuts_rows else None,
         intro=(
             f"|S| = {num_states}, |A| = 4, K = 3 subgoals; "
             + (

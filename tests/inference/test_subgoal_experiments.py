@@ -2,11 +2,19 @@
 
 import csv
 
+import jax
+import numpy as np
 import pytest
 
+from behaviorzoo.datasets import subgoal_tasks as tasks
+from behaviorzoo.inference.keys import seed_key
+from behaviorzoo.inference.metrics import policy_error
 from behaviorzoo.inference.workflows import subgoal_experiments as sx
 
 TOY = {"num_samples": 20, "num_warmup": 5, "num_chains": 1}
+#: NUTS (the ``bayesian_irl`` rows): two chains, so that R-hat compares chains.
+NUTS_TOY = {"num_samples": 40, "num_warmup": 40, "num_chains": 2}
+NUTS_COLUMNS = {"seed", "w_rhat_max", "w_ess_bulk_min", "log_joint_rhat", "num_divergences"}
 COLUMNS = [
     "method",
     "num_demonstrations",
@@ -52,6 +60,7 @@ def test_subgoal_loop_and_robot_smoke(tmp_path):
     assert all(0.0 <= r["error_all"] <= 1.0 for r in rows)
     seg = _table(tmp_path / "loop" / "segmentation.csv")
     assert seg[0]["method"] == "ddbnirl_t" and -1.0 <= float(seg[0]["ari_mean"]) <= 1.0
+    assert not (tmp_path / "loop" / "nuts_diagnostics.csv").exists()  # no NUTS fit
     sx.reproduce_subgoal_robot(
         tmp_path / "robot",
         methods=("ddbnirl_t",),
@@ -77,6 +86,42 @@ def test_subgoal_random_mdp_smoke(tmp_path):
     assert list(_table(tmp_path / "results.csv")[0]) == COLUMNS
     with pytest.raises(ValueError, match="methods: unknown"):
         sx.reproduce_subgoal_random_mdp(tmp_path, methods=("nope",))
+
+
+def test_bayesian_irl_row_beats_the_uniform_policy_on_a_random_mdp(tmp_path):
+    """Bayesian IRL by NUTS (one-hot state features) on a 20-state random MDP from 10
+    demonstrations of 10 steps: its posterior predictive policy is much closer to the expert
+    than the uniform policy, its fit key does not depend on the other methods run, and
+    ``nuts_diagnostics.csv`` reports R-hat and ESS of the weights.
+
+    Bound: on seeds 0, 1, 2 the error was 0.36 / 0.44 / 0.34 against the uniform policy's
+    0.60 / 0.63 / 0.60 (MaxEnt IRL 0.23 / 0.32 / 0.25).  Broken versions fail the bound: the
+    predicted policy's action axis reversed gave 0.69, a fit that sees only the first step
+    of the data (the prior's predictive, nearly) 0.59."""
+    rows = sx.reproduce_subgoal_random_mdp(
+        tmp_path,
+        methods=("bayesian_irl",),
+        sizes=(10,),
+        repetitions=1,
+        nuts_sampling=NUTS_TOY,
+        num_states=20,
+        log=lambda s: None,
+    )
+    (row,) = rows
+    root = seed_key(0)
+    task = tasks.random_subgoal_task(jax.random.fold_in(root, 10_000), 20)  # the MDP of rep 0
+    uniform = policy_error(np.full((20, 4), 0.25), task.expert)
+    assert np.isfinite(row["error_all"]) and row["error_all"] < uniform - 0.1
+    (nuts,) = _table(tmp_path / "nuts_diagnostics.csv")
+    assert NUTS_COLUMNS <= set(nuts) and int(nuts["num_weights"]) == 20
+    assert int(nuts["num_chains"]) == 2 and int(nuts["num_draws"]) == 40
+    # Converged enough at this size (measured max R-hat 1.09-1.16 over the 20 weights).
+    assert 0.9 < float(nuts["w_rhat_max"]) < 1.5 and float(nuts["w_ess_bulk_min"]) > 5
+    # The fit key is the one the full method list gives bayesian_irl (its place in
+    # RANDOM_METHODS), so rows of separate runs share data and seeds.
+    _, k_fit = jax.random.split(jax.random.fold_in(jax.random.fold_in(root, 10), 0))
+    index = sx.RANDOM_METHODS.index("bayesian_irl")
+    assert int(nuts["seed"]) == sx._seed(jax.random.fold_in(k_fit, index))
 
 
 def test_subgoal_active_pairs_strategies_and_resumes_from_its_cells(tmp_path):
