@@ -487,7 +487,8 @@ class Trajectories(_Validated):
         if scored not in ("all", "state-only", "none"):
             raise ValueError(f"scored: expected 'all', 'state-only' or 'none', got {scored!r}")
         arrays = (mdp.successors, mdp.probs) if mdp.is_sparse else (mdp.transitions,)
-        if self.is_continuous or not all(_is_concrete(x) for x in (self.states, *arrays)):
+        traced = (self.states, self.actions, self.mask, *arrays)  # any leaf may be a tracer
+        if self.is_continuous or not all(_is_concrete(x) for x in traced):
             return
         bad = self.impossible_steps(mdp)
         if bad.size == 0:
@@ -504,8 +505,11 @@ class Trajectories(_Validated):
             fatal[:] = False
         group = bad[fatal] if fatal.any() else bad
         n, t = (int(v) for v in group[0])
-        s, s_next = int(self.states[n, t]), int(self.states[n, t + 1])
-        a = MISSING_ACTION if self.actions is None else int(self.actions[n, t])
+        # NumPy indexing: inside a jax trace, indexing a jax array gives a tracer even when the
+        # array itself is concrete.
+        states = np.asarray(self.states)
+        s, s_next = int(states[n, t]), int(states[n, t + 1])
+        a = MISSING_ACTION if self.actions is None else int(np.asarray(self.actions)[n, t])
         if a == MISSING_ACTION:
             what = f"no action can produce it (T({s_next} | {s}, a) = 0 for every action a)"
         else:

@@ -357,3 +357,32 @@ def test_simulation_based_calibration():
         counts = np.bincount(ranks[:, f] * 10 // (num_draws + 1), minlength=10)
         p = chi_square_pvalue(counts, np.full(10, 0.1))
         assert p > FALSE_ALARM / F, (f, counts, p)
+
+
+def test_nuts_fit_with_a_move_the_observed_action_cannot_produce():
+    """Such a move is not scored (actions are scored by π(a|s) alone), so the model warns at
+    set-up; the warning's message must not index the data inside NUTS's trace (it once raised
+    ``ConcretizationTypeError`` there)."""
+    import warnings
+
+    from behaviorzoo.datasets import Trajectories, gridworld
+    from behaviorzoo.inference.runner import fit
+    from behaviorzoo.models.reward import boltzmann_irl_model
+
+    mdp = gridworld(3, 1, actions=4)  # deterministic moves
+    bad = next(a for a in range(4) if float(mdp.transition_prob(0, a, 1)) == 0)
+    demos = Trajectories(
+        states=np.array([[0, 1, 2]]), actions=np.array([[bad, 0, 0]]), mask=np.ones((1, 3), bool)
+    )
+    with warnings.catch_warnings(record=True):
+        warnings.simplefilter("always")
+        idata = fit(
+            boltzmann_irl_model,
+            demos,
+            mdp=mdp,
+            num_samples=10,
+            num_warmup=10,
+            num_chains=1,
+            progress_bar=False,
+        )
+    assert np.all(np.isfinite(idata.posterior["w"].values))
