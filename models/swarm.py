@@ -69,6 +69,19 @@ def _check(psi, observations, actions, beta, prior_scale):
             raise ValueError(f"{name}: expected a positive finite number, got {v}")
 
 
+def _weights(num_features, num_datasets, prior_scale):
+    """The weights' prior, shared by both models: ``w ~ N(0, σ²)`` per feature, ``[K]`` or,
+    for ``num_datasets`` independent data sets, ``[B, K]`` under a ``"datasets"`` plate
+    (returned too, for the likelihood).  The site ``"w"`` itself is ``[B, 1, K]`` batched."""
+    if num_datasets is None:
+        datasets = contextlib.nullcontext()
+    else:
+        datasets = numpyro.plate("datasets", num_datasets, dim=-2)
+    with datasets:
+        w = numpyro.sample("w", dist.Normal(0.0, prior_scale).expand((num_features,)).to_event(1))
+    return datasets, (w if num_datasets is None else w[:, 0])
+
+
 def swarm_reward_model(psi, observations, actions=None, *, beta=1.0, prior_scale=1.0):
     """NumPyro program: reward weights ``"w"`` and Boltzmann expert actions ``"actions"``.
 
@@ -92,17 +105,9 @@ def swarm_reward_model(psi, observations, actions=None, *, beta=1.0, prior_scale
         _check(psi, observations, actions, beta, prior_scale)
     psi = jnp.asarray(psi)
     obs = jnp.asarray(observations)
-    K = psi.shape[-1]
     batched = obs.ndim == 2
-    datasets = (
-        numpyro.plate("datasets", obs.shape[0], dim=-2) if batched else contextlib.nullcontext()
-    )
-    with datasets:
-        w = numpyro.sample(
-            "w", dist.Normal(0.0, prior_scale).expand((K,)).to_event(1)
-        )  # [B, 1, K] batched, else [K]
+    datasets, w = _weights(psi.shape[-1], obs.shape[0] if batched else None, prior_scale)
     if batched:
-        w = w[:, 0]
         q = jnp.einsum("bmak,bk->bma", psi[obs], w)
     else:
         q = jnp.einsum("mak,k->ma", psi[obs], w)
@@ -157,14 +162,9 @@ def swarm_reward_count_model(psi, action_counts, *, beta=1.0, prior_scale=1.0):
         _check_counts(psi, action_counts, beta, prior_scale)
     psi = jnp.asarray(psi)
     counts = jnp.asarray(action_counts)
-    K = psi.shape[-1]
     batched = counts.ndim == 3
-    datasets = (
-        numpyro.plate("datasets", counts.shape[0], dim=-2) if batched else contextlib.nullcontext()
-    )
-    with datasets:
-        w = numpyro.sample("w", dist.Normal(0.0, prior_scale).expand((K,)).to_event(1))
-    q = jnp.einsum("oak,bk->boa", psi, w[:, 0]) if batched else jnp.einsum("oak,k->oa", psi, w)
+    datasets, w = _weights(psi.shape[-1], counts.shape[0] if batched else None, prior_scale)
+    q = jnp.einsum("oak,bk->boa", psi, w) if batched else jnp.einsum("oak,k->oa", psi, w)
     with datasets, numpyro.plate("observations", psi.shape[0], dim=-1):
         numpyro.sample(
             "action_counts",
