@@ -42,7 +42,6 @@ from behaviorzoo.inference.decay import (
     _positive,
     decay_from_spec,
 )
-from behaviorzoo.inference.samplers import partition as _partition
 from behaviorzoo.inference.samplers.partition import (
     SWEEP_FIXED,
     SWEEP_LABELS,
@@ -650,9 +649,9 @@ class DistanceDependentCRP(_PartitionPrior):
         eye = jnp.eye(self.num_customers, dtype=bool)
         return jnp.where(eye, jnp.log(params["self_weight"]), lw)
 
-    #: Links whose prior probability is below ``RESOLUTION / M`` are dropped from the
-    #: candidate lists (when no parameter is sampled): each customer's dropped links together
-    #: carry less than float32 resolution (2^-24) of its link distribution.
+    #: A customer's least likely links are dropped from its candidate list (when no parameter
+    #: is sampled) as long as together they carry less than float32 resolution (2^-24) of its
+    #: link distribution: the sampler is exact to that resolution.
     RESOLUTION = 2.0**-24
 
     def _allowed(self) -> np.ndarray:
@@ -669,13 +668,22 @@ class DistanceDependentCRP(_PartitionPrior):
         fixed = not getattr(self, "_sampled", ()) and not any(
             isinstance(v, Distribution | jax.core.Tracer) for v in self.sampler_params().values()
         )
-        if fixed:
-            with jax.ensure_compile_time_eval():  # set-up arithmetic, even inside a trace
-                lw = self.log_weights
-                rel = lw - jax.nn.logsumexp(lw, axis=1, keepdims=True)
-                keep = np.asarray(rel >= np.log(self.RESOLUTION / self.num_customers))
-            allowed &= keep
-            np.fill_diagonal(allowed, True)
+        if not fixed:
+            return allowed
+        params = self._params_or_error()
+        decay_params = self._decay_params(params)
+        with jax.ensure_compile_time_eval():  # set-up arithmetic, even inside a trace
+            log_self = float(jnp.log(params["self_weight"]))
+        M = self.num_customers
+        step = max(1, 2**21 // M)  # rows at a time: a few MiB of float64 each
+        for r0 in range(0, M, step):
+            rows = np.arange(r0, min(r0 + step, M))
+            with jax.ensure_compile_time_eval():
+                lw = np.array(self.decay.log_weight(d[rows], decay_params), np.float64)
+            lw[rows - r0, rows] = log_self
+            p = np.exp(lw - lw.max(1, keepdims=True))
+            p /= p.sum(1, keepdims=True)
+            allowed[rows] &= _links_above_tail(p, allowed[rows], rows, self.RESOLUTION)
         return allowed
 
     def sampler_sweep(self) -> str:
@@ -695,10 +703,11 @@ class DistanceDependentCRP(_PartitionPrior):
         unchanged and lets in-links be found among a customer's own candidates.
         """
         d = np.asarray(self.distances)
-        allowed = self._allowed().copy()
+        allowed = self._allowed()
+        both = allowed | allowed.T
+        np.fill_diagonal(both, False)
+        rows, cols = np.nonzero(both)  # row-major: each row's candidates in index order
         M = self.num_customers
-        np.fill_diagonal(allowed, False)
-        rows, cols = np.nonzero(allowed)  # row-major: each row's candidates in index order
         counts = np.bincount(rows, minlength=M)
         starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
         pos = np.arange(len(rows)) - starts[rows] + 1  # position 0 holds the self link
@@ -708,8 +717,8 @@ class DistanceDependentCRP(_PartitionPrior):
         idx[:, 0] = np.arange(M)
         dist[:, 0] = np.diagonal(d)
         idx[rows, pos] = cols
-        dist[rows, pos] = d[rows, cols]
-        return _partition.symmetrise_candidates(idx, dist, fill=np.inf)
+        dist[rows, pos] = np.where(allowed[rows, cols], d[rows, cols], np.inf)
+        return idx, dist
 
     def sampler_data(self):
         if self.sampler_sweep() == SWEEP_LINKS_LOCAL:
@@ -748,6 +757,35 @@ class DistanceDependentCRP(_PartitionPrior):
         return jax.random.categorical(
             key, self.log_weights, axis=-1, shape=sample_shape + (self.num_customers,)
         )
+
+
+def _links_above_tail(p, allowed, rows, mass: float) -> np.ndarray:
+    """Links kept when each row drops its smallest probabilities ``p [R, M]`` while their
+    total stays below ``mass``; ``rows [R]`` are the rows' customers, whose self links stay
+    (NumPy, set-up time).
+
+    Links below ``mass / M`` go first (at most ``M`` of them, so below ``mass`` together); the
+    rest are sorted per row only among the survivors below ``mass``.  A group of tied values
+    at the boundary is kept whole, so the dropped total is always below ``mass``.
+    """
+    R, M = p.shape
+    off = allowed.copy()
+    off[np.arange(R), rows] = False
+    keep = off & (p >= mass / M)
+    dropped = np.where(off & ~keep, p, 0.0).sum(1)  # < mass
+    r, c = np.nonzero(keep & (p < mass))  # only these can still be dropped
+    if r.size:
+        counts = np.bincount(r, minlength=R)
+        starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        vals = np.full((R, int(counts.max()) + 1), np.inf)
+        vals[r, np.arange(r.size) - starts[r]] = p[r, c]
+        vals.sort(axis=1)
+        total = dropped[:, None] + np.cumsum(np.where(np.isinf(vals), 0.0, vals), axis=1)
+        n = np.sum((total < mass) & np.isfinite(vals), axis=1)  # how many could go, ascending
+        threshold = np.minimum(vals[np.arange(R), n], mass)  # the first value that must stay
+        keep &= p >= threshold[:, None]
+    keep[np.arange(R), rows] = True
+    return keep
 
 
 def grid_neighbours(coords: np.ndarray, radius: float = 1.0) -> np.ndarray:

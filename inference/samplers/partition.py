@@ -570,35 +570,6 @@ def symmetric_candidates(candidates) -> bool:
     return bool(np.all(np.isin(cols * M + rows, rows * M + cols)))
 
 
-def symmetrise_candidates(candidates, values, fill=-np.inf) -> tuple[np.ndarray, np.ndarray]:
-    """Add ``i`` to ``j``'s list (with ``values`` entry ``fill``: a log weight ``-inf`` or a
-    distance ``inf``) wherever ``j`` is a candidate of ``i`` but not vice versa; the link
-    distribution is unchanged (NumPy, vectorised: set-up of 10^4 customers with thousands of
-    candidates each takes seconds).  Each list keeps its own entries first, in their order."""
-    c = np.asarray(candidates)
-    lw = np.asarray(values)
-    M = c.shape[0]
-    rows, cols, flat = _candidate_pairs(c)
-    missing = ~np.isin(cols * M + rows, rows * M + cols)
-    if not missing.any():
-        return c, lw
-    all_rows = np.concatenate([rows, cols[missing]])
-    all_cols = np.concatenate([cols, rows[missing]])
-    all_vals = np.concatenate([lw.ravel()[flat], np.full(int(missing.sum()), fill, lw.dtype)])
-    # Stable by row: a row's own entries (in list order) come before the added ones.
-    order = np.argsort(all_rows, kind="stable")
-    all_rows, all_cols, all_vals = all_rows[order], all_cols[order], all_vals[order]
-    counts = np.bincount(all_rows, minlength=M)
-    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
-    pos = np.arange(len(all_rows)) - starts[all_rows]
-    width = int(counts.max())
-    out_c = np.full((M, width), -1, c.dtype)
-    out_w = np.full((M, width), fill, lw.dtype)
-    out_c[all_rows, pos] = all_cols
-    out_w[all_rows, pos] = all_vals
-    return out_c, out_w
-
-
 def step(
     sweep: str,
     rng_key: jax.Array,

@@ -398,8 +398,9 @@ def test_geweke_partition_sampler(kind):
 
 
 def test_ddcrp_drops_only_links_below_float32_resolution():
-    """Candidate lists of a dense decay keep every link but those whose prior probabilities add
-    up to less than 2^-24 per customer (float32 resolution); with a sampled parameter none."""
+    """Candidate lists of a dense decay drop a customer's least likely links while their prior
+    probabilities add up to less than 2^-24 (float32 resolution), and no more; with a sampled
+    parameter none."""
     x = np.arange(60, dtype=float)[:, None]
     d = np.abs(x - x.T)
     ddcrp = priors.DistanceDependentCRP(1.0, priors.ExponentialDecay(0.5), d)
@@ -407,7 +408,13 @@ def test_ddcrp_drops_only_links_below_float32_resolution():
     assert not allowed.all() and np.all(np.diag(allowed))
     lw = np.asarray(ddcrp.log_weights)
     p = np.exp(lw - logsumexp(lw, axis=1, keepdims=True))
-    assert np.all((p * ~allowed).sum(1) < ddcrp.RESOLUTION)
+    dropped = (p * ~allowed).sum(1)
+    assert np.all(dropped < ddcrp.RESOLUTION)
+    # Tight: the smallest kept links (a tie group, kept whole) would push a row past 2^-24.
+    off = allowed & ~np.eye(len(x), dtype=bool)
+    smallest = np.where(off, p, np.inf).min(1)
+    ties = np.sum(off & np.isclose(p, smallest[:, None], rtol=1e-9, atol=0), 1)
+    assert np.all(dropped + ties * smallest >= ddcrp.RESOLUTION)
     assert ddcrp.sampler_sweep() == part.SWEEP_LINKS_LOCAL
     idx, _ = ddcrp.neighbour_lists()
     assert part.symmetric_candidates(idx) and idx.shape[1] < len(x)
