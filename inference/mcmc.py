@@ -38,10 +38,45 @@ HYPER = "hyper"
 
 
 def trace_model(model, model_args, model_kwargs, substitutions=None):
-    seeded = handlers.seed(model, rng_seed=0)
-    if substitutions:
-        seeded = handlers.substitute(seeded, data=substitutions)
+    """The model's trace as the readers see it: ``substitutions`` fix named sites, and every
+    other latent site whose drawn value no reader uses gets a fixed valid value instead of a
+    draw (:func:`_placeholder`).  Drawing them cost most of a first ``fit``'s set-up (a
+    Dirichlet draw alone compiles a rejection sampler: seconds), and a prior draw's value is
+    arbitrary anyway.  Parameter sites (``infer["hyper"]``) and partition priors are drawn as
+    before: their values start the chain."""
+    substitutions = substitutions or {}
+
+    def value(site):
+        if site["name"] in substitutions:
+            return substitutions[site["name"]]
+        return _placeholder(site)
+
+    seeded = handlers.substitute(handlers.seed(model, rng_seed=0), substitute_fn=value)
     return handlers.trace(seeded).get_trace(*model_args, **model_kwargs)
+
+
+def _placeholder(site):
+    """A fixed value in the support of a latent site (``None``: draw it as usual)."""
+    fn = site["fn"]
+    if (
+        site["type"] != "sample"
+        or site["is_observed"]
+        or site["infer"].get(HYPER) is not None
+        or not isinstance(fn, dist.Distribution)
+        or part.is_partition_prior(fn)
+    ):
+        return None
+    shape = fn.shape(site["kwargs"].get("sample_shape", ()))
+    support = fn.support
+    if support.is_discrete:
+        low = getattr(support, "lower_bound", None)
+        if low is None:
+            return None
+        return jnp.broadcast_to(jnp.asarray(low, jnp.int32), shape)
+    if support is dist.constraints.simplex:  # the common case, without a transform
+        return jnp.full(shape, 1.0 / shape[-1])
+    to_support = dist.transforms.biject_to(support)
+    return to_support(jnp.zeros(to_support.inverse_shape(shape)))
 
 
 def _site_mask(site) -> jax.Array:
