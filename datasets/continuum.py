@@ -1,4 +1,4 @@
-"""Agents on the circle of angles (MODELS.md, Part IV): the system, reactive policies and an
+"""Agents on the circle of angles (thesis Part IV, ch. 18-22): the system, reactive policies and an
 Euler–Maruyama simulator of N interacting agents.
 
 Each agent ``n`` obeys ``dX_n = u_n dt + √(2D) dW_n`` on the circle ``[0, 2π)``, with the

@@ -86,7 +86,7 @@ def random_mdp(
     *,
     locality: int | None = None,
 ) -> MDP:
-    """A sparse random MDP (MODELS.md Part II): each ``(s, a)`` reaches a few random states.
+    """A sparse random MDP (thesis Part II): each ``(s, a)`` reaches a few random states.
 
     With uniformly random successors (``locality=None``) the state graph is an expander: the
     distance between states says little about where an expert goes, and no spatial prior can
@@ -171,7 +171,7 @@ def _unit_directions(num_actions: int) -> np.ndarray:
 
 
 def circular_expert_policy(coords, directions, concentration: float = 2.0) -> jax.Array:
-    """The stochastic circling expert of MODELS.md ch. 6.
+    """The stochastic circling expert of the thesis, ch. 6.
 
     ``π(a|s) ∝ exp(κ cos(∠u_a − (φ(s) + π/2)))`` with ``φ(s)`` the polar angle of ``s``: the
     expert circles the origin counter-clockwise.  At the origin itself the policy is uniform.
@@ -197,7 +197,7 @@ def circular_expert_policy(coords, directions, concentration: float = 2.0) -> ja
 def circular_task_grid(
     radius: int = 10, noise_std: float = 1.0, num_actions: int = 8, window: int | None = None
 ) -> MDP:
-    """The finite circular task (MODELS.md ch. 6.2).
+    """The finite circular task (thesis ch. 6.2).
 
     States are the grid points ``{(x, y) : |x|, |y| <= radius}`` (441 for the default); the
     8 compass actions move by the unit vector ``u_a`` (diagonals have length 1 as well,
@@ -247,7 +247,7 @@ def circular_grid_expert(mdp: MDP, concentration: float = 2.0) -> jax.Array:
 @jax.tree_util.register_pytree_node_class
 @dataclasses.dataclass(frozen=True, eq=False)
 class GaussianMotion:
-    """Continuous motion model ``s' ~ N(s + δ u_a, σ² I)`` (MODELS.md ch. 6.1).
+    """Continuous motion model ``s' ~ N(s + δ u_a, σ² I)`` (thesis ch. 6.1).
 
     Args:
       directions: ``[A, d]`` unit action directions ``u_a``.
@@ -301,7 +301,7 @@ class GaussianMotion:
 def circular_task_continuous(
     num_actions: int = 16, step_size: float = 1.0, noise_std: float = 0.3, extent: float = 10.0
 ) -> GaussianMotion:
-    """The continuous circular task (MODELS.md ch. 6.1): 16 unit directions, σ = 0.3."""
+    """The continuous circular task (thesis ch. 6.1): 16 unit directions, σ = 0.3."""
     dirs = jnp.asarray(_unit_directions(num_actions), _float())
     return GaussianMotion(dirs, float(step_size), float(noise_std), -extent, extent)
 

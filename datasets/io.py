@@ -87,7 +87,10 @@ def load_trajectories(path: str | os.PathLike) -> Trajectories:
     CSV columns: ``trajectory`` and ``t`` (required), then either ``state`` (finite) or
     coordinate columns named ``x, y, z`` or ``x0, x1, ...`` (continuous), and optionally
     ``action``; any other column is an error (it names the column and the closest expected
-    name).  A UTF-8 byte-order mark is allowed.  Rows may come in any order (also interleaved
+    name, so a misspelled ``stat`` is refused, never read as a coordinate).  Every row has one
+    cell per column (empty cells after a trailing separator are allowed); trajectory ids are
+    read as text, without surrounding spaces.  A UTF-8 byte-order mark is allowed.  The whole
+    file is checked before a dataset is built.  Rows may come in any order (also interleaved
     between trajectories): they are grouped by ``trajectory`` (in order of first appearance)
     and sorted by ``t``, whose values must be consecutive integers within a trajectory (a
     repeated or skipped time index is an error); ragged lengths are padded with a mask.
@@ -149,6 +152,91 @@ def _read_npz(path: Path) -> dict[str, np.ndarray]:
     return out
 
 
+#: Column names other tools use for ours, suggested when difflib finds nothing close.
+_ALIASES = {"time": "t", "step": "t", "traj": "trajectory", "episode": "trajectory"}
+
+
+def _closest(name: str, accepted: list[str]) -> str | None:
+    """The accepted column name closest to ``name`` (case-insensitively), or ``None``."""
+    lower = {a.lower(): a for a in accepted}
+    if name.lower() in lower:
+        return lower[name.lower()]
+    if name.lower() in _ALIASES:
+        return _ALIASES[name.lower()]
+    close = difflib.get_close_matches(name.lower(), list(lower), n=1)
+    return lower[close[0]] if close else None
+
+
+#: What a CSV header may hold, in words (for error messages).
+_EXPECTED_HEADER = (
+    "'trajectory', 't', then 'state' (finite states) or coordinates named x, y, z or "
+    "x0, x1, ... (continuous), and optionally 'action'"
+)
+
+
+def _check_header(name: str, header: list[str]) -> tuple[list[str], bool]:
+    """The value columns of a CSV header and whether they are continuous coordinates.
+
+    Every column must be one of ``trajectory``, ``t``, ``state``, ``action`` or a coordinate
+    ``x, y, z`` / ``x0, x1, ...``; anything else is an error naming the column and the closest
+    accepted name (a misspelled ``stat`` must not become a coordinate).
+    """
+    unnamed = [i + 1 for i, h in enumerate(header) if not h]
+    if unnamed:
+        raise ValueError(
+            f"{name}: column {unnamed[0]} of the header has no name; expected {_EXPECTED_HEADER}, "
+            f"found {header}"
+        )
+    repeated = sorted({h for h in header if header.count(h) > 1})
+    if repeated:
+        raise ValueError(
+            f"{name}: column(s) {repeated} appear more than once; expected each column once, "
+            f"found {header}"
+        )
+    num_values = sum(1 for h in header if h not in (*_ID_COLUMNS, "action"))
+    accepted = [*_ID_COLUMNS, "state", "action", "x", "y", "z"]
+    accepted += [f"x{i}" for i in range(max(3, num_values))]
+    unknown = [h for h in header if h not in (*_ID_COLUMNS, "action") and not _is_value_column(h)]
+    missing = [c for c in _ID_COLUMNS if c not in header]
+    if unknown:
+
+        def named(c):
+            close = _closest(c, accepted)
+            return f"{c!r} (did you mean {close!r}?)" if close else repr(c)
+
+        lacks = f"; missing column(s) {missing}" if missing else ""
+        raise ValueError(
+            f"{name}: unexpected column {', '.join(map(named, unknown))}{lacks}; expected "
+            f"{_EXPECTED_HEADER}, found {header}"
+        )
+    if missing:
+        raise ValueError(
+            f"{name}: missing column(s) {missing}; expected columns "
+            f"'trajectory,t,state[,action]' or 'trajectory,t,x,y,...[,action]', found {header}"
+        )
+    value_cols = [c for c in header if c not in _ID_COLUMNS and c != "action"]
+    if not value_cols:
+        raise ValueError(
+            f"{name}: no state column; expected 'state' or coordinate columns such as "
+            f"'x,y', found {header}"
+        )
+    continuous = "state" not in value_cols
+    if not continuous and len(value_cols) > 1:
+        extra = [c for c in value_cols if c != "state"]
+        raise ValueError(
+            f"{name}: unexpected column(s) {extra} beside 'state'; a file holds either finite "
+            "states ('state') or continuous coordinates (x, y, ...), not both"
+        )
+    if continuous:
+        xyz, indexed = ["x", "y", "z"][: len(value_cols)], [f"x{i}" for i in range(len(value_cols))]
+        if value_cols not in (xyz, indexed):
+            raise ValueError(
+                f"{name}: coordinate columns {value_cols}; expected {xyz} or {indexed} "
+                "(in this order)"
+            )
+    return value_cols, continuous
+
+
 def _load_csv(path: Path) -> Trajectories:
     # utf-8-sig: spreadsheet programs often start a CSV with a byte-order mark.
     try:
@@ -160,7 +248,8 @@ def _load_csv(path: Path) -> Trajectories:
                 raise ValueError(
                     f"{path.name}: the file is empty (expected a header row)"
                 ) from None
-            rows = [r for r in reader if r]
+            # Keep each row's line number (blank lines are skipped, not counted as rows).
+            rows = [(reader.line_num, r) for r in reader if r]
     except UnicodeDecodeError as err:
         raise ValueError(
             f"{path.name}: not a UTF-8 text file (byte {err.start}: {err.reason}); expected a "
@@ -168,53 +257,38 @@ def _load_csv(path: Path) -> Trajectories:
         ) from None
     except csv.Error as err:
         raise ValueError(f"{path.name}: not a readable CSV file ({err})") from None
-    missing = [c for c in _ID_COLUMNS if c not in header]
-    if missing:
-        raise ValueError(
-            f"{path.name}: missing column(s) {missing}; expected columns "
-            f"'trajectory,t,state[,action]' or 'trajectory,t,x,y,...[,action]', found {header}"
-        )
-    if len(set(header)) != len(header):
-        raise ValueError(f"{path.name}: duplicate column names in {header}")
-    value_cols = [c for c in header if c not in _ID_COLUMNS and c != "action"]
-    unknown = [c for c in value_cols if not _is_value_column(c)]
-    if unknown:
-        c = unknown[0]
-        close = difflib.get_close_matches(c, ["state", "action", "trajectory", "t", "x", "y", "z"])
-        hint = f" (did you mean {close[0]!r}?)" if close else ""
-        raise ValueError(
-            f"{path.name}: unexpected column {c!r}{hint}; expected 'trajectory', 't', then "
-            "'state' (finite states) or coordinates named x, y, z or x0, x1, ... (continuous), "
-            "and optionally 'action'"
-        )
-    if not value_cols:
-        raise ValueError(
-            f"{path.name}: no state column; expected 'state' or coordinate columns such as "
-            f"'x,y', found {header}"
-        )
-    continuous = "state" not in value_cols
-    if not continuous and len(value_cols) > 1:
-        extra = [c for c in value_cols if c != "state"]
-        raise ValueError(f"{path.name}: unexpected column(s) {extra} beside 'state'")
-    if continuous:
-        xyz, indexed = ["x", "y", "z"][: len(value_cols)], [f"x{i}" for i in range(len(value_cols))]
-        if value_cols not in (xyz, indexed):
-            raise ValueError(
-                f"{path.name}: coordinate columns {value_cols}; expected {xyz} or {indexed} "
-                "(in this order)"
-            )
+    # Spreadsheets often end every line with a separator: trailing empty header cells are no
+    # column (their data cells must then be empty too, checked below).
+    while header and header[-1] == "" and len(header) > 1:
+        header.pop()
+    value_cols, continuous = _check_header(path.name, header)
     if not rows:
         raise ValueError(f"{path.name}: the dataset is empty (no data rows)")
+    width = len(header)
+    for line, r in rows:
+        if len(r) < width:
+            raise ValueError(
+                f"{path.name}, line {line}: {len(r)} cell(s), expected {width} (one per column "
+                f"of the header {header})"
+            )
+        if any(cell.strip() for cell in r[width:]):
+            raise ValueError(
+                f"{path.name}, line {line}: {len(r)} cells, expected {width} (one per column "
+                f"of the header {header}); the extra cells have no column"
+            )
+    lines = [line for line, _ in rows]
     idx = {c: header.index(c) for c in header}
 
     def column(name, kind, bounds=None):
         out = []
-        for line, r in enumerate(rows, start=2):
-            cell = r[idx[name]] if idx[name] < len(r) else "<missing>"
+        for line, (_, r) in zip(lines, rows, strict=True):
+            cell = r[idx[name]]
             try:
-                value = kind(r[idx[name]])
-            except (ValueError, IndexError, OverflowError):
-                expected = {float: "a number", str: "a value"}.get(kind, "an integer")
+                value = kind(cell)
+            except (ValueError, OverflowError):
+                expected = {float: "a number", identifier: "a trajectory id (not empty)"}.get(
+                    kind, "an integer"
+                )
                 raise ValueError(
                     f"{path.name}, line {line}, column {name!r}: expected {expected}, found "
                     f"{cell!r}"
@@ -237,22 +311,28 @@ def _load_csv(path: Path) -> Trajectories:
                 raise ValueError(cell) from None
             return int(v)
 
-    traj = column("trajectory", str)
+    def identifier(cell):
+        cell = cell.strip()
+        if not cell:
+            raise ValueError(cell)
+        return cell
+
+    traj = column("trajectory", identifier)
     t = column("t", integer, (-(2**62), 2**62))
-    ids, traj_index = np.unique(traj, return_inverse=True)
-    # Keep trajectories in order of first appearance (not lexicographic order of ids).
-    first = np.array([np.argmax(traj_index == i) for i in range(len(ids))])
-    rank = np.empty(len(ids), int)
-    rank[np.argsort(first)] = np.arange(len(ids))
-    traj_index = rank[traj_index]
+    # Trajectories in order of first appearance (not in lexicographic order of their ids).
+    ids, first, traj_index = np.unique(traj, return_index=True, return_inverse=True)
+    rank = np.empty(len(ids), np.int64)
+    rank[np.argsort(first, kind="stable")] = np.arange(len(ids))
+    traj_index = rank[traj_index.reshape(-1)]
+    names = ids[np.argsort(first, kind="stable")]
     if continuous:
         values = np.stack([column(c, float) for c in value_cols], axis=-1)
         bad = ~np.isfinite(values)
         if np.any(bad):
-            line, col = np.argwhere(bad)[0]
+            row, col = np.argwhere(bad)[0]
             raise ValueError(
-                f"{path.name}, line {line + 2}, column {value_cols[col]!r}: expected a finite "
-                f"coordinate, found {rows[line][idx[value_cols[col]]]!r}"
+                f"{path.name}, line {lines[row]}, column {value_cols[col]!r}: expected a finite "
+                f"coordinate, found {rows[row][1][idx[value_cols[col]]]!r}"
             )
     else:
         values = column("state", integer, (0, MAX_ID)).astype(np.int64)
@@ -262,14 +342,18 @@ def _load_csv(path: Path) -> Trajectories:
         else None
     )
     order = np.lexsort((t, traj_index))
-    N = len(ids)
+    starts = np.searchsorted(traj_index[order], np.arange(len(ids) + 1))
     seqs, acts = [], []
-    for n in range(N):
-        sel = order[traj_index[order] == n]
+    for n, name in enumerate(names):
+        sel = order[starts[n] : starts[n + 1]]
         tn = t[sel]
-        name = ids[np.argsort(first)][n]
-        if len(np.unique(tn)) != len(tn):
-            raise ValueError(f"{path.name}, column 't': trajectory {name!r} repeats a time index")
+        repeats = np.flatnonzero(np.diff(tn) == 0)
+        if repeats.size:
+            raise ValueError(
+                f"{path.name}, column 't': trajectory {name!r} repeats a time index "
+                f"(t = {tn[repeats[0]]} on lines {lines[sel[repeats[0]]]} and "
+                f"{lines[sel[repeats[0] + 1]]})"
+            )
         gaps = np.flatnonzero(np.diff(tn) != 1)
         if gaps.size:
             raise ValueError(

@@ -45,7 +45,7 @@ class _Spec(NamedTuple):
 
 _SPECS: dict[str, _Spec] = {
     "circular-grid": _Spec(
-        "Finite circular task (21x21 grid, 8 actions, sigma=1; MODELS.md 6.2): 100 state "
+        "Finite circular task (21x21 grid, 8 actions, sigma=1; thesis ch. 6.2): 100 state "
         "trajectories of length 10 from the stochastic circling expert (kappa=2); actions latent.",
         env.circular_task_grid,
         env.circular_grid_expert,
@@ -64,7 +64,7 @@ _SPECS: dict[str, _Spec] = {
         keep_actions=True,
     ),
     "circular-continuous": _Spec(
-        "Continuous circular task (R^2, 16 directions, sigma=0.3; MODELS.md 6.1): 20 state "
+        "Continuous circular task (R^2, 16 directions, sigma=0.3; thesis ch. 6.1): 20 state "
         "trajectories of length 10 from uniform starts in [-10, 10]^2; actions latent.",
         env.circular_task_continuous,
         env.circular_continuous_expert,
@@ -74,7 +74,7 @@ _SPECS: dict[str, _Spec] = {
         keep_actions=False,
     ),
     "subgoal-grid": _Spec(
-        "Subgoal grid world (10x10, 4 actions, slip 0.1; MODELS.md ch. 11): three regions with "
+        "Subgoal grid world (10x10, 4 actions, slip 0.1; thesis ch. 11): three regions with "
         "their own subgoal; 20 state-action trajectories of length 12.",
         lambda: subgoal_tasks.subgoal_gridworld().mdp,
         lambda mdp: subgoal_tasks.subgoal_gridworld().expert,
@@ -84,7 +84,7 @@ _SPECS: dict[str, _Spec] = {
         keep_actions=True,
     ),
     "subgoal-loop": _Spec(
-        "Loop task (9x3 corridor walked back and forth between its ends; MODELS.md ch. 11): "
+        "Loop task (9x3 corridor walked back and forth between its ends; thesis ch. 11): "
         "every state is passed with two intentions; 8 state-action trajectories of length 20.",
         lambda: subgoal_tasks.loop_task().mdp,
         lambda mdp: None,

@@ -1,4 +1,4 @@
-"""Subgoal tasks and simulated experts of Part II (MODELS.md ch. 11).
+"""Subgoal tasks and simulated experts of Part II (thesis ch. 11).
 
 An expert pursuing subgoal ``g`` acts by the normalised subgoal likelihood
 ``p(a | s, g) ∝ exp(β Q•_g(s, a))`` (thesis §10.1).  Time-invariant experts assign every state

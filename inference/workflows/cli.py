@@ -1,4 +1,4 @@
-"""The ``behaviorzoo`` command line: ``list``, ``fit``, ``report``, ``demo``.
+"""The ``behaviorzoo`` command line: ``list``, ``fit``, ``report``, ``reproduce``, ``demo``.
 
 Errors in the user's input print one line (no traceback) and exit with status 2, and no
 output file is written: the posterior and the report are rendered in memory first and then
@@ -262,18 +262,82 @@ def cmd_demo(args) -> None:
     cmd_fit(args)
 
 
+#: The ``reproduce`` experiments and the part of the thesis each one reproduces (for ``--help``;
+#: a test checks these names against the experiment registry).
+EXPERIMENT_SOURCES = {
+    "circular-grid": "Part I, ch. 6.2",
+    "circular-continuous": "Part I, ch. 6.1",
+    "subgoal-gridworld": "Part II, ch. 11",
+    "subgoal-loop": "Part II, ch. 11",
+    "subgoal-random-mdp": "Part II, ch. 11",
+    "subgoal-random-mdp-local": "Part II, ch. 11, random MDPs with locality",
+    "subgoal-active": "Part II, ch. 10.4 and 11.4",
+    "subgoal-robot": "Part II, ch. 11, synthetic stand-in for the robot data",
+    "swarm-vicsek": "Part III",
+    "swarm-ising": "Part III",
+    "continuum-aggregation": "Part IV, ch. 18-22",
+    "continuum-partial-observability": "Part IV, ch. 18-22",
+    "continuum-localization": "Part IV, ch. 18-22",
+    "continuum-sbc": "Part IV, calibration of the behavioural inference",
+}
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="behaviorzoo", description=__doc__.splitlines()[0])
-    sub = p.add_subparsers(dest="command", required=True)
-    sub.add_parser("list", help="list models and bundled datasets").set_defaults(fn=cmd_list)
+    p = argparse.ArgumentParser(
+        prog="behaviorzoo",
+        description="Fit the models of Šošić's thesis (policy recognition, subgoal inverse RL, "
+        "swarm and continuum models) to demonstrations, write posterior reports and reproduce "
+        "the thesis' experiments. Bad input prints one line and exits with status 2.",
+    )
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND", help="what to do")
+    sub.add_parser(
+        "list",
+        help="list models and bundled datasets",
+        description="List the models `fit` accepts and the bundled datasets `--data` accepts, "
+        "each with a one-line description.",
+    ).set_defaults(fn=cmd_list)
 
     def sampling(q, out_default=None):
-        q.add_argument("--chains", type=int, default=2)
-        q.add_argument("--samples", type=int, default=1000)
-        q.add_argument("--warmup", type=int, default=200)
-        q.add_argument("--thinning", type=int, default=1)
-        q.add_argument("--seed", type=int, default=0)
-        q.add_argument("--out", required=out_default is None, default=out_default)
+        q.add_argument(
+            "--chains",
+            type=int,
+            default=2,
+            help="number of independent Markov chains; they run in parallel when the machine "
+            "has that many CPU cores, else one after another (default: %(default)s)",
+        )
+        q.add_argument(
+            "--samples",
+            type=int,
+            default=1000,
+            help="posterior draws per chain after the warm-up, before --thinning "
+            "(default: %(default)s)",
+        )
+        q.add_argument(
+            "--warmup",
+            type=int,
+            default=200,
+            help="draws discarded per chain before the kept ones (default: %(default)s)",
+        )
+        q.add_argument(
+            "--thinning",
+            type=int,
+            default=1,
+            help="keep every N-th of the --samples draws (default: %(default)s, keep all)",
+        )
+        q.add_argument(
+            "--seed",
+            type=int,
+            default=0,
+            help="random seed, an integer in [0, 2**64 - 1]; the same seed and settings give "
+            "the same posterior (default: %(default)s)",
+        )
+        out_help = "folder for posterior.nc, report.html and run.json"
+        q.add_argument(
+            "--out",
+            required=out_default is None,
+            default=out_default,
+            help=out_help if out_default is None else f"{out_help} (default: %(default)s)",
+        )
         q.add_argument("--no-progress", action="store_true", help="hide the progress bar")
         q.add_argument(
             "--overwrite",
@@ -281,11 +345,34 @@ def build_parser() -> argparse.ArgumentParser:
             help="replace an --out folder that holds a run of another model",
         )
 
-    f = sub.add_parser("fit", help="fit a model and write posterior.nc and report.html")
+    f = sub.add_parser(
+        "fit",
+        help="fit a model and write posterior.nc and report.html",
+        description="Sample a model's posterior given demonstrations and write the draws "
+        "(posterior.nc), an HTML report and run.json into --out; nothing is written if the "
+        "input is bad.",
+    )
     f.add_argument("model", help="model short name (see `behaviorzoo list`)")
-    f.add_argument("--data", required=True, help="bundled dataset name, or a .npz/.csv file")
-    f.add_argument("--mdp", help="MDP .npz file or bundled dataset name (for a data file)")
-    f.add_argument("--set", action="append", metavar="NAME=VALUE", help="model argument")
+    f.add_argument(
+        "--data",
+        required=True,
+        help="bundled dataset name (see `behaviorzoo list`), or a .npz/.csv file of "
+        "demonstrations (CSV columns trajectory,t,state[,action] or "
+        "trajectory,t,x,y,...[,action])",
+    )
+    f.add_argument(
+        "--mdp",
+        help="the MDP of a data file: an .npz file (transitions, or successors and probs) or "
+        "a bundled dataset name whose MDP to use (default: the bundled dataset's own MDP)",
+    )
+    f.add_argument(
+        "--set",
+        action="append",
+        metavar="NAME=VALUE",
+        help="a keyword argument of the model (repeatable): a number or word, or "
+        "beta/alpha/concentration=Gamma(2, 1) (a prior), decay=exponential:SCALE | "
+        "window:WIDTH | logistic:MIDPOINT,WIDTH, candidates=all | visited | 0,5,9",
+    )
     f.add_argument(
         "--parameter-sampler",
         choices=("slice", "nuts"),
@@ -295,23 +382,46 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sampling(f)
     f.set_defaults(fn=cmd_fit)
-    r = sub.add_parser("report", help="write report.html for a saved posterior")
-    r.add_argument("posterior")
-    r.add_argument("--out", required=True)
+    r = sub.add_parser(
+        "report",
+        help="write report.html for a saved posterior",
+        description="Render the HTML report (run settings, convergence table, predictive "
+        "policy, traces and ranks) of a posterior.nc written by `fit`.",
+    )
+    r.add_argument("posterior", help="a posterior.nc file written by `behaviorzoo fit`")
+    r.add_argument("--out", required=True, help="folder for report.html (created if missing)")
     r.set_defaults(fn=cmd_report)
-    e = sub.add_parser("reproduce", help="reproduce a thesis experiment (CSV, figure, report)")
+    e = sub.add_parser(
+        "reproduce",
+        help="reproduce a thesis experiment (CSV, figure, report)",
+        description="Run one of the thesis' experiments and write results.csv, figures and "
+        "report.html into --out.",
+    )
     e.add_argument(
         "experiment",
-        help="circular-grid, circular-continuous (Part I); subgoal-gridworld, subgoal-loop, "
-        "subgoal-random-mdp, subgoal-random-mdp-local, subgoal-active, subgoal-robot (Part II); "
-        "swarm-vicsek, swarm-ising (Part III); continuum-aggregation, "
-        "continuum-partial-observability, continuum-localization, continuum-sbc (Part IV)",
+        help="one of: "
+        + "; ".join(f"{name} ({where})" for name, where in EXPERIMENT_SOURCES.items()),
     )
-    e.add_argument("--out", required=True)
-    e.add_argument("--full", action="store_true", help="the thesis' full sizes (slow)")
-    e.add_argument("--seed", type=int, default=0)
+    e.add_argument("--out", required=True, help="folder for results.csv, figures and report.html")
+    e.add_argument(
+        "--full",
+        action="store_true",
+        help="the thesis' full sizes (slow; default: quick settings)",
+    )
+    e.add_argument(
+        "--seed",
+        type=int,
+        default=0,
+        help="random seed of the whole experiment, an integer in [0, 2**64 - 1] "
+        "(default: %(default)s)",
+    )
     e.set_defaults(fn=cmd_reproduce)
-    d = sub.add_parser("demo", help="fit the ddCRP model on the bundled circular-grid data")
+    d = sub.add_parser(
+        "demo",
+        help="fit the ddCRP model on the bundled circular-grid data",
+        description="Fit the ddCRP policy-recognition model (thesis ch. 5.2) to the bundled "
+        "circular-grid demonstrations (ch. 6.2): the fit `make demo` runs.",
+    )
     sampling(d, out_default="out/demo")
     d.set_defaults(fn=cmd_demo)
     return p

@@ -149,3 +149,83 @@ def test_csv_time_index_must_be_consecutive_and_rows_may_interleave(tmp_path):
     demos = load_trajectories(p)
     np.testing.assert_array_equal(demos.states, [[1, 2], [0, 3]])  # b first: first appearance
     np.testing.assert_array_equal(demos.actions, [[1, 1], [0, 0]])
+
+
+@pytest.mark.parametrize(
+    "header, row, expected",
+    [
+        ("trajectory,t,stat,action", "0,0,1,0", "unexpected column 'stat' (did you mean 'state'?)"),
+        ("trajectory,t,State", "0,0,1", "unexpected column 'State' (did you mean 'state'?)"),
+        ("trajectory,t,state,actions", "0,0,1,0", "'actions' (did you mean 'action'?)"),
+        ("trajectory,t,X,Y", "0,0,1,2", "'X' (did you mean 'x'?), 'Y' (did you mean 'y'?)"),
+        ("trajectory,t,x0,x01", "0,0,1,2", "unexpected column 'x01' (did you mean 'x1'?)"),
+        ("trajectory,t,x,y,speed", "0,0,1,2,3", "unexpected column 'speed';"),
+        ("episode,t,state", "0,0,1", "'episode' (did you mean 'trajectory'?); missing column(s)"),
+        ("trajectory,time,state", "0,0,1", "'time' (did you mean 't'?); missing column(s) ['t']"),
+    ],
+)
+def test_csv_unknown_column_is_named_with_the_closest_name(tmp_path, header, row, expected):
+    p = tmp_path / "cols.csv"
+    p.write_text(f"{header}\n{row}\n{row.replace('0,0', '0,1', 1)}\n")
+    with pytest.raises(ValueError) as err:
+        load_trajectories(p)
+    text = str(err.value)
+    assert text.startswith("cols.csv: ") and expected in text, text
+    assert "expected 'trajectory', 't', then 'state'" in text  # what was expected
+    assert f"found {header.split(',')}" in text  # and what was given
+
+
+@pytest.mark.parametrize(
+    "text, match",
+    [
+        ("trajectory,t,state\n0,0,1\n0,1,2,7\n", r"line 3: 4 cells, expected 3 .* no column"),
+        ("trajectory,t,state,action\n0,0,1,0\n0,1,2\n", r"line 3: 3 cell\(s\), expected 4"),
+        ("trajectory,t,state\n0,0,1\n\n0,1,x\n", r"line 4, column 'state': expected an integer"),
+        ("trajectory,,t,state\n0,0,0,1\n", r"column 2 of the header has no name"),
+        ("trajectory,t,state,state\n0,0,1,1\n", r"column\(s\) \['state'\] appear more than once"),
+        (
+            "trajectory,t,state\n 0 ,0,1\n,1,2\n",
+            r"line 3, column 'trajectory': expected a traj",
+        ),
+        ("trajectory,t,state\na,0,1\na,1,2\na,1,3\n", r"repeats a time index \(t = 1 on lines 3"),
+    ],
+)
+def test_csv_row_errors_name_the_line(tmp_path, text, match):
+    p = tmp_path / "rows.csv"
+    p.write_text(text)
+    with pytest.raises(ValueError, match=r"^rows\.csv.*" + match):
+        load_trajectories(p)
+
+
+def test_csv_explicit_coordinate_names_and_spreadsheet_habits(tmp_path):
+    p = tmp_path / "d.csv"
+    p.write_text("trajectory,t,x,y,z\n0,0,1,2,3\n0,1,4,5,6\n")
+    np.testing.assert_array_equal(load_trajectories(p).states, [[[1, 2, 3], [4, 5, 6]]])
+    p.write_text("trajectory,t,x0,x1,x2,x3,action\n0,0,1,2,3,4,-1\n")
+    assert load_trajectories(p).states.shape == (1, 1, 4)
+    demos = Trajectories(states=np.arange(12.0).reshape(1, 4, 3))
+    save_trajectories(p, demos)  # 3-D is written as x0, x1, x2
+    assert p.read_text().splitlines()[0] == "trajectory,t,x0,x1,x2"
+    _equal(demos, load_trajectories(p))
+    # A separator ending every line (with empty cells) and padded ids are read as meant.
+    p.write_text("trajectory,t,state,\r\n a ,0,1,\r\na,1,2,\r\n")
+    np.testing.assert_array_equal(load_trajectories(p).states, [[1, 2]])
+
+
+def test_csv_many_shuffled_trajectories_match_the_written_ones(tmp_path):
+    rng = np.random.default_rng(0)
+    lengths = rng.integers(1, 9, size=300)
+    seqs = [rng.integers(0, 40, size=n) for n in lengths]
+    acts = [rng.integers(-1, 4, size=n) for n in lengths]
+    demos = Trajectories.from_sequences(seqs, acts)
+    save_trajectories(tmp_path / "d.csv", demos)
+    header, *rows = (tmp_path / "d.csv").read_text().splitlines()
+    rows = [rows[i] for i in rng.permutation(len(rows))]
+    (tmp_path / "s.csv").write_text("\n".join([header, *rows]) + "\n")
+    # The loader orders trajectories by first appearance in the shuffled file.
+    order = list(dict.fromkeys(r.split(",")[0] for r in rows))
+    perm = np.array([int(n) for n in order])
+    back = load_trajectories(tmp_path / "s.csv")
+    np.testing.assert_array_equal(back.mask, np.asarray(demos.mask)[perm])
+    np.testing.assert_array_equal(back.states, np.asarray(demos.states)[perm])
+    np.testing.assert_array_equal(back.actions, np.asarray(demos.actions)[perm])

@@ -197,3 +197,67 @@ def test_subgoal_bad_input_exits_2_without_output(tmp_path, capsys, extra, messa
     err = capsys.readouterr().err
     assert message in err and "Traceback" not in err
     assert not out.exists()
+
+
+def _parsers(parser, path=("behaviorzoo",)):
+    """``(command path, parser)`` for the parser and every subparser below it."""
+    import argparse
+
+    yield path, parser
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for name, sub in action.choices.items():
+                yield from _parsers(sub, (*path, name))
+
+
+#: Texts shown to users must not point at files outside the project (cite thesis sections).
+OUTSIDE_FILES = ("../", "shared/", "MODELS.md", "DESIGN.md", "STYLE.md", ".pdf")
+
+
+def test_every_option_has_a_help_text_citing_no_outside_file():
+    import argparse
+
+    texts, checked = [], 0
+    for path, parser in _parsers(cli.build_parser()):
+        texts.append(parser.description or "")
+        assert parser.description, f"{' '.join(path)}: no description"
+        for action in parser._actions:
+            if isinstance(action, argparse._HelpAction):
+                continue
+            name = "/".join(action.option_strings) or action.dest
+            assert action.help and action.help != argparse.SUPPRESS, (
+                f"{' '.join(path)} {name}: no help text"
+            )
+            texts.append(action.help)
+            checked += 1
+            if isinstance(action, argparse._SubParsersAction):
+                for choice in action._choices_actions:
+                    assert choice.help, f"{' '.join(path)} {choice.dest}: no help text"
+                    texts.append(choice.help)
+        parser.format_help()  # every %(default)s in a help text expands
+    assert checked >= 25  # root, list, fit, report, reproduce and demo, all walked
+    from behaviorzoo.datasets import describe_datasets
+    from behaviorzoo.inference.workflows.registry import describe_models
+
+    texts += [*describe_datasets().values(), *describe_models().values()]
+    for text in texts:
+        bad = [word for word in OUTSIDE_FILES if word in text]
+        assert not bad, f"{bad} in {text!r}"
+
+
+def test_reproduce_help_names_every_experiment():
+    from behaviorzoo.inference.workflows.experiments import EXPERIMENTS
+
+    assert list(cli.EXPERIMENT_SOURCES) == list(EXPERIMENTS)
+    assert all("Part" in where for where in cli.EXPERIMENT_SOURCES.values())
+
+
+def test_misspelled_csv_column_exits_2_naming_the_closest_name(tmp_path, capsys):
+    (tmp_path / "d.csv").write_text("trajectory,t,stat\n0,0,1\n0,1,2\n")
+    out = tmp_path / "o"
+    argv = ["fit", "static", "--data", str(tmp_path / "d.csv"), "--mdp", "circular-grid"]
+    assert cli.main([*argv, "--out", str(out), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert "d.csv: unexpected column 'stat' (did you mean 'state'?)" in err, err
+    assert "Traceback" not in err
+    assert not out.exists() and sorted(p.name for p in tmp_path.iterdir()) == ["d.csv"]
