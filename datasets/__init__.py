@@ -20,6 +20,7 @@ from .environments import (
     gridworld,
     random_mdp,
 )
+from .gymnasium import GymnasiumMDP, from_gymnasium
 from .io import atomic_path, load_mdp, load_trajectories, save_mdp, save_trajectories
 from .registry import Dataset, dataset_names, describe_datasets, load_dataset
 from .simulate import sample_trajectories
@@ -32,6 +33,7 @@ __all__ = [
     "MISSING_ACTION",
     "Dataset",
     "GaussianMotion",
+    "GymnasiumMDP",
     "Trajectories",
     "atomic_path",
     "circular_continuous_expert",
@@ -41,6 +43,7 @@ __all__ = [
     "circular_task_grid",
     "dataset_names",
     "describe_datasets",
+    "from_gymnasium",
     "grid_coords",
     "gridworld",
     "load_dataset",

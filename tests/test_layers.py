@@ -44,6 +44,9 @@ ALGORITHM_EXTERNALS = {"jax", "jaxlib", "numpy", "scipy", "optax"}
 DATASETS_MAY_USE = {"behaviorzoo.inference.planning"}
 #: Imported at module level by neither ``models`` nor ``inference`` (checked in a subprocess).
 HEAVY = ("matplotlib", "arviz")
+#: Optional extras (``pip install behaviorzoo[gym]``): imported only inside the functions that
+#: need them, never when a module of the package is imported.
+OPTIONAL = ("gymnasium",)
 
 
 class Import(NamedTuple):
@@ -353,11 +356,21 @@ def test_no_import_cycles():
     assert cycle is None, "module-level import cycle: " + " -> ".join(cycle)
 
 
+def test_optional_extras_are_imported_lazily():
+    eager = [
+        f"{module} ({MODULES[module].relative_to(ROOT)}:{imp.line}) imports {imp.target}"
+        for module, imports in IMPORTS.items()
+        for imp in imports
+        if imp.module_level and _top(imp.target) in OPTIONAL
+    ]
+    assert not eager, "optional extras imported at module level:\n" + "\n".join(eager)
+
+
 def test_importing_models_and_inference_loads_no_plotting_or_arviz():
     code = (
         "import sys\n"
         "import behaviorzoo.models, behaviorzoo.inference, behaviorzoo.datasets\n"
-        f"heavy = {HEAVY!r}\n"
+        f"heavy = {HEAVY + OPTIONAL!r}\n"
         "print(sorted({m.partition('.')[0] for m in sys.modules} & set(heavy)))\n"
     )
     res = subprocess.run(
