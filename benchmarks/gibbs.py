@@ -16,6 +16,10 @@ Printed, all measured in this one run:
   and XLA compile time of each;
 * the demo's mixing: bulk/tail ESS, R-hat and ESS/s of the log joint with one latent-action
   sweep per iteration and with the kernel's default (``components.LATENT_SWEEPS``).
+
+``--only ddcrp --decay exponential`` (and the other parts) runs a part alone; before/after
+figures against an earlier commit: ``python benchmarks/compare.py REV benchmarks/gibbs.py
+--only compile``.
 """
 
 from __future__ import annotations
@@ -315,10 +319,36 @@ def bench_compile_once():
 def main():
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true", help="smaller sizes (a smoke run)")
+    p.add_argument(
+        "--only",
+        action="append",
+        choices=PARTS,
+        help="run only these parts (repeatable; default all): " + ", ".join(PARTS),
+    )
+    p.add_argument(
+        "--decay", choices=("window", "exponential"), help="ddCRP sweeps of one decay only"
+    )
     args = p.parse_args()
+    parts = args.only or PARTS
     sizes = (441, 2000) if args.quick else (441, 2000, 10_000)
     print(f"jax {jax.__version__}, {jax.local_device_count()} device(s), float32")
-    for decay in (priors.WindowDecay(1.5), priors.ExponentialDecay(1.5)):
+    decays = {"window": priors.WindowDecay(1.5), "exponential": priors.ExponentialDecay(1.5)}
+    if "ddcrp" in parts:
+        bench_ddcrp_sizes([decays[args.decay]] if args.decay else list(decays.values()), sizes)
+    if "clustering" in parts:
+        bench_vs_discrete_hmc_gibbs(400 if args.quick else 2000)
+    if "compile" in parts:
+        bench_compile_once()
+    if "mixing" in parts:
+        bench_demo_mixing(300 if args.quick else 1000)
+
+
+#: The parts of this benchmark, for ``--only``.
+PARTS = ("ddcrp", "clustering", "compile", "mixing")
+
+
+def bench_ddcrp_sizes(decays, sizes):
+    for decay in decays:
         print(f"\n[ddCRP link sweeps, {decay}, A = {A} actions, stats of 3 actions per customer]")
         times = []
         for M in sizes:
@@ -337,9 +367,6 @@ def main():
             f"{t_np / times[0]:.0f}x   (target >= 20; the reference calls scipy's gammaln, "
             "the kernel reads a log-gamma table)"
         )
-    bench_vs_discrete_hmc_gibbs(400 if args.quick else 2000)
-    bench_compile_once()
-    bench_demo_mixing(300 if args.quick else 1000)
 
 
 if __name__ == "__main__":

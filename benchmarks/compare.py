@@ -1,0 +1,164 @@
+"""Before/after figures from one command: a benchmark script run against an earlier commit's
+package and against the working tree, in one session on one machine.
+
+    python benchmarks/compare.py REV benchmarks/gibbs.py [script arguments ...]
+
+The package of commit ``REV`` is exported with ``git archive`` into a temporary folder and
+assembled the way ``pyproject.toml``'s ``package-dir`` maps it; the benchmark script (always
+the working tree's, so both sides measure the same way) then runs once with that copy first on
+``PYTHONPATH`` and once with the working tree's package, alternating ``--repeat`` times
+(default 2) so that a drifting machine load touches both sides alike.  Each side's output is
+printed; then every output line whose text (numbers aside) is the same on both sides is
+printed again with each number as ``before -> after (after/before)``, taking for each number
+the median over the repeats.  A script that needs an API the earlier commit lacks fails on the
+"before" side, and the command stops with that side's error output.
+
+As with ``make bench``, run it with ``env -u OPENBLAS_CORETYPE -u OPENBLAS_L2_SIZE`` when the
+script compares with NumPy.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import re
+import shutil
+import statistics
+import subprocess
+import sys
+import tarfile
+import tempfile
+import tomllib
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+NUMBER = re.compile(r"[-+]?\d+(?:\.\d+)?(?:[eE][-+]?\d+)?")
+
+
+def export_package(rev: str, dest: Path) -> Path:
+    """``dest`` holding commit ``rev``'s package as an importable ``behaviorzoo`` folder."""
+    config = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
+    mapping = config["package-dir"]  # package name -> source folder
+    sources = sorted(set(mapping.values()))
+    archive = dest / "src.tar"
+    with archive.open("wb") as f:
+        subprocess.run(["git", "archive", rev, *sources], cwd=ROOT, stdout=f, check=True)
+    src = dest / "src"
+    with tarfile.open(archive) as tar:
+        tar.extractall(src, filter="data")
+    for package, folder in sorted(mapping.items(), key=lambda kv: kv[0].count(".")):
+        target = dest / "site" / Path(*package.split("."))
+        target.parent.mkdir(parents=True, exist_ok=True)
+        if not target.exists():
+            shutil.copytree(src / folder, target)
+    return dest / "site"
+
+
+def run_script(script: str, args: list[str], pythonpath: str | None) -> str:
+    env = dict(os.environ)
+    if pythonpath is not None:
+        env["PYTHONPATH"] = pythonpath + os.pathsep + env.get("PYTHONPATH", "")
+    # From a neutral folder, so that the working tree's checkout is not found first by accident.
+    res = subprocess.run(
+        [sys.executable, str(Path(script).resolve()), *args],
+        env=env,
+        cwd=tempfile.gettempdir(),
+        capture_output=True,
+        text=True,
+    )
+    if res.returncode != 0:
+        side = "before" if pythonpath else "after"
+        raise SystemExit(f"{script} failed on the {side!r} side:\n{res.stderr[-4000:]}")
+    return res.stdout
+
+
+def run_script_text(code: str, pythonpath: str) -> str:
+    env = {**os.environ, "PYTHONPATH": pythonpath}
+    res = subprocess.run(
+        [sys.executable, "-c", code],
+        env=env,
+        cwd=tempfile.gettempdir(),
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    return res.stdout.strip()
+
+
+def paired_lines(before: list[str], after: list[str]) -> list[str]:
+    """Lines of equal template (numbers replaced) in both outputs, numbers paired with ratios;
+    ``before`` and ``after`` hold one output per repeat."""
+
+    def parsed(outputs):
+        runs = []
+        for text in outputs:
+            lines = [ln for ln in text.splitlines() if NUMBER.search(ln)]
+            runs.append(
+                [(NUMBER.sub("#", ln), [float(x) for x in NUMBER.findall(ln)]) for ln in lines]
+            )
+        return runs
+
+    b_runs, a_runs = parsed(before), parsed(after)
+    if len({tuple(t for t, _ in r) for r in b_runs + a_runs}) != 1:
+        # Line sets differ between sides or repeats: pair only the first run of each side.
+        b_runs, a_runs = b_runs[:1], a_runs[:1]
+    out = []
+    a_index = {}
+    for i, (template, _) in enumerate(a_runs[0]):
+        a_index.setdefault(template, i)
+    for i, (template, _) in enumerate(b_runs[0]):
+        j = a_index.get(template)
+        if j is None:
+            continue
+        b_vals = [
+            statistics.median(r[i][1][k] for r in b_runs) for k in range(len(b_runs[0][i][1]))
+        ]
+        a_vals = [
+            statistics.median(r[j][1][k] for r in a_runs) for k in range(len(a_runs[0][j][1]))
+        ]
+        pieces = template.split("#")
+        text = pieces[0]
+        for b, a, rest in zip(b_vals, a_vals, pieces[1:], strict=True):
+            ratio = f"{a / b:.3g}" if b else "-"
+            text += f"[{b:g} -> {a:g} ({ratio})]" if b != a else f"{b:g}"
+            text += rest
+        out.append(text)
+    return out
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("rev", help="the earlier commit (any git revision)")
+    p.add_argument("script", help="the benchmark script, e.g. benchmarks/gibbs.py")
+    p.add_argument("args", nargs=argparse.REMAINDER, help="arguments for the script")
+    p.add_argument("--repeat", type=int, default=2, help="runs per side, alternating (2)")
+    ns = p.parse_args(argv)
+    if ns.repeat < 1:
+        p.error(f"--repeat: expected a positive number of runs, got {ns.repeat}")
+    if not Path(ns.script).is_file():
+        p.error(f"script: expected a benchmark file, got {ns.script!r} (no such file)")
+    rev = subprocess.run(
+        ["git", "rev-parse", "--short", ns.rev], cwd=ROOT, capture_output=True, text=True
+    )
+    if rev.returncode != 0:
+        p.error(f"rev: expected a git revision of {ROOT}, got {ns.rev!r}")
+    with tempfile.TemporaryDirectory(prefix="behaviorzoo-compare-") as tmp:
+        site = str(export_package(ns.rev, Path(tmp)))
+        found = run_script_text("import behaviorzoo; print(behaviorzoo.__file__)", site)
+        if not found.startswith(site):
+            raise SystemExit(f"the 'before' side imports {found!r}, not the copy in {site}")
+        before, after = [], []
+        for k in range(ns.repeat):
+            print(f"[run {k + 1}/{ns.repeat}: {rev.stdout.strip()} (before)]", flush=True)
+            before.append(run_script(ns.script, ns.args, site))
+            print(before[-1], flush=True)
+            print(f"[run {k + 1}/{ns.repeat}: working tree (after)]", flush=True)
+            after.append(run_script(ns.script, ns.args, None))
+            print(after[-1], flush=True)
+    print(f"[before -> after (after/before), medians of {ns.repeat} runs per side]")
+    for line in paired_lines(before, after):
+        print(line)
+
+
+if __name__ == "__main__":
+    main()
