@@ -10,8 +10,9 @@ Printed:
   neighbour pairs come from ``scipy.spatial.cKDTree(boxsize=...)`` (periodic).  Ratios
   cells / k-d tree and the log–log slope of the cell-list cost from 2 000 to 100 000 agents.
   Every timing runs the expert for ``--steps`` steps from a uniform random start; clusters
-  start to form within them, so the cell capacity is doubled from ``--capacity`` until that
-  run does not overflow (the capacity used is printed: the cost is ∝ 9 K per agent).
+  start to form within them (the mean neighbourhood size at the first and the last step, from
+  the k-d tree run, is printed: ≈ 7 at the start, ≈ 30 after 20 steps).  The cell lists use
+  the default capacity (N: no overflow; their cost follows the candidates present).
 * ``vmap`` over 100 Monte Carlo runs at N = 200: agent-steps/s.
 * Ising 100 × 100: steps/s, one run and 100 runs under ``vmap``.
 * One IRL iteration (heterogeneous Q-learning + one rollout + the max-margin step) at the
@@ -54,11 +55,13 @@ class KDTreeVicsek:
         self.rng = rng
         self.pos = rng.uniform(0, system.box, (system.num_agents, 2))
         self.head = rng.uniform(-np.pi, np.pi, system.num_agents)
+        self.neighbours = []  # mean neighbourhood size (self included) at each step
 
     def step(self):
         s, L = self.s, self.s.box
         pos = np.where(self.pos >= L, self.pos - L, self.pos)
         pairs = cKDTree(pos, boxsize=L).query_pairs(s.radius, output_type="ndarray")
+        self.neighbours.append(1 + 2 * len(pairs) / s.num_agents)
         c, sn = np.cos(self.head), np.sin(self.head)
         sx = c + np.bincount(pairs[:, 0], c[pairs[:, 1]], s.num_agents)
         sx += np.bincount(pairs[:, 1], c[pairs[:, 0]], s.num_agents)
@@ -76,24 +79,19 @@ def _timed_rollout(system, expert, steps, key):
     return best_of(lambda: sw.simulate(key, system, expert, steps, keep="metric").metric_t)
 
 
-def _cells_system(N, box, capacity, steps):
-    """Cell-list system whose capacity holds this run (doubled until no cell overflows)."""
-    while True:
-        system = sw.vicsek_system(N, box=box, neighbours="cells", cell_capacity=capacity)
-        try:
-            sw.simulate(jax.random.key(0), system, sw.vicsek_expert(system), steps, keep="metric")
-            return system
-        except ValueError as err:
-            if "overflow" not in str(err) or capacity >= N:
-                raise
-            capacity *= 2
+def _kdtree_rollout(system, expert, steps, seed):
+    """``steps`` steps of a fresh :class:`KDTreeVicsek` from its uniform random start."""
+    ref = KDTreeVicsek(system, expert, seed)
+    for _ in range(steps):
+        ref.step()
+    return ref
 
 
 def vicsek_rates(sizes, steps, dense_max_bytes, capacity):
     rows = []
     for N in sizes:
         box = math.sqrt(N / 200)
-        cells = _cells_system(N, box, capacity, steps)
+        cells = sw.vicsek_system(N, box=box, neighbours="cells", cell_capacity=capacity)
         expert = sw.vicsek_expert(cells)
         key = jax.random.key(0)
         t_cells = _timed_rollout(cells, expert, steps, key)
@@ -103,23 +101,21 @@ def vicsek_rates(sizes, steps, dense_max_bytes, capacity):
             t_dense = _timed_rollout(dense, expert, steps, key)
         else:
             t_dense = float("nan")
-        ref = KDTreeVicsek(cells, expert)
-        t_tree = best_of(lambda ref=ref: [ref.step() for _ in range(steps)], repeats=2)
-        rows.append(
-            {
-                "N": N,
-                "cells": steps / t_cells,
-                "dense": steps / t_dense,
-                "kdtree": steps / t_tree,
-                "capacity": cells.cell_capacity,
-            }
-        )
+        # fresh rollouts from a uniform start, like the JAX timings (steps 0..T-1 each)
+        t_tree, nb = float("inf"), None
+        for seed in range(3):
+            t0 = time.perf_counter()
+            ref = _kdtree_rollout(cells, expert, steps, seed)
+            t_tree = min(t_tree, time.perf_counter() - t0)
+            nb = nb or ref.neighbours
+        rows.append({"N": N, "cells": steps / t_cells, "dense": steps / t_dense})
         r = rows[-1]
+        r["kdtree"] = steps / t_tree
         print(
-            f"Vicsek N={N:>6}: cells {r['cells']:9.1f} steps/s (K={r['capacity']}), "
-            f"dense {r['dense']:9.1f}, cKDTree {r['kdtree']:8.1f}; "
-            f"cells/kdtree {r['cells'] / r['kdtree']:6.1f}x, cells/dense "
-            f"{r['cells'] / r['dense']:6.2f}x",
+            f"Vicsek N={N:>6}: cells {r['cells']:9.1f} steps/s, dense {r['dense']:9.1f}, "
+            f"cKDTree {r['kdtree']:8.1f}; cells/kdtree {r['cells'] / r['kdtree']:6.1f}x, "
+            f"cells/dense {r['cells'] / r['dense']:6.2f}x "
+            f"(neighbours per agent {nb[0]:.1f} -> {nb[-1]:.1f})",
             flush=True,
         )
     big = [r for r in rows if r["N"] >= 2000]
@@ -201,13 +197,12 @@ def main(argv=None):
     parser.add_argument(
         "--capacity",
         type=int,
-        default=32,
-        help="cell capacity (the default 32 overflows once "
-        "clusters start to form, within 20 expert steps at N = 2000)",
+        default=None,
+        help="cell_capacity (agents in the 3 x 3 cells around an agent); default N",
     )
     parser.add_argument("--vicsek-only", action="store_true", help="only the N sweep")
     args = parser.parse_args(argv)
-    print(f"devices: {jax.devices()}; initial cell capacity {args.capacity}")
+    print(f"devices: {jax.devices()}; cell capacity {args.capacity or 'N'}")
     vicsek_rates(args.sizes, args.steps, args.dense_max_gb * 2**30, args.capacity)
     if args.vicsek_only:
         return
@@ -216,9 +211,7 @@ def main(argv=None):
     irl_iteration(sw.vicsek_system(200), "Vicsek")
     irl_iteration(sw.ising_system(100), "Ising 100x100")
     for N in (2000, 10_000):
-        # 200 steps of Q-learning let flocks form: cells then hold up to ~40x the mean (2.5)
-        system = sw.vicsek_system(N, box=math.sqrt(N / 200), cell_capacity=128)
-        irl_iteration(system, "Vicsek, constant density, K = 128")
+        irl_iteration(sw.vicsek_system(N, box=math.sqrt(N / 200)), "Vicsek, constant density")
 
 
 if __name__ == "__main__":

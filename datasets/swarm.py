@@ -22,12 +22,19 @@ multiples of 10° (bin k ↔ k·10°, bin 18 ↔ 180°); the 13 actions turn the
 ``x_n ← x_n + v (cos θ_n, sin θ_n)`` (mod box).  Metric: ``ω = ‖Σ_n v_n‖ / (N v)``.
 
 The neighbour sums use cell lists: the box is cut into ``M × M`` cells of side ``≥ ρ`` (with a
-small margin against float32 rounding at cell borders), each cell's members sit in a row of a
-``[M², K]`` table (``K`` = static ``cell_capacity``, empty slots ``EMPTY = -1``), and each agent
-scans the 3 × 3 cells around its own.  A cell with more than ``K`` members raises the overflow
-flag; the public wrappers turn it into an error (an agent is never silently dropped).  The dense
-``O(N²)`` path (``neighbours="dense"``) is the test oracle; ``"auto"`` uses it for small swarms,
-where it is faster.
+small margin against float32 rounding at cell borders) and the agents are sorted by cell (one
+sort of packed ``cell · N + agent`` integer keys per step).  In that order the cells
+``(i', j−1), (i', j), (i', j+1)`` of a row are consecutive, so the 3 × 3 cells around an agent
+are three runs of the sorted order (two pieces each across the seam); the agent checks those
+``need`` candidates, at most the static ``cell_capacity``: an agent with more raises the
+overflow flag, and the public wrappers turn it into an error (an agent is never silently
+dropped).  There is no per-cell padding: agents are processed in blocks sorted by ``need``,
+each block for as many chunks of 16 candidates as its own largest ``need``, so the cost
+follows the candidates actually present (a dense cluster costs where it is, not everywhere).
+The dense ``O(N²)`` path (``neighbours="dense"``) is the test oracle; ``"auto"`` uses it up to
+1024 agents (the cell lists are faster from N = 200 on, but summing in another order changes
+the last bits of the heading sums, and the small-swarm experiments were made with the dense
+path).
 
 **Ising** (:func:`ising_system`): a periodic ``side × side`` grid of spins ±1; agent n's
 neighbours are the other 24 cells of the 5 × 5 block around it; the observation is the number
@@ -61,7 +68,6 @@ import numpy as np
 from jax import lax
 
 __all__ = [
-    "EMPTY",
     "IsingSystem",
     "SwarmTrajectory",
     "VicsekState",
@@ -79,13 +85,15 @@ __all__ = [
     "vicsek_system",
 ]
 
-#: Empty slot in a cell-list table.
-EMPTY = -1
 #: Cells are at least ``radius * (1 + _CELL_MARGIN)`` wide, so float32 rounding at a cell border
 #: cannot move a neighbour two cells away.
 _CELL_MARGIN = 1e-3
-#: ``neighbours="auto"`` uses the dense path up to this many agents (it is faster there).
+#: ``neighbours="auto"`` uses the dense path up to this many agents (see the module docstring).
 _AUTO_DENSE_MAX = 1024
+#: The cell lists read each agent's candidates this many slots at a time, for blocks of this
+#: many agents (see ``_cell_sums``).
+_CHUNK = 16
+_BLOCK = 512
 
 
 class VicsekState(NamedTuple):
@@ -160,7 +168,7 @@ class VicsekSystem:
     speed: float
     noise_deg: float
     num_cells: int  # M, cells per side (0: no cell list possible, dense only)
-    cell_capacity: int  # K
+    cell_capacity: int  # K, the most agents in the 3 x 3 cells around an agent
     neighbours: str  # "cells" or "dense" (resolved)
     num_observations: int = 36
     num_actions: int = 13
@@ -189,12 +197,7 @@ class VicsekSystem:
         if self.neighbours == "dense":
             within = _dense_within(self.box, self.radius, positions)
             return within.astype(vec.dtype) @ vec, jnp.asarray(False)
-        cand, within, overflow = _cell_candidates(
-            self.box, self.radius, self.num_cells, self.cell_capacity, positions
-        )
-        idx = jnp.where(within, cand, 0)
-        sums = jnp.sum(jnp.where(within[..., None], vec[idx], 0.0), axis=1)
-        return sums, overflow
+        return _cell_sums(self.box, self.radius, self.num_cells, self.cell_capacity, positions, vec)
 
     def observe(self, state: VicsekState):
         """Misalignment bins ``[N]`` int32 and the overflow flag."""
@@ -223,27 +226,138 @@ def _dense_within(box, radius, positions):
     return jnp.sum(d * d, -1) <= radius * radius
 
 
-def _cell_candidates(box, radius, M, K, positions):
-    """Candidate neighbours ``[N, 9K]`` (``EMPTY`` padded), the in-radius mask, overflow."""
+def _sort_packed(key, num_keys):
+    """The permutation sorting ``key`` (ints in ``0..num_keys−1``, ``[N]``), int32 ``[N]``.
+
+    One single-operand sort of packed ``key · N + index`` integers when they fit 32 bits (or
+    64 under x64): XLA's CPU sort is several times faster on one integer operand than on a
+    key-value pair (``argsort``).
+    """
+    N = key.shape[0]
+    n = jnp.arange(N, dtype=jnp.int32)
+    if num_keys * N <= 2**31:
+        dtype = jnp.int32
+    elif num_keys * N <= 2**32:
+        dtype = jnp.uint32
+    elif jax.config.read("jax_enable_x64"):
+        dtype = jnp.int64
+    else:
+        return lax.sort((key.astype(jnp.int32), n), num_keys=1)[1]
+    packed = jnp.sort(key.astype(dtype) * dtype(N) + n.astype(dtype))
+    return (packed % dtype(N)).astype(jnp.int32)
+
+
+def _cell_runs(box, M, positions):
+    """Sort agents by cell and find, for each sorted agent, the runs of the sorted order it scans.
+
+    Cells are numbered row-major, ``c = i·M + j``; agent k in cell (i, j) scans, for each row
+    ``i' ∈ {i−1, i, i+1}`` (mod M), the cells ``(i', j−1), (i', j), (i', j+1)``: one
+    contiguous run of the sorted order, or two pieces across the seam ``j = 0`` / ``j = M−1``.
+    Returns ``order [N]`` (sorted slot → agent) and ``(lo1, len1, lo2, len2)``, each ``[N, 3]``
+    (per sorted agent and row: start and length of the two pieces; ``len2 = 0`` off the seam).
+    """
     N = positions.shape[0]
-    cell_size = box / M
-    ij = jnp.floor(positions / cell_size).astype(jnp.int32) % M  # mod: x == box after rounding
+    ij = jnp.floor(positions / (box / M)).astype(jnp.int32) % M  # mod: x == box after rounding
     cell = ij[:, 0] * M + ij[:, 1]
-    order = jnp.argsort(cell)
+    order = _sort_packed(cell, M * M)
     sorted_cell = cell[order]
-    counts = jnp.bincount(cell, length=M * M)
-    starts = jnp.cumsum(counts) - counts
-    rank = jnp.arange(N) - starts[sorted_cell]
-    table = jnp.full((M * M, K), EMPTY, jnp.int32)
-    table = table.at[sorted_cell, rank].set(order.astype(jnp.int32), mode="drop")
-    overflow = jnp.max(counts) > K
-    off = jnp.array([(a, b) for a in (-1, 0, 1) for b in (-1, 0, 1)], jnp.int32)
-    nb = (ij[:, None, :] + off[None]) % M
-    cand = table[nb[..., 0] * M + nb[..., 1]].reshape(N, 9 * K)
-    valid = cand != EMPTY
-    d = _min_image(box, positions[:, None, :], positions[jnp.where(valid, cand, 0)])
-    within = valid & (jnp.sum(d * d, -1) <= radius * radius)
-    return cand, within, overflow
+    slot = jnp.arange(N, dtype=jnp.int32)
+    # first and one-past-last sorted slot of every cell (empty: N and 0, so that min/max over
+    # a run of cells ignores them and an empty run has a negative length)
+    first = jnp.full(M * M, N, jnp.int32).at[sorted_cell].min(slot).reshape(M, M)
+    last = jnp.zeros(M * M, jnp.int32).at[sorted_cell].max(slot + 1).reshape(M, M)
+    col = jnp.arange(M)[None, :]
+    seam_lo, seam_hi = col == 0, col == M - 1
+    runs = []
+    for a in (-1, 0, 1):
+        f, e = jnp.roll(first, -a, 0), jnp.roll(last, -a, 0)  # [i, :] = row i + a
+        fm, f0, fp = jnp.roll(f, 1, 1), f, jnp.roll(f, -1, 1)  # columns j − 1, j, j + 1
+        em, e0, ep = jnp.roll(e, 1, 1), e, jnp.roll(e, -1, 1)
+        lo1 = jnp.where(seam_lo, fm, jnp.minimum(jnp.minimum(fm, f0), jnp.where(seam_hi, N, fp)))
+        hi1 = jnp.where(seam_lo, em, jnp.maximum(jnp.maximum(em, e0), jnp.where(seam_hi, 0, ep)))
+        lo2 = jnp.where(seam_lo, jnp.minimum(f0, fp), jnp.where(seam_hi, fp, N))
+        hi2 = jnp.where(seam_lo, jnp.maximum(e0, ep), jnp.where(seam_hi, ep, 0))
+        runs.append(jnp.stack([lo1, jnp.maximum(hi1 - lo1, 0), lo2, jnp.maximum(hi2 - lo2, 0)]))
+    runs = jnp.stack(runs, -1).reshape(4, M * M, 3).transpose(1, 0, 2)[sorted_cell]  # [N, 4, 3]
+    return order, tuple(runs[:, i] for i in range(4))
+
+
+def _window(runs, w):
+    """Sorted slots ``[N, 3, len(w)]`` at offsets ``w`` into each agent's runs (0 past the
+    end) and their validity."""
+    lo1, len1, lo2, len2 = (r[..., None] for r in runs)
+    valid = w < len1 + len2
+    return jnp.where(valid, jnp.where(w < len1, lo1 + w, lo2 + (w - len1)), 0), valid
+
+
+def _add_tuples(a, b):
+    return tuple(x + y for x, y in zip(a, b, strict=True))
+
+
+def _cell_sums(box, radius, M, K, positions, values):
+    """``Σ_{m: ‖x_m − x_n‖ ≤ ρ} values_m`` for every agent n ``[N, V]`` and the overflow flag.
+
+    Each agent's candidates are its six pieces of runs (three rows, two pieces at the seam)
+    read as one list of ``need ≤ K`` slots.  Agents are processed in blocks of ``_BLOCK``,
+    sorted by ``need`` (largest first), ``_CHUNK`` slots at a time, each block only for as many
+    chunks as its own largest ``need``: the cost follows the candidates actually present
+    (dense clusters cost only where they are), not the capacity ``K`` everywhere.
+    """
+    N = positions.shape[0]
+    order, (lo1, len1, lo2, len2) = _cell_runs(box, M, positions)
+    lens = jnp.concatenate([len1, len2], -1)  # [N, 6] pieces
+    cum = jnp.cumsum(lens, -1) - lens  # offset of each piece in the agent's list
+    base = jnp.concatenate([lo1, lo2], -1) - cum  # slot = base_p + offset within piece p
+    need = jnp.sum(lens, -1)
+    overflow = jnp.max(need) > K
+    need = jnp.minimum(need, K)
+    # processing order: by need, largest first, padded to whole blocks
+    B = min(_BLOCK, N)
+    num_blocks = -(-N // B)
+    pad = num_blocks * B - N
+    rank = _sort_packed(K - need, K + 1)
+    proc = jnp.concatenate([rank, jnp.zeros(pad, jnp.int32)])
+    q_need = jnp.concatenate([need[rank], jnp.zeros(pad, need.dtype)])
+    q_cum, q_base = cum[proc], base[proc]
+    p, v = positions[order], values[order]
+    px, py = p[:, 0], p[:, 1]
+    cols = tuple(v[:, i] for i in range(v.shape[1]))
+    own_x, own_y = px[proc], py[proc]
+    width = min(_CHUNK, K)
+    chunks = (q_need[::B] + width - 1) // width  # per block: its first agent needs the most
+    offsets = jnp.arange(width, dtype=jnp.int32)
+
+    def block(b, c, acc):
+        s = b * B
+        sl = partial(lax.dynamic_slice_in_dim, start_index=s, slice_size=B)
+        w = c * width + offsets
+        qc, qb = sl(q_cum), sl(q_base)
+        slot = w + qb[:, :1]
+        for piece in range(1, 6):
+            slot = jnp.where(w >= qc[:, piece : piece + 1], w + qb[:, piece : piece + 1], slot)
+        valid = w < sl(q_need)[:, None]
+        slot = jnp.where(valid, slot, 0)
+        dx = _min_image(box, sl(own_x)[:, None], px[slot])
+        dy = _min_image(box, sl(own_y)[:, None], py[slot])
+        within = valid & (dx * dx + dy * dy <= radius * radius)
+        terms = tuple(jnp.where(within, x[slot], 0) for x in cols)
+        zeros = tuple(jnp.zeros((), x.dtype) for x in cols)
+        # one variadic reduction: separate sums of the columns fuse badly on XLA:CPU (~8x)
+        sums = lax.reduce(terms, zeros, _add_tuples, (1,))
+        return tuple(
+            lax.dynamic_update_slice_in_dim(a, sl(a) + t, s, 0)
+            for a, t in zip(acc, sums, strict=True)
+        )
+
+    def chunk(state):
+        c, acc = state
+        acc = lax.fori_loop(0, jnp.sum(chunks > c), lambda b, a: block(b, c, a), acc)
+        return c + 1, acc
+
+    acc = tuple(jnp.zeros(num_blocks * B, x.dtype) for x in cols)
+    _, acc = lax.while_loop(lambda s: jnp.any(chunks > s[0]), chunk, (jnp.int32(0), acc))
+    sums = jnp.stack([a[:N] for a in acc], -1)
+    return jnp.zeros_like(sums).at[order[rank]].set(sums), overflow
 
 
 def neighbour_mask(system: VicsekSystem, positions, *, method: str | None = None):
@@ -251,7 +365,7 @@ def neighbour_mask(system: VicsekSystem, positions, *, method: str | None = None
 
     ``method`` is ``"dense"`` (pairwise minimum-image distances, the oracle) or ``"cells"``
     (the cell lists, scattered into a matrix); default: the system's own.  For tests and
-    small swarms.
+    small swarms (the cell path holds ``[N, 3, cell_capacity]`` candidate slots).
     """
     method = method or system.neighbours
     positions = jnp.asarray(positions)
@@ -273,16 +387,30 @@ _dense_mask = jax.jit(_dense_within, static_argnums=(0, 1))
 
 @partial(jax.jit, static_argnums=(0, 1, 2, 3))
 def _cell_mask(box, radius, M, K, positions):
-    cand, within, overflow = _cell_candidates(box, radius, M, K, positions)
+    order, runs = _cell_runs(box, M, positions)
+    slots, valid = _window(runs, jnp.arange(K, dtype=jnp.int32))  # each row's run is <= need
+    overflow = jnp.max(jnp.sum(runs[1] + runs[3], -1)) > K
+    p = positions[order]
+    d = _min_image(box, p[:, None, None, :], p[slots])
+    within = valid & (jnp.sum(d * d, -1) <= radius * radius)
     N = positions.shape[0]
-    rows = jnp.broadcast_to(jnp.arange(N)[:, None], cand.shape)
-    hits = jnp.zeros((N, N), jnp.int32).at[rows, jnp.where(within, cand, 0)].max(within)
+    rows = jnp.broadcast_to(order[:, None, None], slots.shape)
+    hits = jnp.zeros((N, N), jnp.int32).at[rows, order[slots]].add(within.astype(jnp.int32))
     return hits > 0, overflow
 
 
 def order_parameter(headings):
     """``ω = ‖Σ_n (cos θ_n, sin θ_n)‖ / N`` over the last axis (speed cancels)."""
     return jnp.hypot(jnp.mean(jnp.cos(headings), -1), jnp.mean(jnp.sin(headings), -1))
+
+
+def _num_cells(N, box, radius):
+    """Cells per side: as many as fit with side ``≥ ρ (1 + margin)``, a few fewer for large
+    swarms so that ``cell · N + agent`` still packs into a 32-bit sort key (at most ~23 %
+    more area per cell; at N = 10⁵ and density 200: 207 instead of 223 per side)."""
+    M = int(math.floor(box / (radius * (1.0 + _CELL_MARGIN))))
+    fit = math.isqrt(2**32 // N)
+    return fit if M > fit >= max(3, 0.9 * M) else M
 
 
 def vicsek_system(
@@ -305,8 +433,9 @@ def vicsek_system(
       noise_deg: standard deviation of the heading noise, degrees.
       neighbours: ``"cells"`` (cell lists), ``"dense"`` (all pairs) or ``"auto"`` (dense up to
         1024 agents or when fewer than 3 cells fit per side, else cells).
-      cell_capacity: agents a cell can hold (static); default ``max(32, 8 × mean occupancy)``.
-        More raises an overflow error.
+      cell_capacity: the most agents the 3 × 3 cells around an agent may hold (static); more
+        raises an overflow error.  Default N, which cannot overflow; the cost follows the
+        agents actually there, so a smaller value only caps the work per step.
 
     Example:
       >>> vicsek_system(2000, box=(2000 / 200) ** 0.5).neighbours
@@ -322,7 +451,7 @@ def vicsek_system(
             f"radius: expected at most half the box ({box / 2}) for minimum-image distances, "
             f"got {radius}"
         )
-    M = int(math.floor(box / (radius * (1.0 + _CELL_MARGIN))))
+    M = _num_cells(N, box, radius)
     if neighbours not in ("auto", "cells", "dense"):
         raise ValueError(f"neighbours: expected 'auto', 'cells' or 'dense', got {neighbours!r}")
     if neighbours == "cells" and M < 3:
@@ -332,12 +461,7 @@ def vicsek_system(
         )
     if neighbours == "auto":
         neighbours = "dense" if (N <= _AUTO_DENSE_MAX or M < 3) else "cells"
-    mean = N / max(M, 1) ** 2
-    if cell_capacity is None:
-        # flocks pack far above the mean while they form (up to ~40 x the mean was seen at
-        # N = 10^4 in a run of the expert); the overflow error says when this is too small
-        cell_capacity = int(max(32, math.ceil(8.0 * mean)))
-    cell_capacity = _int("cell_capacity", cell_capacity, 1)
+    cell_capacity = _int("cell_capacity", N if cell_capacity is None else cell_capacity, 1)
     return VicsekSystem(N, box, radius, speed, noise_deg, M, min(cell_capacity, N), neighbours)
 
 
@@ -481,6 +605,23 @@ def policy_log_table(system, policy) -> jax.Array:
         return jnp.asarray(np.log(p), jnp.float32)
 
 
+def _policy_table(system, policy) -> jax.Array:
+    """What a rollout draws actions from: ``[O]`` int32 actions for a deterministic policy
+    (a table of actions, or 0/1 probability rows), else ``[O, A]`` log-probabilities.
+
+    The two give the same actions for a deterministic policy (the categorical draw of a
+    one-hot row is its one action, whatever the key); the table skips the ``O × A`` Gumbel
+    draws per agent and step, the bulk of a step's cost for a large swarm.
+    """
+    log_p = policy_log_table(system, policy)
+    p = np.asarray(policy)
+    if p.ndim == 2 and np.all((p == 0) | (p == 1)):
+        p = np.argmax(p, 1)
+    if p.ndim == 1:
+        return jnp.asarray(p, jnp.int32)
+    return log_p
+
+
 _KEEP = ("all", "observations", "metric")
 
 
@@ -493,7 +634,10 @@ def _simulate(rng_key, system, log_policy, num_steps, initial, keep="all"):
     def body(carry, key):
         state, obs, overflow = carry
         ka, kt = jax.random.split(key)
-        actions = jax.random.categorical(ka, log_policy[obs]).astype(jnp.int32)
+        if log_policy.ndim == 1:  # deterministic: the draw below would return the table
+            actions = log_policy[obs]
+        else:
+            actions = jax.random.categorical(ka, log_policy[obs]).astype(jnp.int32)
         state = system.transition(kt, state, actions)
         new_obs, flag = system.observe(state)
         out = (
@@ -538,8 +682,10 @@ def check_overflow(trajectory: SwarmTrajectory, system) -> None:
     """Raise if any cell list overflowed in ``trajectory`` (a concrete result)."""
     if bool(np.any(np.asarray(trajectory.overflow))):
         raise ValueError(
-            f"cell list overflow: a cell held more than cell_capacity={system.cell_capacity} "
-            "agents, so neighbours would have been dropped; pass a larger cell_capacity to "
+            f"cell list overflow: the 3 x 3 cells around an agent held more than "
+            f"cell_capacity={system.cell_capacity} agents, so neighbours would have been "
+            "dropped; pass a larger cell_capacity (at most num_agents, which cannot "
+            "overflow) to "
             "vicsek_system or neighbours='dense'"
         )
 
@@ -587,7 +733,7 @@ def simulate(
       (6,)
     """
     _check_system(system)
-    log_policy = policy_log_table(system, policy)
+    log_policy = _policy_table(system, policy)
     num_steps = _int("num_steps", num_steps, 1)
     keep = _check_keep(keep)
     traj = _simulate_one(
@@ -603,7 +749,7 @@ def simulate_runs(
 ) -> SwarmTrajectory:
     """``num_runs`` independent rollouts (``vmap`` over keys); leading axis ``num_runs``."""
     _check_system(system)
-    log_policy = policy_log_table(system, policy)
+    log_policy = _policy_table(system, policy)
     num_steps = _int("num_steps", num_steps, 1)
     num_runs = _int("num_runs", num_runs, 1)
     keys = jax.random.split(rng_key, num_runs)

@@ -1,6 +1,7 @@
 """The Part III swarms: neighbour search, observations, rollouts, experts and input checks."""
 
 import math
+from functools import partial
 
 import jax
 import jax.numpy as jnp
@@ -50,6 +51,81 @@ def test_cell_lists_match_dense(N, box, radius):
         dense_system = sw.vicsek_system(N, box=box, radius=radius, neighbours="dense")
         sums_d, _ = jax.jit(dense_system.heading_sums)(pos, headings)
         np.testing.assert_allclose(np.asarray(sums_c), np.asarray(sums_d), atol=1e-4)
+
+
+def _crowded_positions(rng, N, box, M):
+    """A sparse swarm with a dense cluster across the torus corner and agents on cell borders."""
+    pos = rng.uniform(0, box, (N, 2))
+    pos[: N // 4] = rng.normal(0.0, 0.05, (N // 4, 2)) % box
+    pos[N // 4 : N // 4 + 60] = (box / M) * rng.integers(0, M, (60, 2))
+    return pos
+
+
+def test_cell_sums_exact_on_a_crowded_swarm():
+    # The blocked cell-list path (agents sorted by their number of candidates, read 16 at a
+    # time; heading_sums runs it) against the dense oracle: exact neighbour counts, the
+    # overflow bound, and vmap over swarms whose loops run for different numbers of chunks.
+    N, box, radius = 1500, 3.0, 0.1
+    M = sw.vicsek_system(N, box=box, radius=radius).num_cells
+    rng = np.random.default_rng(3)
+    pos = _crowded_positions(rng, N, box, M)
+    # the candidates (3 x 3 cells) of the crowd span many chunks, the sparse agents one
+    ij = np.floor(pos / (box / M)).astype(int) % M
+    occ = np.zeros((M, M), int)
+    np.add.at(occ, (ij[:, 0], ij[:, 1]), 1)
+    need = sum(np.roll(occ, (a, b), (0, 1)) for a in (-1, 0, 1) for b in (-1, 0, 1))
+    K = int(need[ij[:, 0], ij[:, 1]].max())
+    assert K > 8 * sw._CHUNK and np.median(need[ij[:, 0], ij[:, 1]]) < sw._CHUNK
+    system = sw.vicsek_system(N, box=box, radius=radius, neighbours="cells", cell_capacity=K)
+    pos = jnp.asarray(pos)
+    dense, _ = sw.neighbour_mask(system, pos, method="dense")
+    counts = jax.jit(partial(sw._cell_sums, box, radius, M, K))
+    ones = jnp.ones((N, 1))
+    got, overflow = counts(pos, ones)
+    np.testing.assert_array_equal(np.asarray(got[:, 0]), np.asarray(dense).sum(1))
+    assert not bool(overflow)
+    # overflow: exactly when some agent has more candidates than the capacity
+    assert bool(jax.jit(partial(sw._cell_sums, box, radius, M, K - 1))(pos, ones)[1])
+    # vmap: the crowded swarm beside a uniform one
+    both = jnp.stack([pos, jnp.asarray(rng.uniform(0, box, (N, 2)))])
+    batched, _ = jax.vmap(counts, in_axes=(0, None))(both, ones)
+    np.testing.assert_array_equal(np.asarray(batched[0]), np.asarray(got))
+    dense1, _ = sw.neighbour_mask(system, both[1], method="dense")
+    np.testing.assert_array_equal(np.asarray(batched[1, :, 0]), np.asarray(dense1).sum(1))
+
+
+@pytest.mark.parametrize("num_keys", [5, 2**21, 2**22, 2**40])  # int32, int32, uint32, int64
+def test_packed_sort(num_keys):
+    key = jnp.asarray(np.random.default_rng(0).integers(0, num_keys, 1000) % 2**31, jnp.int32)
+    order = np.asarray(sw._sort_packed(key, num_keys))
+    np.testing.assert_array_equal(np.sort(order), np.arange(1000))
+    assert np.all(np.diff(np.asarray(key)[order]) >= 0)
+
+
+def test_cells_per_side():
+    # side >= radius; a few fewer cells at N = 10^5 so that cell * N + agent fits 32 bits
+    assert sw._num_cells(10_000, math.sqrt(50), 0.1) == 70
+    assert sw._num_cells(100_000, math.sqrt(500), 0.1) == 207
+    assert 207**2 * 100_000 <= 2**32 < 208**2 * 100_000
+    assert sw._num_cells(10**7, math.sqrt(5e4), 0.1) == 2233  # shrinking would cost too much
+
+
+def test_deterministic_policy_skips_the_draw_with_the_same_actions():
+    system = sw.vicsek_system(100)
+    expert = sw.vicsek_expert(system)
+    table = sw._policy_table(system, expert)
+    assert table.shape == (36,) and table.dtype == jnp.int32
+    assert sw._policy_table(system, np.eye(13)[expert]).shape == (36,)
+    assert sw._policy_table(system, sw.random_policy(system)).shape == (36, 13)
+    key = jax.random.key(4)  # the program of the rollout test below (same static arguments)
+    looked_up = sw._simulate_one(key, system, table, 60, None, "observations")
+    drawn = sw._simulate_one(
+        key, system, sw.policy_log_table(system, expert), 60, None, "observations"
+    )
+    np.testing.assert_array_equal(np.asarray(looked_up.actions), np.asarray(drawn.actions))
+    np.testing.assert_array_equal(
+        np.asarray(looked_up.observations), np.asarray(drawn.observations)
+    )
 
 
 def test_cell_overflow_raises():
