@@ -85,42 +85,45 @@ def run_script_text(code: str, pythonpath: str) -> str:
     return res.stdout.strip()
 
 
+def _template(line: str) -> str:
+    """A line with its numbers replaced by ``#`` and runs of spaces collapsed (padding of
+    numbers of different widths must not make two runs' lines differ)."""
+    return re.sub(r" +", " ", NUMBER.sub("#", line)).strip()
+
+
 def paired_lines(before: list[str], after: list[str]) -> list[str]:
-    """Lines of equal template (numbers replaced) in both outputs, numbers paired with ratios;
-    ``before`` and ``after`` hold one output per repeat."""
+    """Lines of equal template in both outputs, numbers paired with ratios; ``before`` and
+    ``after`` hold one output per repeat, and each number is the median over the repeats."""
 
     def parsed(outputs):
         runs = []
         for text in outputs:
-            lines = [ln for ln in text.splitlines() if NUMBER.search(ln)]
-            runs.append(
-                [(NUMBER.sub("#", ln), [float(x) for x in NUMBER.findall(ln)]) for ln in lines]
-            )
+            seen, run = {}, {}
+            for ln in text.splitlines():
+                if NUMBER.search(ln):
+                    t = _template(ln)
+                    seen[t] = seen.get(t, -1) + 1  # the n-th line of this template
+                    run[t, seen[t]] = NUMBER.findall(ln)
+            runs.append(run)
         return runs
 
     b_runs, a_runs = parsed(before), parsed(after)
-    if len({tuple(t for t, _ in r) for r in b_runs + a_runs}) != 1:
-        # Line sets differ between sides or repeats: pair only the first run of each side.
-        b_runs, a_runs = b_runs[:1], a_runs[:1]
     out = []
-    a_index = {}
-    for i, (template, _) in enumerate(a_runs[0]):
-        a_index.setdefault(template, i)
-    for i, (template, _) in enumerate(b_runs[0]):
-        j = a_index.get(template)
-        if j is None:
+    for template, b_first in b_runs[0].items():
+        b_all = [r[template] for r in b_runs if template in r]
+        a_all = [r[template] for r in a_runs if template in r]
+        if not a_all:
             continue
-        b_vals = [
-            statistics.median(r[i][1][k] for r in b_runs) for k in range(len(b_runs[0][i][1]))
-        ]
-        a_vals = [
-            statistics.median(r[j][1][k] for r in a_runs) for k in range(len(a_runs[0][j][1]))
-        ]
-        pieces = template.split("#")
+        pieces = template[0].split("#")
         text = pieces[0]
-        for b, a, rest in zip(b_vals, a_vals, pieces[1:], strict=True):
-            ratio = f"{a / b:.3g}" if b else "-"
-            text += f"[{b:g} -> {a:g} ({ratio})]" if b != a else f"{b:g}"
+        for k, rest in enumerate(pieces[1:]):
+            b = statistics.median(float(r[k]) for r in b_all)
+            a = statistics.median(float(r[k]) for r in a_all)
+            if all(r[k] == b_first[k] for r in b_all + a_all):
+                text += b_first[k]  # the same text everywhere: printed as it is
+            else:
+                ratio = f"{a / b:.3g}" if b else "-"
+                text += f"[{b:g} -> {a:g} ({ratio})]"
             text += rest
         out.append(text)
     return out
