@@ -148,6 +148,9 @@ def nuts_benchmark(radii, num_warmup, num_samples, discount):
         mcmc.warmup(
             jax.random.PRNGKey(0), demos, mdp=mdp, discount=discount, extra_fields=("num_steps",)
         )
+        # Dispatch is asynchronous: wait for the warm-up's state, or its tail is timed as
+        # sampling (which would understate ESS/s).
+        jax.block_until_ready(mcmc.post_warmup_state)
         t_warm = time.perf_counter() - t0
         t0 = time.perf_counter()
         mcmc.run(
