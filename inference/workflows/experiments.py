@@ -40,6 +40,7 @@ GRID_METHODS = (
     "maxent_irl",
     "max_margin_irl",
     "bayesian_irl",
+    "potts",
 )
 
 
@@ -79,18 +80,37 @@ GRID_NUTS_SAMPLING = {
 }
 
 
-def _grid_policy(method, key, demos, mdp, sampling, nuts_sampling, irl_features):
+#: The ``potts`` row: the finite clustering model (thesis ch. 4.2) with the Potts prior
+#: ``p(z) ∝ exp(J Σ_{i~j} 1[z_i = z_j])`` on the grid's 4-neighbourhood graph instead of the
+#: exchangeable ``Dir(γ/K)`` weights.  K and J were chosen on held-out data sets that no run
+#: scores (root seed 1000; K in {4, 8, 16, 32} × J in {0.5, 1, 2, 3, 4, 6}, quick sizes and
+#: sampling; ``docs/results/circular-grid/tune_potts.py``): K = 16, J = 4 had the lowest mean
+#: EMD there, 0.701 (K = 8, J = 1, the library's example setting: 0.915).
+GRID_POTTS = {"num_clusters": 16, "coupling": 4.0}
+
+
+def _potts_arguments(mdp, num_clusters, coupling):
+    """``clustering_model`` arguments of the Potts row: K clusters, coupling J, 4-neighbours."""
+    nb = priors.grid_neighbours(mdp.coords)  # the 4-neighbourhood of the unit grid
+    prior = priors.PottsPartition(num_clusters, coupling, nb)
+    return {"num_clusters": num_clusters, "partition_prior": prior}
+
+
+def _grid_policy(method, key, demos, mdp, sampling, nuts_sampling, irl_features, potts):
     """Predicted policy ``[S, A]`` of one method (and the posterior, for Bayesian ones)."""
     if method == "bayesian_irl":
         # The demonstrations are state-only: the model sums the action out of every move,
         # p(s'|s) = Σ_a π(a|s) T(s'|s, a).  Seed randint(key), as for the collapsed models.
         idata = subgoal_fit(method, key, demos, mdp, nuts_sampling, features=irl_features)
         return predictive_policy(idata), idata
-    if method in ("static", "clustering", "dpmm", "ddcrp"):
+    if method in ("static", "clustering", "dpmm", "ddcrp", "potts"):
         extra = {"num_clusters": 8} if method == "clustering" else {}
+        model = method
+        if method == "potts":
+            model, extra = "clustering", _potts_arguments(mdp, **potts)
         seed = int(jax.random.randint(key, (), 0, 2**30))
         idata = fit(
-            get_model(method), demos, mdp=mdp, seed=seed, progress_bar=False, **sampling, **extra
+            get_model(model), demos, mdp=mdp, seed=seed, progress_bar=False, **sampling, **extra
         )
         return predictive_policy(idata), idata
     if method == "map_em":
@@ -114,6 +134,7 @@ def reproduce_circular_grid(
     sampling: dict | None = None,
     nuts_sampling: dict | None = None,
     bayesian_irl_features=GRID_BAYESIAN_IRL_FEATURES,
+    potts: dict | None = None,
     log: Callable[[str], None] = print,
 ) -> list[dict]:
     """Thesis ch. 6.2: EMD of predicted local policies on the finite circular task.
@@ -132,6 +153,10 @@ def reproduce_circular_grid(
     to ``nuts_diagnostics.csv``.  Every method's fit key is the same ``k_fit`` of the data
     set, so runs with different ``methods`` share data and seeds.
 
+    ``potts`` is the finite clustering model with a Potts prior on the grid's 4-neighbourhood
+    graph, K clusters and coupling J from :data:`GRID_POTTS` (chosen on held-out seeds), or
+    ``potts={"num_clusters": K, "coupling": J}``; the same ``sampling`` as the others.
+
     ``methods``, ``sizes``, ``repetitions``, ``sampling`` (``fit`` settings of the collapsed
     samplers) and ``nuts_sampling`` override the defaults, e.g. for a smoke run.
     """
@@ -142,6 +167,10 @@ def reproduce_circular_grid(
     sizes, reps, sampling = _settings(full, sizes, repetitions, sampling)
     if nuts_sampling is None:
         nuts_sampling = dict(GRID_NUTS_SAMPLING["full" if full else "quick"])
+    unknown = sorted(set(potts or {}) - set(GRID_POTTS))
+    if unknown:
+        raise ValueError(f"potts: unknown {unknown}; expected some of {sorted(GRID_POTTS)}")
+    potts = {**GRID_POTTS, **(potts or {})}
     mdp = circular_task_grid()
     expert = np.asarray(circular_grid_expert(mdp))
 
@@ -149,7 +178,9 @@ def reproduce_circular_grid(
         return sample_trajectories(key, mdp, expert, n, 10).replace(actions=None)
 
     def predict(m, key, demos):
-        return _grid_policy(m, key, demos, mdp, sampling, nuts_sampling, bayesian_irl_features)
+        return _grid_policy(
+            m, key, demos, mdp, sampling, nuts_sampling, bayesian_irl_features, potts
+        )
 
     rows, example, nuts_rows = _emd_sweep(
         methods, sizes, reps, seed, make_demos, predict, expert, log

@@ -6,14 +6,16 @@ import jax
 import numpy as np
 import pytest
 
-from behaviorzoo.datasets import circular_grid_expert, circular_task_grid
+from behaviorzoo.datasets import circular_grid_expert, circular_task_grid, sample_trajectories
 from behaviorzoo.inference.keys import seed_key
 from behaviorzoo.inference.metrics import circular_emd
+from behaviorzoo.inference.runner import coclustering, fit, predictive_policy
 from behaviorzoo.inference.workflows import cli, experiments
 from behaviorzoo.inference.workflows.experiments import (
     reproduce_circular_continuous,
     reproduce_circular_grid,
 )
+from behaviorzoo.models import policy_recognition, priors
 
 
 def test_reproduce_circular_grid_smoke(tmp_path):
@@ -66,6 +68,55 @@ def test_circular_grid_bayesian_irl_row(tmp_path, monkeypatch):
     assert "NUTS fits" in (tmp_path / "report.html").read_text()
 
 
+def test_circular_grid_potts_row(tmp_path, monkeypatch):
+    """The ``potts`` row is the finite clustering model with the Potts prior of GRID_POTTS on
+    the grid's 4-neighbourhood graph, fitted with the data set's ``k_fit`` seed: a direct fit
+    of that model scores exactly the row's EMD.  Its coupling smooths: neighbouring states
+    share a cluster much more often than under the same model with J = 0 (on the 5 × 5 grid,
+    40 draws, K = 16, J = 4: edge agreement 0.999 against 0.069)."""
+    small = circular_task_grid(radius=2)
+    monkeypatch.setattr(experiments, "circular_task_grid", lambda: small)
+    sampling = {"num_samples": 40, "num_warmup": 10, "num_chains": 1}
+    (row,) = reproduce_circular_grid(
+        tmp_path,
+        methods=("potts",),
+        sizes=(4,),
+        repetitions=1,
+        sampling=sampling,
+        log=lambda s: None,
+    )
+    assert row["method"] == "potts" and row["num_trajectories"] == 4
+    expert = np.asarray(circular_grid_expert(small))
+    k_data, k_fit = jax.random.split(jax.random.fold_in(jax.random.fold_in(seed_key(0), 4), 0))
+    demos = sample_trajectories(k_data, small, expert, 4, 10).replace(actions=None)
+    nb = priors.grid_neighbours(small.coords)
+    K = experiments.GRID_POTTS["num_clusters"]
+
+    def potts_fit(coupling):
+        return fit(
+            policy_recognition.clustering_model,
+            demos,
+            mdp=small,
+            num_clusters=K,
+            partition_prior=priors.PottsPartition(K, coupling, nb),
+            seed=int(jax.random.randint(k_fit, (), 0, 2**30)),
+            progress_bar=False,
+            **sampling,
+        )
+
+    coupled = potts_fit(experiments.GRID_POTTS["coupling"])
+    emd = float(circular_emd(predictive_policy(coupled), expert).mean())
+    assert emd == pytest.approx(row["emd_mean"], abs=1e-9)
+    edges = np.array([(i, j) for i in range(len(nb)) for j in nb[i] if j > i])
+
+    def agreement(idata):
+        return float(coclustering(idata)[edges[:, 0], edges[:, 1]].mean())
+
+    smooth, free = agreement(coupled), agreement(potts_fit(0.0))
+    print(f"edge agreement: J = {experiments.GRID_POTTS['coupling']}: {smooth:.3f}, 0: {free:.3f}")
+    assert smooth > free + 0.15
+
+
 def test_reproduce_circular_continuous_smoke(tmp_path):
     rows = reproduce_circular_continuous(
         tmp_path,
@@ -82,6 +133,8 @@ def test_reproduce_circular_continuous_smoke(tmp_path):
 def test_reproduce_bad_arguments(tmp_path, capsys):
     with pytest.raises(ValueError, match="methods"):
         reproduce_circular_grid(tmp_path, methods=("nope",))
+    with pytest.raises(ValueError, match="potts: unknown"):
+        reproduce_circular_grid(tmp_path, methods=("potts",), potts={"coupling": 1.0, "K": 3})
     assert cli.main(["reproduce", "nope", "--out", str(tmp_path / "o")]) == 2
     assert "unknown experiment" in capsys.readouterr().err
     assert not (tmp_path / "o").exists()
