@@ -13,10 +13,12 @@ from pathlib import Path
 from typing import Any, NamedTuple
 
 import jax
+import jax.numpy as jnp
+import numpy as np
 
 from . import environments as env
 from . import subgoal_tasks
-from .core import Trajectories
+from .core import MDP, Trajectories
 from .io import load_trajectories, save_trajectories
 from .simulate import sample_trajectories
 
@@ -41,6 +43,75 @@ class _Spec(NamedTuple):
     keep_actions: bool
     #: Custom simulator ``(rng_key, env) -> Trajectories`` (e.g. a time-varying expert).
     simulate: Callable[[Any, Any], Trajectories] | None = None
+
+
+class NoisyGridTask(NamedTuple):
+    """The noisy-observation task of thesis ch. 3.3 (a grid world, a deterministic expert and
+    a noisy channel on its states); built by :func:`noisy_grid_task`."""
+
+    mdp: MDP
+    expert: np.ndarray  # [S] the expert's action μ(s)
+    neighbours: np.ndarray  # [S, 4] 4-neighbour lists padded with -1
+    observation: np.ndarray  # [S, S] O(y | s)
+    epsilon: float
+
+
+def noisy_grid_task(epsilon: float = 0.2, size: int = 10, slip: float = 0.1) -> NoisyGridTask:
+    """A ``size × size`` grid world (4 compass actions, slip ``slip``), the circling expert
+    made deterministic, and a channel that reports the true cell with probability ``1 - ε``
+    and otherwise a uniformly random 4-neighbour of it.
+
+    The expert takes the compass move closest to the counter-clockwise tangent about the
+    grid's centre (ties: the first of N, E, S, W), a spatially smooth policy of four
+    sectors, so that a Potts prior over the 4-neighbourhood fits it.
+    """
+    if not 0.0 <= float(epsilon) <= 1.0:
+        raise ValueError(f"epsilon: expected a probability in [0, 1], got {epsilon}")
+    mdp = env.gridworld(size, size, actions=4, slip=slip)
+    xy = np.asarray(mdp.coords)
+    c = (size - 1) / 2
+    tangent = np.stack([-(xy[:, 1] - c), xy[:, 0] - c], axis=1)
+    expert = np.argmax(tangent @ np.array(env._MOVES[4], float).T, axis=1)
+    d = np.abs(xy[:, None, :] - xy[None, :, :]).sum(-1)
+    adj = d == 1
+    neighbours = np.full((len(xy), 4), -1, np.int32)
+    for i in range(len(xy)):
+        nb = np.flatnonzero(adj[i])
+        neighbours[i, : len(nb)] = nb
+    observation = (1 - epsilon) * np.eye(len(xy)) + epsilon * adj / adj.sum(1, keepdims=True)
+    return NoisyGridTask(mdp, expert, neighbours, observation, float(epsilon))
+
+
+def noisy_observations(
+    rng_key, task: NoisyGridTask, num_trajectories: int, length: int, epsilons=None
+) -> tuple[Trajectories, list[Trajectories]]:
+    """Expert state-action trajectories and their observations through the channel.
+
+    Returns ``(truth, observed)``: ``truth`` holds the true states and actions, ``observed``
+    one state-only :class:`Trajectories` of observations per noise level of ``epsilons``
+    (default ``[task.epsilon]``).  The levels share their random numbers: a step corrupted
+    at ``ε`` is corrupted (to the same neighbour) at every larger ``ε``.
+    """
+    k_run, k_flip, k_pick = jax.random.split(rng_key, 3)
+    A = task.mdp.num_actions
+    policy = np.eye(A, dtype=np.float32)[task.expert]
+    truth = sample_trajectories(k_run, task.mdp, policy, num_trajectories, length)
+    s = np.asarray(truth.states)
+    u = np.asarray(jax.random.uniform(k_flip, s.shape))
+    pick = np.asarray(jax.random.uniform(k_pick, s.shape))
+    degree = (task.neighbours >= 0).sum(1)
+    slot = np.minimum((pick * degree[s]).astype(int), degree[s] - 1)
+    moved = task.neighbours[s, slot]
+    levels = [task.epsilon] if epsilons is None else list(epsilons)
+    observed = [
+        Trajectories(states=jnp.asarray(np.where(u < eps, moved, s)), mask=truth.mask)
+        for eps in levels
+    ]
+    return truth, observed
+
+
+#: Noise level, seed and size of the bundled ``noisy-grid`` dataset.
+NOISY_GRID = {"epsilon": 0.2, "seed": 5, "num_trajectories": 20, "length": 20}
 
 
 _SPECS: dict[str, _Spec] = {
@@ -95,6 +166,26 @@ _SPECS: dict[str, _Spec] = {
         simulate=lambda key, mdp: subgoal_tasks.sample_intention_trajectories(
             key, subgoal_tasks.loop_task(), 8, 20
         )[0],
+    ),
+    "noisy-grid": _Spec(
+        "Noisy observations (10x10 grid world, 4 actions, slip 0.1; thesis ch. 3.3): 20 "
+        "trajectories of length 20 of a deterministic circling expert, each state observed "
+        "through a channel that reports a random 4-neighbour with probability 0.2; the "
+        "demonstrations are the observations (actions latent).  noisy_grid_task(0.2) gives "
+        "the channel O(y|s) and the expert; noisy_observations(PRNGKey(5), that task, 20, 20) "
+        "the true states.",
+        lambda: noisy_grid_task(NOISY_GRID["epsilon"]).mdp,
+        lambda mdp: np.eye(4)[noisy_grid_task(NOISY_GRID["epsilon"]).expert],
+        seed=NOISY_GRID["seed"],
+        num_trajectories=NOISY_GRID["num_trajectories"],
+        length=NOISY_GRID["length"],
+        keep_actions=False,
+        simulate=lambda key, mdp: noisy_observations(
+            key,
+            noisy_grid_task(NOISY_GRID["epsilon"]),
+            NOISY_GRID["num_trajectories"],
+            NOISY_GRID["length"],
+        )[1][0],
     ),
 }
 

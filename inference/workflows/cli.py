@@ -267,6 +267,7 @@ def cmd_demo(args) -> None:
 EXPERIMENT_SOURCES = {
     "circular-grid": "Part I, ch. 6.2",
     "circular-continuous": "Part I, ch. 6.1",
+    "em-noisy-observations": "Part I, ch. 3.3",
     "subgoal-gridworld": "Part II, ch. 11",
     "subgoal-loop": "Part II, ch. 11",
     "subgoal-random-mdp": "Part II, ch. 11",

@@ -12,6 +12,8 @@ import html
 import io
 from pathlib import Path
 
+import numpy as np
+
 from behaviorzoo.datasets.io import atomic_path
 
 from . import report
@@ -87,3 +89,34 @@ def write_results(
             tmp.write_bytes(first_png)
     with atomic_path(out / "report.html") as tmp:
         tmp.write_text("\n".join(parts), encoding="utf-8")
+
+
+def mean_se(values) -> tuple[float, float]:
+    """Mean and standard error of the finite ``values`` (NaN, NaN if none; the error is NaN
+    for a single value)."""
+    v = np.asarray([x for x in values if np.isfinite(x)], float)
+    if v.size == 0:
+        return float("nan"), float("nan")
+    se = v.std(ddof=1) / np.sqrt(v.size) if v.size > 1 else float("nan")
+    return float(v.mean()), float(se)
+
+
+def read_cells(path: Path, fields, experiment: str) -> list[dict]:
+    """The rows of a resumable experiment's ``cells.csv`` (none if it does not exist); an
+    error if the file lacks one of ``fields`` (it belongs to another experiment)."""
+    if not path.exists():
+        return []
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    if rows and set(fields) - set(rows[0]):
+        raise ValueError(
+            f"out: {str(path)!r} is not a {experiment} cell table (columns "
+            f"{sorted(set(fields) - set(rows[0]))} missing); choose another folder"
+        )
+    return rows
+
+
+def write_cells(path: Path, rows: list[dict]) -> None:
+    """Replace ``cells.csv`` whole (written aside and renamed: never half a table)."""
+    with atomic_path(path) as tmp:
+        tmp.write_text(csv_text(rows))

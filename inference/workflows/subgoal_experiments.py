@@ -9,7 +9,6 @@ demonstration visited.
 
 from __future__ import annotations
 
-import csv
 import time
 from collections.abc import Callable
 from functools import partial
@@ -20,7 +19,6 @@ import numpy as np
 
 from behaviorzoo.datasets import sample_trajectories
 from behaviorzoo.datasets import subgoal_tasks as tasks
-from behaviorzoo.datasets.io import atomic_path
 from behaviorzoo.inference import baselines
 from behaviorzoo.inference.keys import seed_key
 from behaviorzoo.inference.metrics import adjusted_rand_index, policy_error
@@ -31,7 +29,7 @@ from behaviorzoo.models import subgoal as sg
 from . import report
 from .active import STRATEGIES, active_learning
 from .registry import get_model
-from .results import csv_text, write_results
+from .results import mean_se, read_cells, write_cells, write_results
 
 #: Method name -> (registered model, its settings).  ``bnirl`` is Michini & How's original:
 #: likelihood ``exp(α Q*)``, candidate subgoals = the visited states, a CRP over the
@@ -140,20 +138,12 @@ def _visited(demos, S) -> np.ndarray:
     return np.bincount(np.asarray(demos.states)[mask], minlength=S) > 0
 
 
-def _mean_se(values):
-    v = np.asarray([x for x in values if np.isfinite(x)], float)
-    if v.size == 0:
-        return float("nan"), float("nan")
-    se = v.std(ddof=1) / np.sqrt(v.size) if v.size > 1 else float("nan")
-    return float(v.mean()), float(se)
-
-
 def _summarise(scores, methods, sizes, reps, key_name="num_demonstrations"):
     rows = []
     for m in methods:
         for n in sizes:
-            ea, sa = _mean_se([e for e, _ in scores[(m, n)]])
-            eu, su = _mean_se([u for _, u in scores[(m, n)]])
+            ea, sa = mean_se([e for e, _ in scores[(m, n)]])
+            eu, su = mean_se([u for _, u in scores[(m, n)]])
             rows.append(
                 {
                     "method": m,
@@ -744,24 +734,6 @@ def _active_task(environment, root, r, num_states):
     return task, {"self_weight": RANDOM_MDP_SELF_WEIGHT}
 
 
-def _read_cells(path: Path) -> list[dict]:
-    if not path.exists():
-        return []
-    with open(path, newline="") as f:
-        rows = list(csv.DictReader(f))
-    if rows and set(_CELL_FIELDS) - set(rows[0]):
-        raise ValueError(
-            f"out: {str(path)!r} is not a subgoal-active cell table (columns "
-            f"{sorted(set(_CELL_FIELDS) - set(rows[0]))} missing); choose another folder"
-        )
-    return rows
-
-
-def _write_cells(path: Path, rows: list[dict]) -> None:
-    with atomic_path(path) as tmp:
-        tmp.write_text(csv_text(rows))
-
-
 def _cell_curves(rows, num_queries):
     """``(errors_all [Q+1], errors_unvisited [Q+1])`` of one cell's rows, or None if the
     rows do not hold the whole curve."""
@@ -785,8 +757,8 @@ def _active_summary(curves, environments, lengths, reps, Q):
 
             for s in STRATEGIES:
                 for q in range(Q + 1):
-                    ea, sa = _mean_se(err(s, q, 0))
-                    eu, su = _mean_se(err(s, q, 1))
+                    ea, sa = mean_se(err(s, q, 0))
+                    eu, su = mean_se(err(s, q, 1))
                     row = {
                         "environment": env,
                         "answer_length": L,
@@ -934,7 +906,7 @@ def reproduce_subgoal_active(
         f"{k}={v}" for k, v in sorted(sampling.items())
     )
     cells_path = out / "cells.csv"
-    cell_rows = _read_cells(cells_path)
+    cell_rows = read_cells(cells_path, _CELL_FIELDS, "subgoal-active")
     done = {}
     for r in cell_rows:
         key = (r["environment"], int(r["answer_length"]), r["strategy"], int(r["mdp"]))
@@ -1013,7 +985,7 @@ def reproduce_subgoal_active(
                                 "settings": settings,
                             }
                         )
-                    _write_cells(cells_path, cell_rows)
+                    write_cells(cells_path, cell_rows)
                     log(
                         f"  {env} L={L} mdp={r} {s:<11} error all {res.errors[0]:.3f} -> "
                         f"{res.errors[-1]:.3f}, unvisited {res.errors_unvisited[0]:.3f} -> "
