@@ -1,13 +1,14 @@
 """Before/after figures from one command: a benchmark script run against an earlier commit's
 package and against the working tree, in one session on one machine.
 
-    python benchmarks/compare.py REV benchmarks/gibbs.py [script arguments ...]
+    python benchmarks/compare.py [--repeat N] REV benchmarks/gibbs.py [script arguments ...]
 
 The package of commit ``REV`` is exported with ``git archive`` into a temporary folder and
 assembled the way ``pyproject.toml``'s ``package-dir`` maps it; the benchmark script (always
 the working tree's, so both sides measure the same way) then runs once with that copy first on
 ``PYTHONPATH`` and once with the working tree's package, alternating ``--repeat`` times
-(default 2) so that a drifting machine load touches both sides alike.  Each side's output is
+(default 2; the option goes before ``REV``: everything after the script is the script's)
+so that a drifting machine load touches both sides alike.  Each side's output is
 printed; then every output line whose text (numbers aside) is the same on both sides is
 printed again with each number as ``before -> after (after/before)``, taking for each number
 the median over the repeats.  A script that needs an API the earlier commit lacks fails on the
@@ -54,13 +55,15 @@ def export_package(rev: str, dest: Path) -> Path:
     return dest / "site"
 
 
-def run_script(script: str, args: list[str], pythonpath: str | None) -> str:
+def run_python(argv: list[str], pythonpath: str | None, what: str) -> str:
+    """Stdout of ``python *argv`` with ``pythonpath`` first on ``PYTHONPATH`` (``None``: the
+    working tree's package, as installed), run from a neutral folder so that the working
+    tree's checkout is not found first by accident; stops with the error output if it fails."""
     env = dict(os.environ)
     if pythonpath is not None:
         env["PYTHONPATH"] = pythonpath + os.pathsep + env.get("PYTHONPATH", "")
-    # From a neutral folder, so that the working tree's checkout is not found first by accident.
     res = subprocess.run(
-        [sys.executable, str(Path(script).resolve()), *args],
+        [sys.executable, *argv],
         env=env,
         cwd=tempfile.gettempdir(),
         capture_output=True,
@@ -68,21 +71,8 @@ def run_script(script: str, args: list[str], pythonpath: str | None) -> str:
     )
     if res.returncode != 0:
         side = "before" if pythonpath else "after"
-        raise SystemExit(f"{script} failed on the {side!r} side:\n{res.stderr[-4000:]}")
+        raise SystemExit(f"{what} failed on the {side!r} side:\n{res.stderr[-4000:]}")
     return res.stdout
-
-
-def run_script_text(code: str, pythonpath: str) -> str:
-    env = {**os.environ, "PYTHONPATH": pythonpath}
-    res = subprocess.run(
-        [sys.executable, "-c", code],
-        env=env,
-        cwd=tempfile.gettempdir(),
-        capture_output=True,
-        text=True,
-        check=True,
-    )
-    return res.stdout.strip()
 
 
 def _template(line: str) -> str:
@@ -147,16 +137,17 @@ def main(argv=None) -> None:
         p.error(f"rev: expected a git revision of {ROOT}, got {ns.rev!r}")
     with tempfile.TemporaryDirectory(prefix="behaviorzoo-compare-") as tmp:
         site = str(export_package(ns.rev, Path(tmp)))
-        found = run_script_text("import behaviorzoo; print(behaviorzoo.__file__)", site)
+        code = "import behaviorzoo; print(behaviorzoo.__file__)"
+        found = run_python(["-c", code], site, "importing the package").strip()
         if not found.startswith(site):
             raise SystemExit(f"the 'before' side imports {found!r}, not the copy in {site}")
         before, after = [], []
         for k in range(ns.repeat):
             print(f"[run {k + 1}/{ns.repeat}: {rev.stdout.strip()} (before)]", flush=True)
-            before.append(run_script(ns.script, ns.args, site))
+            before.append(run_python([str(Path(ns.script).resolve()), *ns.args], site, ns.script))
             print(before[-1], flush=True)
             print(f"[run {k + 1}/{ns.repeat}: working tree (after)]", flush=True)
-            after.append(run_script(ns.script, ns.args, None))
+            after.append(run_python([str(Path(ns.script).resolve()), *ns.args], None, ns.script))
             print(after[-1], flush=True)
     print(f"[before -> after (after/before), medians of {ns.repeat} runs per side]")
     for line in paired_lines(before, after):
