@@ -358,6 +358,70 @@ def _summary(rows, key_cols):
     return out
 
 
+def window_trend(rows, cols=("final_r_pde", "final_r_agents"), level=0.95):
+    """How each column changes from one window to the next narrower one: per pair of
+    successive windows (wide → narrow, in the order of the windows' values) and column, the
+    difference of the means over training runs (narrow − wide), its standard error and a
+    Welch ``level`` interval (the runs of two windows are independent: each window draws its
+    own keys).  ``change`` is ``"rises"`` when the whole interval lies above zero,
+    ``"falls"`` when it lies below, else ``"no clear change"``; the claim "``r_G`` does not
+    rise as ε shrinks" fails exactly where a row says ``"rises"``.  ``rows`` are the
+    per-run rows of the partial-observability experiment (``window`` and ``cols``); a window
+    with fewer than two runs gives no interval (NaN) and ``"no clear change"``."""
+    from scipy import stats
+
+    by_window = {}
+    for r in rows:
+        if r.get("method") == "mean over runs":
+            continue
+        by_window.setdefault(float(r["window"]), []).append(r)
+    windows = sorted(by_window, reverse=True)
+    out = []
+    for wide, narrow in zip(windows, windows[1:], strict=False):
+        for col in cols:
+            a = np.array([float(r[col]) for r in by_window[wide]])
+            b = np.array([float(r[col]) for r in by_window[narrow]])
+            diff = float(b.mean() - a.mean())
+            if a.size > 1 and b.size > 1:
+                va, vb = a.var(ddof=1) / a.size, b.var(ddof=1) / b.size
+                se = float(np.sqrt(va + vb))
+                df = (va + vb) ** 2 / (va**2 / (a.size - 1) + vb**2 / (b.size - 1)) if se else 1.0
+                half = float(stats.t.ppf(0.5 + level / 2, df)) * se
+                lo, hi = diff - half, diff + half
+            else:
+                se = lo = hi = float("nan")
+            change = "rises" if lo > 0 else "falls" if hi < 0 else "no clear change"
+            out.append({"window_wide": wide, "window_narrow": narrow, "column": col,
+                        "mean_wide": float(a.mean()), "mean_narrow": float(b.mean()),
+                        "difference": diff, "se": se, "ci_low": lo, "ci_high": hi,
+                        "runs_wide": a.size, "runs_narrow": b.size, "change": change})  # fmt: skip
+    return out
+
+
+def _trend_text(trend, level=0.95):
+    rises = [t for t in trend if t["change"] == "rises"]
+    parts = [
+        f"{t['column']}: ε = {_angle_label(t['window_wide'])} → {_angle_label(t['window_narrow'])}"
+        f" changes by {t['difference']:+.3f} [{t['ci_low']:+.3f}, {t['ci_high']:+.3f}]"
+        for t in trend
+    ]
+    verdict = (
+        "r_G does not rise significantly at any narrowing of the window"
+        if not rises
+        else "r_G RISES significantly at "
+        + "; ".join(
+            f"{t['column']} {_angle_label(t['window_wide'])} → {_angle_label(t['window_narrow'])}"
+            for t in rises
+        )  # fmt: skip
+    )
+    return (
+        f"Change of the mean final r_G from each window to the next narrower one (narrow − wide, "
+        f"Welch {level:.0%} interval over the training runs; trend.csv): "
+        + "; ".join(parts)
+        + f". {verdict}."
+    )
+
+
 # --------------------------------------------------------------------------- experiments
 
 
@@ -437,8 +501,14 @@ def reproduce_continuum_partial_observability(
             title="learned controllers (mean over runs)")  # fmt: skip
     ax2.legend()
     sections = [("Final order parameter against the window", fig), ("Controllers", fig2)]
-    _write(out, "Continuum: partial observability", full, rows + summary, sections,
-           intro="Rows with num_runs are the means over training runs per window.")  # fmt: skip
+    trend = window_trend(rows)
+    write_results(
+        out, title="Continuum: partial observability", full=full, table=rows + summary,
+        csvs={"results.csv": rows + summary, **({"trend.csv": trend} if trend else {})},
+        sections=sections,
+        intro="Rows with num_runs are the means over training runs per window. "
+        + _trend_text(trend),
+    )  # fmt: skip
     return rows
 
 

@@ -3,6 +3,7 @@
 import csv
 import math
 
+import numpy as np
 import pytest
 
 from behaviorzoo.inference.workflows import continuum_experiments as cx
@@ -107,3 +108,38 @@ def test_partial_observability_resumes_and_localization_smoke(tmp_path):
     assert {"final_closeness_pde", "final_closeness_agents"} <= set(rows[0])
     assert "target" not in rows[0]  # a cell key, not a column of the table
     _check_outputs(tmp_path / "loc", 2)
+
+
+def test_window_trend_flags_a_rise_and_matches_welch():
+    from scipy import stats
+
+    def rows(eps, values):
+        return [{"window": eps, "method": "pde/gradient", "final_r_pde": v} for v in values]
+
+    wide, mid, narrow = [0.90, 0.92, 0.91], [0.50, 0.55, 0.45, 0.52], [0.80, 0.82, 0.81]
+    table = rows(math.pi / 4, mid) + rows(math.pi, wide) + rows(math.pi / 8, narrow)
+    table.append({"window": math.pi, "method": "mean over runs", "final_r_pde": -9.0})
+    trend = cx.window_trend(table, cols=("final_r_pde",))
+    # ordered wide -> narrow whatever the order of the rows; summary rows ignored
+    assert [(t["window_wide"], t["window_narrow"]) for t in trend] == [
+        (math.pi, math.pi / 4),
+        (math.pi / 4, math.pi / 8),
+    ]
+    assert [t["change"] for t in trend] == ["falls", "rises"]
+    # the interval is Welch's, computed here from scratch for the second pair
+    a, b = np.array(mid), np.array(narrow)
+    va, vb = a.var(ddof=1) / a.size, b.var(ddof=1) / b.size
+    df = (va + vb) ** 2 / (va**2 / (a.size - 1) + vb**2 / (b.size - 1))
+    half = stats.t.ppf(0.975, df) * np.sqrt(va + vb)
+    t = trend[1]
+    assert t["difference"] == pytest.approx(b.mean() - a.mean())
+    assert (t["ci_low"], t["ci_high"]) == pytest.approx(
+        (t["difference"] - half, t["difference"] + half)
+    )
+    assert "RISES" in cx._trend_text(trend)
+    # overlapping runs: no clear change; a single run per window: no interval
+    flat = rows(math.pi, [0.5, 0.6, 0.4]) + rows(math.pi / 2, [0.55, 0.45, 0.5])
+    assert cx.window_trend(flat, cols=("final_r_pde",))[0]["change"] == "no clear change"
+    one = cx.window_trend(rows(math.pi, [0.5]) + rows(math.pi / 2, [0.9]), cols=("final_r_pde",))
+    assert one[0]["change"] == "no clear change" and math.isnan(one[0]["ci_low"])
+    assert "does not rise" in cx._trend_text(one)
