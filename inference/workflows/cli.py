@@ -291,6 +291,7 @@ EXPERIMENT_SOURCES = {
     "subgoal-robot": "Part II, ch. 11, synthetic stand-in for the robot data",
     "swarm-vicsek": "Part III",
     "swarm-ising": "Part III",
+    "swarm-coupling": "Part III, coupling study (our design)",
     "continuum-aggregation": "Part IV, ch. 18-22",
     "continuum-partial-observability": "Part IV, ch. 18-22",
     "continuum-localization": "Part IV, ch. 18-22",

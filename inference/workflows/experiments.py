@@ -518,9 +518,11 @@ EXPERIMENTS = {
 from .continuum_experiments import EXPERIMENTS as _CONTINUUM_EXPERIMENTS  # noqa: E402
 from .em_experiments import EXPERIMENTS as _EM_EXPERIMENTS  # noqa: E402
 from .subgoal_experiments import EXPERIMENTS as _SUBGOAL_EXPERIMENTS  # noqa: E402
+from .swarm_coupling import EXPERIMENTS as _SWARM_COUPLING  # noqa: E402
 from .swarm_experiments import EXPERIMENTS as _SWARM_EXPERIMENTS  # noqa: E402
 
 EXPERIMENTS.update(_EM_EXPERIMENTS)
 EXPERIMENTS.update(_SUBGOAL_EXPERIMENTS)
 EXPERIMENTS.update(_SWARM_EXPERIMENTS)
+EXPERIMENTS.update(_SWARM_COUPLING)
 EXPERIMENTS.update(_CONTINUUM_EXPERIMENTS)
