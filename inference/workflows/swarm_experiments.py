@@ -47,6 +47,25 @@ recomputed on each start (deterministic, seconds).  The full setting's Vicsek sw
 cell-list neighbour search (the same neighbour sets as the dense search, summed in another
 order; about 3× faster under ``vmap`` at N = 200); the quick setting keeps the dense search
 its committed results were computed with.
+
+**Compact cells for the full runs** (so that they can be committed and resumed in a later
+session).  ``record_times`` (:func:`record_times`) names the time steps whose metric a cell
+stores and ``results.csv`` reports: every step in the quick setting (t = 0 … T, as before), in
+the full setting every 10th step for Vicsek (t = 0, 10, …, 500: 51 steps, the paper's linear
+axis) and t = 0 plus 60 steps spread evenly in log t up to T = 1000 for Ising (61 steps,
+1 … 14 all kept, the paper's log axis).  ``results.csv`` then has rows only at those t; the
+rollouts run every step as before (the grid is taken from the simulated curves, so a recorded
+value is the one the every-step run gives).  The summaries use the same grid: ``summary.csv``'s
+Vicsek "end" is ω averaged over the recorded steps with T − 100 < t ≤ T (the last 100 steps
+in the quick setting, the 10 steps 410, 420, …, 500 in the full one), Ising's is E_T / E_0,
+and ``irl_runs.csv``'s ``metric_end_*`` is the metric at t = T (always recorded).
+``cell_dtype`` is the precision the cells store the metric curves in: float64 in the quick
+setting (its committed outputs are reproduced bit for bit), float32 in the full one (lossless
+for the command, which simulates in float32, up to the rounding of Ising's E_t / E_0, relative
+6e-8); ``"float16"`` would halve the full Vicsek cells again at 11 significant bits.  Every
+statistic is computed in float64 from the stored curves.  The other arrays of a learning cell
+(IRL iteration log, policies, action counts) are stored as computed; a posterior cell keeps
+per-weight summaries of its NUTS draws (:func:`_draw_summaries`), not the draws.
 """
 
 from __future__ import annotations
@@ -84,6 +103,8 @@ PRIOR_SCALE = 1.0
 #: fraction of agents trying random actions in the successor-feature run
 PSI_EXPLORE = 0.1
 POSTERIOR_POLICIES = ("boltzmann", "q_learning")
+#: precisions a cell may store its metric curves in (``cell_dtype``)
+CELL_DTYPES = ("float64", "float32", "float16")
 
 
 def _settings(full, system_kind, overrides):
@@ -100,6 +121,7 @@ def _settings(full, system_kind, overrides):
             # another order; ~3x faster under vmap at N = 200.  The quick setting keeps the
             # dense path its committed results were computed with (bit for bit).
             "neighbours": "cells" if full else "auto",
+            "record_times": "every 10" if full else "all",
         }
         base.update(_posterior_settings(full, base["rollouts"]))
     else:
@@ -111,8 +133,10 @@ def _settings(full, system_kind, overrides):
             "q_iterations": 200,
             "learning_runs": 100 if full else 4,
             "rollouts": 100 if full else 8,
+            "record_times": "log 60" if full else "all",  # the figure's log time axis
         }
         base.update(_posterior_settings(full, base["rollouts"]))
+    base["cell_dtype"] = "float32" if full else "float64"
     unknown = set(overrides) - set(base)
     if unknown:
         raise ValueError(f"unknown setting(s) {sorted(unknown)}; expected some of {sorted(base)}")
@@ -122,7 +146,44 @@ def _settings(full, system_kind, overrides):
             f"posterior_policy: expected one of {POSTERIOR_POLICIES}, "
             f"got {base['posterior_policy']!r}"
         )
+    if base["cell_dtype"] not in CELL_DTYPES:
+        raise ValueError(f"cell_dtype: expected one of {CELL_DTYPES}, got {base['cell_dtype']!r}")
+    record_times(base["record_times"], base["num_steps"])  # a clear error before any work
     return base
+
+
+def record_times(spec, num_steps):
+    """The time steps whose metric a run stores in its cells and reports in ``results.csv``
+    (sorted int array; 0 and ``num_steps`` always among them).
+
+    ``spec`` is ``"all"`` (t = 0, 1, …, T), ``"every k"`` (t = 0, k, 2k, …, and T) or
+    ``"log n"`` (t = 0 and n distinct integers spread evenly in log t over 1 … T: the rounded
+    ``geomspace(1, T, m)`` with the smallest ``m ≥ n`` that gives n distinct values, so the
+    first steps are all kept; every step when ``n ≥ T``).
+
+      >>> record_times("every 5", 20).tolist()
+      [0, 5, 10, 15, 20]
+      >>> record_times("log 4", 100).tolist()
+      [0, 1, 5, 22, 100]
+    """
+    T = num_steps
+    word, _, arg = str(spec).partition(" ")
+    if spec == "all":
+        return np.arange(T + 1)
+    if word in ("every", "log") and arg.isdigit() and int(arg) >= 1:
+        n = int(arg)
+        if word == "every":
+            return np.unique(np.r_[np.arange(0, T + 1, n), T])
+        if n >= T:
+            return np.arange(T + 1)
+        for m in range(n, 100 * T):
+            t = np.unique(np.round(np.geomspace(1, T, m)).astype(int))
+            if len(t) >= n:
+                return np.r_[0, t]
+        return np.arange(T + 1)  # not reached for n < T (m large enough gives every step)
+    raise ValueError(
+        f"record_times: expected 'all', 'every K' or 'log N' (positive integers K, N), got {spec!r}"
+    )
 
 
 def _posterior_settings(full, rollouts):
@@ -137,19 +198,20 @@ def _posterior_settings(full, rollouts):
     }
 
 
-def _quantile_rows(method, curves):
-    """``curves [R, T+1]`` -> one row per t: mean, 10 % and 90 % quantiles."""
+def _quantile_rows(method, curves, times):
+    """``curves [R, G]`` recorded at the steps ``times [G]`` -> one row per recorded t: mean,
+    10 % and 90 % quantiles."""
     mean = curves.mean(0)
     q10, q90 = np.quantile(curves, [0.1, 0.9], axis=0)
     return [
         {
             "method": method,
-            "t": t,
-            "metric_mean": float(mean[t]),
-            "metric_q10": float(q10[t]),
-            "metric_q90": float(q90[t]),
+            "t": int(t),
+            "metric_mean": float(mean[i]),
+            "metric_q10": float(q10[i]),
+            "metric_q90": float(q90[i]),
         }
-        for t in range(curves.shape[1])
+        for i, t in enumerate(times)
     ]
 
 
@@ -178,9 +240,19 @@ def _learn(key, system, expert, cfg, log):
 
 
 def _metric_curves(key, system, policy, cfg, normalise):
+    """``rollouts`` Monte Carlo runs of ``policy``: the metric ``[rollouts, G]`` at the
+    recorded steps (:func:`record_times`; normalised by its t = 0 value first)."""
     traj = sw.simulate_runs(key, system, policy, cfg["num_steps"], cfg["rollouts"])
     m = np.asarray(traj.metric_t, dtype=float)
-    return m / m[:, :1] if normalise else m
+    m = m / m[:, :1] if normalise else m
+    return _recorded(m, cfg)
+
+
+def _recorded(m, cfg):
+    """The columns of the recorded steps of curves ``m [R, T+1]``, C-ordered (a column
+    selection is Fortran-ordered, and the mean over axis 0 of such an array, summed pairwise
+    down the columns, rounds differently from the row-by-row sum of the every-step curves)."""
+    return np.ascontiguousarray(m[:, record_times(cfg["record_times"], cfg["num_steps"])])
 
 
 def _learn_keys(seed, run):
@@ -231,10 +303,11 @@ _IRL_FIELDS = ("weights", "policy", "best_policy", "best_index", "best_weights",
 
 def _learning_cell(run, system, expert, cfg, seed, normalise):
     """One learning run (:func:`_learn`) and its Monte Carlo evaluation, as the arrays of its
-    cell: the metric curves ``[rollouts, T+1]`` of the five paper rows, the IRL iteration log
-    of both estimators (every :class:`~behaviorzoo.inference.swarm.IRLResult` field), the end
-    metric of the last IRL policies, the hand-crafted policy and the demonstration's action
-    counts (the data of the reward posterior)."""
+    cell: the metric curves ``[rollouts, G]`` of the five paper rows at the recorded steps
+    (:func:`record_times`), stored as ``cell_dtype``, the IRL iteration log of both estimators
+    (every :class:`~behaviorzoo.inference.swarm.IRLResult` field, as computed), the end metric
+    of the last IRL policies, the hand-crafted policy and the demonstration's action counts
+    (the data of the reward posterior)."""
     k_learn, k_eval = _learn_keys(seed, run)
     res = _learn(k_learn, system, expert, cfg, None)
     keys = jax.random.split(k_eval, 6)
@@ -255,7 +328,8 @@ def _learning_cell(run, system, expert, cfg, seed, normalise):
         "handcrafted_policy": policies["handcrafted"],
     }
     for k, m in zip(keys, PAPER_METHODS, strict=False):
-        arrays[f"curves_{m}"] = _metric_curves(k, system, policies[m], cfg, normalise)
+        curves = _metric_curves(k, system, policies[m], cfg, normalise)
+        arrays[f"curves_{m}"] = curves.astype(cfg["cell_dtype"])
     for est in ("irl_swarm", "irl_single"):
         ir = res[est]
         last = _metric_curves(keys[5], system, ir.policy, cfg, normalise)
@@ -268,8 +342,8 @@ def _learning_cell(run, system, expert, cfg, seed, normalise):
 def _unpack_learning(arrays):
     """A learning cell's arrays -> the record the tables and figures read."""
     out = {"counts": arrays["counts"], "curves": {}, "runs": []}
-    for m in PAPER_METHODS:
-        out["curves"][m] = arrays[f"curves_{m}"]
+    for m in PAPER_METHODS:  # the statistics in float64, whatever the cell stores
+        out["curves"][m] = np.ascontiguousarray(arrays[f"curves_{m}"], dtype=float)
     for est in ("irl_swarm", "irl_single"):
         fields = {f: arrays[f"{est}_{f}"] for f in _IRL_FIELDS}
         fields["best_index"] = int(fields["best_index"])
@@ -374,9 +448,10 @@ _simulate_policies = jax.jit(
 
 def _policy_curves(keys, system, policies, cfg, normalise):
     """One rollout of ``cfg["num_steps"]`` steps per ``(keys[j], policies[j])``: metric curves
-    ``[J, T+1]``.  Row j is what ``_metric_curves(keys[j], …, rollouts=1)`` returns (the same
-    per-rollout key, ``split(keys[j], 1)[0]``, and program), but the J rollouts run as one
-    ``vmap`` (policies with tables of one kind batched together)."""
+    ``[J, G]`` at the recorded steps.  Row j is what ``_metric_curves(keys[j], …,
+    rollouts=1)`` returns (the same per-rollout key, ``split(keys[j], 1)[0]``, and program),
+    but the J rollouts run as one ``vmap`` (policies with tables of one kind batched
+    together)."""
     tables = [sw._policy_table(system, p) for p in policies]
     sub = [jax.random.split(k, 1)[0] for k in keys]
     curves = [None] * len(tables)
@@ -395,7 +470,7 @@ def _policy_curves(keys, system, policies, cfg, normalise):
         sw.check_overflow(traj, system)
         m = np.asarray(traj.metric_t, dtype=float)
         m = m / m[:, :1] if normalise else m
-        for row, j in zip(m, idx, strict=True):
+        for row, j in zip(_recorded(m, cfg), idx, strict=True):
             curves[j] = row
     return np.stack(curves)
 
@@ -411,7 +486,12 @@ def _posterior_cell(r, keys, system, psi, counts, cfg, normalise):
     several such walls adapted its step size to zero (the 50 × 50 Ising grid: every tree at the
     maximal depth, R-hat 3) where each alone mixed in about 15 leapfrog steps.  The chain keys
     are ``split(k_fit, R·C)[r·C : (r+1)·C]``, those the quick results were computed with when
-    all ``R·C`` chains ran in one ``lax.map``."""
+    all ``R·C`` chains ran in one ``lax.map``.
+
+    The cell keeps the per-weight summaries of the draws the outputs use
+    (:func:`_draw_summaries`), not the ``C·S × K`` draws themselves (1.2 MB in float64 for
+    the full Vicsek setting's 4000 × 36), and the predictive curves at the recorded steps as
+    ``cell_dtype``."""
     O = system.num_observations
     C = cfg["posterior_chains"]
     z, diverging = _nuts_chains(
@@ -432,11 +512,40 @@ def _posterior_cell(r, keys, system, psi, counts, cfg, normalise):
         k_pol, k_sim = jax.random.split(k)
         policies.append(_predictive_policy(k_pol, system, psi, flat[picks[j]], cfg))
         sims.append(k_sim)
+    curves = _policy_curves(sims, system, policies, cfg, normalise)
     return {
-        "draws": flat,
+        **_draw_summaries(flat),
         "divergences": np.int64(np.asarray(diverging).sum()),
         **{name: v[0] for name, v in diag.items()},
-        "curves": _policy_curves(sims, system, policies, cfg, normalise),
+        "curves": curves.astype(cfg["cell_dtype"]),
+    }
+
+
+#: what a posterior cell keeps of its draws: ``[K]`` each (:func:`_draw_summaries`)
+DRAW_SUMMARIES = ("w_mean", "w_q05", "w_q95", "normalised_mean", "normalised_q05",
+                  "normalised_q95", "normalised_mean_rows")  # fmt: skip
+
+
+def _draw_summaries(w):
+    """Per weight, over the draws ``w [D, K]``: the mean and the 5 / 95 % quantiles of the raw
+    and of the normalised (:func:`normalised_reward`) rewards, everything ``posterior.csv``,
+    ``posterior_runs.csv`` and the figure read.  The normalised mean twice, summed per column
+    (``normalised_mean``, posterior.csv's column) and row by row (``normalised_mean_rows``, the
+    cosine's and the figure's), as the tables computed them from the draws before the cells
+    kept only these summaries: the two round differently, and the quick outputs stay bit for
+    bit."""
+    wn = normalised_reward(w)
+    K = w.shape[1]
+    raw_lo, raw_hi = np.quantile(w, [0.05, 0.95], axis=0)
+    lo, hi = np.quantile(wn, [0.05, 0.95], axis=0)
+    return {
+        "w_mean": np.array([w[:, o].mean() for o in range(K)]),
+        "w_q05": raw_lo,
+        "w_q95": raw_hi,
+        "normalised_mean": np.array([wn[:, o].mean() for o in range(K)]),
+        "normalised_q05": lo,
+        "normalised_q95": hi,
+        "normalised_mean_rows": wn.mean(0),
     }
 
 
@@ -487,13 +596,13 @@ def _reward_posterior(key, system, expert, learned, cfg, log, normalise, cells=N
         "psi": psi,
         "psi_tried": float(np.mean(psi_counts.sum(-1) > 0)),
         "counts": counts,
-        "draws": np.stack([c["draws"] for c in cell_list]),
+        "summaries": {name: np.stack([c[name] for c in cell_list]) for name in DRAW_SUMMARIES},
         "divergences": np.array([int(c["divergences"]) for c in cell_list]),
         "diagnostics": {
             name: np.stack([c[name] for c in cell_list])
             for name in ("r_hat", "ess_bulk", "ess_tail")
         },
-        "curves": np.concatenate([c["curves"] for c in cell_list], 0),
+        "curves": np.concatenate([np.asarray(c["curves"], dtype=float) for c in cell_list], 0),
     }
 
 
@@ -504,24 +613,23 @@ def _posterior_tables(post, learned, cfg):
     rows, runs = [], []
     num_draws = cfg["posterior_chains"] * cfg["posterior_samples"]
     min_ess = diagnostics.MIN_ESS_PER_CHAIN * cfg["posterior_chains"]
-    for r, (w, res) in enumerate(zip(post["draws"], learned, strict=True)):
-        wn = normalised_reward(w)
+    for r, res in enumerate(learned):
+        s = {name: v[r] for name, v in post["summaries"].items()}
         mm = normalised_reward(res["irl_swarm"].best_weights)
-        lo, hi = np.quantile(wn, [0.05, 0.95], axis=0)
-        raw_lo, raw_hi = np.quantile(w, [0.05, 0.95], axis=0)
+        lo, hi = s["normalised_q05"], s["normalised_q95"]
         inside = (lo <= mm) & (mm <= hi)
         d = {name: v[r] for name, v in post["diagnostics"].items()}
         n_obs = post["counts"][r].sum(-1)
-        for o in range(w.shape[1]):
+        for o in range(len(mm)):
             rows.append(
                 {
                     "run": r,
                     "observation": o,
                     "num_actions_observed": int(n_obs[o]),
-                    "w_mean": float(w[:, o].mean()),
-                    "w_q05": float(raw_lo[o]),
-                    "w_q95": float(raw_hi[o]),
-                    "normalised_mean": float(wn[:, o].mean()),
+                    "w_mean": float(s["w_mean"][o]),
+                    "w_q05": float(s["w_q05"][o]),
+                    "w_q95": float(s["w_q95"][o]),
+                    "normalised_mean": float(s["normalised_mean"][o]),
                     "normalised_q05": float(lo[o]),
                     "normalised_q95": float(hi[o]),
                     "max_margin_normalised": float(mm[o]),
@@ -531,7 +639,7 @@ def _posterior_tables(post, learned, cfg):
                     "ess_tail": float(d["ess_tail"][o]),
                 }
             )
-        mean_n = wn.mean(0)
+        mean_n = s["normalised_mean_rows"]
         runs.append(
             {
                 "run": r,
@@ -562,7 +670,7 @@ def _posterior_text(post_runs, post, cfg):
     flagged = sum(r["num_flagged"] for r in post_runs)
     inside = np.mean([r["max_margin_inside_90"] for r in post_runs])
     cosine = np.mean([r["cosine_mean_vs_max_margin"] for r in post_runs])
-    K = post["draws"].shape[-1]
+    K = post["summaries"]["w_mean"].shape[-1]
     policy = (
         "the Boltzmann policy softmax(β wᵀψ) of each draw (the model's predictive of the expert)"
         if cfg["posterior_policy"] == "boltzmann"
@@ -585,11 +693,11 @@ def _posterior_text(post_runs, post, cfg):
     )
 
 
-def _posterior_figure(post, learned, curves, system, vicsek, ylabel):
+def _posterior_figure(post, learned, curves, times, system, vicsek, ylabel):
     plt = report._pyplot()
     fig, (ax_w, ax_m) = plt.subplots(1, 2, figsize=(13, 4.5))
     O = system.num_observations
-    wn = normalised_reward(post["draws"][0])
+    s = {name: v[0] for name, v in post["summaries"].items()}
     mm = normalised_reward(learned[0]["irl_swarm"].best_weights)
     if vicsek:  # misalignment in degrees, -170 ... 180
         x = np.arange(O) * 360.0 / O
@@ -599,9 +707,9 @@ def _posterior_figure(post, learned, curves, system, vicsek, ylabel):
     else:
         x, order = np.arange(O), np.arange(O)
         xlabel = "local energy (disagreeing neighbours)"
-    lo, hi = np.quantile(wn, [0.05, 0.95], axis=0)
+    lo, hi = s["normalised_q05"], s["normalised_q95"]
     ax_w.fill_between(x[order], lo[order], hi[order], alpha=0.3, label="posterior 90 % band")
-    ax_w.plot(x[order], wn.mean(0)[order], color="C0", label="posterior mean")
+    ax_w.plot(x[order], s["normalised_mean_rows"][order], color="C0", label="posterior mean")
     ax_w.plot(x[order], mm[order], "o-", color="C3", ms=3, label="max margin (best IRL)")
     ax_w.axhline(0, color="k", lw=0.5)
     ax_w.set(
@@ -613,7 +721,7 @@ def _posterior_figure(post, learned, curves, system, vicsek, ylabel):
     logx = not vicsek
     for m, style in (("expert", "-"), ("bayesian_posterior", "-"), ("random", "--")):
         c = curves[m]
-        t = np.arange(c.shape[1]) + (1 if logx else 0)
+        t = times + (1 if logx else 0)
         q10, q90 = np.quantile(c, [0.1, 0.9], axis=0)
         ax_m.plot(t, c.mean(0), style, label=m)
         ax_m.fill_between(t, q10, q90, alpha=0.2)
@@ -628,11 +736,22 @@ def _posterior_figure(post, learned, curves, system, vicsek, ylabel):
     return fig
 
 
-def _summary(curves, higher_is_better, tail):
-    """Per method: the metric averaged over the last ``tail`` steps (mean and 10/90 %)."""
+def _tail_start(times, tail):
+    """The first column of the last ``tail`` steps: the index of the first recorded step
+    ``t > T − tail`` in the sorted ``times`` (``T = times[-1]``)."""
+    return int(np.searchsorted(times, times[-1] - tail, side="right"))
+
+
+def _summary(curves, higher_is_better, tail, times):
+    """Per method: the metric averaged over the recorded steps of the last ``tail`` steps,
+    ``T − tail < t ≤ T`` (``times`` the recorded steps of the curves' columns, ``T`` the
+    last; 100 steps and every step recorded: the mean of the last 100 columns, every 5th step
+    recorded: of the last 20), per (learning run, rollout); its mean and 10/90 %
+    quantiles."""
+    first = _tail_start(times, tail)
     out = []
     for m, c in curves.items():
-        end = c[:, -tail:].mean(1)
+        end = c[:, first:].mean(1)
         out.append(
             {
                 "method": m,
@@ -647,11 +766,13 @@ def _summary(curves, higher_is_better, tail):
     return out
 
 
-def _curve_figure(curves, ylabel, title, logx=False):
+def _curve_figure(curves, ylabel, title, logx=False, times=None):
+    """Mean and 10/90 % band of each ``curves[m] [R, G]`` over the steps ``times [G]``
+    (default every step from 0)."""
     plt = report._pyplot()
     fig, ax = plt.subplots(figsize=(8, 4.8))
     for m, c in curves.items():
-        t = np.arange(c.shape[1])
+        t = np.arange(c.shape[1]) if times is None else np.asarray(times)
         q10, q90 = np.quantile(c, [0.1, 0.9], axis=0)
         x = t + 1 if logx else t
         ax.plot(x, c.mean(0), label=m)
@@ -751,10 +872,13 @@ def _experiment(out, system, expert, cfg, seed, log, *, kind, full):
         cells,
     )
     curves["bayesian_posterior"] = post["curves"]
-    rows = [row for m in METHODS for row in _quantile_rows(m, curves[m])]
+    times = record_times(cfg["record_times"], cfg["num_steps"])
+    rows = [row for m in METHODS for row in _quantile_rows(m, curves[m], times)]
     post_rows, post_runs = _posterior_tables(post, learned, cfg)
     log(_posterior_text(post_runs, post, cfg))
-    summary = _summary(curves, higher_is_better=vicsek, tail=100 if vicsek else 1)
+    tail = 100 if vicsek else 1
+    summary = _summary(curves, higher_is_better=vicsek, tail=tail, times=times)
+    first_tail = _tail_start(times, tail)
     paper = "expert ≳ irl_swarm ≫ irl_single ≫ handcrafted > random"
     log(_ranking_text(summary, paper))
     best = learned[0]["irl_swarm"].best_policy
@@ -770,6 +894,7 @@ def _experiment(out, system, expert, cfg, seed, log, *, kind, full):
                 "ω_t" if vicsek else "E_t / E_0",
                 "Vicsek" if vicsek else "Ising",
                 logx=not vicsek,
+                times=times,
             ),
         ),
         (
@@ -789,7 +914,7 @@ def _experiment(out, system, expert, cfg, seed, log, *, kind, full):
             + ("order parameter" if vicsek else "normalised energy")
             + " beside the expert's",
             _posterior_figure(
-                post, learned, curves, system, vicsek, "ω_t" if vicsek else "E_t / E_0"
+                post, learned, curves, times, system, vicsek, "ω_t" if vicsek else "E_t / E_0"
             ),
         ),
     ]
@@ -797,8 +922,14 @@ def _experiment(out, system, expert, cfg, seed, log, *, kind, full):
     intro = (
         f"{settings}; γ = {DISCOUNT}. {html.escape(_ranking_text(summary, paper))} "
         "The first table summarises the end of the runs "
-        + ("(ω averaged over the last 100 steps)" if vicsek else "(E_T / E_0)")
-        + "; results.csv holds the curves (method, t, metric_mean, metric_q10, metric_q90); "
+        + (
+            f"(ω averaged over the last 100 steps, the {len(times) - first_tail} recorded "
+            "t with T − 100 < t ≤ T)"
+            if vicsek
+            else "(E_T / E_0)"
+        )
+        + f"; results.csv holds the curves (method, t, metric_mean, metric_q10, metric_q90) "
+        f"at the {len(times)} recorded steps (record_times = {cfg['record_times']}); "
         "irl_runs.csv scores the best and the last IRL policy of each learning run. "
         + html.escape(_posterior_text(post_runs, post, cfg))
     )
@@ -825,13 +956,14 @@ def _write(out, title, full, summary, csvs, sections, intro):
 def reproduce_swarm_vicsek(out, *, full: bool = False, seed: int = 0, log=print, **settings):
     """Vicsek swarm IRL (paper Fig. 3): ω_t for t = 0…500 for the five methods.
 
-    Writes ``results.csv`` (``method, t, metric_mean, metric_q10, metric_q90``),
+    Writes ``results.csv`` (``method, t, metric_mean, metric_q10, metric_q90``; a row per
+    recorded t, :func:`record_times`: every step by default, every 10th with ``full``),
     ``summary.csv`` (the ranking), ``irl_runs.csv``, ``posterior.csv``,
     ``posterior_runs.csv``, ``figure.png`` and ``report.html`` to ``out``.  ``settings``
     override the sizes (``num_agents, num_steps, demo_steps, irl_iterations, q_iterations,
-    learning_runs, rollouts``) and the reward posterior's (``psi_steps, psi_runs, posterior_chains,
-    posterior_warmup, posterior_samples, posterior_draws, posterior_policy``).  Returns the
-    rows of results.csv.
+    learning_runs, rollouts``), the cell format (``record_times, cell_dtype``, module docstring)
+    and the reward posterior's (``psi_steps, psi_runs, posterior_chains, posterior_warmup,
+    posterior_samples, posterior_draws, posterior_policy``).  Returns the rows of results.csv.
     """
     cfg = _settings(full, "vicsek", settings)
     system = sw.vicsek_system(cfg["num_agents"], neighbours=cfg["neighbours"])
@@ -843,7 +975,8 @@ def reproduce_swarm_vicsek(out, *, full: bool = False, seed: int = 0, log=print,
 def reproduce_swarm_ising(out, *, full: bool = False, seed: int = 0, log=print, **settings):
     """Ising swarm IRL (paper Fig. 4): E_t / E_0 for t = 0…1000 for the five methods.
 
-    Same outputs as :func:`reproduce_swarm_vicsek`; ``settings`` take ``side`` instead of
+    Same outputs as :func:`reproduce_swarm_vicsek` (with ``full``, results.csv has rows at t = 0
+    and 60 steps log-spaced up to 1000); ``settings`` take ``side`` instead of
     ``num_agents``.
     """
     cfg = _settings(full, "ising", settings)

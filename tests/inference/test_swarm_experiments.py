@@ -25,6 +25,8 @@ TINY = {
 }
 COLUMNS = ["method", "t", "metric_mean", "metric_q10", "metric_q90"]
 ISING_SIDE = 10
+#: the full setting's cell format at toy size: a time grid, float32 curves
+COMPACT = {"record_times": "every 5", "cell_dtype": "float32"}
 
 
 def _table(path):
@@ -33,13 +35,25 @@ def _table(path):
 
 
 @pytest.mark.parametrize(
-    ("name", "size"), [("swarm-vicsek", {"num_agents": 20}), ("swarm-ising", {"side": ISING_SIDE})]
+    ("name", "size"),
+    [
+        ("swarm-vicsek", {"num_agents": 20}),  # every step, float64 cells (the quick format)
+        ("swarm-ising", {"side": ISING_SIDE, "record_times": "log 4", "cell_dtype": "float32"}),
+    ],
 )
 def test_swarm_experiment_writes_its_outputs(tmp_path, name, size):
     rows = se.EXPERIMENTS[name](tmp_path, seed=1, log=lambda s: None, **TINY, **size)
     table = _table(tmp_path / "results.csv")
-    assert list(table[0]) == COLUMNS and len(table) == len(rows) == 6 * (TINY["num_steps"] + 1)
+    times = se.record_times(size.get("record_times", "all"), TINY["num_steps"])
+    assert list(table[0]) == COLUMNS and len(table) == len(rows) == 6 * len(times)
     assert {r["method"] for r in table} == set(se.METHODS)
+    for m in se.METHODS:  # a row per recorded step, in order
+        assert [int(r["t"]) for r in table if r["method"] == m] == times.tolist()
+    for cell in (tmp_path / "cells").glob("*.npz"):
+        with np.load(cell) as f:
+            curves = [f[k] for k in f.files if k.startswith("curves")]
+        assert curves and all(c.dtype == size.get("cell_dtype", "float64") for c in curves)
+        assert all(c.shape[1] == len(times) for c in curves)
     assert "bayesian_posterior" in se.METHODS
     for r in table:
         assert all(math.isfinite(float(r[c])) for c in COLUMNS[2:])
@@ -102,6 +116,56 @@ def test_posterior_predictive_of_an_expert_swarm_beats_random():
     assert post["curves"][:, -1].max() < min(random_end)
 
 
+def test_record_times_are_the_full_settings_grids():
+    vicsek = se.record_times(se._settings(True, "vicsek", {})["record_times"], 500)
+    np.testing.assert_array_equal(vicsek, np.arange(0, 501, 10))
+    ising = se.record_times(se._settings(True, "ising", {})["record_times"], 1000)
+    assert len(ising) == 61 and ising[0] == 0 and ising[-1] == 1000
+    assert np.all(np.diff(ising) > 0) and ising.dtype.kind == "i"
+    np.testing.assert_array_equal(ising[:15], np.arange(15))  # the first steps all kept
+    ratio = np.diff(np.log(ising[40:]))  # evenly in log t where rounding is negligible
+    assert ratio.max() < 1.1 * ratio.min()
+    assert se.record_times("every 7", 20).tolist() == [0, 7, 14, 20]  # T always recorded
+    np.testing.assert_array_equal(se.record_times("log 50", 30), np.arange(31))
+    np.testing.assert_array_equal(se.record_times("all", 12), np.arange(13))
+    for quick in ("vicsek", "ising"):
+        cfg = se._settings(False, quick, {})
+        assert (cfg["record_times"], cfg["cell_dtype"]) == ("all", "float64")
+    for bad in ("every 0", "log", "every -5", "sometimes", "log 2.5"):
+        with pytest.raises(ValueError, match="record_times"):
+            se._settings(True, "ising", {"record_times": bad})
+    with pytest.raises(ValueError, match="cell_dtype"):
+        se._settings(True, "vicsek", {"cell_dtype": "int8"})
+
+
+def test_a_recorded_step_has_the_statistics_of_the_every_step_curves():
+    """Statistics at a recorded step are bit for bit those of the same step of the every-step
+    curves (the quick outputs stay as committed; fails if the recorded columns are kept
+    Fortran-ordered, whose mean over axis 0 rounds differently)."""
+    m = np.random.default_rng(0).uniform(size=(40, 501))
+    for spec in ("all", "every 5"):
+        times = se.record_times(spec, 500)
+        rec = se._recorded(m, {"record_times": spec, "num_steps": 500})
+        np.testing.assert_array_equal(rec.mean(0), m.mean(0)[times], strict=True)
+        np.testing.assert_array_equal(
+            np.quantile(rec, [0.1, 0.9], axis=0), np.quantile(m, [0.1, 0.9], axis=0)[:, times]
+        )
+
+
+def test_the_end_of_the_runs_is_the_last_100_steps_on_any_grid():
+    """summary.csv's "end" averages the recorded steps with T − 100 < t ≤ T: on curves equal
+    to t, (401 + … + 500) / 100 every step recorded and (405 + … + 500) / 20 every 5th (the
+    last 100 *columns* of the 5-step grid would give 252.5); Ising's tail of 1 is t = T."""
+    for spec, end in (("all", 450.5), ("every 5", 452.5)):
+        times = se.record_times(spec, 500)
+        curves = {"a": np.tile(times.astype(float), (3, 1)), "b": np.zeros((3, len(times)))}
+        (top, _) = se._summary(curves, higher_is_better=True, tail=100, times=times)
+        assert top["method"] == "a" and top["metric_end_mean"] == end
+    times = se.record_times("log 60", 1000)
+    (row,) = se._summary({"a": np.tile(times.astype(float), (2, 1))}, False, 1, times)
+    assert row["metric_end_mean"] == 1000.0
+
+
 def test_normalised_reward_removes_shift_and_scale():
     w = np.array([[1.0, 2.0, 4.0], [3.0, 3.0, 3.0]])
     n = se.normalised_reward(w)
@@ -131,9 +195,11 @@ def _stop_after(message):
     return log
 
 
-def test_a_stopped_run_resumes_to_the_straight_runs_results(tmp_path):
+@pytest.mark.parametrize("cell_format", [{}, COMPACT], ids=["quick", "compact"])
+def test_a_stopped_run_resumes_to_the_straight_runs_results(tmp_path, cell_format):
     """Stopped after its first learning run, then after its first posterior, and resumed, a
-    run keeps the finished cells and ends with exactly the results of a straight run.
+    run keeps the finished cells and ends with exactly the results of a straight run, in the
+    quick cell format and in the full one (a time grid, float32 curves).
 
     Toy sizes of the test above (its compiled programs are reused).  Fails if the cells are
     not kept (the resumed run logs no "kept") or if a cell's keys depended on the cells run
@@ -141,7 +207,8 @@ def test_a_stopped_run_resumes_to_the_straight_runs_results(tmp_path):
     :func:`se._learn_keys` change the resumed curves)."""
     system = sw.ising_system(ISING_SIDE)
     expert = sw.ising_expert(system)
-    cfg = se._settings(False, "ising", {**TINY, "side": ISING_SIDE})
+    cfg = se._settings(False, "ising", {**TINY, "side": ISING_SIDE, **cell_format})
+    times = se.record_times(cfg["record_times"], cfg["num_steps"])
 
     def run(out, log):
         cells = se._Cells(out, "swarm-ising", cfg, 3)
@@ -149,7 +216,7 @@ def test_a_stopped_run_resumes_to_the_straight_runs_results(tmp_path):
         key = jax.random.fold_in(jax.random.key(3), 1)
         post = se._reward_posterior(key, system, expert, learned, cfg, log, True, cells)
         curves["bayesian_posterior"] = post["curves"]
-        rows = [row for m in se.METHODS for row in se._quantile_rows(m, curves[m])]
+        rows = [row for m in se.METHODS for row in se._quantile_rows(m, curves[m], times)]
         return rows, runs, se._posterior_tables(post, learned, cfg)
 
     straight = run(tmp_path / "straight", lambda s: None)
@@ -163,6 +230,7 @@ def test_a_stopped_run_resumes_to_the_straight_runs_results(tmp_path):
     assert kept == ["learning run 1/2: kept from cells.csv", "learning run 2/2: kept from "
                     "cells.csv", "reward posterior 1/2: kept from cells.csv"]  # fmt: skip
     assert repr(resumed) == repr(straight)  # every float bit for bit (NaN included)
+    assert sorted({r["t"] for r in resumed[0]}) == times.tolist()
     cells = _table(out / "cells.csv")
     assert [(r["part"], r["run"]) for r in cells] == [
         ("learn", "0"),
@@ -170,4 +238,10 @@ def test_a_stopped_run_resumes_to_the_straight_runs_results(tmp_path):
         ("posterior", "0"),
         ("posterior", "1"),
     ]
-    assert len(list((out / "cells").glob("*.npz"))) == 4
+    files = sorted((out / "cells").glob("*.npz"))
+    assert len(files) == 4
+    for path in files:  # the curves in the cell's precision; no posterior draws kept
+        with np.load(path) as f:
+            assert "draws" not in f.files
+            dtypes = {f[k].dtype for k in f.files if k.startswith("curves")}
+        assert dtypes == {np.dtype(cfg["cell_dtype"])}
