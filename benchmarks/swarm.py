@@ -12,7 +12,9 @@ Printed:
   Every timing runs the expert for ``--steps`` steps from a uniform random start; clusters
   start to form within them (the mean neighbourhood size at the first and the last step, from
   the k-d tree run, is printed: ≈ 7 at the start, ≈ 30 after 20 steps).  The cell lists use
-  the default capacity (N: no overflow; their cost follows the candidates present).
+  the default capacity (N: no overflow; their cost follows the candidates present).  Also
+  the same step without any neighbour search (:class:`SelfOnlyVicsek`): what the rest of the
+  step costs bounds the speed-up any neighbour search can give the whole step.
 * ``vmap`` over 100 Monte Carlo runs at N = 200: agent-steps/s.
 * Ising 100 × 100: steps/s, one run and 100 runs under ``vmap``.
 * One IRL iteration (heterogeneous Q-learning + one rollout + the max-margin step) at the
@@ -22,10 +24,12 @@ Printed:
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import time
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 from scipy.spatial import cKDTree
 
@@ -75,6 +79,16 @@ class KDTreeVicsek:
         return obs
 
 
+@dataclasses.dataclass(frozen=True)
+class SelfOnlyVicsek(sw.VicsekSystem):
+    """The same step with every agent its own only neighbour: what a step costs besides the
+    neighbour search (the noise draw, the trigonometry, the two ``atan2``, the move), an upper
+    bound on any neighbour search's speed-up of the whole step."""
+
+    def heading_sums(self, positions, headings):
+        return jnp.stack([jnp.cos(headings), jnp.sin(headings)], -1), jnp.asarray(False)
+
+
 def _timed_rollout(system, expert, steps, key):
     return best_of(lambda: sw.simulate(key, system, expert, steps, keep="metric").metric_t)
 
@@ -95,6 +109,7 @@ def vicsek_rates(sizes, steps, dense_max_bytes, capacity):
         expert = sw.vicsek_expert(cells)
         key = jax.random.key(0)
         t_cells = _timed_rollout(cells, expert, steps, key)
+        t_floor = _timed_rollout(SelfOnlyVicsek(**dataclasses.asdict(cells)), expert, steps, key)
         dense_bytes = 16 * N * N  # a few float32 [N, N] temporaries
         if dense_bytes <= dense_max_bytes:
             dense = sw.vicsek_system(N, box=box, neighbours="dense")
@@ -111,11 +126,13 @@ def vicsek_rates(sizes, steps, dense_max_bytes, capacity):
         rows.append({"N": N, "cells": steps / t_cells, "dense": steps / t_dense})
         r = rows[-1]
         r["kdtree"] = steps / t_tree
+        r["floor"] = steps / t_floor
         print(
             f"Vicsek N={N:>6}: cells {r['cells']:9.1f} steps/s, dense {r['dense']:9.1f}, "
             f"cKDTree {r['kdtree']:8.1f}; cells/kdtree {r['cells'] / r['kdtree']:6.1f}x, "
             f"cells/dense {r['cells'] / r['dense']:6.2f}x "
-            f"(neighbours per agent {nb[0]:.1f} -> {nb[-1]:.1f})",
+            f"(neighbours per agent {nb[0]:.1f} -> {nb[-1]:.1f}); without any neighbour "
+            f"search {r['floor']:9.1f} steps/s = {r['floor'] / r['kdtree']:.1f}x the k-d tree",
             flush=True,
         )
     big = [r for r in rows if r["N"] >= 2000]

@@ -23,14 +23,15 @@ multiples of 10° (bin k ↔ k·10°, bin 18 ↔ 180°); the 13 actions turn the
 
 The neighbour sums use cell lists: the box is cut into ``M × M`` cells of side ``≥ ρ`` (with a
 small margin against float32 rounding at cell borders) and the agents are sorted by cell (one
-sort of packed ``cell · N + agent`` integer keys per step).  In that order the cells
-``(i', j−1), (i', j), (i', j+1)`` of a row are consecutive, so the 3 × 3 cells around an agent
-are three runs of the sorted order (two pieces each across the seam); the agent checks those
-``need`` candidates, at most the static ``cell_capacity``: an agent with more raises the
-overflow flag, and the public wrappers turn it into an error (an agent is never silently
-dropped).  There is no per-cell padding: agents are processed in blocks sorted by ``need``,
-each block for as many chunks of 16 candidates as its own largest ``need``, so the cost
-follows the candidates actually present (a dense cluster costs where it is, not everywhere).
+sort of packed ``cell · N + agent`` integer keys per step).  In that order, with a ghost copy of
+the last column before each row and of the first after it, the cells ``(i', j−1), (i', j),
+(i', j+1)`` of a row are consecutive, so the candidates of a *block* of 16 consecutive agents
+are three ranges of the order (one when the block spans a whole row).  Each block is compared
+with its ranges 16 candidates at a time, a dense 16 × 16 distance test with contiguous reads
+only; the (block, chunk) items form one flat list, so the cost follows the candidates actually
+present (a dense cluster costs where it is, not everywhere) and nothing is padded to a
+capacity.  The static ``cell_capacity`` bounds the agents in the 3 × 3 cells around any
+agent: more raises the overflow flag, and the public wrappers turn it into an error.
 The dense ``O(N²)`` path (``neighbours="dense"``) is the test oracle; ``"auto"`` uses it up to
 1024 agents (the cell lists are faster from N = 200 on, but summing in another order changes
 the last bits of the heading sums, and the small-swarm experiments were made with the dense
@@ -80,6 +81,7 @@ __all__ = [
     "order_parameter",
     "random_policy",
     "simulate",
+    "simulate_policies",
     "simulate_runs",
     "vicsek_expert",
     "vicsek_system",
@@ -90,10 +92,14 @@ __all__ = [
 _CELL_MARGIN = 1e-3
 #: ``neighbours="auto"`` uses the dense path up to this many agents (see the module docstring).
 _AUTO_DENSE_MAX = 1024
-#: The cell lists read each agent's candidates this many slots at a time, for blocks of this
-#: many agents (see ``_cell_sums``).
+#: The cell lists compare blocks of ``_BLOCK`` consecutive agents (in cell order) with
+#: ``_CHUNK`` consecutive candidates at a time, ``_BATCH`` such items per loop step (see
+#: ``_cell_layout`` and ``_cell_sums``).
+_BLOCK = 16
 _CHUNK = 16
-_BLOCK = 512
+_BATCH = 256
+#: The extended column of an unused slot / a padding agent: never within ±1 of a real one.
+_NO_COL = -4
 
 
 class VicsekState(NamedTuple):
@@ -247,117 +253,194 @@ def _sort_packed(key, num_keys):
     return (packed % dtype(N)).astype(jnp.int32)
 
 
-def _cell_runs(box, M, positions):
-    """Sort agents by cell and find, for each sorted agent, the runs of the sorted order it scans.
+class _CellLayout(NamedTuple):
+    """One step's cell lists (see ``_cell_layout``); ``nb`` blocks of ``_BLOCK`` sorted agents,
+    ``S = 2N + _CHUNK`` slots of the extended order."""
 
-    Cells are numbered row-major, ``c = i·M + j``; agent k in cell (i, j) scans, for each row
-    ``i' ∈ {i−1, i, i+1}`` (mod M), the cells ``(i', j−1), (i', j), (i', j+1)``: one
-    contiguous run of the sorted order, or two pieces across the seam ``j = 0`` / ``j = M−1``.
-    Returns ``order [N]`` (sorted slot → agent) and ``(lo1, len1, lo2, len2)``, each ``[N, 3]``
-    (per sorted agent and row: start and length of the two pieces; ``len2 = 0`` off the seam).
+    order: jax.Array  # [N] sorted slot -> agent
+    own_col: jax.Array  # [nb * B] extended column of each sorted agent (padding: _NO_COL)
+    src: jax.Array  # [S] the sorted slot held by each slot of the extended order
+    ext_col: jax.Array  # [S] its extended column (unused slots: _NO_COL)
+    win_start: jax.Array  # [nb * 6] first slot of each window piece of each block
+    win_len: jax.Array  # [nb * 6] its length
+    item_count: jax.Array  # [nb * 6] chunks of _CHUNK slots per piece
+    item_end: jax.Array  # [nb * 6] their cumulative sum
+    overflow: jax.Array  # bool: some agent has more than K agents in its 3 x 3 cells
+
+
+def _cell_layout(box, M, K, positions):
+    """Sort the agents by cell and lay out the candidate windows of every block of them.
+
+    Cells are numbered row-major, ``c = i·M + j``.  The *extended order* lists, row by row,
+    the ``W = M + 2`` columns ``M−1, 0, 1, …, M−1, 0`` of cells (the two outer ones are ghost
+    copies of the opposite columns), so that the columns ``j−1, j, j+1`` of any row are
+    consecutive there; rows wrap by reading the extended order as a ring.  Each block of
+    ``B = _BLOCK`` consecutive sorted agents spans the extended cells ``s ≤ … ≤ e``; its
+    candidates are the ring ranges ``[s + aW − 1, e + aW + 1]`` for the rows ``a = −1, 0, 1``
+    (one range ``[s − W − 1, e + W + 1]`` when these overlap, the whole ring at most), each
+    cut into at most two pieces at the ring's end: ``nb × 6`` pieces, ``⌈len / _CHUNK⌉``
+    chunks each.  A ghost copy keeps its agent's coordinates; an agent accepts a candidate
+    only from its own extended column ±1, which keeps exactly one copy of each neighbour
+    (M ≥ 3) and drops none (a neighbour within ρ lies in the 3 × 3 cells around it).
     """
     N = positions.shape[0]
+    B, C, W = _BLOCK, _CHUNK, M + 2
+    ring = M * W
     ij = jnp.floor(positions / (box / M)).astype(jnp.int32) % M  # mod: x == box after rounding
     cell = ij[:, 0] * M + ij[:, 1]
     order = _sort_packed(cell, M * M)
     sorted_cell = cell[order]
+    si, sj = sorted_cell // M, sorted_cell % M
+    counts = jnp.zeros(M * M, jnp.int32).at[sorted_cell].add(1, indices_are_sorted=True)
+    grid = counts.reshape(M, M)
+    around = sum(jnp.roll(grid, (a, b), (0, 1)) for a in (-1, 0, 1) for b in (-1, 0, 1))
+    overflow = jnp.max(around[si, sj]) > K
+    ext = jnp.concatenate([grid[:, -1:], grid, grid[:, :1]], 1).reshape(ring)
+    ext_cum = jnp.concatenate([jnp.zeros(1, jnp.int32), _cumsum(ext)])  # [ring + 1]
+    num_ext = ext_cum[-1]
     slot = jnp.arange(N, dtype=jnp.int32)
-    # first and one-past-last sorted slot of every cell (empty: N and 0, so that min/max over
-    # a run of cells ignores them and an empty run has a negative length)
-    first = jnp.full(M * M, N, jnp.int32).at[sorted_cell].min(slot).reshape(M, M)
-    last = jnp.zeros(M * M, jnp.int32).at[sorted_cell].max(slot + 1).reshape(M, M)
-    col = jnp.arange(M)[None, :]
-    seam_lo, seam_hi = col == 0, col == M - 1
-    runs = []
-    for a in (-1, 0, 1):
-        f, e = jnp.roll(first, -a, 0), jnp.roll(last, -a, 0)  # [i, :] = row i + a
-        fm, f0, fp = jnp.roll(f, 1, 1), f, jnp.roll(f, -1, 1)  # columns j − 1, j, j + 1
-        em, e0, ep = jnp.roll(e, 1, 1), e, jnp.roll(e, -1, 1)
-        lo1 = jnp.where(seam_lo, fm, jnp.minimum(jnp.minimum(fm, f0), jnp.where(seam_hi, N, fp)))
-        hi1 = jnp.where(seam_lo, em, jnp.maximum(jnp.maximum(em, e0), jnp.where(seam_hi, 0, ep)))
-        lo2 = jnp.where(seam_lo, jnp.minimum(f0, fp), jnp.where(seam_hi, fp, N))
-        hi2 = jnp.where(seam_lo, jnp.maximum(e0, ep), jnp.where(seam_hi, ep, 0))
-        runs.append(jnp.stack([lo1, jnp.maximum(hi1 - lo1, 0), lo2, jnp.maximum(hi2 - lo2, 0)]))
-    runs = jnp.stack(runs, -1).reshape(4, M * M, 3).transpose(1, 0, 2)[sorted_cell]  # [N, 4, 3]
-    return order, tuple(runs[:, i] for i in range(4))
+    first = jnp.full(M * M, N, jnp.int32).at[sorted_cell].min(slot, indices_are_sorted=True)
+    rank = slot - first[sorted_cell]  # place within its cell
+    ecell = si * W + sj + 1
+    ghost_col = jnp.where(sj == 0, M + 1, 0)
+    S = 2 * N + C
+    main = ext_cum[ecell] + rank
+    ghost = jnp.where((sj == 0) | (sj == M - 1), ext_cum[si * W + ghost_col] + rank, S)
+    src = jnp.zeros(S, jnp.int32).at[main].set(slot, unique_indices=True)
+    src = src.at[ghost].set(slot, mode="drop", unique_indices=True)
+    ext_col = jnp.full(S, _NO_COL, jnp.int32).at[main].set(sj + 1, unique_indices=True)
+    ext_col = ext_col.at[ghost].set(ghost_col, mode="drop", unique_indices=True)
+    # windows of each block, in extended cells
+    nb = -(-N // B)
+    pad = nb * B - N
+    span = jnp.concatenate([ecell, jnp.full(pad, ecell[-1])]).reshape(nb, B)
+    s, e = span[:, :1], span[:, -1:]
+    rows = jnp.arange(-1, 2, dtype=jnp.int32) * W
+    merged = e - s + 3 > W
+    lo = jnp.where(merged, jnp.concatenate([s - W - 1, s, s], 1), s + rows - 1)
+    hi = jnp.where(merged, jnp.concatenate([e + W + 1, s - 1, s - 1], 1), e + rows + 1)
+    full = hi - lo + 1 >= ring
+    lo, hi = jnp.where(full, 0, lo), jnp.where(full, ring - 1, hi)
+
+    def slot_of(x):  # first slot of extended cell x of the periodic extension of the ring
+        return (x // ring) * num_ext + ext_cum[x % ring]
+
+    first, last = slot_of(lo), jnp.maximum(slot_of(hi + 1), slot_of(lo))
+    wrap = (first // num_ext) * num_ext
+    first, last = first - wrap, last - wrap  # first in [0, num_ext), length <= num_ext
+    win_start = jnp.concatenate([first, jnp.zeros_like(first)], 1).reshape(-1)
+    win_len = jnp.concatenate(
+        [jnp.minimum(last, num_ext) - first, jnp.maximum(last - num_ext, 0)], 1
+    ).reshape(-1)
+    item_count = (win_len + C - 1) // C
+    # the item count is int32: a swarm so crowded that it would not fit raises, never wraps
+    too_many = jnp.sum(item_count.astype(jnp.float32)) > 2.0**31 - 2.0**26
+    own_col = jnp.concatenate([sj + 1, jnp.full(pad, _NO_COL, jnp.int32)])
+    return _CellLayout(
+        order,
+        own_col,
+        src,
+        ext_col,
+        win_start,
+        win_len,
+        item_count,
+        _cumsum(item_count),
+        overflow | too_many,
+    )
 
 
-def _window(runs, w):
-    """Sorted slots ``[N, 3, len(w)]`` at offsets ``w`` into each agent's runs (0 past the
-    end) and their validity."""
-    lo1, len1, lo2, len2 = (r[..., None] for r in runs)
-    valid = w < len1 + len2
-    return jnp.where(valid, jnp.where(w < len1, lo1 + w, lo2 + (w - len1)), 0), valid
+def _cumsum(x):
+    """Inclusive prefix sums of a 1-d array in ``O(n log n)`` work: ``jnp.cumsum`` becomes a
+    ``reduce_window`` that XLA:CPU runs in ``O(n²)`` (0.7 ms for the 5 000 cells at N = 10⁴)."""
+    return lax.associative_scan(jnp.add, x)
 
 
-def _add_tuples(a, b):
-    return tuple(x + y for x, y in zip(a, b, strict=True))
+def _slices(x, starts, size):
+    """``x[starts[g] : starts[g] + size]`` for every g, ``[G, size]`` (contiguous reads)."""
+    return jax.vmap(lambda t: lax.dynamic_slice_in_dim(x, t, size))(starts)
+
+
+def _seam_image(box, d):
+    """``_min_image`` of a difference ``|d| ≤ box`` without its division: the same value
+    wherever the two pick the same image, i.e. except within rounding of ``|d| = box/2``,
+    where both are far beyond the radius (the cell lists need ρ < box/3)."""
+    half = 0.5 * box
+    return d - jnp.where(d > half, box, 0.0) + jnp.where(d < -half, box, 0.0)
+
+
+def _cell_items(box, radius, layout, own_xy, ext_xy, q):
+    """The items ``q [G]`` (block × chunk of one of its window pieces): block index ``[G]``
+    (``nb`` for items past the end), the chunks' first extended slots ``[G]`` and the
+    neighbour relation ``[G, B, C]`` of the block's agents with the chunk's candidates."""
+    B, C = _BLOCK, _CHUNK
+    num_items = layout.item_end[-1]
+    live = q < num_items
+    k = jnp.searchsorted(layout.item_end, q, side="right").astype(jnp.int32)
+    k = jnp.where(live, k, 0)
+    c = q - (layout.item_end[k] - layout.item_count[k])
+    start = layout.win_start[k] + c * C
+    b = k // 6
+    offsets = jnp.arange(C, dtype=jnp.int32)
+    valid = (offsets < (layout.win_len[k] - c * C)[:, None]) & live[:, None]
+    ext_col = jnp.where(valid, _slices(layout.ext_col, start, C), _NO_COL)
+    ex, ey = (_slices(x, start, C) for x in ext_xy)
+    own_col = _slices(layout.own_col, b * B, B)
+    ox, oy = (_slices(x, b * B, B) for x in own_xy)
+    # keep the reads out of the [G, B, C] loop (XLA would otherwise repeat them per pair)
+    ex, ey, ext_col, ox, oy, own_col = lax.optimization_barrier((ex, ey, ext_col, ox, oy, own_col))
+    dx = _seam_image(box, ex[:, None, :] - ox[:, :, None])
+    dy = _seam_image(box, ey[:, None, :] - oy[:, :, None])
+    same = jnp.abs(ext_col[:, None, :] - own_col[:, :, None]) <= 1
+    within = same & (dx * dx + dy * dy <= radius * radius)
+    return jnp.where(live, b, layout.own_col.shape[0] // B), start, within
+
+
+def _cell_loop(num_items, body, init):
+    """``body(q, carry)`` over the items ``q = 0…num_items−1``, ``_BATCH`` at a time."""
+
+    def step(state):
+        q0, carry = state
+        return q0 + _BATCH, body(q0 + jnp.arange(_BATCH, dtype=jnp.int32), carry)
+
+    return lax.while_loop(lambda s: s[0] < num_items, step, (jnp.int32(0), init))[1]
+
+
+def _own_xy(layout, p):
+    pad = layout.own_col.shape[0] - p.shape[0]
+    return tuple(jnp.concatenate([p[:, i], jnp.full(pad, p[-1, i])]) for i in range(2))
 
 
 def _cell_sums(box, radius, M, K, positions, values):
     """``Σ_{m: ‖x_m − x_n‖ ≤ ρ} values_m`` for every agent n ``[N, V]`` and the overflow flag.
 
-    Each agent's candidates are its six pieces of runs (three rows, two pieces at the seam)
-    read as one list of ``need ≤ K`` slots.  Agents are processed in blocks of ``_BLOCK``,
-    sorted by ``need`` (largest first), ``_CHUNK`` slots at a time, each block only for as many
-    chunks as its own largest ``need``: the cost follows the candidates actually present
-    (dense clusters cost only where they are), not the capacity ``K`` everywhere.
+    Blocks of ``_BLOCK`` consecutive sorted agents are compared with the ``_CHUNK``
+    consecutive candidates of one chunk of their windows at a time (``_cell_layout``): a
+    dense ``[B, C]`` distance test and a ``[B, C] @ [C]`` product per value column, with
+    contiguous reads only.  The items (block × chunk) form one flat list, run ``_BATCH`` at a
+    time, so the cost follows the candidates actually present (a dense cluster costs where it
+    is, not everywhere) and nothing depends on the capacity ``K``, which is only checked.
     """
     N = positions.shape[0]
-    order, (lo1, len1, lo2, len2) = _cell_runs(box, M, positions)
-    lens = jnp.concatenate([len1, len2], -1)  # [N, 6] pieces
-    cum = jnp.cumsum(lens, -1) - lens  # offset of each piece in the agent's list
-    base = jnp.concatenate([lo1, lo2], -1) - cum  # slot = base_p + offset within piece p
-    need = jnp.sum(lens, -1)
-    overflow = jnp.max(need) > K
-    need = jnp.minimum(need, K)
-    # processing order: by need, largest first, padded to whole blocks
-    B = min(_BLOCK, N)
-    num_blocks = -(-N // B)
-    pad = num_blocks * B - N
-    rank = _sort_packed(K - need, K + 1)
-    proc = jnp.concatenate([rank, jnp.zeros(pad, jnp.int32)])
-    q_need = jnp.concatenate([need[rank], jnp.zeros(pad, need.dtype)])
-    q_cum, q_base = cum[proc], base[proc]
-    p, v = positions[order], values[order]
-    px, py = p[:, 0], p[:, 1]
-    cols = tuple(v[:, i] for i in range(v.shape[1]))
-    own_x, own_y = px[proc], py[proc]
-    width = min(_CHUNK, K)
-    chunks = (q_need[::B] + width - 1) // width  # per block: its first agent needs the most
-    offsets = jnp.arange(width, dtype=jnp.int32)
+    layout = _cell_layout(box, M, K, positions)
+    p, v = positions[layout.order], values[layout.order]
+    own_xy = _own_xy(layout, p)
+    ext_xy = (p[layout.src, 0], p[layout.src, 1])
+    ext_v = tuple(v[layout.src, i] for i in range(v.shape[1]))
+    num_blocks = layout.own_col.shape[0] // _BLOCK
 
-    def block(b, c, acc):
-        s = b * B
-        sl = partial(lax.dynamic_slice_in_dim, start_index=s, slice_size=B)
-        w = c * width + offsets
-        qc, qb = sl(q_cum), sl(q_base)
-        slot = w + qb[:, :1]
-        for piece in range(1, 6):
-            slot = jnp.where(w >= qc[:, piece : piece + 1], w + qb[:, piece : piece + 1], slot)
-        valid = w < sl(q_need)[:, None]
-        slot = jnp.where(valid, slot, 0)
-        dx = _min_image(box, sl(own_x)[:, None], px[slot])
-        dy = _min_image(box, sl(own_y)[:, None], py[slot])
-        within = valid & (dx * dx + dy * dy <= radius * radius)
-        terms = tuple(jnp.where(within, x[slot], 0) for x in cols)
-        zeros = tuple(jnp.zeros((), x.dtype) for x in cols)
-        # one variadic reduction: separate sums of the columns fuse badly on XLA:CPU (~8x)
-        sums = lax.reduce(terms, zeros, _add_tuples, (1,))
+    def body(q, acc):
+        b, start, within = _cell_items(box, radius, layout, own_xy, ext_xy, q)
+        w = within.astype(v.dtype)
+        cols = lax.optimization_barrier(tuple(_slices(x, start, _CHUNK) for x in ext_v))
         return tuple(
-            lax.dynamic_update_slice_in_dim(a, sl(a) + t, s, 0)
-            for a, t in zip(acc, sums, strict=True)
+            a.at[b].add(jnp.einsum("gbc,gc->gb", w, x), mode="drop")
+            for a, x in zip(acc, cols, strict=True)
         )
 
-    def chunk(state):
-        c, acc = state
-        acc = lax.fori_loop(0, jnp.sum(chunks > c), lambda b, a: block(b, c, a), acc)
-        return c + 1, acc
-
-    acc = tuple(jnp.zeros(num_blocks * B, x.dtype) for x in cols)
-    _, acc = lax.while_loop(lambda s: jnp.any(chunks > s[0]), chunk, (jnp.int32(0), acc))
-    sums = jnp.stack([a[:N] for a in acc], -1)
-    return jnp.zeros_like(sums).at[order[rank]].set(sums), overflow
+    acc = tuple(jnp.zeros((num_blocks, _BLOCK), v.dtype) for _ in ext_v)
+    acc = _cell_loop(layout.item_end[-1], body, acc)
+    sums = jnp.stack([a.reshape(-1)[:N] for a in acc], -1)
+    return jnp.zeros_like(sums).at[layout.order].set(sums), layout.overflow
 
 
 def neighbour_mask(system: VicsekSystem, positions, *, method: str | None = None):
@@ -365,7 +448,7 @@ def neighbour_mask(system: VicsekSystem, positions, *, method: str | None = None
 
     ``method`` is ``"dense"`` (pairwise minimum-image distances, the oracle) or ``"cells"``
     (the cell lists, scattered into a matrix); default: the system's own.  For tests and
-    small swarms (the cell path holds ``[N, 3, cell_capacity]`` candidate slots).
+    small swarms (both build an ``[N, N]`` matrix).
     """
     method = method or system.neighbours
     positions = jnp.asarray(positions)
@@ -387,16 +470,24 @@ _dense_mask = jax.jit(_dense_within, static_argnums=(0, 1))
 
 @partial(jax.jit, static_argnums=(0, 1, 2, 3))
 def _cell_mask(box, radius, M, K, positions):
-    order, runs = _cell_runs(box, M, positions)
-    slots, valid = _window(runs, jnp.arange(K, dtype=jnp.int32))  # each row's run is <= need
-    overflow = jnp.max(jnp.sum(runs[1] + runs[3], -1)) > K
-    p = positions[order]
-    d = _min_image(box, p[:, None, None, :], p[slots])
-    within = valid & (jnp.sum(d * d, -1) <= radius * radius)
+    """The neighbour relation from the items of ``_cell_sums`` (the same pairs), ``[N, N]``."""
     N = positions.shape[0]
-    rows = jnp.broadcast_to(order[:, None, None], slots.shape)
-    hits = jnp.zeros((N, N), jnp.int32).at[rows, order[slots]].add(within.astype(jnp.int32))
-    return hits > 0, overflow
+    layout = _cell_layout(box, M, K, positions)
+    p = positions[layout.order]
+    own_xy = _own_xy(layout, p)
+    ext_xy = (p[layout.src, 0], p[layout.src, 1])
+    agent = jnp.concatenate([layout.order, jnp.full(layout.own_col.shape[0] - N + _BLOCK, N)])
+    ext_agent = jnp.concatenate([layout.order[layout.src], jnp.zeros(_CHUNK, jnp.int32)])
+
+    def body(q, hits):
+        b, start, within = _cell_items(box, radius, layout, own_xy, ext_xy, q)
+        rows = _slices(agent, b * _BLOCK, _BLOCK)[:, :, None]
+        cols = _slices(ext_agent, start, _CHUNK)[:, None, :]
+        rows, cols = jnp.broadcast_arrays(rows, cols)
+        return hits.at[rows, cols].add(within.astype(jnp.int32), mode="drop")
+
+    hits = _cell_loop(layout.item_end[-1], body, jnp.zeros((N, N), jnp.int32))
+    return hits > 0, layout.overflow
 
 
 def order_parameter(headings):
@@ -435,7 +526,7 @@ def vicsek_system(
         1024 agents or when fewer than 3 cells fit per side, else cells).
       cell_capacity: the most agents the 3 × 3 cells around an agent may hold (static); more
         raises an overflow error.  Default N, which cannot overflow; the cost follows the
-        agents actually there, so a smaller value only caps the work per step.
+        agents actually there whatever the capacity, so a smaller value is only a check.
 
     Example:
       >>> vicsek_system(2000, box=(2000 / 200) ** 0.5).neighbours
@@ -670,6 +761,12 @@ _simulate_many = jax.jit(
     jax.vmap(_simulate, in_axes=(0, None, None, None, None, None)),
     static_argnums=(1, 3, 5),
 )
+#: One rollout per policy table: the tables are an array argument, so a new set of policies of
+#: the same kind and number reuses the compiled program.
+_simulate_tables = jax.jit(
+    jax.vmap(_simulate, in_axes=(0, None, 0, None, None, None)),
+    static_argnums=(1, 3, 5),
+)
 
 
 def _check_keep(keep):
@@ -754,5 +851,67 @@ def simulate_runs(
     num_runs = _int("num_runs", num_runs, 1)
     keys = jax.random.split(rng_key, num_runs)
     traj = _simulate_many(keys, system, log_policy, num_steps, None, _check_keep(keep))
+    check_overflow(traj, system)
+    return traj
+
+
+def _policy_tables(system, policies) -> jax.Array:
+    """Validate ``J`` policy tables and stack what their rollouts draw from: ``[J, O]`` actions
+    when every one is deterministic, else ``[J, O, A]`` log-probabilities for all."""
+    O, A = system.num_observations, system.num_actions
+    if isinstance(policies, list | tuple):
+        rows = list(policies)
+    else:
+        stack = np.asarray(policies)
+        if stack.ndim not in (2, 3) or stack.shape[1:] not in ((O,), (O, A)):
+            raise ValueError(
+                f"policies: expected a stack [J, {O}] of action tables or [J, {O}, {A}] of "
+                f"probability tables (or a list of tables), got shape {stack.shape}"
+            )
+        rows = list(stack)
+    if not rows:
+        raise ValueError("policies: expected at least one policy table, got none")
+    tables = []
+    for j, policy in enumerate(rows):
+        try:
+            tables.append(_policy_table(system, policy))
+        except ValueError as err:
+            raise ValueError(f"policies[{j}]: {err}") from err
+    if any(t.ndim == 2 for t in tables):  # mixed kinds: one-hot rows draw their one action
+        tables = [policy_log_table(system, p) for p in rows]
+    return jnp.stack(tables)
+
+
+def simulate_policies(
+    rng_key, system, policies, num_steps: int, *, keep: str = "metric"
+) -> SwarmTrajectory:
+    """One rollout per policy table, all ``J`` in one ``vmap``; leading axis ``J``.
+
+    Args:
+      rng_key: a JAX PRNG key; rollout j uses ``jax.random.split(rng_key, J)[j]``.
+      system: a :class:`VicsekSystem` or :class:`IsingSystem`.
+      policies: a stack ``[J, O]`` of action tables or ``[J, O, A]`` of probability tables, or
+        a list of ``J`` tables of either kind (mixed kinds run as probability tables: a
+        deterministic table's one-hot rows draw its actions whatever the key).
+      num_steps: T ≥ 1.
+      keep: as for :func:`simulate` (default ``"metric"``).
+
+    Returns:
+      a :class:`SwarmTrajectory` whose row j is what
+      ``simulate(jax.random.split(rng_key, J)[j], system, policies[j], num_steps, keep=keep)``
+      returns.  A cell-list overflow in any rollout raises a ``ValueError``.
+
+    Example:
+      >>> import jax
+      >>> s = vicsek_system(40)
+      >>> traj = simulate_policies(jax.random.key(0), s, [vicsek_expert(s), random_policy(s)], 5)
+      >>> traj.metric_t.shape
+      (2, 6)
+    """
+    _check_system(system)
+    tables = _policy_tables(system, policies)
+    num_steps = _int("num_steps", num_steps, 1)
+    keys = jax.random.split(rng_key, tables.shape[0])
+    traj = _simulate_tables(keys, system, tables, num_steps, None, _check_keep(keep))
     check_overflow(traj, system)
     return traj

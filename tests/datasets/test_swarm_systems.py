@@ -265,3 +265,33 @@ def test_bad_inputs():
         sw.simulate(key, ising, sw.ising_expert(ising), 2, initial=np.ones((9, 10)))
     with pytest.raises(ValueError, match="system"):
         sw.vicsek_expert(ising)
+
+
+def test_simulate_policies_is_one_rollout_per_table():
+    # row j of the batched rollouts is simulate() with the j-th split key and table (the
+    # system, horizon and keep of the rollout test above: its compiled simulate is reused)
+    system = sw.vicsek_system(100)
+    expert, rand = sw.vicsek_expert(system), sw.random_policy(system)
+    turn_left = np.full(36, 12, np.int32)
+    key = jax.random.key(6)
+    keys = jax.random.split(key, 2)
+    run = partial(sw.simulate_policies, key, system, num_steps=60, keep="observations")
+    traj = run(policies=np.stack([expert, turn_left]))
+    assert traj.observations.shape == (2, 61, 100) and traj.metric_t.shape == (2, 61)
+    for j, policy in enumerate((expert, turn_left)):
+        one = sw.simulate(keys[j], system, policy, 60, keep="observations")
+        np.testing.assert_array_equal(traj.observations[j], one.observations)
+        np.testing.assert_array_equal(traj.actions[j], one.actions)
+        np.testing.assert_allclose(traj.metric_t[j], one.metric_t, rtol=1e-6)
+    assert traj.metric_t[0, -1] > 0.8 > traj.metric_t[1, -1]  # the expert aligns, spinning does not
+    # a list mixing the two kinds runs as log-probability tables (one-hot rows: same actions)
+    mixed = sw._policy_tables(system, [expert, rand])
+    assert mixed.shape == (2, 36, 13)
+    np.testing.assert_array_equal(mixed[0], sw.policy_log_table(system, expert))
+    assert sw._policy_tables(system, [expert, turn_left]).shape == (2, 36)
+    with pytest.raises(ValueError, match=r"policies\[1\]: policy: expected a table of 36"):
+        run(policies=[expert, np.zeros(25, int)])
+    with pytest.raises(ValueError, match=r"policies: expected a stack \[J, 36\].*\(2, 25\)"):
+        run(policies=np.zeros((2, 25), int))
+    with pytest.raises(ValueError, match="at least one"):
+        run(policies=[])
