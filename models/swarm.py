@@ -25,6 +25,20 @@ observation -- the ``n(o) = Σ_a n(o, a)`` actions taken at ``o`` are multinomia
 while one gradient costs ``O·A·K`` instead of ``M·A·K`` (a swarm run gives ``M = N·T``
 actions: 1.25 · 10⁵ for a 50 × 50 Ising grid over 50 steps).  Its log density differs from the
 per-step model's by the log multinomial coefficients, a constant in ``w``.
+
+**The log density in float32.**  NumPyro's multinomial log probability with logits is
+``Σ_a n(o, a) ℓ_a − n(o) logsumexp(ℓ) + log-coefficients``: terms of size ``n(o)·|ℓ|`` that
+cancel.  A deterministic expert's counts sit on one action per observation, where the log
+probability is nearly zero, so the sum is a small difference of large numbers: for the full
+100 × 100 Ising demonstration (5 · 10⁵ actions, logits up to ≈ 15) its float32 round-off is
+about ±1 (sd 0.9 along a line through the mode), enough to make NUTS's energy error random and
+its step size adapt to zero.  :func:`count_log_joint` is the same log joint up to a constant in
+``w``, summed as ``Σ n(o, a) log π_w(a|o)`` with each log probability computed to relative
+precision (``log π = ℓ_a − ℓ_max − log1p(Σ_{a' ≠ argmax} exp(ℓ_{a'} − ℓ_max))``), so its
+round-off is that of its value (≈ 10⁻³ there), not of the counts times the logits; and its
+gradient is summed from the terms ``n(o)·π(a'|o)`` it is made of (error ≈ 10⁻⁴ there), not as
+a difference of ``n(o)`` and ``n(o)·π(argmax|o)`` (error ≈ 0.05 there, and ≈ 4 at a hundred
+times the counts, where NUTS's step size shrank tenfold again).
 """
 
 from __future__ import annotations
@@ -37,7 +51,7 @@ import numpy as np
 import numpyro
 import numpyro.distributions as dist
 
-__all__ = ["reward_policy", "swarm_reward_count_model", "swarm_reward_model"]
+__all__ = ["count_log_joint", "reward_policy", "swarm_reward_count_model", "swarm_reward_model"]
 
 
 def reward_policy(psi, w, beta=1.0):
@@ -171,3 +185,39 @@ def swarm_reward_count_model(psi, action_counts, *, beta=1.0, prior_scale=1.0):
             dist.Multinomial(total_count=counts.sum(-1), logits=beta * q),
             obs=counts,
         )
+
+
+def count_log_joint(psi, action_counts, w, *, beta=1.0, prior_scale=1.0):
+    """The log joint of :func:`swarm_reward_count_model` (one data set) up to a constant in
+    ``w``, accurate in float32 (module docstring):
+
+        Σ_{o,a} n(o, a) log softmax_a(β wᵀψ(o, ·)) − ‖w‖² / (2σ²)
+
+    (the constants left out: the log multinomial coefficients and the prior's normaliser).
+    ``psi [O, A, K]``, ``action_counts [O, A]``, ``w [K]`` -> a scalar in ``psi``'s dtype.
+    Internal: the inputs are trusted (validate with the model); used as NUTS's potential.
+
+    Example:
+      >>> import numpy as np
+      >>> psi = np.random.default_rng(0).normal(size=(4, 2, 3))
+      >>> counts = np.array([[3, 0], [1, 1], [0, 0], [0, 2]])
+      >>> round(float(count_log_joint(psi, counts, np.zeros(3))), 4)  # 7 actions, π = 1/2
+      -4.852
+    """
+    psi = jnp.asarray(psi)
+    w = jnp.asarray(w, psi.dtype)
+    logits = beta * jnp.einsum("oak,k->oa", psi, w)
+    is_top = jax.nn.one_hot(jnp.argmax(logits, axis=-1), logits.shape[-1], dtype=bool)
+    top = jnp.sum(jnp.where(is_top, logits, 0.0), axis=-1, keepdims=True)
+    shifted = logits - top
+    # log Σ_a exp(shifted_a) = log1p(Σ over all but one maximal a): for the expert's action,
+    # nearly always the maximal one, log π is then a tiny number known to relative precision,
+    # where jax.nn.log_softmax would round log(1 + tiny) to a multiple of float32's epsilon.
+    # The maximal action's log π is -log_norm itself, not (its logit - top) - log_norm: that
+    # zero would send n(o) and -n(o)(1 - π) through the gradient, which cancel to n(o)·ε
+    # (4 at 5 · 10⁷ actions) where the gradient wants n(o)·Σ_{a' ≠ top} π(a'|o).
+    others = jnp.where(is_top, 0.0, jnp.exp(shifted))
+    log_norm = jnp.log1p(jnp.sum(others, axis=-1, keepdims=True))
+    log_pi = jnp.where(is_top, 0.0, shifted) - log_norm
+    counts = jnp.asarray(action_counts).astype(psi.dtype)
+    return jnp.sum(counts * log_pi) - 0.5 * jnp.sum(w**2) / prior_scale**2

@@ -18,13 +18,18 @@ steps in which 10 % of the agents try random actions,
 :func:`behaviorzoo.inference.swarm.successor_features`), so the posteriors of all learning runs
 share its estimation error (the model takes ψ as known); each learning run's
 expert demonstration (the one its IRL rows learn from) gives the action counts ``n(o, a)``, and
-NUTS draws the reward weights ``w`` under the Gaussian prior and the Boltzmann likelihood
-``softmax_a(β wᵀψ(o, a))`` (β = 1, σ = 1); ArviZ's split R-hat and bulk / tail ESS of every
-weight are in ``posterior.csv`` and ``posterior_runs.csv``.  The posterior predictive of a
-draw ``w`` is the policy the model's likelihood assigns to the expert, the Boltzmann policy
-``softmax_a(β wᵀψ(o, a))``; ``posterior_draws`` draws per learning run are each rolled out
-once, so the band mixes posterior and rollout spread.  (``posterior_policy="q_learning"``
-instead runs heterogeneous Q-learning on each drawn reward, as the IRL rows do for theirs.)
+NUTS (dense mass matrix) draws the reward weights ``w`` under the Gaussian prior and the
+Boltzmann likelihood ``softmax_a(β wᵀψ(o, a))`` (β = 1, σ = 1); ArviZ's split R-hat and
+bulk / tail ESS of every weight are in ``posterior.csv`` and ``posterior_runs.csv``.  NUTS's
+potential is the model's log joint summed so that it keeps its precision in float32
+(:func:`behaviorzoo.models.swarm.count_log_joint`, :func:`_potential_fn_gen`): the model's own
+log density (NumPyro's multinomial) has a float32 round-off of about ±1 at the full Ising
+setting's 5 · 10⁵ actions, which stopped every chain there (R-hat 14).  The posterior
+predictive of a draw ``w`` is the policy the model's likelihood assigns to the expert, the
+Boltzmann policy ``softmax_a(β wᵀψ(o, a))``; ``posterior_draws`` draws per learning run are
+each rolled out once, so the band mixes posterior and rollout spread.
+(``posterior_policy="q_learning"`` instead runs heterogeneous Q-learning on each drawn reward,
+as the IRL rows do for theirs.)
 Rewards are defined up to shift and scale (the greedy policies of ``w`` and ``c·w + b`` agree
 for ``c > 0``, up to the never-tried pairs of ``ψ``; the max-margin reward has unit norm by
 construction, the posterior's scale is set by the prior and β), so the posterior draws and the
@@ -81,7 +86,6 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 from numpyro.infer.hmc import hmc
-from numpyro.infer.util import log_density
 
 from behaviorzoo.datasets import swarm as sw
 from behaviorzoo.datasets.io import atomic_path
@@ -397,9 +401,17 @@ def normalised_reward(w):
 
 
 def _potential_fn_gen(psi, counts):
+    """NUTS's potential: minus the log joint of
+    :func:`~behaviorzoo.models.swarm.swarm_reward_count_model`, up to a constant in ``w``,
+    as :func:`~behaviorzoo.models.swarm.count_log_joint` sums it.  Not ``log_density`` of the
+    model: NumPyro's multinomial log probability is a difference of terms of size
+    ``n(o)·|logit|``, and in float32 (the command's precision) its round-off at the full Ising
+    setting's 5 · 10⁵ actions is about ±1 -- NUTS's energy error then stays random however
+    small the step, the step size adapts to ~0, every tree reaches the maximal depth and the
+    chains stay where they started (R-hat 14).  The same posterior, only summed stably."""
+
     def potential(w):
-        kw = {"beta": BETA, "prior_scale": PRIOR_SCALE}
-        return -log_density(sm.swarm_reward_count_model, (psi, counts), kw, {"w": w})[0]
+        return -sm.count_log_joint(psi, counts, w, beta=BETA, prior_scale=PRIOR_SCALE)
 
     return potential
 
@@ -407,8 +419,15 @@ def _potential_fn_gen(psi, counts):
 @partial(jax.jit, static_argnames=("num_warmup", "num_samples"))
 def _nuts_chains(keys, psi, counts, num_warmup, num_samples):
     """Independent NUTS chains in one compiled program, chain ``i`` on the counts
-    ``counts[i]`` (each adapts its own step size and diagonal mass matrix; starts uniform in
+    ``counts[i]`` (each adapts its own step size and dense mass matrix; starts uniform in
     ``[−2, 2]^K`` like NumPyro's default): draws ``[I, S, K]``, divergences ``[I, S]``.
+
+    Dense, not diagonal: the walls pin combinations of the weights, so the posterior is
+    correlated.  With a diagonal mass matrix the quick Vicsek setting (500 draws per chain) kept
+    flagging one weight of 144 (R-hat 1.010–1.019, a rarely seen bin whose posterior is nearly
+    the prior); the dense one takes steps of ≈ 0.5 instead of ≈ 0.3 and 7 leapfrog steps per
+    draw instead of 15, and that weight mixes (R-hat 1.005).  K ≤ 36, so the K × K matrix
+    costs nothing.
 
     ``lax.map``, not ``vmap``: the gradient is tiny (``O·A·K``), so running the chains one
     after another costs little, and the program compiles in half the time of the ``vmap``-ed
@@ -418,7 +437,7 @@ def _nuts_chains(keys, psi, counts, num_warmup, num_samples):
     def chain(key, n):
         k_init, k_run = jax.random.split(key)
         w0 = jax.random.uniform(k_init, psi.shape[-1:], psi.dtype, -2.0, 2.0)
-        state = init_kernel(w0, num_warmup, model_args=(psi, n), rng_key=k_run)
+        state = init_kernel(w0, num_warmup, model_args=(psi, n), rng_key=k_run, dense_mass=True)
 
         def body(state, _):
             state = sample_kernel(state, model_args=(psi, n))
@@ -481,12 +500,18 @@ def _posterior_cell(r, keys, system, psi, counts, cfg, normalise):
     ``posterior_draws`` predictive rollouts (key ``keys["pred"]``), as the arrays of its cell.
 
     Separate chains per data set, not one NUTS run over the ``"datasets"`` plate: each
-    posterior of a deterministic expert is a Gaussian cut by a steep exponential wall (the
-    expert's actions win everywhere, so the likelihood saturates), and one NUTS run over
-    several such walls adapted its step size to zero (the 50 × 50 Ising grid: every tree at the
-    maximal depth, R-hat 3) where each alone mixed in about 15 leapfrog steps.  The chain keys
-    are ``split(k_fit, R·C)[r·C : (r+1)·C]``, those the quick results were computed with when
-    all ``R·C`` chains ran in one ``lax.map``.
+    posterior is then one resumable cell, and its adaptation sees one posterior only.  (Each
+    posterior of a deterministic expert is a Gaussian cut by steep exponential walls -- the
+    expert's actions win everywhere, so the likelihood saturates -- but not an ill-conditioned
+    one: at the full Ising setting the likelihood's Hessian at the mode has 3 eigenvalues of
+    3–9 and the rest below 0.4, against the prior's 1, and NUTS mixes in 7 leapfrog steps of
+    ≈ 0.55 (15 of ≈ 0.32 with a diagonal mass matrix).  A plate run over several quick Ising
+    data sets was once seen to adapt its step size to zero (R-hat 3).  The float32 round-off of
+    the model's log density (:func:`_potential_fn_gen`) adds up over data sets and may explain
+    it: over the four quick Ising data sets at once (diagonal mass), the old potential gave
+    step sizes 0.12–0.21 and 25–31 leapfrog steps, ``count_log_joint`` 0.25–0.31 and 15, as
+    one data set alone.)  The chain keys are ``split(k_fit, R·C)[r·C : (r+1)·C]``, those the
+    quick results were computed with when all ``R·C`` chains ran in one ``lax.map``.
 
     The cell keeps the per-weight summaries of the draws the outputs use
     (:func:`_draw_summaries`), not the ``C·S × K`` draws themselves (1.2 MB in float64 for
