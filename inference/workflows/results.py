@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import base64
 import csv
+import hashlib
 import html
 import io
 from pathlib import Path
@@ -194,3 +195,32 @@ class CellStore:
     def floats(row: dict, fields) -> dict:
         """``row``'s ``fields`` as floats (an empty cell is NaN)."""
         return {f: float(row[f]) if row[f] != "" else float("nan") for f in fields}
+
+
+class ArrayCellStore:
+    """A :class:`CellStore` whose cells also carry arrays: each finished cell is a row of
+    ``<out>/cells.csv`` naming its file ``<out>/cells/<stem>-<tag>.npz`` (written atomically,
+    compressed), where ``tag`` is a hash of the settings text, so the arrays of two settings
+    (quick and full, two seeds) in one folder never overwrite or read each other."""
+
+    def __init__(self, out, *, experiment: str, key_fields: tuple[str, ...], settings: str):
+        self.tag = hashlib.sha1(settings.encode()).hexdigest()[:10]
+        self.out = Path(out)
+        self.store = CellStore(out, experiment=experiment, key_fields=key_fields, settings=settings)
+
+    def get_arrays(self, **key) -> dict | None:
+        """The arrays of the finished cell ``key`` under this store's settings, or None (also
+        when its row is there but its file is not)."""
+        row = self.store.get(**key)
+        if row is None or not (self.out / row["file"]).exists():
+            return None
+        with np.load(self.out / row["file"]) as f:
+            return {k: f[k] for k in f.files}
+
+    def put_arrays(self, key: dict, stem: str, arrays: dict, seconds: float, extra=None):
+        """Write the cell ``key``'s ``arrays`` to ``cells/<stem>-<tag>.npz``, then record its
+        row (the key, ``file``, ``seconds`` and the ``extra`` columns)."""
+        name = f"cells/{stem}-{self.tag}.npz"
+        with atomic_path(self.out / name) as tmp, open(tmp, "wb") as f:
+            np.savez_compressed(f, **arrays)
+        self.store.put({**key, "file": name, "seconds": f"{seconds:.2f}", **(extra or {})})

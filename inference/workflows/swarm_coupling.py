@@ -65,12 +65,11 @@ import numpy as np
 from scipy import stats
 
 from behaviorzoo.datasets import swarm as sw
-from behaviorzoo.datasets.io import atomic_path
 from behaviorzoo.inference import swarm as irl
 from behaviorzoo.inference.keys import seed_key
 
 from . import report
-from .results import CellStore, write_results
+from .results import ArrayCellStore, write_results
 from .swarm_experiments import DISCOUNT
 
 #: every row of results.csv, in order (``irl_single`` only when enabled)
@@ -244,7 +243,7 @@ def _learning_cell(key, system, expert, cfg):
     return arrays
 
 
-class _Cells:
+class _Cells(ArrayCellStore):
     """``<out>/cells.csv`` (key ``setting, run``) and one ``.npz`` per cell in ``<out>/cells/``,
     named with a hash of the settings so that two settings' arrays never mix."""
 
@@ -257,27 +256,18 @@ class _Cells:
         fields = {k: cfg[k] for k in self._FIELDS}
         fields.update(seed=seed, discount=DISCOUNT, x64=bool(jax.config.jax_enable_x64))
         text = " ".join(f"{k}={v!r}" for k, v in fields.items())
-        self.tag = hashlib.sha1(text.encode()).hexdigest()[:10]
-        self.out = Path(out)
-        self.store = CellStore(
+        super().__init__(
             out, experiment="swarm-coupling", key_fields=("setting", "run"), settings=text
         )
 
     def get(self, setting, run):
-        row = self.store.get(setting=setting, run=run)
-        if row is None or not (self.out / row["file"]).exists():
-            return None
-        with np.load(self.out / row["file"]) as f:
-            return {k: f[k] for k in f.files}
+        return self.get_arrays(setting=setting, run=run)
 
     def put(self, setting, run, arrays, seconds):
         slug = setting.replace(" ", "-").replace("=", "")
-        name = f"cells/{slug}-{run:03d}-{self.tag}.npz"
-        with atomic_path(self.out / name) as tmp, open(tmp, "wb") as f:
-            np.savez_compressed(f, **arrays)
-        row = {"setting": setting, "run": run, "file": name, "seconds": f"{seconds:.2f}"}
-        row.update({f"{m}_mean": f"{arrays[f'end_{m}'].mean():.6g}" for m in _methods(arrays)})
-        self.store.put(row)
+        extra = {f"{m}_mean": f"{arrays[f'end_{m}'].mean():.6g}" for m in _methods(arrays)}
+        self.put_arrays({"setting": setting, "run": run}, f"{slug}-{run:03d}", arrays, seconds,
+                        extra)  # fmt: skip
 
 
 def _methods(arrays):

@@ -75,7 +75,6 @@ per-weight summaries of its NUTS draws (:func:`_draw_summaries`), not the draws.
 
 from __future__ import annotations
 
-import hashlib
 import html
 import time
 from functools import partial
@@ -88,13 +87,12 @@ from jax import lax
 from numpyro.infer.hmc import hmc
 
 from behaviorzoo.datasets import swarm as sw
-from behaviorzoo.datasets.io import atomic_path
 from behaviorzoo.inference import diagnostics
 from behaviorzoo.inference import swarm as irl
 from behaviorzoo.models import swarm as sm
 
 from . import report
-from .results import CellStore, write_results
+from .results import ArrayCellStore, write_results
 
 #: the paper's five rows: a policy each, learned per learning run
 PAPER_METHODS = ("expert", "irl_swarm", "irl_single", "handcrafted", "random")
@@ -271,34 +269,22 @@ def _learn_keys(seed, run):
     return k_learn, k_eval
 
 
-class _Cells:
-    """The resumable record of one experiment: ``<out>/cells.csv`` (a :class:`CellStore`, key
-    ``part, run``; ``part`` is ``"learn"`` or ``"posterior"``) and one ``.npz`` per cell in
-    ``<out>/cells/`` holding its arrays.  The file names carry a hash of the settings, so a
-    quick and a full run (or two seeds) in one folder never read each other's arrays."""
+class _Cells(ArrayCellStore):
+    """The resumable record of one experiment: ``<out>/cells.csv`` (key ``part, run``;
+    ``part`` is ``"learn"`` or ``"posterior"``) and one ``.npz`` per cell in ``<out>/cells/``
+    holding its arrays (:class:`ArrayCellStore`)."""
 
     def __init__(self, out, experiment, cfg, seed):
         settings = {**cfg, "seed": seed, "x64": bool(jax.config.jax_enable_x64)}
         text = " ".join(f"{k}={v!r}" for k, v in settings.items())
-        self.tag = hashlib.sha1(text.encode()).hexdigest()[:10]
-        self.out = Path(out)
-        self.store = CellStore(
-            out, experiment=experiment, key_fields=("part", "run"), settings=text
-        )
+        super().__init__(out, experiment=experiment, key_fields=("part", "run"), settings=text)
 
     def get(self, part, run):
         """The arrays of a finished cell, or None."""
-        row = self.store.get(part=part, run=run)
-        if row is None or not (self.out / row["file"]).exists():
-            return None
-        with np.load(self.out / row["file"]) as f:
-            return {k: f[k] for k in f.files}
+        return self.get_arrays(part=part, run=run)
 
     def put(self, part, run, arrays, seconds):
-        name = f"cells/{part}-{run:03d}-{self.tag}.npz"
-        with atomic_path(self.out / name) as tmp, open(tmp, "wb") as f:
-            np.savez_compressed(f, **arrays)
-        self.store.put({"part": part, "run": run, "file": name, "seconds": f"{seconds:.2f}"})
+        self.put_arrays({"part": part, "run": run}, f"{part}-{run:03d}", arrays, seconds)
 
 
 _IRL_FIELDS = ("weights", "policy", "best_policy", "best_index", "best_weights", "expert_mu",
