@@ -11,11 +11,20 @@ every later compilation of an identical program is read back instead of compiled
 Nothing changes when the user has configured a cache folder of their own
 (``jax_compilation_cache_dir``), and ``BEHAVIORZOO_COMPILE_CACHE=0`` turns this off.  Tracing
 and lowering still run on every ``fit``; only XLA's compile step is skipped.
+
+Every compiled program also stays loaded: JAX's in-memory caches keep it, and its machine code
+lives in memory mappings of the process (about 600 per ``fit`` of a subgoal model).  Linux
+caps a process's mappings (``vm.max_map_count``, usually 65 530), and a long loop of fits --
+a full experiment, or a few hundred fits in a notebook -- ends in XLA's "LLVM compilation
+error: Cannot allocate memory" and a crash.  :func:`release_compiled_code` empties JAX's caches
+once the process holds more than half its allowance; ``fit`` and every experiment's result
+store call it, and the compilation cache above turns the next compilation into a read.
 """
 
 from __future__ import annotations
 
 import atexit
+import gc
 import os
 import shutil
 import tempfile
@@ -47,3 +56,47 @@ def use_process_cache() -> str | None:
     compilation_cache.reset_cache()
     _FOLDER = folder
     return folder
+
+
+#: Release compiled code once the process holds this fraction of its memory-mapping allowance.
+MAPPING_FRACTION = 0.5
+_DEFAULT_MAP_LIMIT = 65530
+
+
+def mapping_count() -> int | None:
+    """The process's memory mappings (lines of ``/proc/self/maps``), None where unknown."""
+    try:
+        with open("/proc/self/maps", "rb") as f:
+            return sum(1 for _ in f)
+    except OSError:
+        return None
+
+
+def mapping_limit() -> int:
+    """The kernel's cap on one process's mappings (``vm.max_map_count``)."""
+    try:
+        with open("/proc/sys/vm/max_map_count") as f:
+            return int(f.read().strip())
+    except (OSError, ValueError):
+        return _DEFAULT_MAP_LIMIT
+
+
+def release_compiled_code(fraction: float = MAPPING_FRACTION, *, log=None) -> bool:
+    """Empty JAX's in-memory caches (``jax.clear_caches``) when the process holds more than
+    ``fraction`` of its mapping allowance; return whether it did.
+
+    Compiled programs that nothing else references are unloaded with them, and their
+    mappings freed; a later call of a jitted function traces it again (and, with the process
+    cache on, reads its compiled program back).  Costs one read of ``/proc/self/maps``
+    (about a millisecond per 10 000 mappings) when nothing needs releasing.
+    """
+    if not 0.0 < fraction <= 1.0:
+        raise ValueError(f"fraction: expected a number in (0, 1], got {fraction!r}")
+    count = mapping_count()
+    if count is None or count <= fraction * mapping_limit():
+        return False
+    jax.clear_caches()
+    gc.collect()
+    if log is not None:
+        log(f"released compiled code: {count} memory mappings -> {mapping_count()}")
+    return True

@@ -13,7 +13,7 @@ from numpyro.infer import MCMC
 
 from behaviorzoo.datasets.core import MDP, Trajectories
 
-from .compile_cache import use_process_cache
+from .compile_cache import release_compiled_code, use_process_cache
 from .keys import seed_key
 from .mcmc import (
     COLLAPSED_SUBGOAL,
@@ -117,6 +117,7 @@ def fit(
         )
     args = (data,)
     use_process_cache()  # a later fit of the same shapes reuses the compiled sampler
+    release_compiled_code()  # a long loop of fits would run out of memory mappings
     kernel, extra_fields = kernel_for(model, args, model_kwargs)
     nuts_block = parameter_sampler == "nuts" and isinstance(kernel, CollapsedGibbs)
     if nuts_block:

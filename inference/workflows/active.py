@@ -12,7 +12,9 @@ the start -- which is why ddBNIRL-S, whose customers are all states, is the natu
 Random numbers are *paired* across strategies: for one ``rng_key`` every strategy starts from
 the same first query, refits round ``q`` with the same seed, and hears the same answer when it
 asks at the same state (the expert's randomness is keyed by the state, not by the round), so
-the strategies' learning curves differ only through the states they choose.
+the strategies' learning curves differ only through the states they choose.  Round 0 is
+therefore the same fit for every strategy: a run returns it (``initial_posterior``) and the
+next strategy's run can take it instead of fitting it again.
 """
 
 from __future__ import annotations
@@ -40,6 +42,7 @@ class ActiveLearningResult(NamedTuple):
     errors_unvisited: np.ndarray  # [Q + 1] error over the states the fitted data never visit
     answer_states: np.ndarray  # [Q, L] each answer's states (the first is the queried one)
     answer_actions: np.ndarray  # [Q, L] each answer's actions (the first is ``answers``)
+    initial_posterior: Any  # the round-0 posterior (before any query)
 
 
 def _expert_fn(expert, num_actions: int):
@@ -111,6 +114,44 @@ def _visited(demos: Trajectories, num_states: int) -> np.ndarray:
     return np.bincount(np.asarray(demos.states)[mask], minlength=num_states) > 0
 
 
+def _check_initial_posterior(idata, model, demos, seed, fit_kwargs, model_kwargs) -> None:
+    """Refuse a round-0 posterior that another fit produced: other seed, data, draws or
+    settings than ``fit(model, demos, seed=seed, **fit_kwargs, **model_kwargs)`` would use."""
+    try:
+        attrs, obs = idata.posterior.attrs, idata.observed_data
+        shape = idata.posterior["partition"].shape[:2]
+    except (AttributeError, KeyError) as err:
+        raise ValueError(
+            f"initial_posterior: expected the InferenceData of a subgoal model's fit ({err})"
+        ) from None
+    draws = fit_kwargs["num_samples"] // fit_kwargs.get("thinning", 1)
+    scalars = {k: v for k, v in model_kwargs.items() if isinstance(v, int | float | str)}
+    found = {
+        "seed": attrs.get("seed"),
+        "model": attrs.get("model"),
+        "num_warmup": attrs.get("num_warmup"),
+        "thinning": attrs.get("thinning"),
+        "chains x draws": tuple(shape),
+        "model_kwargs": attrs.get("model_kwargs"),
+    }
+    wanted = {
+        "seed": seed,
+        "model": getattr(model, "__name__", str(model)),
+        "num_warmup": fit_kwargs["num_warmup"],
+        "thinning": fit_kwargs.get("thinning", 1),
+        "chains x draws": (fit_kwargs["num_chains"], draws),
+        "model_kwargs": repr(scalars),
+    }
+    wrong = [f"{k} {found[k]!r} (expected {wanted[k]!r})" for k in wanted if found[k] != wanted[k]]
+    # ``fit`` stores the actions as ``observed_actions_grid`` (diagnostics.to_inference_data).
+    for name, stored in (("states", "states"), ("actions", "observed_actions_grid"), ("mask",) * 2):
+        given = np.asarray(getattr(demos, name))
+        if stored not in obs or not np.array_equal(obs[stored].values, given):
+            wrong.append(f"observed {name} differ from the round-0 demonstrations")
+    if wrong:
+        raise ValueError("initial_posterior: not the round-0 fit of this run: " + "; ".join(wrong))
+
+
 def active_learning(
     rng_key,
     model,
@@ -124,6 +165,7 @@ def active_learning(
     candidates_to_query=None,
     answer_length: int = 1,
     fit_kwargs: dict | None = None,
+    initial_posterior=None,
     **model_kwargs,
 ) -> ActiveLearningResult:
     """Query the expert ``num_queries`` times and refit after each answer.
@@ -159,6 +201,10 @@ def active_learning(
         the expert acting and the MDP moving (``L − 1`` moves); the states it passes stay
         candidates for later queries.
       fit_kwargs: ``fit`` settings (``num_samples``, ``num_chains``, ...).
+      initial_posterior: the round-0 posterior of a run with the same ``rng_key``,
+        ``initial``, model, settings and model arguments (its ``initial_posterior``; another
+        strategy's run, for example), used instead of fitting round 0 again: the fit would
+        give the same draws.  Its seed, draws, data and settings are checked.
       model_kwargs: passed to the model (``beta=``, ``decay=``, ...).
 
     Returns:
@@ -218,9 +264,18 @@ def active_learning(
     queried, ans_s, ans_a = [], [], []
     errors, errors_unv, max_ent = [], [], []
     idata = None
+    first = None
     for q in range(num_queries + 1):
         seed = int(jax.random.randint(jax.random.fold_in(k_fit, q), (), 0, 2**30))
-        idata = fit(model, demos, mdp=mdp, seed=seed, **fit_kwargs, **model_kwargs)
+        if q == 0 and initial_posterior is not None:
+            _check_initial_posterior(
+                initial_posterior, model, demos, seed, fit_kwargs, model_kwargs
+            )
+            idata = initial_posterior
+        else:
+            idata = fit(model, demos, mdp=mdp, seed=seed, **fit_kwargs, **model_kwargs)
+        if q == 0:
+            first = idata
         pi = predictive_policy(idata)
         ent = -np.sum(pi * np.log(np.clip(pi, 1e-300, None)), axis=1)
         if truth is not None:
@@ -259,4 +314,5 @@ def active_learning(
         np.asarray(errors_unv),
         np.asarray(ans_s, int).reshape(num_queries, answer_length),
         np.asarray(ans_a, int).reshape(num_queries, answer_length),
+        first,
     )

@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from behaviorzoo.datasets.io import atomic_path
+from behaviorzoo.inference.compile_cache import release_compiled_code
 
 from . import report
 
@@ -186,6 +187,8 @@ class CellStore:
         self._rows = [r for r in self._rows if not self._mine(r, k)] + [new]
         self.path.parent.mkdir(parents=True, exist_ok=True)
         write_cells(self.path, self._rows)
+        # between cells: a run of hundreds of cells would exhaust the process's mappings
+        release_compiled_code()
 
     def rows(self) -> list[dict]:
         """Every stored row written under this run's settings, in the order they were put."""

@@ -1044,7 +1044,9 @@ def reproduce_subgoal_active(
     number of queries: error over all / unvisited states, mean ± s.e., and the paired
     difference to random queries with its 95 % interval), ``paired.csv`` (every comparison of
     :data:`ACTIVE_COMPARISONS`), ``figure.png`` and ``report.html``.  Refits of a data size
-    seen before read their compiled sampler from ``fit``'s per-process compilation cache.
+    seen before read their compiled sampler from ``fit``'s per-process compilation cache, and
+    round 0 (the start demonstration, the same fit seed) is fitted once per repetition and
+    handed to the other strategies' cells (the same draws a refit would give).
     """
     out = Path(out)
     environments = tuple(environments or ("grid", "local"))
@@ -1086,7 +1088,7 @@ def reproduce_subgoal_active(
             k_init, k_learn = jax.random.split(
                 jax.random.fold_in(jax.random.fold_in(root, 30_000 + env_id), r)
             )
-            init = None
+            init = first = None  # ``first``: the round-0 fit, the same for every cell here
             for L in lengths:
                 for s in STRATEGIES:
                     key = (env, L, s, r)
@@ -1110,8 +1112,10 @@ def reproduce_subgoal_active(
                         initial=init,
                         answer_length=L,
                         fit_kwargs=sampling,
+                        initial_posterior=first,
                         **model_kwargs,
                     )
+                    first = res.initial_posterior
                     seconds = time.perf_counter() - t0
                     # Every fit leaves its compiled programs (and their memory mappings)
                     # in JAX's caches; a long run exhausts the process's mappings without

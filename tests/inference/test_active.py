@@ -121,6 +121,46 @@ def test_a_callable_expert_is_asked_along_the_answer_trajectory(runs):
     assert np.isnan(res.errors).all() and np.isnan(res.errors_unvisited).all()  # no truth
 
 
+def test_a_round_0_posterior_from_a_paired_run_replaces_that_fit_and_no_other_is_taken(runs, task):
+    """Paired strategies share round 0: a run given another strategy's round-0 posterior
+    skips that fit and ends exactly where it would have; a posterior of another run (other
+    key: other seed and data) or of other settings is refused before it is used."""
+    first = runs["entropy"].initial_posterior
+    ref = runs["random"]
+    np.testing.assert_array_equal(
+        ref.initial_posterior.posterior["partition"].values, first.posterior["partition"].values
+    )
+
+    def run(fit_kwargs=TOY, **kw):
+        return active_learning(
+            jax.random.PRNGKey(0),
+            sg.ddbnirl_s_model,
+            task.mdp,
+            task.expert,
+            len(POOL) - 1,
+            "random",
+            candidates_to_query=POOL,
+            answer_length=LENGTH,
+            fit_kwargs=fit_kwargs,
+            **kw,
+        )
+
+    again = run(initial_posterior=first)
+    assert again.initial_posterior is first
+    for field in ("errors", "errors_unvisited", "max_entropy", "queried_states", "answers"):
+        np.testing.assert_array_equal(getattr(again, field), getattr(ref, field))
+    np.testing.assert_array_equal(
+        again.idata.posterior["partition"].values, ref.idata.posterior["partition"].values
+    )
+    foreign = runs["callable"].initial_posterior  # key 1
+    with pytest.raises(ValueError, match="initial_posterior: not the round-0 fit.*seed"):
+        run(initial_posterior=foreign)
+    with pytest.raises(ValueError, match="initial_posterior: .*chains x draws"):
+        run(fit_kwargs={**TOY, "num_samples": 10}, initial_posterior=first)
+    with pytest.raises(ValueError, match="initial_posterior: .*model_kwargs"):
+        run(initial_posterior=first, self_weight=0.5)
+
+
 def test_bad_arguments_name_the_argument(task):
     def run(*args, **kw):
         defaults = dict(candidates_to_query=None, fit_kwargs=TOY)

@@ -46,3 +46,40 @@ def test_second_fit_with_other_data_reads_the_compiled_sampler():
     assert _count("cache_hits") >= 1
     assert _count("cache_misses") == 0
     assert np.all(np.isfinite(idata.sample_stats["log_joint"].values))
+
+
+def test_compiled_code_is_released_before_the_mappings_run_out(monkeypatch):
+    """A loop of fits keeps every compiled program mapped; past half the kernel's allowance
+    the runner empties JAX's caches, which frees the mappings, and the fit after that still
+    gives the same draws (its program is read back from the process cache)."""
+    from behaviorzoo.inference import compile_cache
+
+    mdp = gridworld(3, 3, actions=4, slip=0.1)
+    policy = np.tile([0.55, 0.25, 0.1, 0.1], (9, 1))
+    sizes = [sample_trajectories(jax.random.PRNGKey(n), mdp, policy, n, 4) for n in (2, 3)]
+    before = compile_cache.mapping_count()
+    if before is None:  # not Linux: nothing to count, nothing to release
+        assert not compile_cache.release_compiled_code()
+        return
+    reference = _fit(sizes[0], mdp, seed=7)  # sizes 2 and 3 compile new samplers
+    _fit(sizes[1], mdp, seed=1)
+    held = compile_cache.mapping_count()
+    assert held > before  # the programs stay mapped
+    # far below the allowance: nothing happens
+    assert not compile_cache.release_compiled_code()
+    assert compile_cache.mapping_count() >= held - 50
+    # an allowance the process already holds more than half of: the caches are emptied
+    monkeypatch.setattr(compile_cache, "mapping_limit", lambda: held)
+    with np.testing.assert_raises(ValueError):
+        compile_cache.release_compiled_code(0.0)
+    said = []
+    assert compile_cache.release_compiled_code(log=said.append)
+    freed = held - compile_cache.mapping_count()
+    assert freed > 0.3 * (held - before), (before, held, freed)
+    assert said and "memory mappings" in said[0]
+    # fit itself releases when crowded, and what it computes does not change
+    monkeypatch.setattr(compile_cache, "mapping_limit", lambda: 2)
+    again = _fit(sizes[0], mdp, seed=7)
+    np.testing.assert_array_equal(
+        reference.sample_stats["log_joint"].values, again.sample_stats["log_joint"].values
+    )
