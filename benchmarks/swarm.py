@@ -16,7 +16,11 @@ Printed:
   the same step without any neighbour search (:class:`SelfOnlyVicsek`): what the rest of the
   step costs bounds the speed-up any neighbour search can give the whole step.
 * ``vmap`` over 100 Monte Carlo runs at N = 200: agent-steps/s.
-* Ising 100 × 100: steps/s, one run and 100 runs under ``vmap``.
+* Ising 100 × 100: steps/s, one run and 100 runs under ``vmap``; and the rollouts of the
+  experiments (100 runs in one ``vmap``, ``--ising-steps`` steps) of the expert and the
+  random policy, the fast path against the path before it (kept here as the reference:
+  cumulative-sum box sums in int32, a categorical draw), in process CPU seconds, with the
+  ratio new/old (``--ising-only`` runs just this).
 * One IRL iteration (heterogeneous Q-learning + one rollout + the max-margin step) at the
   paper's sizes, and how Q-learning scales with N.
 """
@@ -31,6 +35,7 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax import lax
 from scipy.spatial import cKDTree
 
 from behaviorzoo.datasets import swarm as sw
@@ -178,6 +183,75 @@ def ising_rates(steps):
     )
 
 
+def _old_disagreements(system, spins):
+    """Disagreements as ``IsingSystem.disagreements`` computed them before issue #9's fast
+    path: int32 spins, box sums by cumulative sums (``sw._box_sum``)."""
+    spins = spins.astype(jnp.int32)
+    total = sw._box_sum(sw._box_sum(spins, system.block, 0), system.block, 1) - spins
+    return (system.num_neighbours - spins * total) // 2
+
+
+def _old_ising_rollout(key, system, table, num_steps):
+    """The metric curve of one Ising rollout as ``sw._simulate`` computed it before the fast
+    path: int32 spins, the disagreements of each state for the observations and again for
+    the metric, actions looked up (deterministic table) or drawn by ``jax.random.categorical``
+    from log-probabilities (stochastic), keys split as there."""
+    k0, krun = jax.random.split(key)
+    spins = system.init(k0)
+    obs = _old_disagreements(system, spins).reshape(-1)
+
+    def body(carry, k):
+        spins, obs = carry
+        ka, _ = jax.random.split(k)
+        if table.ndim == 1:
+            actions = table[obs]
+        else:
+            actions = jax.random.categorical(ka, table[obs]).astype(jnp.int32)
+        spins = spins * (1 - 2 * actions.reshape(spins.shape))
+        new_obs = _old_disagreements(system, spins).reshape(-1)
+        return (spins, new_obs), jnp.sum(_old_disagreements(system, spins))
+
+    _, metric = lax.scan(body, (spins, obs), jax.random.split(krun, num_steps))
+    return metric
+
+
+def cpu_seconds(fn, repeats=2):
+    """Least process CPU time of ``repeats`` calls after a warm-up (compilation) call: on a
+    shared machine, CPU time is what a run costs, wall time what the neighbours leave."""
+    jax.block_until_ready(fn())
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.process_time()
+        jax.block_until_ready(fn())
+        best = min(best, time.process_time() - t0)
+    return best
+
+
+def ising_fast_path(steps, runs=100):
+    """The Ising rollouts of the experiments (``runs`` Monte Carlo runs in one ``vmap``,
+    100 × 100 grid): the fast path (``sw.simulate_runs``) against the path before it
+    (``_old_ising_rollout``), both measured here, for the expert and the random policy; CPU
+    seconds, and the projection to the experiments' 100 runs x 1000 steps."""
+    system = sw.ising_system(100)
+    old = jax.jit(jax.vmap(lambda k, t: _old_ising_rollout(k, system, t, steps), (0, None)))
+    keys = jax.random.split(jax.random.key(2), runs)
+    for name, policy in (("expert", sw.ising_expert(system)), ("random", sw.random_policy(system))):
+        table = sw._policy_table(system, policy)
+        key = jax.random.key(3)
+        t_new = cpu_seconds(
+            lambda p=policy, k=key: sw.simulate_runs(k, system, p, steps, runs).metric_t
+        )
+        t_old = cpu_seconds(lambda t=table: old(keys, t))
+        per_eval = 1000 / steps * 100 / runs  # to 100 runs x 1000 steps
+        print(
+            f"Ising 100x100, {name:6s} policy, {runs} runs x {steps} steps: fast path "
+            f"{t_new:.2f} CPU-s, before {t_old:.2f} CPU-s, ratio new/old {t_new / t_old:.3f} "
+            f"({t_old / t_new:.1f}x faster); {runs * steps / t_new:.0f} run-steps/s; "
+            f"100 runs x 1000 steps: {t_new * per_eval:.1f} CPU-s (before {t_old * per_eval:.1f})",
+            flush=True,
+        )
+
+
 def irl_iteration(system, label, horizon=50):
     expert = (
         sw.vicsek_expert(system) if isinstance(system, sw.VicsekSystem) else sw.ising_expert(system)
@@ -218,13 +292,21 @@ def main(argv=None):
         help="cell_capacity (agents in the 3 x 3 cells around an agent); default N",
     )
     parser.add_argument("--vicsek-only", action="store_true", help="only the N sweep")
+    parser.add_argument(
+        "--ising-only", action="store_true", help="only the Ising fast path against the old one"
+    )
+    parser.add_argument("--ising-steps", type=int, default=100, help="steps per Ising rollout")
     args = parser.parse_args(argv)
+    if args.ising_only:
+        ising_fast_path(args.ising_steps)
+        return
     print(f"devices: {jax.devices()}; cell capacity {args.capacity or 'N'}")
     vicsek_rates(args.sizes, args.steps, args.dense_max_gb * 2**30, args.capacity)
     if args.vicsek_only:
         return
     vmap_rate(100, 100)
     ising_rates(100)
+    ising_fast_path(args.ising_steps)
     irl_iteration(sw.vicsek_system(200), "Vicsek")
     irl_iteration(sw.ising_system(100), "Ising 100x100")
     for N in (2000, 10_000):

@@ -40,9 +40,13 @@ path).
 **Ising** (:func:`ising_system`): a periodic ``side × side`` grid of spins ±1; agent n's
 neighbours are the other 24 cells of the 5 × 5 block around it; the observation is the number
 of disagreeing neighbours ``d_n = (24 − s_n S_n) / 2`` (0…24), ``S_n`` the neighbours' spin sum
-(box sums by separable cumulative sums); actions keep (0) or flip (1), applied synchronously.
-Metric: the global energy ``E = Σ_n d_n`` (= the Hamiltonian ``−Σ_{pairs} s_i s_j`` + 12 N, so
-the ground state has E = 0).
+(separable box sums of shifted slices, in int8); actions keep (0) or flip (1), applied
+synchronously.  Metric: the global energy ``E = Σ_n d_n`` (= the Hamiltonian
+``−Σ_{pairs} s_i s_j`` + 12 N, so the ground state has E = 0).  Ising rollouts have their own
+path (:func:`_simulate_ising`): the same deterministic rollouts, and for a stochastic table one
+uniform 32-bit word per agent and step compared with an integer threshold of ``p(flip | o)``
+instead of the categorical draw that Vicsek rollouts make (the same distribution, another
+random stream).
 
 Experts (:func:`vicsek_expert`, :func:`ising_expert`) are policy tables: align with the
 neighbourhood (the turn nearest the observed misalignment, clipped to ±60°) and the synchronous
@@ -597,9 +601,7 @@ class IsingSystem:
 
     def disagreements(self, spins):
         """Disagreeing neighbours of every cell ``[side, side]`` (int32)."""
-        spins = spins.astype(jnp.int32)
-        total = _box_sum(_box_sum(spins, self.block, 0), self.block, 1) - spins
-        return (self.num_neighbours - spins * total) // 2
+        return _ising_disagreements(spins, self.block).astype(jnp.int32)
 
     def observe(self, spins):
         return self.disagreements(spins).reshape(-1), jnp.asarray(False)
@@ -610,6 +612,45 @@ class IsingSystem:
 
     def metric(self, spins):
         return ising_energy(self, spins)
+
+
+#: Box sums of blocks up to this width add shifted slices (``width − 1`` additions a cell
+#: per axis); wider ones take differences of cumulative sums.
+_SHIFTED_MAX_WIDTH = 15
+
+
+def _ising_int(block):
+    """The narrowest signed integer type that holds ``2 · block²`` (the largest intermediate of
+    :func:`_ising_disagreements`): int8 up to block 7, so a vector register holds 4× as many
+    cells as int32."""
+    for dtype in (jnp.int8, jnp.int16):
+        if 2 * block * block <= jnp.iinfo(dtype).max:
+            return dtype
+    return jnp.int32
+
+
+def _ising_disagreements(spins, block):
+    """Disagreeing neighbours ``[..., side, side]`` of ±1 spins of any integer type, in the
+    type :func:`_ising_int` gives (exact: every intermediate fits it).
+
+    The spins are padded by wrapping once (``block // 2`` cells on each side of both axes);
+    the box sums add ``block`` shifted slices along one axis, then along the other.  (At
+    block 5 on 100 × 100 grids, the cumulative sums of :func:`_box_sum`, used above
+    ``_SHIFTED_MAX_WIDTH``, cost ≈ 4× as much on CPU as the slices in the same int32, and
+    int8 slices ≈ 4× less again.)  ``d = (b² − 1 − s·S) / 2`` is a non-negative integer,
+    halved by a shift.
+    """
+    dtype = _ising_int(block)
+    s = spins.astype(dtype)
+    ax0, ax1 = s.ndim - 2, s.ndim - 1
+    if block > _SHIFTED_MAX_WIDTH:
+        total = _box_sum(_box_sum(s, block, ax0), block, ax1) - s
+    else:
+        h, (n0, n1) = block // 2, s.shape[-2:]
+        padded = jnp.pad(s, [(0, 0)] * ax0 + [(h, h), (h, h)], mode="wrap")
+        rows = sum(lax.slice_in_dim(padded, k, k + n0, axis=ax0) for k in range(block))
+        total = sum(lax.slice_in_dim(rows, k, k + n1, axis=ax1) for k in range(block)) - s
+    return (block * block - 1 - s * total) >> 1
 
 
 def _box_sum(x, width, axis):
@@ -716,7 +757,156 @@ def _policy_table(system, policy) -> jax.Array:
 _KEEP = ("all", "observations", "metric")
 
 
+#: The rotations of the Threefry-2x32 rounds (Salmon et al., SC 2011, Table 4), four rounds
+#: each, alternating.
+_THREEFRY_ROTATIONS = ((13, 15, 26, 6), (17, 29, 16, 24))
+
+
+def _threefry2x32(k1, k2, x1, x2):
+    """The Threefry-2x32 block function with 20 rounds (the hash of ``jax.random``'s default
+    PRNG), written out round by round: two uint32 words per counter pair ``(x1, x2)`` under
+    the key ``(k1, k2)``."""
+    ks = (k1, k2, k1 ^ k2 ^ np.uint32(0x1BD11BDA))
+    x1, x2 = x1 + ks[0], x2 + ks[1]
+    for i in range(5):
+        for r in _THREEFRY_ROTATIONS[i % 2]:
+            x1 = x1 + x2
+            x2 = ((x2 << np.uint32(r)) | (x2 >> np.uint32(32 - r))) ^ x1
+        x1 = x1 + ks[(i + 1) % 3]
+        x2 = x2 + ks[(i + 2) % 3] + np.uint32(i + 1)
+    return x1, x2
+
+
+def _random_words(rng_key, shape):
+    """``jax.random.bits(rng_key, shape)`` (uint32), bit for bit, computed faster on CPU.
+
+    For a threefry key (and ``jax_threefry_partitionable``, JAX's default) those bits are the
+    xor of the two words of Threefry-2x32 under the key's data of the counters ``(0, i)``,
+    ``i`` the flat index.  ``jax.random.bits`` runs the hash on CPU as a loop of 5
+    iterations, each writing its arrays to memory; :func:`_threefry2x32` written out fuses
+    into one pass, ≈ 10× faster.  Other keys use ``jax.random.bits`` itself.
+    """
+    size = math.prod(shape)
+    if jnp.issubdtype(rng_key.dtype, jax.dtypes.prng_key):
+        impl, data = str(jax.random.key_impl(rng_key)), jax.random.key_data(rng_key)
+    else:  # a legacy uint32 key of the default implementation
+        impl, data = jax.config.jax_default_prng_impl, rng_key
+    if impl != "threefry2x32" or not jax.config.jax_threefry_partitionable or size >= 2**32:
+        return jax.random.bits(rng_key, shape, jnp.uint32)
+    count = lax.iota(jnp.uint32, size)
+    y1, y2 = _threefry2x32(data[0], data[1], jnp.zeros_like(count), count)
+    return (y1 ^ y2).reshape(shape)
+
+
+#: A flip threshold that means "always" (see ``_flip_thresholds``).
+_ALWAYS = np.uint32(2**32 - 1)
+
+
+def _flip_thresholds(log_policy):
+    """Integer thresholds ``t [O]`` uint32 of a two-action table of log-probabilities: an agent
+    that sees o flips iff its uniform word ``u < t[o]`` or ``t[o] = _ALWAYS``, so with
+    probability ``t[o] / 2³²``, ``p(flip | o)`` up to 2⁻³² (the rows are normalised as the
+    categorical draw normalises them).  ``p = 1`` (whose ``2³² p`` does not fit 32 bits) maps
+    to ``_ALWAYS``; no ``p < 1`` does (in float32, ``2³² p ≤ 2³² − 2⁸`` for those)."""
+    p = jax.nn.softmax(log_policy.astype(jnp.float32), axis=-1)[..., 1]
+    return jnp.where(p >= 1, _ALWAYS, (p * np.float32(2.0**32)).astype(jnp.uint32))
+
+
+#: Tables up to this many entries are read by a tree of selects (``_lookup``), not a gather.
+_SELECT_TREE_MAX = 64
+
+
+def _lookup(values, index):
+    """``values[index]`` for a small table ``values [O]`` and indices in ``0..O−1`` of any
+    integer type.
+
+    Up to ``_SELECT_TREE_MAX`` entries, a binary tree of selects on the bits of the index
+    (``O − 1`` selects rounded up to a power of two), which XLA's CPU code vectorises;
+    a gather (as ``values[index]`` gives) is an element-by-element loop, and it also keeps
+    whatever it is fused with from vectorising (an Ising step with a stochastic table costs
+    ≈ 1.4× as much with the gather as with the tree)."""
+    O = values.shape[0]
+    if O > _SELECT_TREE_MAX:
+        return values[index]
+    depth = max(1, (O - 1).bit_length())
+    level = [values[min(k, O - 1)] for k in range(2**depth)]  # padding never selected
+    bits = index.astype(jnp.uint8)
+    for b in range(depth):
+        bit = ((bits >> b) & 1) != 0
+        level = [jnp.where(bit, hi, lo) for lo, hi in zip(level[::2], level[1::2], strict=True)]
+    return level[0]
+
+
+def _simulate_ising(rng_key, system, table, num_steps, initial, keep):
+    """:func:`_simulate` for an :class:`IsingSystem`: the same start and per-step keys, the
+    same deterministic rollouts, and a cheaper draw for a stochastic table.
+
+    The spins are carried in the narrow type of :func:`_ising_disagreements` (int8 for blocks
+    up to 7), the disagreements of each state are computed once for the next observations
+    and the metric, and a stochastic table draws one uniform word per agent and step
+    (``jax.random.bits`` of the step's action key, by :func:`_random_words`) compared with
+    its flip threshold (:func:`_flip_thresholds`) instead of a categorical draw (two Gumbel
+    variates and their logarithms per agent).  The actions have the same distribution given
+    the observations (a different random stream than the categorical draw's).  What is
+    returned is what :func:`_simulate` returns.
+    """
+    if system.num_actions != 2:
+        raise ValueError(f"Ising spins keep or flip: expected 2 actions, got {system.num_actions}")
+    k0, krun = jax.random.split(rng_key)
+    state = system.init(k0) if initial is None else initial
+    state_dtype = state.dtype
+    spins = state.astype(_ising_int(system.block))
+    d = _ising_disagreements(spins, system.block)
+    keep_obs = keep != "metric"
+    stochastic = table.ndim == 2
+    thresholds = _flip_thresholds(table) if stochastic else None
+
+    exact_float = system.num_agents * system.num_neighbours < 2**24
+    energy_dtype = jax.dtypes.canonicalize_dtype(jnp.int64)  # a sum of int32 (ising_energy)
+
+    def energy(d):
+        if exact_float:  # every partial sum an integer below 2^24: exact, and 4x faster on CPU
+            return jnp.sum(d.astype(jnp.float32), axis=(-2, -1)).astype(energy_dtype)
+        return jnp.sum(d.astype(energy_dtype), axis=(-2, -1))
+
+    def body(carry, key):
+        spins, d = carry
+        if stochastic:
+            ka, _ = jax.random.split(key)
+            t = _lookup(thresholds, d)
+            u = _random_words(ka, spins.shape)
+            flip = (u < t) | (t == _ALWAYS)
+        else:
+            flip = _lookup(table != 0, d)
+        spins = jnp.where(flip, -spins, spins)
+        d = _ising_disagreements(spins, system.block)
+        out = (
+            spins.astype(state_dtype) if keep == "all" else None,
+            d.astype(jnp.int32).reshape(-1) if keep_obs else None,
+            flip.astype(jnp.int32).reshape(-1) if keep_obs else None,
+            energy(d),
+        )
+        return (spins, d), out
+
+    _, (states, obs_t, act_t, metric_t) = lax.scan(
+        body, (spins, d), jax.random.split(krun, num_steps)
+    )
+
+    def prepend(first, rest):
+        return jnp.concatenate([first[None], rest], 0)
+
+    return SwarmTrajectory(
+        prepend(state, states) if keep == "all" else None,
+        prepend(d.astype(jnp.int32).reshape(-1), obs_t) if keep_obs else None,
+        act_t,
+        prepend(energy(d), metric_t),
+        jnp.asarray(False),
+    )
+
+
 def _simulate(rng_key, system, log_policy, num_steps, initial, keep="all"):
+    if isinstance(system, IsingSystem):  # its own, faster path; Vicsek's below is unchanged
+        return _simulate_ising(rng_key, system, log_policy, num_steps, initial, keep)
     k0, krun = jax.random.split(rng_key)
     state = system.init(k0) if initial is None else initial
     obs, overflow = system.observe(state)
