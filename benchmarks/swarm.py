@@ -16,6 +16,11 @@ Printed:
   the same step without any neighbour search (:class:`SelfOnlyVicsek`): what the rest of the
   step costs bounds the speed-up any neighbour search can give the whole step.
 * ``vmap`` over 100 Monte Carlo runs at N = 200: agent-steps/s.
+* The Vicsek rollouts of the experiments (N = 200, 100 runs in one ``vmap``,
+  ``--vicsek-rollout-steps`` steps) of the expert and the random policy: the rollout path
+  (simulator 2) with dense and with cell-list neighbour sums against the path before it (kept
+  here as the reference: a categorical draw, ``atan2`` / ``mod`` wraps, the cell lists the
+  full experiment used), in process CPU seconds (``--vicsek-rollouts-only`` runs just this).
 * Ising 100 × 100: steps/s, one run and 100 runs under ``vmap``; and the rollouts of the
   experiments (100 runs in one ``vmap``, ``--ising-steps`` steps) of the expert and the
   random policy, the fast path against the path before it (kept here as the reference:
@@ -90,8 +95,8 @@ class SelfOnlyVicsek(sw.VicsekSystem):
     neighbour search (the noise draw, the trigonometry, the two ``atan2``, the move), an upper
     bound on any neighbour search's speed-up of the whole step."""
 
-    def heading_sums(self, positions, headings):
-        return jnp.stack([jnp.cos(headings), jnp.sin(headings)], -1), jnp.asarray(False)
+    def vector_sums(self, positions, vectors):
+        return vectors, jnp.asarray(False)
 
 
 def _timed_rollout(system, expert, steps, key):
@@ -252,6 +257,82 @@ def ising_fast_path(steps, runs=100):
         )
 
 
+def _old_vicsek_rollout(key, system, table, num_steps):
+    """The metric curve of one Vicsek rollout as ``sw._simulate`` computed it before simulator 2
+    (kept here as the reference): a categorical draw for a stochastic table (``[O, A]``
+    log-probabilities; ``[O]`` actions are looked up), headings wrapped by ``atan2``,
+    positions by ``mod``, heading vectors recomputed for each use, the dense neighbour sums
+    from minimum-image distances with their division (or the same cell lists)."""
+
+    def observe(pos, head):
+        vec = jnp.stack([jnp.cos(head), jnp.sin(head)], -1)
+        if system.neighbours == "dense":
+            sums = sw._dense_within(system.box, system.radius, pos).astype(vec.dtype) @ vec
+        else:
+            M, K = system.num_cells, system.cell_capacity
+            sums = sw._cell_sums(system.box, system.radius, M, K, pos, vec)[0]
+        c, s = jnp.cos(head), jnp.sin(head)
+        delta = jnp.arctan2(-sums[:, 0] * s + sums[:, 1] * c, sums[:, 0] * c + sums[:, 1] * s)
+        return jnp.round(delta / system.bin_width).astype(jnp.int32) % system.num_observations
+
+    def order(head):
+        return jnp.hypot(jnp.mean(jnp.cos(head)), jnp.mean(jnp.sin(head)))
+
+    k0, krun = jax.random.split(key)
+    state = system.init(k0)
+    turns = jnp.asarray(system.turns, state.headings.dtype)
+
+    def body(carry, k):
+        pos, head, obs = carry
+        ka, kt = jax.random.split(k)
+        if table.ndim == 1:
+            actions = table[obs]
+        else:
+            actions = jax.random.categorical(ka, table[obs]).astype(jnp.int32)
+        noise = jnp.deg2rad(system.noise_deg) * jax.random.normal(kt, (system.num_agents,))
+        head = head + turns[actions] + noise
+        head = jnp.arctan2(jnp.sin(head), jnp.cos(head))
+        step = system.speed * jnp.stack([jnp.cos(head), jnp.sin(head)], -1)
+        pos = jnp.mod(pos + step, system.box)
+        return (pos, head, observe(pos, head)), order(head)
+
+    carry = (state.positions, state.headings, observe(state.positions, state.headings))
+    _, metric = lax.scan(body, carry, jax.random.split(krun, num_steps))
+    return metric
+
+
+def vicsek_fast_path(steps, runs=100):
+    """The Vicsek rollouts of the experiments (``runs`` Monte Carlo runs in one ``vmap``,
+    N = 200): the rollout path (``sw.simulate_runs``, simulator 2) with the dense and the
+    cell-list neighbour sums against the path before it (``_old_vicsek_rollout``, cell lists
+    as the full experiment used them), for the expert and the random policy; CPU seconds and
+    the projection to the experiments' 100 runs x 500 steps."""
+    new = {nb: sw.vicsek_system(200, neighbours=nb) for nb in ("dense", "cells")}
+    ref = new["cells"]
+    old = jax.jit(jax.vmap(lambda k, t: _old_vicsek_rollout(k, ref, t, steps), (0, None)))
+    keys = jax.random.split(jax.random.key(2), runs)
+    per_eval = 500 / steps * 100 / runs  # to 100 runs x 500 steps
+    for name, policy in (("expert", sw.vicsek_expert(ref)), ("random", sw.random_policy(ref))):
+        table = sw._policy_table(ref, policy)
+        t_old = cpu_seconds(lambda t=table: old(keys, t))
+        times = {
+            nb: cpu_seconds(
+                lambda p=policy, s=system: (
+                    sw.simulate_runs(jax.random.key(3), s, p, steps, runs).metric_t
+                )
+            )
+            for nb, system in new.items()
+        }
+        print(
+            f"Vicsek N=200, {name:6s} policy, {runs} runs x {steps} steps: before (cells) "
+            f"{t_old:.2f} CPU-s; now dense {times['dense']:.2f} CPU-s "
+            f"({t_old / times['dense']:.1f}x faster), cells {times['cells']:.2f} CPU-s "
+            f"({t_old / times['cells']:.1f}x); 100 runs x 500 steps: dense "
+            f"{times['dense'] * per_eval:.1f} CPU-s (before {t_old * per_eval:.1f})",
+            flush=True,
+        )
+
+
 def irl_iteration(system, label, horizon=50):
     expert = (
         sw.vicsek_expert(system) if isinstance(system, sw.VicsekSystem) else sw.ising_expert(system)
@@ -296,15 +377,27 @@ def main(argv=None):
         "--ising-only", action="store_true", help="only the Ising fast path against the old one"
     )
     parser.add_argument("--ising-steps", type=int, default=100, help="steps per Ising rollout")
+    parser.add_argument(
+        "--vicsek-rollouts-only",
+        action="store_true",
+        help="only the Vicsek rollout path (simulator 2) against the old one",
+    )
+    parser.add_argument(
+        "--vicsek-rollout-steps", type=int, default=100, help="steps per Vicsek rollout"
+    )
     args = parser.parse_args(argv)
     if args.ising_only:
         ising_fast_path(args.ising_steps)
+        return
+    if args.vicsek_rollouts_only:
+        vicsek_fast_path(args.vicsek_rollout_steps)
         return
     print(f"devices: {jax.devices()}; cell capacity {args.capacity or 'N'}")
     vicsek_rates(args.sizes, args.steps, args.dense_max_gb * 2**30, args.capacity)
     if args.vicsek_only:
         return
     vmap_rate(100, 100)
+    vicsek_fast_path(args.vicsek_rollout_steps)
     ising_rates(100)
     ising_fast_path(args.ising_steps)
     irl_iteration(sw.vicsek_system(200), "Vicsek")

@@ -19,7 +19,8 @@ itself included); the neighbourhood's mean heading is ``θ̄_n = atan2(Σ_m sin 
 the observation is the misalignment ``δ_n = wrap(θ̄_n − θ_n)`` in 36 bins of 10° centred on
 multiples of 10° (bin k ↔ k·10°, bin 18 ↔ 180°); the 13 actions turn the heading by
 −60°, −50°, …, +60°; then ``θ_n ← θ_n + Δ_a + ε``, ``ε ~ N(0, σ²)`` (σ = ``noise_deg``), and
-``x_n ← x_n + v (cos θ_n, sin θ_n)`` (mod box).  Metric: ``ω = ‖Σ_n v_n‖ / (N v)``.
+``x_n ← x_n + v (cos θ_n, sin θ_n)`` (mod box), headings wrapped into ``[−π, π]``.  Metric:
+``ω = ‖Σ_n v_n‖ / (N v)``.
 
 The neighbour sums use cell lists: the box is cut into ``M × M`` cells of side ``≥ ρ`` (with a
 small margin against float32 rounding at cell borders) and the agents are sorted by cell (one
@@ -32,10 +33,23 @@ only; the (block, chunk) items form one flat list, so the cost follows the candi
 present (a dense cluster costs where it is, not everywhere) and nothing is padded to a
 capacity.  The static ``cell_capacity`` bounds the agents in the 3 × 3 cells around any
 agent: more raises the overflow flag, and the public wrappers turn it into an error.
-The dense ``O(N²)`` path (``neighbours="dense"``) is the test oracle; ``"auto"`` uses it up to
-1024 agents (the cell lists are faster from N = 200 on, but summing in another order changes
-the last bits of the heading sums, and the small-swarm experiments were made with the dense
-path).
+The dense ``O(N²)`` path (``neighbours="dense"``, :func:`_dense_sums`): the ``[N, N]`` relation
+from ``min(|Δ|, box − |Δ|)`` per axis (the minimum image without a division) times the vectors,
+one matrix product; its pairs are the oracle's (:func:`_dense_within`, pairwise minimum-image
+distances, which :func:`neighbour_mask` returns).  ``"auto"`` uses it up to 1024 agents: at
+N = 200 it is ≈ 2.5× faster than the cell lists under ``vmap`` over 100 rollouts and in a
+single one; from N ≈ 1000 on, the cell lists are faster in a single rollout (2.4× at
+N = 1000, 4× at 2000).
+
+Vicsek rollouts have their own path (:func:`_simulate_vicsek`, simulator version
+:data:`VICSEK_SIMULATOR` = 2): the heading vectors of each state are computed once (for the
+move, the neighbour sums, the observations and the metric), headings are wrapped by rounding
+(not ``atan2``), positions by selects (not ``mod``), the noise is ``jax.random.normal`` bit for
+bit from :func:`_random_words` (:func:`_normal`), a deterministic table is read by a select
+tree, and a stochastic one draws one uniform word per agent and step and inverts the table's
+cumulative probabilities (:func:`_action_thresholds`) instead of a categorical draw (the same
+distribution, another random stream).  A deterministic rollout steps exactly as
+``system.transition`` and ``system.observe`` do.
 
 **Ising** (:func:`ising_system`): a periodic ``side × side`` grid of spins ±1; agent n's
 neighbours are the other 24 cells of the 5 × 5 block around it; the observation is the number
@@ -45,8 +59,7 @@ synchronously.  Metric: the global energy ``E = Σ_n d_n`` (= the Hamiltonian
 ``−Σ_{pairs} s_i s_j`` + 12 N, so the ground state has E = 0).  Ising rollouts have their own
 path (:func:`_simulate_ising`): the same deterministic rollouts, and for a stochastic table one
 uniform 32-bit word per agent and step compared with an integer threshold of ``p(flip | o)``
-instead of the categorical draw that Vicsek rollouts make (the same distribution, another
-random stream).
+instead of a categorical draw (the same distribution, another random stream).
 
 Experts (:func:`vicsek_expert`, :func:`ising_expert`) are policy tables: align with the
 neighbourhood (the turn nearest the observed misalignment, clipped to ±60°) and the synchronous
@@ -73,6 +86,7 @@ import numpy as np
 from jax import lax
 
 __all__ = [
+    "VICSEK_SIMULATOR",
     "IsingSystem",
     "SwarmTrajectory",
     "VicsekState",
@@ -104,6 +118,12 @@ _CHUNK = 16
 _BATCH = 256
 #: The extended column of an unused slot / a padding agent: never within ±1 of a real one.
 _NO_COL = -4
+#: The version of the Vicsek rollouts (their random stream and rounding), for stores of results
+#: computed with them: 1 drew the actions by ``jax.random.categorical``, wrapped headings by
+#: ``atan2`` and positions by ``mod``; 2 (:func:`_simulate_vicsek`) draws them by inverse CDF
+#: from one word per agent, wraps by rounding / selects and sums dense neighbourhoods by
+#: :func:`_dense_sums`.
+VICSEK_SIMULATOR = 2
 
 
 class VicsekState(NamedTuple):
@@ -157,12 +177,30 @@ def _int(name, value, minimum):
 
 
 def _wrap_angle(x):
-    return jnp.arctan2(jnp.sin(x), jnp.cos(x))
+    """``x`` shifted by a multiple of 2π into ``[−π, π]`` (up to rounding): one rounding and
+    one multiply-add, where ``atan2(sin x, cos x)`` costs three transcendental functions."""
+    return x - (2.0 * math.pi) * jnp.round(x * (0.5 / math.pi))
 
 
 def _min_image(box, pi, pj):
     d = pj - pi
     return d - box * jnp.round(d / box)
+
+
+def _fold(box, d):
+    """The minimum-image distance ``|d − box · round(d / box)|`` of a difference ``|d| ≤ box``
+    without its division: ``min(|d|, box − |d|)``, the same value (both subtractions are
+    exact) except within rounding of ``|d| = box / 2``, where the distance is ``≈ box/2 ≥ ρ``."""
+    a = jnp.abs(d)
+    return jnp.minimum(a, box - a)
+
+
+def _wrap_positions(box, speed, x):
+    """``x mod box`` for positions one step of ``speed ≤ box`` from ``[0, box]``: a select
+    each way instead of the floating-point remainder (``jnp.mod`` for faster swarms)."""
+    if speed > box:
+        return jnp.mod(x, box)
+    return jnp.where(x < 0, x + box, jnp.where(x >= box, x - box, x))
 
 
 # --------------------------------------------------------------------------- Vicsek
@@ -203,37 +241,71 @@ class VicsekSystem:
 
     def heading_sums(self, positions, headings):
         """``(Σ_m cos θ_m, Σ_m sin θ_m)`` over each neighbourhood ``[N, 2]``, overflow flag."""
-        vec = jnp.stack([jnp.cos(headings), jnp.sin(headings)], -1)
+        return self.vector_sums(positions, jnp.stack([jnp.cos(headings), jnp.sin(headings)], -1))
+
+    def vector_sums(self, positions, vectors):
+        """``Σ_{m: ‖x_m − x_n‖ ≤ ρ} vectors_m`` ``[N, V]`` for every agent n, overflow flag."""
         if self.neighbours == "dense":
-            within = _dense_within(self.box, self.radius, positions)
-            return within.astype(vec.dtype) @ vec, jnp.asarray(False)
-        return _cell_sums(self.box, self.radius, self.num_cells, self.cell_capacity, positions, vec)
+            return _dense_sums(self.box, self.radius, positions, vectors), jnp.asarray(False)
+        return _cell_sums(
+            self.box, self.radius, self.num_cells, self.cell_capacity, positions, vectors
+        )
 
     def observe(self, state: VicsekState):
         """Misalignment bins ``[N]`` int32 and the overflow flag."""
-        sums, overflow = self.heading_sums(state.positions, state.headings)
         c, s = jnp.cos(state.headings), jnp.sin(state.headings)
+        return self._observe(state.positions, c, s)
+
+    def _observe(self, positions, c, s):
+        """:meth:`observe` given the heading vectors ``c = cos θ, s = sin θ``."""
+        sums, overflow = self.vector_sums(positions, jnp.stack([c, s], -1))
         # rotate the summed vector by −θ_n: its angle is the misalignment
         along = sums[:, 0] * c + sums[:, 1] * s
         across = -sums[:, 0] * s + sums[:, 1] * c
-        delta = jnp.arctan2(across, along)
-        bins = jnp.round(delta / self.bin_width).astype(jnp.int32) % self.num_observations
-        return bins, overflow
+        k = jnp.round(jnp.arctan2(across, along) / self.bin_width).astype(jnp.int32)
+        O = self.num_observations  # k in -O/2 ... O/2 (atan2 in [-π, π]): mod O by a select
+        return jnp.where(k < 0, k + O, jnp.where(k >= O, k - O, k)), overflow
 
     def transition(self, rng_key, state: VicsekState, actions) -> VicsekState:
-        noise = jnp.deg2rad(self.noise_deg) * jax.random.normal(rng_key, (self.num_agents,))
         turns = jnp.asarray(self.turns, state.headings.dtype)
-        head = _wrap_angle(state.headings + turns[actions] + noise)
-        step = self.speed * jnp.stack([jnp.cos(head), jnp.sin(head)], -1)
-        return VicsekState(jnp.mod(state.positions + step, self.box), head)
+        return self._move(rng_key, state, turns[actions])[0]
+
+    def _move(self, rng_key, state: VicsekState, turn):
+        """:meth:`transition` given each agent's turn ``[N]``: the new state and its heading
+        vectors ``(cos θ, sin θ)``."""
+        dtype = state.headings.dtype
+        noise = jnp.deg2rad(self.noise_deg) * _normal(rng_key, (self.num_agents,), dtype)
+        head = _wrap_angle(state.headings + turn + noise)
+        c, s = jnp.cos(head), jnp.sin(head)
+        step = self.speed * jnp.stack([c, s], -1)
+        pos = _wrap_positions(self.box, self.speed, state.positions + step)
+        return VicsekState(pos, head), (c, s)
 
     def metric(self, state: VicsekState):
         return order_parameter(state.headings)
 
 
 def _dense_within(box, radius, positions):
+    """The neighbour relation ``[N, N]`` from minimum-image distances (the oracle)."""
     d = _min_image(box, positions[:, None, :], positions[None, :, :])
     return jnp.sum(d * d, -1) <= radius * radius
+
+
+def _dense_sums(box, radius, positions, values):
+    """``Σ_{m: ‖x_m − x_n‖ ≤ ρ} values_m`` ``[N, V]`` by all pairs: the relation of
+    :func:`_dense_within` (the same pairs, up to rounding at ``|d| = box/2``, by
+    :func:`_fold` on the positions reduced into the box) times ``values``.
+
+    The reads are kept out of the ``[N, N]`` loop (XLA would otherwise fuse the heading
+    vectors' sines and cosines, or the positions' update, into it and repeat them per pair:
+    ≈ 7× slower under ``vmap`` at N = 200), and the product is a matrix product (a fused
+    select-and-sum over the pairs does not vectorise on CPU: ≈ 20× slower)."""
+    p = jnp.mod(positions, box)  # a no-op inside the box; |difference| <= box after it
+    x, y, values = lax.optimization_barrier((p[:, 0], p[:, 1], values))
+    dx = _fold(box, x[None, :] - x[:, None])
+    dy = _fold(box, y[None, :] - y[:, None])
+    within = dx * dx + dy * dy <= radius * radius
+    return within.astype(values.dtype) @ values
 
 
 def _sort_packed(key, num_keys):
@@ -496,7 +568,12 @@ def _cell_mask(box, radius, M, K, positions):
 
 def order_parameter(headings):
     """``ω = ‖Σ_n (cos θ_n, sin θ_n)‖ / N`` over the last axis (speed cancels)."""
-    return jnp.hypot(jnp.mean(jnp.cos(headings), -1), jnp.mean(jnp.sin(headings), -1))
+    return _order(jnp.cos(headings), jnp.sin(headings))
+
+
+def _order(c, s):
+    """:func:`order_parameter` of the heading vectors ``(cos θ, sin θ)``."""
+    return jnp.hypot(jnp.mean(c, -1), jnp.mean(s, -1))
 
 
 def _num_cells(N, box, radius):
@@ -741,9 +818,9 @@ def _policy_table(system, policy) -> jax.Array:
     """What a rollout draws actions from: ``[O]`` int32 actions for a deterministic policy
     (a table of actions, or 0/1 probability rows), else ``[O, A]`` log-probabilities.
 
-    The two give the same actions for a deterministic policy (the categorical draw of a
-    one-hot row is its one action, whatever the key); the table skips the ``O × A`` Gumbel
-    draws per agent and step, the bulk of a step's cost for a large swarm.
+    The two give the same actions for a deterministic policy (the draw of a one-hot row is its
+    one action, whatever the key: every threshold of :func:`_action_thresholds` is 0 or
+    2³¹, and a uniform word is below 2³¹); the table skips the draw.
     """
     log_p = policy_log_table(system, policy)
     p = np.asarray(policy)
@@ -837,6 +914,105 @@ def _lookup(values, index):
     return level[0]
 
 
+def _normal(rng_key, shape, dtype):
+    """``jax.random.normal(rng_key, shape, dtype)``, bit for bit; float32 from the words of
+    :func:`_random_words` by the same transform (a uniform on ``(−1, 1)`` from the top 23
+    bits, ``√2 · erf⁻¹``), ≈ 2× faster; other types by ``jax.random.normal`` itself."""
+    if jnp.dtype(dtype) != jnp.float32:
+        return jax.random.normal(rng_key, shape, dtype)
+    one = np.float32(1.0)
+    lo = np.nextafter(np.float32(-1.0), np.float32(0.0))
+    bits = (_random_words(rng_key, shape) >> np.uint32(9)) | np.uint32(0x3F800000)
+    u = lax.bitcast_convert_type(bits, jnp.float32) - one
+    u = jnp.maximum(lo, u * (one - lo) + lo)
+    return np.float32(np.sqrt(2.0)) * lax.erf_inv(u)
+
+
+#: The uniform words of a stochastic Vicsek draw keep their top 31 bits (``_action_thresholds``).
+_DRAW_BITS = 31
+
+
+def _action_thresholds(log_policy):
+    """Integer thresholds ``t [O, A − 1]`` uint32 of a table of log-probabilities: the
+    cumulative probabilities ``F(a | o) = Σ_{b ≤ a} p(b | o)`` (rows normalised as the
+    categorical draw normalises them) times ``2³¹``, rounded down and at most ``2³¹``.  An
+    agent that sees o and draws a uniform 31-bit integer u takes the action
+    ``#{a : u ≥ t[o, a]}`` (:func:`_draw_actions`), so action a with probability
+    ``(t[o, a] − t[o, a − 1]) / 2³¹`` = ``p(a | o)`` up to 2⁻³¹ and float32 rounding; an
+    action of probability 0 adds nothing to the sum, so it is never taken."""
+    p = jax.nn.softmax(log_policy.astype(jnp.float32), axis=-1)
+    cum = jnp.minimum(jnp.cumsum(p, axis=-1)[..., :-1], np.float32(1.0))
+    return (cum * np.float32(2.0**_DRAW_BITS)).astype(jnp.uint32)
+
+
+def _draw_actions(thresholds, obs, words):
+    """Inverse-CDF draw: ``#{a : u_n ≥ t[o_n, a]}`` ``[N]`` int32 for the observations
+    ``obs [N]`` and uniform words ``[N]`` uint32 (their top ``_DRAW_BITS`` bits ``u_n``):
+    one word per agent instead of the categorical draw's ``A`` Gumbel variates (a uniform
+    word and two logarithms each)."""
+    u = words >> np.uint32(32 - _DRAW_BITS)
+    return jnp.sum(u[:, None] >= thresholds[obs], axis=-1, dtype=jnp.int32)
+
+
+def _simulate_vicsek(rng_key, system, table, num_steps, initial, keep):
+    """:func:`_simulate` for a :class:`VicsekSystem`: the same start and per-step keys (an
+    action key and a noise key per step).
+
+    A deterministic table steps exactly as ``system.transition`` and ``system.observe``
+    do (its turns read by a select tree, :func:`_lookup`); a stochastic one draws one
+    uniform word per agent and step from the action key (:func:`_random_words`) and
+    inverts the table's cumulative probabilities (:func:`_action_thresholds`,
+    :func:`_draw_actions`) instead of a categorical draw (the same distribution, another
+    random stream).  The heading vectors of each state are computed once for its
+    displacement, its observations and its order parameter.
+    """
+    k0, krun = jax.random.split(rng_key)
+    state = system.init(k0) if initial is None else initial
+    turns = jnp.asarray(system.turns, state.headings.dtype)
+    keep_obs = keep != "metric"
+    stochastic = table.ndim == 2
+    if stochastic:
+        thresholds = _action_thresholds(table)
+    else:
+        turn_of_obs = turns[table]
+    c, s = jnp.cos(state.headings), jnp.sin(state.headings)
+    obs, overflow = system._observe(state.positions, c, s)
+
+    def body(carry, key):
+        state, obs, overflow = carry
+        ka, kt = jax.random.split(key)
+        if stochastic:
+            actions = _draw_actions(thresholds, obs, _random_words(ka, obs.shape))
+            turn = _lookup(turns, actions)
+        else:
+            actions = _lookup(table, obs) if keep_obs else None
+            turn = _lookup(turn_of_obs, obs)
+        state, (c, s) = system._move(kt, state, turn)
+        new_obs, flag = system._observe(state.positions, c, s)
+        out = (
+            state if keep == "all" else None,
+            new_obs if keep_obs else None,
+            actions if keep_obs else None,
+            _order(c, s),
+        )
+        return (state, new_obs, overflow | flag), out
+
+    (_, _, overflow), (states, obs_t, act_t, metric_t) = lax.scan(
+        body, (state, obs, overflow), jax.random.split(krun, num_steps)
+    )
+
+    def prepend(first, rest):
+        return jnp.concatenate([first[None], rest], 0)
+
+    return SwarmTrajectory(
+        jax.tree.map(prepend, state, states) if keep == "all" else None,
+        prepend(obs, obs_t) if keep_obs else None,
+        act_t,
+        prepend(_order(c, s), metric_t),
+        overflow,
+    )
+
+
 def _simulate_ising(rng_key, system, table, num_steps, initial, keep):
     """:func:`_simulate` for an :class:`IsingSystem`: the same start and per-step keys, the
     same deterministic rollouts, and a cheaper draw for a stochastic table.
@@ -905,44 +1081,9 @@ def _simulate_ising(rng_key, system, table, num_steps, initial, keep):
 
 
 def _simulate(rng_key, system, log_policy, num_steps, initial, keep="all"):
-    if isinstance(system, IsingSystem):  # its own, faster path; Vicsek's below is unchanged
+    if isinstance(system, IsingSystem):
         return _simulate_ising(rng_key, system, log_policy, num_steps, initial, keep)
-    k0, krun = jax.random.split(rng_key)
-    state = system.init(k0) if initial is None else initial
-    obs, overflow = system.observe(state)
-    keep_obs = keep != "metric"
-
-    def body(carry, key):
-        state, obs, overflow = carry
-        ka, kt = jax.random.split(key)
-        if log_policy.ndim == 1:  # deterministic: the draw below would return the table
-            actions = log_policy[obs]
-        else:
-            actions = jax.random.categorical(ka, log_policy[obs]).astype(jnp.int32)
-        state = system.transition(kt, state, actions)
-        new_obs, flag = system.observe(state)
-        out = (
-            state if keep == "all" else None,
-            new_obs if keep_obs else None,
-            actions if keep_obs else None,
-            system.metric(state),
-        )
-        return (state, new_obs, overflow | flag), out
-
-    (_, _, overflow), (states, obs_t, act_t, metric_t) = lax.scan(
-        body, (state, obs, overflow), jax.random.split(krun, num_steps)
-    )
-
-    def prepend(first, rest):
-        return jnp.concatenate([first[None], rest], 0)
-
-    return SwarmTrajectory(
-        jax.tree.map(prepend, state, states) if keep == "all" else None,
-        prepend(obs, obs_t) if keep_obs else None,
-        act_t,
-        prepend(system.metric(state), metric_t),
-        overflow,
-    )
+    return _simulate_vicsek(rng_key, system, log_policy, num_steps, initial, keep)
 
 
 _simulate_one = jax.jit(_simulate, static_argnames=("system", "num_steps", "keep"))
@@ -987,7 +1128,8 @@ def _check_initial(system, initial):
         _check_shape("initial.positions", pos, (system.num_agents, 2))
         _check_shape("initial.headings", head, (system.num_agents,))
         dtype = jnp.result_type(float)  # float64 when jax_enable_x64, like system.init
-        return VicsekState(pos.astype(dtype), head.astype(dtype))
+        # into the box: a step wraps positions by one box at most (_wrap_positions)
+        return VicsekState(jnp.mod(pos.astype(dtype), system.box), head.astype(dtype))
     spins = jnp.asarray(initial)
     _check_shape("initial", spins, (system.side, system.side))
     return spins.astype(jnp.int32)

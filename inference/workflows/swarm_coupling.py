@@ -255,6 +255,8 @@ class _Cells(ArrayCellStore):
     def __init__(self, out, cfg, seed):
         fields = {k: cfg[k] for k in self._FIELDS}
         fields.update(seed=seed, discount=DISCOUNT, x64=bool(jax.config.jax_enable_x64))
+        # the Vicsek simulator's version: cells of an older simulator are never read
+        fields["simulator"] = sw.VICSEK_SIMULATOR
         text = " ".join(f"{k}={v!r}" for k, v in fields.items())
         super().__init__(
             out, experiment="swarm-coupling", key_fields=("setting", "run"), settings=text

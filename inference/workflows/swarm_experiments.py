@@ -48,10 +48,11 @@ as the cell finishes.  A rerun with the same ``out`` and settings keeps the cell
 cell's keys depend only on the seed and its run number (:func:`_learn_keys`; the posterior's
 on ``fold_in(key(seed), 1)`` and the run number), so a stopped and resumed run writes the
 files of a straight run, and every output is computed from the cells alone.  ψ is
-recomputed on each start (deterministic, seconds).  The full setting's Vicsek swarm uses the
-cell-list neighbour search (the same neighbour sets as the dense search, summed in another
-order; about 3× faster under ``vmap`` at N = 200); the quick setting keeps the dense search
-its committed results were computed with.
+recomputed on each start (deterministic, seconds).  Both Vicsek settings use the dense
+neighbour search (at N = 200 under ``vmap`` faster than the cell lists), and the Vicsek
+settings text names the simulator's version (``simulator``,
+:data:`behaviorzoo.datasets.swarm.VICSEK_SIMULATOR`): cells computed by another version of the
+rollouts (another random stream, other rounding) are never read.
 
 **Compact cells for the full runs** (so that they can be committed and resumed in a later
 session).  ``record_times`` (:func:`record_times`) names the time steps whose metric a cell
@@ -119,10 +120,9 @@ def _settings(full, system_kind, overrides):
             "q_iterations": 200,
             "learning_runs": 100 if full else 4,
             "rollouts": 100 if full else 10,
-            # the cell lists: the same neighbour sets as the dense search (tested), summed in
-            # another order; ~3x faster under vmap at N = 200.  The quick setting keeps the
-            # dense path its committed results were computed with (bit for bit).
-            "neighbours": "cells" if full else "auto",
+            # the dense search in both settings: at N = 200 under vmap ≈ 2.5x faster than the
+            # cell lists since the rollouts' own path (datasets/swarm.py, simulator 2)
+            "neighbours": "dense" if full else "auto",
             "record_times": "every 10" if full else "all",
         }
         base.update(_posterior_settings(full, base["rollouts"]))
@@ -143,6 +143,11 @@ def _settings(full, system_kind, overrides):
     if unknown:
         raise ValueError(f"unknown setting(s) {sorted(unknown)}; expected some of {sorted(base)}")
     base.update(overrides)
+    if system_kind == "vicsek":
+        # the Vicsek simulator's version, in the cells' settings text: cells computed by
+        # another version (another random stream and rounding) are never read.  Not a
+        # setting (an override raises): only the current simulator can run.
+        base["simulator"] = sw.VICSEK_SIMULATOR
     if base["posterior_policy"] not in POSTERIOR_POLICIES:
         raise ValueError(
             f"posterior_policy: expected one of {POSTERIOR_POLICIES}, "
