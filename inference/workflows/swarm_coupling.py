@@ -49,7 +49,8 @@ sizes and the seed (not the sweeps or the number of learning runs, which no cell
 Quick by default (a few minutes on one core: ``N = 100`` agents, so half the paper's density,
 a 50 × 50 Ising grid, 3 learning runs × 8 rollouts, at most 6 IRL iterations); ``full=True``
 is 20 learning runs × 50 rollouts at the paper's sizes (``N = 200``, 100 × 100, 20 IRL
-iterations; the Vicsek swarm then uses the cell-list neighbour search).
+iterations; the Vicsek swarm then uses the dense neighbour search, as ``swarm-vicsek --full``
+does: at N = 200 under ``vmap`` it is faster than the cell lists).
 """
 
 from __future__ import annotations
@@ -98,7 +99,7 @@ def _settings(full, overrides):
         "learning_runs": 20 if full else 3,
         "rollouts": 50 if full else 8,
         "irl_single": True,
-        "neighbours": "cells" if full else "auto",
+        "neighbours": "dense" if full else "auto",
         "radii": (0.03, 0.05, 0.1, 0.2),
         "noises": (0.0, 10.0, 30.0, 60.0),
         "blocks": (3, 5, 7),
