@@ -456,9 +456,9 @@ def _time_varying_sweep(
                         }
                     )
                 if r == 0 and n == sizes[-1] and row.get("ari_mean", "") != "":
-                    seg_rows.append(
-                        {"method": m, **CellStore.floats(row, ("ari_mean", "ari_best_draw"))}
-                    )
+                    # cells written before ari_within_mean existed lack it: an empty cell
+                    have = [f for f in SEGMENTATION_FIELDS if f in row]
+                    seg_rows.append({"method": m, **CellStore.floats(row, have)})
     return _summarise(scores, methods, sizes, reps), example, nuts_rows, seg_rows
 
 
@@ -486,7 +486,7 @@ def _time_varying_cell(
     seconds = time.perf_counter() - t0
     ea = float(np.mean([policy_error(pred[j], truth[j]) for j in range(n)]))
     eu = float(np.mean([policy_error(pred[j], truth[j], unvisited) for j in range(n)]))
-    seg = _segmentation(idata, demos, intent, mdp) or {"ari_mean": "", "ari_best_draw": ""}
+    seg = _segmentation(idata, demos, intent, mdp) or dict.fromkeys(SEGMENTATION_FIELDS, "")
     return {
         "error_all": ea,
         "error_unvisited": eu,
@@ -500,20 +500,34 @@ def _time_varying_cell(
 
 def _segmentation(idata, demos, intent, mdp) -> dict | None:
     """ARI between the sampled step partitions and the true intentions (ddBNIRL-T; None for a
-    model whose customers are not the time steps): mean over up to 200 draws, and of the
-    draw with the highest log joint."""
+    model whose customers are not the time steps), averaged over up to 200 draws.
+
+    ``ari_mean`` pools the steps of all demonstrations.  ddBNIRL-T links a step only to
+    earlier steps of its own trajectory, so no table spans two demonstrations and this pooled
+    index falls towards 0 as demonstrations are added, however well each one is segmented
+    (``docs/results/subgoal-loop/segmentation_check.py``).  ``ari_within_mean`` is the index
+    inside each demonstration that holds more than one intention, averaged over those
+    (empty if none does); ``ari_best_draw`` is the pooled index of the highest-log-joint draw.
+    """
     if idata is None or "step_time" not in idata.constant_data:
         return None
     lj = idata.sample_stats["log_joint"].values.reshape(-1)
     z = idata.posterior["partition"].values.reshape((lj.shape[0], -1))
     steps = sg.observed_steps(demos, mdp)  # the model's customers, in its order
     true = np.asarray(intent)[steps.trajectory, steps.time]
-    aris = [adjusted_rand_index(zi, true) for zi in z[:: max(1, len(z) // 200)]]
+    draws = z[:: max(1, len(z) // 200)]
+    num_demos = int(steps.trajectory.max()) + 1
+    masks = [m for m in (steps.trajectory == k for k in range(num_demos)) if len(set(true[m])) > 1]
+    within = [np.mean([adjusted_rand_index(zi[m], true[m]) for m in masks]) for zi in draws]
     return {
-        "ari_mean": float(np.mean(aris)),
+        "ari_mean": float(np.mean([adjusted_rand_index(zi, true) for zi in draws])),
+        "ari_within_mean": float(np.mean(within)) if masks else "",
         "ari_best_draw": float(adjusted_rand_index(z[int(np.argmax(lj))], true)),
     }
 
+
+#: the columns :func:`_segmentation` adds to a ddBNIRL-T cell
+SEGMENTATION_FIELDS = ("ari_mean", "ari_within_mean", "ari_best_draw")
 
 LOOP_METHODS = ("ddbnirl_t", "ddbnirl_s", "bnirl", "maxent_irl", "bayesian_irl")
 

@@ -71,6 +71,37 @@ def test_subgoal_loop_and_robot_smoke(tmp_path):
     assert "SYNTHETIC" in (tmp_path / "robot" / "report.html").read_text()
 
 
+def test_segmentation_scores_each_demonstration_apart():
+    """ddBNIRL-T tables never span demonstrations, so a perfect segmentation of each one
+    scores 1 within demonstrations but far less pooled; random labels score about 0 both
+    ways.  Fails if ``ari_within_mean`` pools the steps or mixes up the demonstrations."""
+    from types import SimpleNamespace
+
+    from behaviorzoo.models import subgoal as sg
+
+    task = tasks.loop_task()
+    demos, intent = tasks.sample_intention_trajectories(jax.random.key(3), task, 4, 20)
+    steps = sg.observed_steps(demos, task.mdp)
+    true = np.asarray(intent)[steps.trajectory, steps.time]
+    assert all(len(set(true[steps.trajectory == k])) > 1 for k in range(4))
+    rng = np.random.default_rng(0)
+    perfect = true + 2 * steps.trajectory  # own tables per demonstration, no sharing
+    noise = rng.integers(0, 6, size=(30, true.size))
+
+    def fake(z):
+        z = np.asarray(z).reshape((1, -1, true.size))
+        return SimpleNamespace(
+            constant_data={"step_time": None},
+            sample_stats={"log_joint": SimpleNamespace(values=np.zeros(z.shape[:2]))},
+            posterior={"partition": SimpleNamespace(values=z)},
+        )
+
+    good = sx._segmentation(fake(perfect), demos, intent, task.mdp)
+    assert good["ari_within_mean"] == pytest.approx(1.0) and good["ari_mean"] < 0.5
+    bad = sx._segmentation(fake(noise), demos, intent, task.mdp)
+    assert abs(bad["ari_within_mean"]) < 0.1 and abs(bad["ari_mean"]) < 0.1
+
+
 def test_subgoal_random_mdp_smoke(tmp_path):
     methods = ("ddbnirl_s_bnirl_likelihood", "maxent_irl")
     rows = sx.reproduce_subgoal_random_mdp(
