@@ -1131,10 +1131,6 @@ def reproduce_subgoal_active(
                     )
                     first = res.initial_posterior
                     seconds = time.perf_counter() - t0
-                    # Every fit leaves its compiled programs (and their memory mappings)
-                    # in JAX's caches; a long run exhausts the process's mappings without
-                    # this (the persistent cache still serves the next cell).
-                    jax.clear_caches()
                     curves[key] = (res.errors, res.errors_unvisited)
                     cell_rows = [
                         c
