@@ -22,6 +22,7 @@ stochastic policy ``[S, A]`` (deterministic ones as one-hot rows) plus diagnosti
 
 from __future__ import annotations
 
+from functools import partial
 from typing import NamedTuple
 
 import jax
@@ -148,12 +149,53 @@ def em_policy(
     logT = jnp.log(jnp.maximum(T, jnp.finfo(T.dtype).tiny))
     log_rho = jnp.zeros(A) if action_prior is None else jnp.log(jnp.asarray(action_prior))
     nb = jnp.zeros((S, 1), jnp.int32) - 1 if neighbours is None else jnp.asarray(neighbours)
+    mus, lls, hist, objectives = _em_restarts(
+        jax.random.split(rng_key, num_restarts),
+        T,
+        logT,
+        emission,
+        mask,
+        jnp.asarray(mdp.initial, T.dtype),
+        log_rho,
+        nb,
+        jnp.asarray(coupling, T.dtype),
+        num_iterations=num_iterations,
+        icm_sweeps=icm_sweeps,
+        icm=coupling > 0,
+        with_prior=coupling > 0 or action_prior is not None,
+    )
+    best = int(jnp.argmax(objectives))
+    mu = mus[best]
+    return EMResult(jax.nn.one_hot(mu, A), mu, lls[best], hist, objectives[best])
+
+
+# One compiled program per shape and option set, the data as arguments (not constants): the
+# restarts of a new data set of the same shapes reuse it.
+@partial(jax.jit, static_argnames=("num_iterations", "icm_sweeps", "icm", "with_prior"))
+def _em_restarts(
+    keys,
+    T,
+    logT,
+    emission,
+    mask,
+    initial,
+    log_rho,
+    nb,
+    coupling,
+    *,
+    num_iterations,
+    icm_sweeps,
+    icm,
+    with_prior,
+):
+    """The EM restarts of :func:`em_policy`, one per key: ``(μ, ll, history, objective)``."""
+    S, A = T.shape[0], T.shape[1]
 
     def e_step(mu):
         # A floor keeps transitions that μ deems impossible (deterministic dynamics, a random
         # start) from zeroing the likelihood; it perturbs P by at most 1e-6.
         P = (1 - 1e-6) * T[jnp.arange(S), mu] + 1e-6 / S  # [S, S]
-        xi, ll = jax.vmap(lambda e, m: expected_transitions(P, e, mdp.initial, m))(emission, mask)
+        xi, ll = jax.vmap(lambda e, m: expected_transitions(P, e, initial, m))(emission, mask)
         return jnp.sum(xi, axis=0), jnp.sum(ll)
 
     def log_prior(mu):
@@ -176,14 +218,14 @@ def em_policy(
 
     def m_step(key, xi, mu):
         score = jnp.einsum("ij,iaj->ia", xi, logT) + log_rho  # [S, A]
-        if coupling == 0:
+        if not icm:
             return jnp.argmax(score, -1)
         visited = jnp.sum(xi, axis=1) > 0
         order = icm_order(visited)
         mu = jnp.where(visited, mu, UNDECIDED)
         noise = jax.random.uniform(key, (icm_sweeps, S, A)) * 1e-6  # random tie-breaking
 
-        def icm(mu, tie):
+        def sweep(mu, tie):
             def site(mu, i):
                 votes = jnp.sum(
                     jax.nn.one_hot(jnp.where(nb[i] >= 0, mu[jnp.clip(nb[i], 0)], -1), A), 0
@@ -195,11 +237,10 @@ def em_policy(
 
             return lax.scan(site, mu, order)[0], None
 
-        mu = lax.scan(icm, mu, noise)[0]
+        mu = lax.scan(sweep, mu, noise)[0]
         # States cut off from every visited one: any action is a mode; take ρ's.
         return jnp.where(mu == UNDECIDED, jnp.argmax(log_rho), mu)
 
-    @jax.jit
     def run(key):
         k0, k_it = jax.random.split(key)
         mu0 = jax.random.randint(k0, (S,), 0, A)
@@ -210,13 +251,10 @@ def em_policy(
 
         mu, lls = lax.scan(it, mu0, jax.random.split(k_it, num_iterations))
         ll = e_step(mu)[1]
-        objective = ll + log_prior(mu) if (coupling > 0 or action_prior is not None) else ll
+        objective = ll + log_prior(mu) if with_prior else ll
         return mu, ll, lls, objective
 
-    mus, lls, hist, objectives = jax.vmap(run)(jax.random.split(rng_key, num_restarts))
-    best = int(jnp.argmax(objectives))
-    mu = mus[best]
-    return EMResult(jax.nn.one_hot(mu, A), mu, lls[best], hist, objectives[best])
+    return jax.vmap(run)(keys)
 
 
 class IRLResult(NamedTuple):

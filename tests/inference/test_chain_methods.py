@@ -49,6 +49,10 @@ sys.path.insert(0, tests_dir)
 from stats_helpers import set_partitions
 
 assert jax.local_device_count() == 2
+# As ``fit`` does: "sequential" builds a new sampling loop per chain, whose second compilation
+# is then a read of the first (the same program).
+from behaviorzoo.inference.compile_cache import use_process_cache
+use_process_cache()
 rng = np.random.default_rng(11)
 mdp = MDP(transitions=rng.dirichlet(np.ones(3) * 0.7, size=(3, 2)),
           coords=np.array([[0.0, 0.0], [1.0, 0.0], [2.0, 0.0]]))

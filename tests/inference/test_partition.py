@@ -45,6 +45,28 @@ def components(links):
     return canon([find(i) for i in range(n)])
 
 
+def _chains(sweep, prior_inputs, init_labels, init_links, keys, num_slots, sweeps, step_kwargs):
+    stats = jnp.asarray(STATS)
+    ev = part.dirichlet_multinomial_evidence(jnp.asarray(ALPHA))
+    inputs = {**prior_inputs, **dict(step_kwargs)}
+
+    def one(key):
+        st = part.init(init_labels, init_links, stats, num_slots, ev)
+
+        def body(st, k):
+            return part.step(sweep, k, st, stats, ev, **inputs)[0], None
+
+        st, _ = jax.lax.scan(body, st, jax.random.split(key, sweeps))
+        return st.labels, st.links, st
+
+    return jax.vmap(one)(keys)
+
+
+# Link sweeps take the prior only through its candidate arrays, so one compiled program serves
+# every decay (and dense or sparse lists of one width): the arrays are arguments, not constants.
+_link_chains = jax.jit(_chains, static_argnums=(0, 5, 6, 7))
+
+
 def run_chains(
     prior,
     init_labels,
@@ -57,23 +79,17 @@ def run_chains(
     **step_kwargs,
 ):
     """Chains of the partition sweep of ``prior`` (its own sweep, or ``sweep`` with ``data``)."""
-    stats = jnp.asarray(STATS)
-    ev = part.dirichlet_multinomial_evidence(jnp.asarray(ALPHA))
     sweep = prior.sampler_sweep() if sweep is None else sweep
-    inputs = {**part.sweep_inputs(prior, data), **step_kwargs}
-    num_slots = prior.num_slots
-
-    def one(key):
-        st = part.init(init_labels, init_links, stats, num_slots, ev)
-
-        def body(st, k):
-            return part.step(sweep, k, st, stats, ev, **inputs)[0], None
-
-        st, _ = jax.lax.scan(body, st, jax.random.split(key, sweeps))
-        return st.labels, st.links, st
-
+    inputs = part.sweep_inputs(prior, data, sweep=sweep)
     keys = jax.random.split(jax.random.PRNGKey(seed), num_chains)
-    labels, links, states = jax.jit(jax.vmap(one))(keys)
+    args = (inputs, jnp.asarray(init_labels), jnp.asarray(init_links), keys, prior.num_slots)
+    kwargs = tuple(sorted(step_kwargs.items()))
+    if sweep in (part.SWEEP_LINKS, part.SWEEP_LINKS_LOCAL):
+        labels, links, states = _link_chains(sweep, *args, sweeps, kwargs)
+    else:  # label sweeps close over the prior's own weight function: compiled per prior
+        labels, links, states = jax.jit(
+            lambda il, ik, k: _chains(sweep, inputs, il, ik, k, prior.num_slots, sweeps, kwargs)
+        )(*args[1:4])
     return np.asarray(labels), np.asarray(links), states
 
 
