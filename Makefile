@@ -19,7 +19,7 @@ demo: $(STAMP)
 # most of the suite's time is single-threaded XLA compilation, so the two cores halve it.
 test: $(STAMP)
 	$(BIN)/ruff check .
-	$(BIN)/python -m pytest -q -n 2 --dist loadfile --no-loadscope-reorder
+	$(BIN)/python -m pytest -q -n 2 --dist loadfile
 
 # Benchmarks compare against NumPy, whose OpenBLAS is slowed by these variables on some
 # processors; they are unset for the benchmark command alone (never for tests or CI).

@@ -12,28 +12,6 @@ FLOAT32 = os.environ.get("BEHAVIORZOO_TEST_FLOAT32") == "1"
 jax.config.update("jax_enable_x64", not FLOAT32)
 
 
-# The heaviest files first (seconds on the 2-core machine, longest first), the rest in
-# collection order: ``make test`` hands the two workers whole files in this order
-# (``--dist loadfile --no-loadscope-reorder``; xdist would otherwise sort the files by their
-# number of tests and leave these few-test, long files for the end, one worker idle meanwhile).
-HEAVY_FIRST = (
-    "tests/test_notebooks.py",  # ≈ 360 s
-    "tests/inference/test_subgoal_experiments.py",
-    "tests/inference/test_experiments.py",
-    "tests/inference/test_partition.py",
-    "tests/models/test_policy_models.py",
-    "tests/inference/test_chain_methods.py",
-    "tests/inference/test_hmc_gibbs.py",
-    "tests/models/test_subgoal_models.py",
-    "tests/inference/test_cli.py",
-)
-
-
-def pytest_collection_modifyitems(config, items):
-    rank = {path: i for i, path in enumerate(HEAVY_FIRST)}
-    items.sort(key=lambda item: rank.get(item.nodeid.split("::")[0], len(HEAVY_FIRST)))
-
-
 @pytest.fixture
 def rng():
     return np.random.default_rng(12345)
