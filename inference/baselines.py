@@ -312,6 +312,52 @@ def maxent_irl(
     summed = moved & ~observed[:, :-1]  # moves scored with the action summed out
     num_terms = jnp.maximum(jnp.sum(observed) + jnp.sum(summed), 1)
     num_iter = planning.default_num_iterations(discount, 1e-6)
+    w, hist, pi = _maxent_train(
+        mdp,
+        phi,
+        states,
+        actions,
+        observed,
+        s,
+        s_next,
+        summed,
+        num_terms,
+        discount=float(discount),
+        temperature=float(temperature),
+        learning_rate=float(learning_rate),
+        l2=float(l2),
+        num_steps=int(num_steps),
+        num_iter=int(num_iter),
+    )
+    return IRLResult(pi, phi @ w, w, hist)
+
+
+@partial(
+    jax.jit,
+    static_argnames=("discount", "temperature", "learning_rate", "l2", "num_steps", "num_iter"),
+)
+def _maxent_train(
+    mdp,
+    phi,
+    states,
+    actions,
+    observed,
+    s,
+    s_next,
+    summed,
+    num_terms,
+    *,
+    discount,
+    temperature,
+    learning_rate,
+    l2,
+    num_steps,
+    num_iter,
+):
+    """Adam on the MaxEnt IRL objective of :func:`maxent_irl`: ``(w, loss history, π_w)``.
+
+    One compiled program per shapes and settings; the data are arguments, so a new data set of
+    the same shapes (the next repetition of an experiment) reuses it."""
 
     def policy_of(w):
         _, Q = planning.soft_value_iteration(
@@ -332,21 +378,16 @@ def maxent_irl(
         return -total / num_terms + l2 * jnp.sum(w**2)
 
     opt = optax.adam(learning_rate)
-    w0 = jnp.zeros(phi.shape[1])
 
-    @jax.jit
-    def train(w):
-        def step(carry, _):
-            w, st = carry
-            value, g = jax.value_and_grad(loss)(w)
-            upd, st = opt.update(g, st, w)
-            return (optax.apply_updates(w, upd), st), value
+    def step(carry, _):
+        w, st = carry
+        value, g = jax.value_and_grad(loss)(w)
+        upd, st = opt.update(g, st, w)
+        return (optax.apply_updates(w, upd), st), value
 
-        (w, _), hist = lax.scan(step, (w, opt.init(w)), None, length=num_steps)
-        return w, hist
-
-    w, hist = train(w0)
-    return IRLResult(policy_of(w), phi @ w, w, hist)
+    w0 = jnp.zeros(phi.shape[1], phi.dtype)
+    (w, _), hist = lax.scan(step, (w0, opt.init(w0)), None, length=num_steps)
+    return w, hist, policy_of(w)
 
 
 def max_margin_irl(
