@@ -312,16 +312,11 @@ def maxent_irl(
     summed = moved & ~observed[:, :-1]  # moves scored with the action summed out
     num_terms = jnp.maximum(jnp.sum(observed) + jnp.sum(summed), 1)
     num_iter = planning.default_num_iterations(discount, 1e-6)
+    data = (states, actions, observed, s, s_next, summed, num_terms)
     w, hist, pi = _maxent_train(
         mdp,
         phi,
-        states,
-        actions,
-        observed,
-        s,
-        s_next,
-        summed,
-        num_terms,
+        data,
         discount=float(discount),
         temperature=float(temperature),
         learning_rate=float(learning_rate),
@@ -339,13 +334,7 @@ def maxent_irl(
 def _maxent_train(
     mdp,
     phi,
-    states,
-    actions,
-    observed,
-    s,
-    s_next,
-    summed,
-    num_terms,
+    data,
     *,
     discount,
     temperature,
@@ -358,6 +347,7 @@ def _maxent_train(
 
     One compiled program per shapes and settings; the data are arguments, so a new data set of
     the same shapes (the next repetition of an experiment) reuses it."""
+    states, actions, observed, s, s_next, summed, num_terms = data
 
     def policy_of(w):
         _, Q = planning.soft_value_iteration(
