@@ -41,12 +41,7 @@ README = ROOT / "README.md"
 
 # Result tables that legitimately have no marker: (start of the section heading, index of the
 # table within that section) -> why.
-EXEMPT = {
-    ("Results: the continuous circular task", 0): (
-        "reproduce circular-continuous has no committed result files (no "
-        "docs/results/circular-continuous/); the table is from a quick run"
-    ),
-}
+EXEMPT: dict = {}
 
 _DECIMAL = re.compile(r"(?<![\w.])[-−]?\d+\.\d+(?![\w.])")
 _MARKER = re.compile(r"<!--\s*results:(.*?)-->", re.S)
