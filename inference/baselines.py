@@ -375,7 +375,7 @@ def _maxent_train(
         upd, st = opt.update(g, st, w)
         return (optax.apply_updates(w, upd), st), value
 
-    w0 = jnp.zeros(phi.shape[1], phi.dtype)
+    w0 = jnp.zeros(phi.shape[1])
     (w, _), hist = lax.scan(step, (w0, opt.init(w0)), None, length=num_steps)
     return w, hist, policy_of(w)
 

@@ -116,6 +116,23 @@ def test_maxent_irl_explains_goal_directed_behaviour():
     assert tv < total_variation(np.full((25, 5), 0.2), np.asarray(expert)).mean()
 
 
+def test_maxent_irl_takes_integer_features_and_reuses_its_program():
+    """Integer features give float weights (as float features do), and a second data set of
+    the same shapes gives the same result as a fresh fit of it (the compiled loop takes the
+    data as arguments, nothing of the first data set stays in it)."""
+    mdp = gridworld(3, 3, actions=5, slip=0.1)
+    coords = np.stack(np.divmod(np.arange(9), 3), -1).astype(np.int32)
+    pi = np.full((9, 5), 0.2)
+    d1, d2 = (sample_trajectories(jax.random.PRNGKey(k), mdp, pi, 4, 5) for k in (1, 2))
+    r_int = baselines.maxent_irl(d1, mdp, features=coords, num_steps=20)
+    r_float = baselines.maxent_irl(d1, mdp, features=coords.astype(np.float32), num_steps=20)
+    assert jnp.issubdtype(r_int.weights.dtype, jnp.floating)
+    np.testing.assert_allclose(r_int.policy, r_float.policy, rtol=1e-6, atol=1e-7)
+    r2 = baselines.maxent_irl(d2, mdp, num_steps=20)
+    assert not np.allclose(r2.policy, baselines.maxent_irl(d1, mdp, num_steps=20).policy)
+    np.testing.assert_array_equal(r2.policy, baselines.maxent_irl(d2, mdp, num_steps=20).policy)
+
+
 def test_maxent_irl_scores_observed_actions():
     """With the actions observed the likelihood is that of the actions: on a slippery grid
     (half the moves go astray, so moves say little about the chosen action) the fitted policy
