@@ -1,7 +1,7 @@
 """The two swarms of Part III (Šošić et al., AAMAS 2017): a Vicsek flock and an Ising grid.
 
 A swarm is a *system*: a frozen (hashable, so it can be a static ``jit`` argument) description
-with the pure functions an agent-based simulation needs (MODELS.md, Part III, "swarMDP")::
+with the pure functions an agent-based simulation needs (thesis Part III, the swarMDP)::
 
     state = system.init(rng_key)
     observations, overflow = system.observe(state)     # [N] int32 in 0..num_observations-1
@@ -595,7 +595,7 @@ def vicsek_system(
     neighbours: str = "auto",
     cell_capacity: int | None = None,
 ) -> VicsekSystem:
-    """A Vicsek swarm (MODELS.md Part III; the paper's sizes are the defaults).
+    """A Vicsek swarm (thesis Part III; the paper's sizes are the defaults).
 
     Args:
       num_agents: N ≥ 2.

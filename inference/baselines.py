@@ -2,7 +2,7 @@
 
 * :func:`em_policy` -- a *deterministic* policy ``μ: S → A`` from (noisy) state observations
   by expectation maximisation in the HMM with transition matrix ``P_μ(i, j) = T(j | i, μ(i))``
-  (MODELS.md ch. 3): forward-backward E-step, per-state M-step
+  (thesis ch. 3): forward-backward E-step, per-state M-step
   ``μ(i) = argmax_a Σ_t Σ_j ξ_t(i, j) log T(j | i, a)``, optionally with a Potts smoothness
   prior solved by ICM sweeps (MAP-EM); restarts from random policies, the best by the
   objective each one maximises (the likelihood for ML-EM, the posterior for MAP-EM).

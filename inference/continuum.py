@@ -2,7 +2,7 @@
 
 Agents (``behaviorzoo.datasets.continuum``) obey ``dX = π_θ(Y, X) dt + √(2D) dW`` with ``Y`` the
 window average of ``sin(X_m − X)``.  As ``N → ∞`` their density ``p(x, t)`` solves the nonlocal
-Fokker–Planck (McKean–Vlasov) equation (MODELS.md, Part IV)
+Fokker–Planck (McKean–Vlasov) equation (thesis Part IV)
 
     ∂_t p = −∂_x(p · v),   v(x, t) = π_θ(ξ(x, p), x),   plus  D ∂²_x p,
 

@@ -1,4 +1,4 @@
-"""ddCRP decay functions ``f(d)`` (MODELS.md ch. 5.2).
+"""ddCRP decay functions ``f(d)`` (thesis ch. 5.2).
 
 They live with the algorithms because samplers and predictions evaluate them; model files use
 them through :mod:`behaviorzoo.models.priors`, which re-exports them.  A decay's positive

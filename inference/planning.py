@@ -2,7 +2,7 @@
 
 Every function takes an :class:`~behaviorzoo.datasets.MDP` (dense ``[S, A, S]`` or sparse
 ``[S, A, K]`` successor lists) and works unchanged under ``jit`` and ``vmap``.  Conventions
-(MODELS.md, Fundamentals):
+(thesis ch. 2):
 
 * ``Q(s, a) = R(s, a) + γ Σ_s' T(s'|s, a) V(s')``; a state reward ``R [S]`` is collected in
   ``s`` whatever the action (``R(s, a) = R(s)``);
@@ -390,7 +390,7 @@ def subgoal_q_values(
     """Optimal Q of every candidate subgoal MDP, in one batched call: ``[G, S, A]``.
 
     Candidate ``g`` has reward ``R_g(s) = 1[s = g]``, collected at every visit (``g`` is not
-    absorbing), MODELS.md Part II.  The goals are planned together (``vmap``), so a dense
+    absorbing), thesis Part II.  The goals are planned together (``vmap``), so a dense
     backup becomes one matrix-matrix product over all goals.
 
     Args:
@@ -433,7 +433,7 @@ def hitting_time_distance(
     tol: float = 1e-6,
     max_iterations: int = 10_000,
 ) -> jax.Array:
-    """Expected first-arrival times under the fastest policy, ``[S, S]`` (MODELS.md Part II).
+    """Expected first-arrival times under the fastest policy, ``[S, S]`` (thesis Part II).
 
     ``m(i → j) = min_π E[τ_j | s_0 = i]`` solves the stochastic-shortest-path equations
     ``m(j → j) = 0``, ``m(i → j) = 1 + min_a Σ_s' T(s'|i, a) m(s' → j)``, computed for all

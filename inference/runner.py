@@ -421,7 +421,7 @@ def predictive_policy(idata, *, query_points=None, trajectory=None, return_sd: b
       policies are integrated out exactly); an unvisited state of the static model keeps
       the prior mean ``α / Σα``.
     * Continuous ddCRP: ``[M, A]`` at the data points, or, with ``query_points [Q, d]``, the
-      ddCRP predictive (MODELS.md 5.2): a virtual customer at ``s*`` links to data point
+      ddCRP predictive (thesis ch. 5.2): a virtual customer at ``s*`` links to data point
       ``j`` with weight ``f(d(s*, s_j))`` or to itself with weight ``η`` (then the policy is
       uniform), and the linked table's posterior-mean policy is averaged over draws.
 

@@ -1,4 +1,4 @@
-"""Inverse reinforcement learning in swarms (Šošić et al., AAMAS 2017; MODELS.md Part III).
+"""Inverse reinforcement learning in swarms (Šošić et al., AAMAS 2017; thesis Part III).
 
 Algorithms only (jax/numpy/scipy).  A *system* is any object with the swarm protocol of
 :mod:`behaviorzoo.datasets.swarm` -- ``num_agents``, ``num_observations``, ``num_actions``,

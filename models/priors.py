@@ -348,7 +348,7 @@ class FiniteDirichletPartition(_ExchangeableLabelPrior):
     """Finite mixture labels: weights ``w ~ Dir(γ/K · 1_K)`` integrated out, ``z_i ~ Cat(w)``.
 
     ``p(z) = Γ(γ) / Γ(γ + M) · Π_k Γ(m_k + γ/K) / Γ(γ/K)``; collapsed conditional and
-    predictive rule ``p(z_i = k | z_{-i}) ∝ m_k^{-i} + γ/K`` (MODELS.md ch. 4.2).
+    predictive rule ``p(z_i = k | z_{-i}) ∝ m_k^{-i} + γ/K`` (thesis ch. 4.2).
     """
 
     pytree_aux_fields = ("num_customers", "num_clusters", "concentration")
@@ -381,7 +381,7 @@ class FiniteDirichletPartition(_ExchangeableLabelPrior):
 
 
 class ChineseRestaurantProcess(_ExchangeableLabelPrior):
-    """``z ~ CRP(η)`` over ``M`` customers (Dirichlet process mixture, MODELS.md ch. 5.1).
+    """``z ~ CRP(η)`` over ``M`` customers (Dirichlet process mixture, thesis ch. 5.1).
 
     ``p(partition) = η^K Γ(η) / Γ(η + M) · Π_k Γ(m_k)`` for ``K`` tables of sizes ``m_k``;
     collapsed conditional and predictive rule: existing table ``∝ m_k``, new table ``∝ η``.
@@ -568,7 +568,7 @@ class SingletonPartition(_PartitionPrior):
 
 
 class DistanceDependentCRP(_PartitionPrior):
-    """Customer links of the distance-dependent CRP (Blei & Frazier 2011; MODELS.md ch. 5.2).
+    """Customer links of the distance-dependent CRP (Blei & Frazier 2011; thesis ch. 5.2).
 
     ``p(c_i = j) ∝ f(d_ij)`` for ``j ≠ i`` and ``∝ η`` for ``j = i``, independently over
     customers; tables are the components of the link graph.  A decay with finite support

@@ -8,7 +8,7 @@ maximum-entropy (soft) planner of Ziebart et al. (2008) in place of the optimal 
     Q = soft value iteration of R                  (discount γ, temperature τ)
     a_t | s_t ~ Categorical(logits = β Q(s_t, ·))
 
-(MODELS.md, Fundamentals: ``V(s) = τ logsumexp_a(Q(s, a)/τ)``.)  ``β = 1/τ`` makes the
+(thesis ch. 2: ``V(s) = τ logsumexp_a(Q(s, a)/τ)``.)  ``β = 1/τ`` makes the
 expert the soft-optimal policy of the planner itself; ``β`` may also carry a prior.
 
 When a step's action is not observed (state-only demonstrations, or ``MISSING_ACTION``), the

@@ -14,7 +14,7 @@
 # # behaviorzoo quick start: the static policy-recognition model
 #
 # We watch an expert circle the origin on a 21 × 21 grid (the thesis' finite circular task,
-# MODELS.md ch. 6.2).  Only its **states** are recorded; its actions are latent.  The static
+# thesis ch. 6.2).  Only its **states** are recorded; its actions are latent.  The static
 # model (thesis ch. 4.1) puts an independent Dirichlet prior on the policy of every state and
 # integrates it out; a collapsed Gibbs sampler draws the latent actions.
 #

@@ -1,8 +1,8 @@
 """Collapsed components: the likelihood of one table with its parameters integrated out.
 
 A component is the second half of "a partition prior over customers + a component whose
-parameters integrate out in closed form" (DESIGN.md).  It states, as pure functions of its
-problem ``data`` (a dict of arrays) and its scalar ``params``:
+parameters integrate out in closed form" (the README's Architecture section).  It states, as
+pure functions of its problem ``data`` (a dict of arrays) and its scalar ``params``:
 
 * ``customer_stats(data, params, latent, num_customers) -> [M, D]``: additive statistics;
 * ``log_evidence_fn(data, params)``: ``E(table_stats [..., D]) -> [...]``;

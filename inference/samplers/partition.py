@@ -1,4 +1,4 @@
-"""One collapsed partition sampler for every CRP-style prior (DESIGN.md, "the one mechanism").
+"""One collapsed partition sampler for every CRP-style prior (the README's Architecture section).
 
 Customers carry additive sufficient statistics ``stats [M, D]``; a table's evidence is
 ``log_evidence_fn(table_stats [..., D]) -> [...]`` (vectorised over leading axes), with the

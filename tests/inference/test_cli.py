@@ -250,6 +250,47 @@ def test_every_option_has_a_help_text_citing_no_outside_file():
         assert not bad, f"{bad} in {text!r}"
 
 
+def _docstrings(module):
+    """``(where, text)`` for a module's docstring and those of the functions and classes (and
+    their methods) it defines: what ``help()`` shows."""
+    import inspect
+
+    yield module.__name__, module.__doc__ or ""
+    for name, obj in vars(module).items():
+        if getattr(obj, "__module__", None) != module.__name__:
+            continue
+        if inspect.isclass(obj):
+            yield f"{module.__name__}.{name}", obj.__doc__ or ""
+            for attr, member in vars(obj).items():
+                member = getattr(member, "__func__", member)
+                if inspect.isfunction(member) or isinstance(member, property):
+                    yield f"{module.__name__}.{name}.{attr}", member.__doc__ or ""
+        elif inspect.isfunction(obj):
+            yield f"{module.__name__}.{name}", obj.__doc__ or ""
+
+
+def test_docstrings_and_notebooks_cite_no_outside_file():
+    """``help()`` texts of every module of the package and the notebooks' text cite thesis
+    sections, never the project's planning files (which do not ship)."""
+    import importlib
+    import pkgutil
+
+    names = ["behaviorzoo"]
+    for sub in ("datasets", "inference", "models"):  # the package's subpackages (pyproject)
+        package = importlib.import_module(f"behaviorzoo.{sub}")
+        names.append(package.__name__)
+        names += [m.name for m in pkgutil.walk_packages(package.__path__, f"{package.__name__}.")]
+    assert len(names) > 30 and "behaviorzoo.datasets.swarm" in names
+    texts = []
+    for name in names:
+        texts += list(_docstrings(importlib.import_module(name)))
+    notebooks = sorted((Path(__file__).parents[2] / "notebooks").glob("*.py"))
+    assert notebooks
+    texts += [(str(p.name), p.read_text()) for p in notebooks]
+    bad = [(where, w) for where, text in texts for w in OUTSIDE_FILES if w in text]
+    assert not bad, bad
+
+
 def test_reproduce_help_names_every_experiment():
     from behaviorzoo.inference.workflows.experiments import EXPERIMENTS
 
