@@ -44,6 +44,20 @@ def _check_model_kwargs(model, model_kwargs: dict[str, Any]) -> None:
         )
 
 
+def _check_slice_draws(posterior, names):
+    """An error naming the parameter if its slice block returned NaN (it found no point of
+    finite log density, see ``slice_step_positive``), instead of NaN draws in the output."""
+    for name in names:
+        bad = ~np.isfinite(np.asarray(posterior[name]))
+        if bad.any():
+            chain, draw = (int(i) for i in np.argwhere(bad)[0])
+            raise ValueError(
+                f"{name}: its slice sampler found no value of finite log density (the model's "
+                f"log density is NaN or infinite around it; first at chain {chain}, draw "
+                f"{draw}); check the prior given for {name} and the data"
+            )
+
+
 def fit(
     model,
     data: Trajectories,
@@ -142,6 +156,8 @@ def fit(
             model, args, model_kwargs, kernel, posterior, sample_stats, seed, num_warmup, thinning
         )
     problem = read_model(model, args, model_kwargs)  # the same problem the kernel read
+    if not nuts_block:
+        _check_slice_draws(posterior, problem.spec.hyper_names)
     constant = model_constant_data(problem)
     predictive = None
     spec_dict = problem.info["prior"].spec()

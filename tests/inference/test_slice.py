@@ -34,3 +34,17 @@ def test_slice_step_is_exact_when_the_stepping_out_limit_binds():
     draws = u[:, 1000::25].ravel()  # thinned well past the chain's autocorrelation
     counts, _ = np.histogram(draws, bins=8, range=(LOW, 0.0))
     assert chi_square_pvalue(counts, np.full(8, 1 / 8)) > FALSE_ALARM, counts
+
+
+def test_slice_step_returns_nan_instead_of_looping_when_no_point_has_finite_density():
+    """A NaN density everywhere, ``−inf`` everywhere, or ``+inf`` at the current point: the
+    shrinkage can never accept, so the step stops after ``max_shrink`` proposals with NaN
+    (the earlier loop never ended)."""
+    step = jax.jit(slice_step_positive, static_argnums=2)
+    x = jnp.asarray(0.5)
+    for bad in (
+        lambda v: jnp.full_like(v, jnp.nan),
+        lambda v: jnp.full_like(v, -jnp.inf),
+        lambda v: jnp.where(v == x, jnp.inf, 0.0),
+    ):
+        assert np.isnan(step(jax.random.PRNGKey(0), x, bad))

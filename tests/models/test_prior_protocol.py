@@ -223,3 +223,28 @@ def test_protocol_errors_name_the_argument():
         priors.WindowDecay(dist.Gamma(1.0, 1.0))
     for _ in itertools.repeat(None, 1):
         assert part.is_partition_prior(SizeBiasedPartition(3, 1.0))
+
+
+class _NaNGamma(dist.Gamma):
+    """A prior whose log density is NaN everywhere (a user's broken distribution)."""
+
+    def log_prob(self, value):
+        return jnp.full(jnp.shape(value), jnp.nan)
+
+
+def test_nan_prior_density_is_an_error_naming_the_parameter():
+    """The slice block finds no value of finite density: ``fit`` raises naming ``alpha``
+    (before, the shrinkage loop never ended)."""
+    mdp, demos = tiny()
+    with pytest.raises(ValueError, match="alpha: its slice sampler found no value"):
+        fit(
+            pr.dpmm_model,
+            demos,
+            mdp=mdp,
+            alpha=_NaNGamma(2.0, 2.0),
+            num_samples=5,
+            num_warmup=2,
+            num_chains=1,
+            seed=0,
+            progress_bar=False,
+        )
