@@ -277,3 +277,22 @@ def test_geweke_joint_distribution():
 
     z = geweke_actions_z()
     assert np.all(np.abs(z) < norm.isf(FALSE_ALARM / (2 * z.size))), z
+
+
+def test_geweke_action_statistics_fail_for_broken_sweeps():
+    """The harness of :func:`geweke_actions_z` has power: a sweep that never moves and one that
+    draws the actions ignoring the observed moves (a flat likelihood) both fail the test's own
+    threshold, at a fifth of its draws."""
+    from scipy.stats import norm
+
+    def stuck(key, st, problem):
+        return st, None
+
+    def ignores_data(key, st, problem):
+        flat = problem._replace(log_lik=jnp.zeros_like(problem.log_lik))
+        return gibbs.step(key, gibbs.init(flat, st.actions), flat)
+
+    threshold = norm.isf(FALSE_ALARM / (2 * 7))
+    for broken in (stuck, ignores_data):
+        z = geweke_actions_z(broken, n=4000)
+        assert np.max(np.abs(z)) > threshold, (broken.__name__, z)

@@ -546,3 +546,22 @@ def test_ddcrp_drops_only_links_below_float32_resolution():
     assert part.symmetric_candidates(idx) and idx.shape[1] < len(x)
     sampled = ddcrp.with_params({"self_weight": 1.0})
     assert sampled._allowed().all()
+
+
+def test_geweke_partition_statistics_fail_for_broken_sweeps():
+    """The harness of :func:`geweke_partition_z` has power: a sweep that never moves and one
+    that samples the partition ignoring the data (zero counts: the prior) both fail the
+    test's own threshold, at a fifth of its draws."""
+    from scipy.stats import norm
+
+    def stuck(kind, key, st, counts, ev, **inputs):
+        return st, None
+
+    def ignores_data(kind, key, st, counts, ev, **inputs):
+        zero = jnp.zeros_like(counts)
+        return part.step(kind, key, part.refresh(st, zero, ev), zero, ev, **inputs)
+
+    threshold = norm.isf(FALSE_ALARM / (2 * 7))
+    for broken in (stuck, ignores_data):
+        z = geweke_partition_z(part.SWEEP_LABELS, broken, n=2000)
+        assert np.max(np.abs(z)) > threshold, (broken.__name__, z)

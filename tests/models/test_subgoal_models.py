@@ -481,6 +481,30 @@ def test_geweke_successive_conditional_keeps_the_prior(name):
     assert np.all(np.abs(z) < norm.isf(FALSE_ALARM / 3 / (2 * z.size))), z
 
 
+def test_geweke_subgoal_check_fails_for_broken_kernels():
+    """The harness of :func:`geweke_subgoal` has power: a partition sweep that never moves, and
+    one that ignores the actions (zero statistics: the prior partition, and subgoals drawn from
+    their prior), each fail the test's own criterion, at a third of its draws."""
+    from scipy.stats import norm
+
+    def stuck(kind, key, pst, stats, ev, **inputs):
+        return pst, None
+
+    def ignores_data(kind, key, pst, stats, ev, **inputs):
+        zero = jnp.zeros_like(stats)
+        fresh = partition.init(pst.labels, pst.links, zero, pst.table_sizes.shape[0], ev)
+        return partition.step(kind, key, fresh, zero, ev, **inputs)
+
+    for broken in (stuck, ignores_data):
+        p_value, z = geweke_subgoal("ddbnirl_s", broken, n=2000)
+        threshold = norm.isf(FALSE_ALARM / 3 / (2 * z.size))
+        assert p_value <= FALSE_ALARM / 3 or np.max(np.abs(z)) >= threshold, (
+            broken.__name__,
+            p_value,
+            z,
+        )
+
+
 def SubgoalPolicyLike(lik, goal):
     """The model's likelihood with the steps' subgoals replaced (same scores, β, states)."""
     from behaviorzoo.models.distributions import SubgoalPolicy
