@@ -58,10 +58,11 @@ BAYESIAN_IRL_SAMPLING = {
 
 
 #: ddBNIRL-T prior for the loop and robot tasks: slow decay over the time lag, few new
-#: intentions (first picked on the quick loop runs, then checked on held-out root seeds
-#: 1000-1005 by docs/results/subgoal-loop/tune_ddbnirl_t.py, where no setting of the grid beat
-#: it beyond its noise; the model's defaults are scale 3, η = 1).
-TIME_VARYING_SETTINGS = {"decay": priors.ExponentialDecay(10.0), "self_weight": 0.1}
+#: intentions.  Chosen on held-out loop tasks only (root seeds 1000-1005, never the scored seed
+#: 0): the best point of the grid of docs/results/subgoal-loop/tune_ddbnirl_t.py (its
+#: ``chosen`` row).  Before, η = 0.1 had been picked on the scored quick runs; the held-out
+#: grid put it 0.006 ± 0.005 behind.  The model's defaults are scale 3, η = 1.
+TIME_VARYING_SETTINGS = {"decay": priors.ExponentialDecay(10.0), "self_weight": 0.001}
 #: ddBNIRL-S self-link weight on random MDPs, whose hitting-time distances are 5-12 steps:
 #: with η = 1 a third of the states sit alone (chosen on a separate random MDP, seed 12345).
 RANDOM_MDP_SELF_WEIGHT = 0.01

@@ -37,6 +37,7 @@ from behaviorzoo.datasets import subgoal_tasks as tasks
 from behaviorzoo.inference.keys import seed_key
 from behaviorzoo.inference.metrics import adjusted_rand_index
 from behaviorzoo.inference.workflows import subgoal_experiments as se
+from behaviorzoo.models import priors
 from behaviorzoo.models import subgoal as sg
 
 HERE = Path(__file__).parent
@@ -47,12 +48,17 @@ def _runs(x):
     return 1 + int(np.sum(x[1:] != x[:-1]))
 
 
+#: The ddBNIRL-T prior of the cells this check refitted (segmentation_check.csv): η = 0.1, the
+#: setting before the held-out choice (se.TIME_VARYING_SETTINGS, η = 0.001) replaced it.
+EARLIER_PRIOR = {"decay": priors.ExponentialDecay(10.0), "self_weight": 0.1}
+
+
 def check_cell(task, n, r, sampling):
     mdp = task.mdp
     k_data, k_fit = jax.random.split(jax.random.fold_in(jax.random.fold_in(seed_key(0), n), r))
     demos, intent = tasks.sample_intention_trajectories(k_data, task, n, LENGTH)
     key = jax.random.fold_in(k_fit, se.LOOP_METHODS.index("ddbnirl_t"))
-    idata = se._fit("ddbnirl_t", key, demos, mdp, sampling, **se.TIME_VARYING_SETTINGS)
+    idata = se._fit("ddbnirl_t", key, demos, mdp, sampling, **EARLIER_PRIOR)
     steps = sg.observed_steps(demos, mdp)
     true = np.asarray(intent)[steps.trajectory, steps.time]
     lj = idata.sample_stats["log_joint"].values.reshape(-1)
