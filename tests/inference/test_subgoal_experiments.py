@@ -263,3 +263,24 @@ def test_subgoal_active_pairs_strategies_and_resumes_from_its_cells(tmp_path):
         return sorted(tuple(v for k, v in r.items() if k != "seconds") for r in rows)
 
     assert values(_table(tmp_path / "run" / "cells.csv")) == values(cells)
+
+
+def test_the_bnirl_row_is_michini_and_hows_original():
+    """The experiments' ``bnirl`` row fits BNIRL's own likelihood ``exp(α Q*)`` with the visited
+    states as the only candidate subgoals; ``bnirl_normalized`` (the ablation) uses the
+    normalised likelihood over all states."""
+    import json
+
+    from behaviorzoo.datasets import sample_trajectories
+
+    task = tasks.subgoal_gridworld()
+    demos = sample_trajectories(jax.random.PRNGKey(0), task.mdp, task.expert, 3, 8)
+    visited = np.unique(np.asarray(demos.states)[np.asarray(demos.mask)])
+    found = {}
+    for method in ("bnirl", "bnirl_normalized"):
+        idata = sx._fit(method, jax.random.PRNGKey(1), demos, task.mdp, TOY)
+        spec = json.loads(idata.posterior.attrs["prior_spec"])
+        found[method] = (spec["likelihood"], np.unique(idata.posterior["subgoal"].values))
+    assert found["bnirl"][0] == "bnirl" and np.isin(found["bnirl"][1], visited).all()
+    assert found["bnirl_normalized"][0] == "normalized"
+    assert not np.isin(found["bnirl_normalized"][1], visited).all()
