@@ -107,8 +107,8 @@ ddbnirl_t = fit(
     ldemos,
     mdp=loop.mdp,
     seed=0,
-    decay=priors.ExponentialDecay(10.0),
-    self_weight=0.1,
+    decay=priors.ExponentialDecay(10.0),  # the prior chosen on held-out loop tasks
+    self_weight=0.001,  # (subgoal_experiments.TIME_VARYING_SETTINGS)
     **sampling,
 )
 per_state = fit(subgoal.ddbnirl_s_model, ldemos, mdp=loop.mdp, seed=0, **sampling)
