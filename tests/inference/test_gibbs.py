@@ -292,7 +292,6 @@ def test_geweke_action_statistics_fail_for_broken_sweeps():
         flat = problem._replace(log_lik=jnp.zeros_like(problem.log_lik))
         return gibbs.step(key, gibbs.init(flat, st.actions), flat)
 
-    threshold = norm.isf(FALSE_ALARM / (2 * 7))
     for broken in (stuck, ignores_data):
         z = geweke_actions_z(broken, n=4000)
-        assert np.max(np.abs(z)) > threshold, (broken.__name__, z)
+        assert np.max(np.abs(z)) > norm.isf(FALSE_ALARM / (2 * z.size)), (broken.__name__, z)

@@ -561,7 +561,6 @@ def test_geweke_partition_statistics_fail_for_broken_sweeps():
         zero = jnp.zeros_like(counts)
         return part.step(kind, key, part.refresh(st, zero, ev), zero, ev, **inputs)
 
-    threshold = norm.isf(FALSE_ALARM / (2 * 7))
     for broken in (stuck, ignores_data):
         z = geweke_partition_z(part.SWEEP_LABELS, broken, n=2000)
-        assert np.max(np.abs(z)) > threshold, (broken.__name__, z)
+        assert np.max(np.abs(z)) > norm.isf(FALSE_ALARM / (2 * z.size)), (broken.__name__, z)

@@ -492,8 +492,7 @@ def test_geweke_subgoal_check_fails_for_broken_kernels():
 
     def ignores_data(kind, key, pst, stats, ev, **inputs):
         zero = jnp.zeros_like(stats)
-        fresh = partition.init(pst.labels, pst.links, zero, pst.table_sizes.shape[0], ev)
-        return partition.step(kind, key, fresh, zero, ev, **inputs)
+        return partition.step(kind, key, partition.refresh(pst, zero, ev), zero, ev, **inputs)
 
     for broken in (stuck, ignores_data):
         p_value, z = geweke_subgoal("ddbnirl_s", broken, n=2000)
