@@ -14,7 +14,8 @@ Printed:
   the k-d tree run, is printed: ≈ 7 at the start, ≈ 30 after 20 steps).  The cell lists use
   the default capacity (N: no overflow; their cost follows the candidates present).  Also
   the same step without any neighbour search (:class:`SelfOnlyVicsek`): what the rest of the
-  step costs bounds the speed-up any neighbour search can give the whole step.
+  step costs bounds the speed-up any neighbour search can give the whole step; and that step
+  plus the cell sort alone (:class:`SortOnlyVicsek`), the bound of any sort-based cell list.
 * ``vmap`` over 100 Monte Carlo runs at N = 200: agent-steps/s.
 * The Vicsek rollouts of the experiments (N = 200, 100 runs in one ``vmap``,
   ``--vicsek-rollout-steps`` steps) of the expert and the random policy: the rollout path
@@ -99,6 +100,19 @@ class SelfOnlyVicsek(sw.VicsekSystem):
         return vectors, jnp.asarray(False)
 
 
+@dataclasses.dataclass(frozen=True)
+class SortOnlyVicsek(sw.VicsekSystem):
+    """The step of :class:`SelfOnlyVicsek` plus what any sort-based cell list must do before
+    its pair tests: the cell keys, their sort, the gather into cell order and the scatter back.
+    Its cost bounds the speed-up of every cell list built on XLA's sort."""
+
+    def vector_sums(self, positions, vectors):
+        M = self.num_cells
+        ij = jnp.floor(positions / (self.box / M)).astype(jnp.int32) % M
+        order = sw._sort_packed(ij[:, 0] * M + ij[:, 1], M * M)
+        return jnp.zeros_like(vectors).at[order].set(vectors[order]), jnp.asarray(False)
+
+
 def _timed_rollout(system, expert, steps, key):
     return best_of(lambda: sw.simulate(key, system, expert, steps, keep="metric").metric_t)
 
@@ -120,6 +134,7 @@ def vicsek_rates(sizes, steps, dense_max_bytes, capacity):
         key = jax.random.key(0)
         t_cells = _timed_rollout(cells, expert, steps, key)
         t_floor = _timed_rollout(SelfOnlyVicsek(**dataclasses.asdict(cells)), expert, steps, key)
+        t_sort = _timed_rollout(SortOnlyVicsek(**dataclasses.asdict(cells)), expert, steps, key)
         dense_bytes = 16 * N * N  # a few float32 [N, N] temporaries
         if dense_bytes <= dense_max_bytes:
             dense = sw.vicsek_system(N, box=box, neighbours="dense")
@@ -137,12 +152,15 @@ def vicsek_rates(sizes, steps, dense_max_bytes, capacity):
         r = rows[-1]
         r["kdtree"] = steps / t_tree
         r["floor"] = steps / t_floor
+        r["sort"] = steps / t_sort
         print(
             f"Vicsek N={N:>6}: cells {r['cells']:9.1f} steps/s, dense {r['dense']:9.1f}, "
             f"cKDTree {r['kdtree']:8.1f}; cells/kdtree {r['cells'] / r['kdtree']:6.1f}x, "
             f"cells/dense {r['cells'] / r['dense']:6.2f}x "
             f"(neighbours per agent {nb[0]:.1f} -> {nb[-1]:.1f}); without any neighbour "
-            f"search {r['floor']:9.1f} steps/s = {r['floor'] / r['kdtree']:.1f}x the k-d tree",
+            f"search {r['floor']:9.1f} steps/s = {r['floor'] / r['kdtree']:.1f}x the k-d tree; "
+            f"with only the cell sort {r['sort']:9.1f} steps/s = {r['sort'] / r['kdtree']:.1f}x "
+            f"(no pair test at all: the most a sort-based cell list can reach)",
             flush=True,
         )
     big = [r for r in rows if r["N"] >= 2000]

@@ -1127,11 +1127,17 @@ def _check_initial(system, initial):
         pos, head = jnp.asarray(initial.positions), jnp.asarray(initial.headings)
         _check_shape("initial.positions", pos, (system.num_agents, 2))
         _check_shape("initial.headings", head, (system.num_agents,))
+        for name, x in (("initial.positions", pos), ("initial.headings", head)):
+            if not isinstance(x, jax.core.Tracer) and not bool(jnp.all(jnp.isfinite(x))):
+                raise ValueError(f"{name}: expected finite values, got NaN or infinity")
         dtype = jnp.result_type(float)  # float64 when jax_enable_x64, like system.init
         # into the box: a step wraps positions by one box at most (_wrap_positions)
         return VicsekState(jnp.mod(pos.astype(dtype), system.box), head.astype(dtype))
     spins = jnp.asarray(initial)
     _check_shape("initial", spins, (system.side, system.side))
+    if not isinstance(spins, jax.core.Tracer) and not bool(jnp.all(jnp.abs(spins) == 1)):
+        bad = np.unique(np.asarray(spins)[np.abs(np.asarray(spins)) != 1])[:5]
+        raise ValueError(f"initial: expected spins of -1 and +1 only, got values {bad.tolist()}")
     return spins.astype(jnp.int32)
 
 

@@ -1,30 +1,17 @@
-"""Every notebook parses as a jupytext notebook and runs (at toy size) as a script."""
+"""Every notebook parses as a jupytext notebook and runs (at toy size) as a script; this file
+runs the notebooks not in ``notebook_helpers.SECOND_HALF``."""
 
-import os
-import subprocess
-import sys
-from pathlib import Path
-
-import jupytext
 import pytest
+from notebook_helpers import NOTEBOOKS, SECOND_HALF, run_notebook
 
-NOTEBOOKS = sorted((Path(__file__).parents[1] / "notebooks").glob("*.py"))
+FIRST_HALF = [p for p in NOTEBOOKS if p.name not in SECOND_HALF]
 
 
-@pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.name)
+def test_the_two_halves_cover_every_notebook():
+    names = {p.name for p in NOTEBOOKS}
+    assert set(SECOND_HALF) <= names and len(FIRST_HALF) + len(SECOND_HALF) == len(names) >= 5
+
+
+@pytest.mark.parametrize("path", FIRST_HALF, ids=lambda p: p.name)
 def test_notebook_runs(path, tmp_path):
-    nb = jupytext.read(path)
-    assert any(cell.cell_type == "markdown" for cell in nb.cells)
-    # Two host devices: fit then runs the chains in parallel (pmap), as the CLI does.
-    env = dict(
-        os.environ,
-        BEHAVIORZOO_TOY="1",
-        BEHAVIORZOO_OUT=str(tmp_path),
-        MPLBACKEND="Agg",
-        XLA_FLAGS="--xla_force_host_platform_device_count=2",
-    )
-    res = subprocess.run(
-        [sys.executable, str(path)], capture_output=True, text=True, env=env, timeout=900
-    )
-    assert res.returncode == 0, res.stderr[-3000:]
-    assert (tmp_path / "report.html").exists()
+    run_notebook(path, tmp_path)

@@ -260,9 +260,17 @@ def test_bad_inputs():
     bad = sw.VicsekState(jnp.zeros((9, 2)), jnp.zeros(9))
     with pytest.raises(ValueError, match=r"initial.positions: expected shape \(10, 2\)"):
         sw.simulate(key, system, sw.vicsek_expert(system), 2, initial=bad)
+    nan_start = sw.VicsekState(jnp.zeros((10, 2)).at[3, 1].set(jnp.nan), jnp.zeros(10))
+    with pytest.raises(ValueError, match="initial.positions: expected finite values"):
+        sw.simulate(key, system, sw.vicsek_expert(system), 2, initial=nan_start)
+    inf_start = sw.VicsekState(jnp.zeros((10, 2)), jnp.zeros(10).at[0].set(jnp.inf))
+    with pytest.raises(ValueError, match="initial.headings: expected finite values"):
+        sw.simulate(key, system, sw.vicsek_expert(system), 2, initial=inf_start)
     ising = sw.ising_system(10)
     with pytest.raises(ValueError, match=r"initial: expected shape \(10, 10\)"):
         sw.simulate(key, ising, sw.ising_expert(ising), 2, initial=np.ones((9, 10)))
+    with pytest.raises(ValueError, match=r"initial: expected spins of -1 and \+1 only, got values \[0"):
+        sw.simulate(key, ising, sw.ising_expert(ising), 2, initial=np.eye(10))
     with pytest.raises(ValueError, match="system"):
         sw.vicsek_expert(ising)
 

@@ -16,6 +16,7 @@ from behaviorzoo.datasets import (
     save_mdp,
     save_trajectories,
 )
+from behaviorzoo.inference import load_posterior
 from behaviorzoo.inference.workflows import cli
 
 BIN = Path(sys.executable).with_name("behaviorzoo")
@@ -175,6 +176,24 @@ def test_fit_subgoal_model_from_the_cli_and_report(tmp_path, capsys):
     assert cli.main(["list"]) == 0
     listing = capsys.readouterr().out
     assert all(name in listing for name in ("bnirl", "ddbnirl-s", "ddbnirl-t", "subgoal-grid"))
+
+
+def test_fit_boltzmann_irl_from_the_cli(tmp_path, capsys):
+    """Bayesian IRL by NUTS from the command line: the reward maps and the predictive policy
+    in the report, NUTS's statistics in the posterior; a bad setting exits 2 and writes nothing."""
+    out = tmp_path / "b"
+    argv = ["fit", "boltzmann-irl", "--data", "subgoal-grid", "--chains", "1", "--samples", "20"]
+    argv += ["--warmup", "10", "--no-progress", "--set", "features=coords"]
+    assert cli.main([*argv, "--out", str(out)]) == 0, capsys.readouterr().err
+    html = (out / "report.html").read_text()
+    assert "Reward (posterior mean and sd per state)" in html
+    assert "Posterior predictive policy" in html
+    idata = load_posterior(out / "posterior.nc")
+    assert idata.posterior["w"].shape == (1, 20, 2) and "diverging" in idata.sample_stats
+    bad = tmp_path / "bad"
+    assert cli.main([*argv, "--set", "temperature=0", "--out", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert "temperature" in err and "Traceback" not in err and not bad.exists()
 
 
 @pytest.mark.parametrize(

@@ -9,6 +9,7 @@ comparisons of a test).  β is also checked against numerical quadrature of its 
 """
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import numpyro.distributions as dist
 import pytest
@@ -20,7 +21,7 @@ from scipy.stats import ks_2samp
 from stats_helpers import chi_square_pvalue, set_partitions
 
 from behaviorzoo.datasets import MDP, Trajectories
-from behaviorzoo.inference import fit, predictive_policy, summary_table
+from behaviorzoo.inference import fit, hmc_gibbs, predictive_policy, summary_table
 from behaviorzoo.inference.hmc_gibbs import collapsed_gibbs_sites, nuts_within_gibbs
 from behaviorzoo.inference.mcmc import trace_model
 from behaviorzoo.models import policy_recognition as pr
@@ -109,21 +110,21 @@ def beta_posterior_cdf(mdp, grid):
     return np.cumsum(w) / w.sum()
 
 
-def bnirl_beta_pvalues(seed=0):
-    """p-values of β by NUTS-in-Gibbs against the slice block (KS) and quadrature (χ²)."""
+def bnirl_beta_pvalues(seed=0, *, against_slice=True):
+    """p-values of β by NUTS-in-Gibbs against the slice block (KS; NaN unless
+    ``against_slice``) and quadrature (χ²)."""
     mdp, demos = tiny_subgoal()
     kwargs = {"discount": GAMMA, "beta": dist.Gamma(2.0, 1.0), "concentration": ETA}
     nuts = nuts_gibbs_draws(sg.bnirl_model, demos, mdp, seed=seed, num_samples=2000, **kwargs)
     beta = thinned(nuts["beta"])
-    ref = slice_draws(sg.bnirl_model, demos, mdp, seed=seed + 4, num_chains=2000, **kwargs)
+    p_slice = np.nan
+    if against_slice:
+        ref = slice_draws(sg.bnirl_model, demos, mdp, seed=seed + 4, num_chains=2000, **kwargs)
+        p_slice = ks_2samp(beta, ref["beta"].values.ravel()).pvalue
     grid = np.linspace(1e-3, 12.0, 1200)
     edges = np.interp(np.linspace(0, 1, 11)[1:-1], beta_posterior_cdf(mdp, grid), grid)
     counts = np.bincount(np.searchsorted(edges, beta), minlength=10)
-    return (
-        ks_2samp(beta, ref["beta"].values.ravel()).pvalue,
-        chi_square_pvalue(counts, np.full(10, 0.1)),
-        nuts,
-    )
+    return p_slice, chi_square_pvalue(counts, np.full(10, 0.1)), nuts
 
 
 @pytest.mark.slow
@@ -135,6 +136,38 @@ def test_bnirl_beta_by_nuts_in_gibbs_matches_slice_block_and_quadrature():
     # partition labels are slots of the CRP.
     assert nuts["subgoal"].min() >= 0 and nuts["subgoal"].max() < 3
     assert nuts["partition"].min() >= 0 and nuts["partition"].max() < len(STEPS)
+
+
+def _stale_beta(update):
+    """A broken collapsed block: its sweep reads β = 6 whatever NUTS moved it to."""
+
+    def broken(problem_spec, info, rng_key, data, params, gibbs_sites, hmc_sites):
+        hmc_sites = {**hmc_sites, "beta": np.float32(6.0)}
+        return update(problem_spec, info, rng_key, data, params, gibbs_sites, hmc_sites)
+
+    return broken
+
+
+def _stale_subgoals(update):
+    """A broken collapsed block: the partition moves but the table subgoals keep their old
+    values (a stale g paired with a new z is not a draw of p(g | z, β, D))."""
+
+    def broken(problem_spec, info, rng_key, data, params, gibbs_sites, hmc_sites):
+        out, new = update(problem_spec, info, rng_key, data, params, gibbs_sites, hmc_sites)
+        site = info["subgoal_infer"]["subgoal"]
+        return {**out, site: jnp.asarray(gibbs_sites[site]).astype(out[site].dtype)}, new
+
+    return broken
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("breakage", [_stale_beta, _stale_subgoals], ids=lambda f: f.__name__)
+def test_beta_check_fails_for_a_broken_gibbs_block(breakage, monkeypatch):
+    """The quadrature check of the test above has power: it rejects a block that sweeps the
+    partition at a stale β, and one that leaves the table subgoals stale."""
+    monkeypatch.setattr(hmc_gibbs, "_update", breakage(hmc_gibbs._update))
+    _, p_quad, _ = bnirl_beta_pvalues(against_slice=False)
+    assert p_quad < FALSE_ALARM / 2, p_quad
 
 
 def dpmm_pvalues(seed=1):

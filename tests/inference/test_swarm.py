@@ -90,6 +90,44 @@ def test_explorers_persist_and_shrink_quadratically(chain_q):
     assert np.any(ex[1:] > ex[:-1])  # the ablation draws new explorers
 
 
+@dataclasses.dataclass(frozen=True)
+class OneStateSwarm:
+    """N agents that always see observation 0 and have one action: Q-learning's updates are
+    then fixed by the learning-rate schedule alone, whatever explores."""
+
+    num_agents: int = 3
+    num_actions: int = 1
+    num_observations: int = 1
+
+    def init(self, key):
+        return jnp.zeros(self.num_agents, jnp.int32)
+
+    def observe(self, state):
+        return state, jnp.asarray(False)
+
+    def transition(self, key, state, actions):
+        return state
+
+
+@pytest.mark.parametrize("rate0", [0.5, 0.2])
+def test_learning_rate_decays_quadratically(rate0):
+    system, K = OneStateSwarm(), 20
+    res = irl.heterogeneous_q_learning(
+        jax.random.key(0), system, np.array([1.0]), num_iterations=K, initial_learning_rate=rate0
+    )
+    q = 0.0  # a plain loop: N sequential updates per step with alpha_k = rate0 (1 - k/K)^2
+    for k in range(K):
+        alpha = rate0 * (1 - k / K) ** 2
+        for _ in range(system.num_agents):
+            q += alpha * (1.0 + GAMMA * q - q)
+    np.testing.assert_allclose(float(res.q[0, 0]), q, rtol=1e-5)
+    linear = 0.0  # a linear decay ends elsewhere (by > 1), so the test can fail
+    for k in range(K):
+        for _ in range(system.num_agents):
+            linear += rate0 * (1 - k / K) * (1.0 + GAMMA * linear - linear)
+    assert abs(linear - q) > 1.0
+
+
 def test_feature_expectations_by_hand():
     obs = jnp.array([[0, 1, 1], [2, 2, 1]])  # T = 2 steps, N = 3 agents
     swarm = irl.feature_expectations(obs, 3, 0.5)

@@ -303,8 +303,7 @@ def test_impossible_state_only_step_is_reported():
 
 
 # -- simulation-based calibration -----------------------------------------------------------
-@pytest.mark.slow
-def test_simulation_based_calibration():
+def sbc_pvalues(weight_prior=None):
     """Talts et al. (2018): with w ~ prior and data ~ p(· | w), the rank of each true weight
     among (thinned) posterior draws is uniform.  100 datasets of demonstrations with 30% of
     the actions missing.  The 100 posteriors are sampled as one: NUTS on their product (the
@@ -335,7 +334,7 @@ def test_simulation_based_calibration():
     )
 
     def log_joint(w, demos):
-        kw = {"mdp": mdp, "features": phi, "discount": 0.8}
+        kw = {"mdp": mdp, "features": phi, "discount": 0.8, "weight_prior": weight_prior}
         return log_density(boltzmann_irl_model, (demos,), kw, {"w": w})[0]
 
     def potential(params):
@@ -353,10 +352,23 @@ def test_simulation_based_calibration():
     mcmc.run(jax.random.PRNGKey(0), init_params={"w": jnp.zeros((D, F))})
     draws = np.asarray(mcmc.get_samples()["w"])  # [L, D, F]
     ranks = (draws < w_true[None]).sum(0)  # [D, F]
-    for f in range(F):
-        counts = np.bincount(ranks[:, f] * 10 // (num_draws + 1), minlength=10)
-        p = chi_square_pvalue(counts, np.full(10, 0.1))
-        assert p > FALSE_ALARM / F, (f, counts, p)
+    counts = [np.bincount(ranks[:, f] * 10 // (num_draws + 1), minlength=10) for f in range(F)]
+    return np.array([chi_square_pvalue(c, np.full(10, 0.1)) for c in counts]), counts
+
+
+@pytest.mark.slow
+def test_simulation_based_calibration():
+    """The ranks are uniform for every weight (Bonferroni over the weights)."""
+    pvalues, counts = sbc_pvalues()
+    assert np.all(pvalues > FALSE_ALARM / len(pvalues)), (pvalues, counts)
+
+
+@pytest.mark.slow
+def test_simulation_based_calibration_fails_for_a_wrong_posterior():
+    """The check has power: posteriors computed under a prior half as wide as the one that
+    drew the weights (a sampler targeting the wrong posterior) give non-uniform ranks."""
+    pvalues, counts = sbc_pvalues(dist.Normal(0.0, 0.5).expand([2]).to_event(1))
+    assert np.min(pvalues) < FALSE_ALARM / len(pvalues), (pvalues, counts)
 
 
 def test_nuts_fit_with_a_move_the_observed_action_cannot_produce():
