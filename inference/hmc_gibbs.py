@@ -160,6 +160,25 @@ def _log_joint(problem_spec, state) -> jax.Array:
     return lj
 
 
+def _slot_permutation(spec, pst) -> jax.Array:
+    """``perm [T]``: the model's table index of each slot of the sampler's partition state.
+
+    Label sweeps: the identity (the model reads the labels themselves).  Link sweeps: the
+    sampler keeps tables in slots of its own (a free list), while the model indexes its
+    per-table sites by ``prior.table_labels(links)`` (the smallest customer on each cycle), so
+    a used slot maps to that label and the empty slots, in order, to the labels left over (a
+    bijection: an empty slot's prior draw fills a table index no customer uses)."""
+    T = pst.table_sizes.shape[0]
+    if spec.sweep not in (part.SWEEP_LINKS, part.SWEEP_LINKS_LOCAL):
+        return jnp.arange(T, dtype=jnp.int32)
+    canon = spec.prior.table_labels(pst.links).astype(jnp.int32)  # [M] the model's labels
+    slot_label = jnp.full(T, -1, jnp.int32).at[pst.labels].set(canon)
+    used = slot_label >= 0
+    taken = jnp.zeros(T, bool).at[canon].set(True)
+    free = jnp.argsort(taken, stable=True).astype(jnp.int32)  # untaken labels first, ascending
+    return jnp.where(used, slot_label, free[jnp.cumsum(~used) - 1])
+
+
 def _update(problem_spec, info, rng_key, data, params, gibbs_sites, hmc_sites):
     """:func:`collapsed_gibbs_update`, also returning the new collapsed state."""
     k_build, k_step, k_theta = jax.random.split(rng_key, 3)
@@ -172,15 +191,21 @@ def _update(problem_spec, info, rng_key, data, params, gibbs_sites, hmc_sites):
             pst.links if spec.sweep in (part.SWEEP_LINKS, part.SWEEP_LINKS_LOCAL) else pst.labels
         ).astype(jnp.int32)
     }
+    perm = _slot_permutation(spec, pst)
+
+    def by_model_table(x):  # [T, ...] per slot -> per model table index
+        return jnp.zeros_like(x).at[perm].set(x, unique_indices=True)
+
     if info["component_tag"] == DIRICHLET_CATEGORICAL:
         action_site = info["action_site"]
         out[action_site] = new.latent.astype(jnp.int32)
         (parent,) = [n for n in gibbs_sites if n not in (psite, action_site)]
         conc = new.params[spec.component.param_name] * data.component["concentration"]  # [A]
         theta = dist.Dirichlet(conc + pst.table_stats).sample(k_theta)  # [T, A]
-        out[parent] = theta.astype(jnp.asarray(gibbs_sites[parent]).dtype)
+        out[parent] = by_model_table(theta).astype(jnp.asarray(gibbs_sites[parent]).dtype)
     else:
-        out[info["subgoal_infer"]["subgoal"]] = new.table_draws.astype(jnp.int32)
+        goals = by_model_table(new.table_draws)
+        out[info["subgoal_infer"]["subgoal"]] = goals.astype(jnp.int32)
     return out, new
 
 

@@ -138,6 +138,48 @@ def test_bnirl_beta_by_nuts_in_gibbs_matches_slice_block_and_quadrature():
     assert nuts["partition"].min() >= 0 and nuts["partition"].max() < len(STEPS)
 
 
+def ddbnirl_s_beta_pvalue(seed=2):
+    """KS p-value of β by NUTS-in-Gibbs against the slice block under ddBNIRL-S, whose
+    partition is a ddCRP over the states (the collapsed block sweeps links, not labels)."""
+    mdp, demos = tiny_subgoal()
+    kwargs = {"discount": GAMMA, "beta": dist.Gamma(2.0, 1.0), "self_weight": ETA}
+    kwargs["distances"] = "grid"
+    nuts = nuts_gibbs_draws(sg.ddbnirl_s_model, demos, mdp, seed=seed, num_samples=1500, **kwargs)
+    ref = slice_draws(sg.ddbnirl_s_model, demos, mdp, seed=seed + 4, num_chains=1500, **kwargs)
+    return ks_2samp(thinned(nuts["beta"]), ref["beta"].values.ravel()).pvalue, nuts
+
+
+@pytest.mark.slow
+def test_ddbnirl_s_beta_by_nuts_in_gibbs_matches_slice_block():
+    p, nuts = ddbnirl_s_beta_pvalue()
+    assert p > FALSE_ALARM, p
+    links = nuts["links"]  # every state links to a state (its own index: a table's root)
+    assert links.min() >= 0 and links.max() < 3
+
+
+def test_slot_permutation_maps_sampler_slots_to_the_model_tables():
+    """Link sweeps keep tables in free-list slots; the model indexes per-table sites by the
+    smallest customer on each cycle.  The permutation must send every customer's slot to its
+    model table and be a bijection (empty slots fill the unused indices)."""
+    from types import SimpleNamespace
+
+    from behaviorzoo.inference.samplers import partition as part
+    from behaviorzoo.models.priors import link_components
+
+    links = jnp.array([1, 1, 4, 2, 4, 0])  # tables {0, 1, 5} (cycle 1) and {2, 3, 4} (cycle 4)
+    labels = jnp.array([3, 3, 0, 0, 0, 3])  # the sampler's slots: 3 and 0
+    pst = SimpleNamespace(links=links, labels=labels, table_sizes=jnp.array([3, 0, 0, 3, 0, 0]))
+    spec = SimpleNamespace(
+        sweep=part.SWEEP_LINKS, prior=SimpleNamespace(table_labels=link_components)
+    )
+    perm = np.asarray(hmc_gibbs._slot_permutation(spec, pst))
+    canon = np.asarray(link_components(links))
+    assert sorted(perm) == list(range(6))
+    np.testing.assert_array_equal(perm[np.asarray(labels)], canon)
+    spec_labels = SimpleNamespace(sweep=part.SWEEP_LABELS, prior=None)
+    np.testing.assert_array_equal(hmc_gibbs._slot_permutation(spec_labels, pst), np.arange(6))
+
+
 def _stale_beta(update):
     """A broken collapsed block: its sweep reads β = 6 whatever NUTS moved it to."""
 
