@@ -123,6 +123,37 @@ def test_log_likelihood_matches_numpy_with_mask_and_missing_actions(planted, fea
     np.testing.assert_allclose(got, ref, rtol=1e-9)
 
 
+@pytest.mark.parametrize("observed", ["mixed", "state-only"])
+def test_model_gradient_implicit_matches_unrolled_and_finite_differences(planted, observed):
+    """The gradient of the model's log density in w (prior included) through the planner:
+    implicit differentiation at the fixed point = the unrolled loop = central differences of
+    the NumPy likelihood, with some actions missing or all of them (the actions summed out)."""
+    rng = np.random.default_rng(3)
+    T, mdp, phi, states = planted["T"], planted["mdp"], planted["phi"], planted["states"]
+    actions = planted["actions"].copy()
+    actions[rng.random(actions.shape) < 0.4] = MISSING_ACTION
+    if observed == "state-only":
+        actions = None
+    demos = Trajectories(states=states, actions=actions)
+    mask = np.ones(states.shape, bool)
+    w, beta = rng.normal(size=2), 1.7
+
+    def grad(mode):
+        kw = {"mdp": mdp, "features": phi, "beta": beta, "gradient": mode}
+        f = lambda v: log_density(boltzmann_irl_model, (demos,), kw, {"w": v})[0]  # noqa: E731
+        return np.asarray(jax.grad(f)(jnp.asarray(w)))
+
+    def np_log_joint(v):
+        r_sa = (phi @ v)[:, None] * np.ones(T.shape[1])
+        return np_log_likelihood(T, r_sa, states, actions, mask, beta, 1.0) - 0.5 * v @ v
+
+    eps = 1e-5
+    fd = [(np_log_joint(w + e) - np_log_joint(w - e)) / (2 * eps) for e in eps * np.eye(2)]
+    g_implicit, g_unrolled = grad("implicit"), grad("unrolled")
+    np.testing.assert_allclose(g_implicit, g_unrolled, rtol=1e-6, atol=1e-8)
+    np.testing.assert_allclose(g_implicit, fd, rtol=1e-5, atol=1e-7)
+
+
 def test_sparse_mdp_and_one_hot_default_features():
     mdp = gridworld(3, 2, actions=4, slip=0.2)
     demos = Trajectories(states=[[0, 1, 2, 5], [3, 4, 4, 1]])
