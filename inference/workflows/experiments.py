@@ -60,24 +60,26 @@ def _settings(full, sizes, repetitions, sampling):
 
 #: Features of the ``bayesian_irl`` row on the circular grid: the state coordinates, a reward
 #: linear in position (F = 2).  Every NUTS gradient solves the soft Bellman equation on the
-#: dense 441 × 8 × 441 transition tensor (about 75 ms on the 2-core development machine),
-#: and one-hot features (F = 441) need about 16 leapfrog steps per draw against about 5 for
-#: the coordinates: a one-hot fit of 2 × (150 + 150) draws took about 13 min, so the quick
-#: setting's four fits alone would take close to an hour (``bayesian_irl_features="one-hot"``
-#: runs them).
+#: dense 441 × 8 × 441 transition tensor (16 ms on a quiet 2-core machine, ``benchmarks/
+#: reward.py``; about 75 ms when first measured, beside other jobs), and one-hot features
+#: (F = 441) need about 15 leapfrog steps per draw against about 4 for the coordinates: a
+#: one-hot fit of the full setting's 2 × (500 + 500) iterations would take ≈ 8 min, ≈ 4 h for
+#: the row's 30 fits, against 3 min per fit with the coordinates
+#: (``bayesian_irl_features="one-hot"`` runs the one-hot version).
 GRID_BAYESIAN_IRL_FEATURES = "coords"
 #: NUTS settings of the circular grid's ``bayesian_irl`` row when ``nuts_sampling`` is None
-#: (two weights: 100 warm-up iterations adapt them; see GRID_BAYESIAN_IRL_FEATURES for the cost).
+#: (two weights; see GRID_BAYESIAN_IRL_FEATURES for the cost).  The full setting's 2 × (100 +
+#: 100) iterations left R-hat up to 1.084 and bulk ESS down to 23 over its 30 fits; with
+#: 2 × (500 + 500) a trial fit (100 trajectories) reached R-hat 1.005, bulk ESS 779 in 174 s.
 GRID_NUTS_SAMPLING = {
     "quick": {"num_samples": 100, "num_warmup": 100, "num_chains": 2},
-    "full": {"num_samples": 100, "num_warmup": 100, "num_chains": 2},
+    "full": {"num_samples": 500, "num_warmup": 500, "num_chains": 2},
 }
 #: The ``bayesian_irl`` row's own sizes and repetitions in the full setting (the other rows
-#: run all seven sizes).  Its fits cost about 0.4 s per NUTS iteration on the 2-core machine
-#: whatever the data size (chain_method="vectorized" is no faster there), so the other rows'
-#: 7 sizes × 10 repetitions with 2 × (500 + 1000) iterations would take about a day; three
-#: sizes spanning the range × 10 repetitions × the quick 2 × (100 + 100) iterations
-#: (``GRID_NUTS_SAMPLING["full"]``, max R-hat ≤ 1.06 in the quick runs) take about 1.3 h.
+#: run all seven sizes).  Its fits cost about 0.17 s per NUTS iteration (two chains) on a
+#: quiet 2-core machine whatever the data size, so the other rows' 7 sizes × 10 repetitions
+#: would take about 3.5 h; three sizes spanning the range × 10 repetitions ×
+#: ``GRID_NUTS_SAMPLING["full"]`` take about 1.5 h of one core.
 GRID_BAYESIAN_IRL_FULL = {"sizes": (1, 10, 100), "repetitions": 10}
 
 
@@ -160,7 +162,7 @@ def reproduce_circular_grid(
     ``nuts_sampling`` (default :data:`GRID_NUTS_SAMPLING`); each of its fits' R-hat / ESS goes
     to ``nuts_diagnostics.csv``.  Its fits are the slow ones, so in the full setting it runs
     its own smaller design, :data:`GRID_BAYESIAN_IRL_FULL` (1, 10 and 100 trajectories × 10
-    repetitions, 2 × (100 + 100) NUTS iterations), unless ``sizes`` or ``repetitions`` are
+    repetitions, 2 × (500 + 500) NUTS iterations), unless ``sizes`` or ``repetitions`` are
     given (they then apply to every row).  Every method's fit key is the same ``k_fit`` of the data
     set, so runs with different ``methods`` share data and seeds.
 
