@@ -269,7 +269,8 @@ def test_bad_inputs():
     ising = sw.ising_system(10)
     with pytest.raises(ValueError, match=r"initial: expected shape \(10, 10\)"):
         sw.simulate(key, ising, sw.ising_expert(ising), 2, initial=np.ones((9, 10)))
-    with pytest.raises(ValueError, match=r"initial: expected spins of -1 and \+1 only, got values \[0"):
+    not_spins = r"initial: expected spins of -1 and \+1 only, got values \[0"
+    with pytest.raises(ValueError, match=not_spins):
         sw.simulate(key, ising, sw.ising_expert(ising), 2, initial=np.eye(10))
     with pytest.raises(ValueError, match="system"):
         sw.vicsek_expert(ising)
