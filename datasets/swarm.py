@@ -1135,9 +1135,13 @@ def _check_initial(system, initial):
         return VicsekState(jnp.mod(pos.astype(dtype), system.box), head.astype(dtype))
     spins = jnp.asarray(initial)
     _check_shape("initial", spins, (system.side, system.side))
-    if not isinstance(spins, jax.core.Tracer) and not bool(jnp.all(jnp.abs(spins) == 1)):
-        bad = np.unique(np.asarray(spins)[np.abs(np.asarray(spins)) != 1])[:5]
-        raise ValueError(f"initial: expected spins of -1 and +1 only, got values {bad.tolist()}")
+    if not isinstance(spins, jax.core.Tracer):
+        values = np.unique(np.asarray(spins))
+        bad = values[np.abs(values) != 1][:5]
+        if bad.size:
+            raise ValueError(
+                f"initial: expected spins of -1 and +1 only, got values {bad.tolist()}"
+            )
     return spins.astype(jnp.int32)
 
 

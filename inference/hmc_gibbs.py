@@ -116,6 +116,11 @@ class CollapsedBlockState(NamedTuple):
     log_joint: jax.Array  # collapsed log joint + the sampled parameters' log priors
 
 
+def _link_sweep(spec) -> bool:
+    """Whether the partition is a ddCRP link vector (else table labels)."""
+    return spec.sweep in (part.SWEEP_LINKS, part.SWEEP_LINKS_LOCAL)
+
+
 def _plain_kwargs(model_kwargs):
     return {k: v for k, v in (model_kwargs or {}).items() if k != GIBBS_SITES_KWARG}
 
@@ -138,7 +143,7 @@ def _current_state(problem_spec, info, rng_key, data, params, gibbs_sites, hmc_s
         params[name] = jnp.asarray(hmc_sites[name], dtype)
     value = jnp.asarray(gibbs_sites[info["partition_site"]], jnp.int32)
     M = spec.num_customers
-    if spec.sweep in (part.SWEEP_LINKS, part.SWEEP_LINKS_LOCAL):
+    if _link_sweep(spec):
         labels, links = spec.prior.table_labels(value).astype(jnp.int32), value
     else:
         labels, links = value, jnp.arange(M, dtype=jnp.int32)
@@ -169,7 +174,7 @@ def _slot_permutation(spec, pst) -> jax.Array:
     a used slot maps to that label and the empty slots, in order, to the labels left over (a
     bijection: an empty slot's prior draw fills a table index no customer uses)."""
     T = pst.table_sizes.shape[0]
-    if spec.sweep not in (part.SWEEP_LINKS, part.SWEEP_LINKS_LOCAL):
+    if not _link_sweep(spec):
         return jnp.arange(T, dtype=jnp.int32)
     canon = spec.prior.table_labels(pst.links).astype(jnp.int32)  # [M] the model's labels
     slot_label = jnp.full(T, -1, jnp.int32).at[pst.labels].set(canon)
@@ -186,11 +191,7 @@ def _update(problem_spec, info, rng_key, data, params, gibbs_sites, hmc_sites):
     new, _ = collapsed.step(spec, k_step, state)
     pst = new.partition
     psite = info["partition_site"]
-    out = {
-        psite: (
-            pst.links if spec.sweep in (part.SWEEP_LINKS, part.SWEEP_LINKS_LOCAL) else pst.labels
-        ).astype(jnp.int32)
-    }
+    out = {psite: (pst.links if _link_sweep(spec) else pst.labels).astype(jnp.int32)}
     perm = _slot_permutation(spec, pst)
 
     def by_model_table(x):  # [T, ...] per slot -> per model table index
