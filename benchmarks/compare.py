@@ -4,7 +4,7 @@ package and against the working tree, in one session on one machine.
     python benchmarks/compare.py [--repeat N] REV benchmarks/gibbs.py [script arguments ...]
 
 The package of commit ``REV`` is exported with ``git archive`` into a temporary folder and
-assembled the way ``pyproject.toml``'s ``package-dir`` maps it; the benchmark script (always
+assembled as an importable ``behaviorzoo`` folder; the benchmark script (always
 the working tree's, so both sides measure the same way) then runs once with that copy first on
 ``PYTHONPATH`` and once with the working tree's package, alternating ``--repeat`` times
 (default 2; the option goes before ``REV``: everything after the script is the script's)
@@ -37,10 +37,16 @@ NUMBER = re.compile(r"[-+]?\d+(?:\.\d+)?(?:[eE][-+]?\d+)?")
 
 
 def export_package(rev: str, dest: Path) -> Path:
-    """``dest`` holding commit ``rev``'s package as an importable ``behaviorzoo`` folder."""
-    config = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
-    mapping = config["package-dir"]  # package name -> source folder
-    sources = sorted(set(mapping.values()))
+    """``dest`` holding commit ``rev``'s package as an importable ``behaviorzoo`` folder.
+
+    Since the ``behaviorzoo/`` folder with links to the code folders, the package is that
+    folder with its links followed; earlier commits mapped folders with ``package-dir``."""
+    text = subprocess.run(
+        ["git", "show", f"{rev}:pyproject.toml"], cwd=ROOT, capture_output=True, check=True
+    ).stdout.decode()
+    config = tomllib.loads(text)["tool"]["setuptools"]
+    mapping = config.get("package-dir") or {"behaviorzoo": "behaviorzoo"}
+    sources = sorted(set(mapping.values()) | {"models", "inference", "datasets"})
     archive = dest / "src.tar"
     with archive.open("wb") as f:
         subprocess.run(["git", "archive", rev, *sources], cwd=ROOT, stdout=f, check=True)
@@ -51,7 +57,7 @@ def export_package(rev: str, dest: Path) -> Path:
         target = dest / "site" / Path(*package.split("."))
         target.parent.mkdir(parents=True, exist_ok=True)
         if not target.exists():
-            shutil.copytree(src / folder, target)
+            shutil.copytree(src / folder, target, symlinks=False)
     return dest / "site"
 
 

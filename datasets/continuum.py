@@ -37,6 +37,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
+from .checks import real
+
 __all__ = [
     "AgentTrajectory",
     "CircleSystem",
@@ -55,15 +57,6 @@ __all__ = [
 ]
 
 TWO_PI = 2.0 * math.pi
-
-
-def _positive(name, value):
-    try:
-        v = float(value)
-    except (TypeError, jax.errors.ConcretizationTypeError):
-        return  # traced: the caller vouches for it
-    if not (math.isfinite(v) and v > 0.0):
-        raise ValueError(f"{name}: expected a positive finite number, got {value}")
 
 
 def _window_ok(window):
@@ -113,7 +106,7 @@ def circle_system(*, num_cells: int = 256, diffusion, window=math.pi) -> CircleS
         raise ValueError(f"num_cells: expected an int ≥ 8, got {num_cells!r}")
     if num_cells < 8:
         raise ValueError(f"num_cells: expected an int ≥ 8, got {num_cells}")
-    _positive("diffusion", diffusion)
+    real("diffusion", diffusion, positive=True, allow_traced=True)
     _window_ok(window)
     return CircleSystem(
         int(num_cells), jnp.asarray(diffusion, dtype=float), jnp.asarray(window, dtype=float)
@@ -231,8 +224,8 @@ def rbf_policy(weights, *, centers, width, u_max, target=None) -> RBFPolicy:
     want = (weights.shape[0],) if target is None else (weights.shape[0], 2)
     if centers.shape != want:
         raise ValueError(f"centers: expected shape {list(want)}, got {centers.shape}")
-    _positive("width", width)
-    _positive("u_max", u_max)
+    real("width", width, positive=True, allow_traced=True)
+    real("u_max", u_max, positive=True, allow_traced=True)
     return RBFPolicy(
         weights,
         centers,
@@ -398,7 +391,7 @@ def simulate_agents(
             raise ValueError(f"{name}: expected a positive int, got {v!r}")
     if not isinstance(system, CircleSystem):
         raise ValueError(f"system: expected a CircleSystem, got {type(system).__name__}")
-    _positive("dt", dt)
+    real("dt", dt, positive=True, allow_traced=True)
     if not callable(policy):
         raise ValueError(f"policy: expected a callable policy(y, x), got {type(policy).__name__}")
     if method not in ("sorted", "dense"):

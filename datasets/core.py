@@ -14,6 +14,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .checks import as_array, float_dtype, is_concrete
+
 
 class ImpossibleTransitionWarning(UserWarning):
     """Demonstrations contain a move the MDP gives probability zero (see
@@ -31,17 +33,6 @@ MISSING_ACTION = -1
 _ROW_SUM_TOL = 1e-5
 #: Sparse backups unroll over successor slots up to this many (beyond, one big gather).
 _UNROLL_SUCCESSORS = 16
-
-
-def _is_concrete(x: Any) -> bool:
-    return not isinstance(x, jax.core.Tracer)
-
-
-def _as_array(name: str, value: Any) -> np.ndarray:
-    try:
-        return np.asarray(value)
-    except Exception as err:  # ragged nested lists end up here
-        raise ValueError(f"{name}: expected an array, got {type(value).__name__} ({err})") from err
 
 
 class _Validated:
@@ -107,18 +98,18 @@ class MDP(_Validated):
                 f"successors/probs={'set' if sparse else 'None'}"
             )
         if dense:
-            T = _as_array("transitions", self.transitions)
+            T = as_array("transitions", self.transitions)
             if T.ndim != 3 or T.shape[0] != T.shape[2]:
                 raise ValueError(f"transitions: expected shape [S, A, S], got {T.shape}")
             _check_sizes("transitions", T.shape)
             _check_probabilities("transitions", T, axis=-1)
             num_states = T.shape[0]
-            object.__setattr__(self, "transitions", jnp.asarray(T, dtype=_float()))
+            object.__setattr__(self, "transitions", jnp.asarray(T, dtype=float_dtype()))
         else:
             if self.successors is None or self.probs is None:
                 raise ValueError("MDP: a sparse MDP needs both `successors` and `probs`")
-            succ = _as_array("successors", self.successors)
-            p = _as_array("probs", self.probs)
+            succ = as_array("successors", self.successors)
+            p = as_array("probs", self.probs)
             if succ.ndim != 3 or succ.shape != p.shape:
                 raise ValueError(
                     f"successors/probs: expected equal shapes [S, A, K], got {succ.shape} "
@@ -135,17 +126,17 @@ class MDP(_Validated):
                 )
             _check_probabilities("probs", p, axis=-1)
             object.__setattr__(self, "successors", jnp.asarray(succ, dtype=jnp.int32))
-            object.__setattr__(self, "probs", jnp.asarray(p, dtype=_float()))
+            object.__setattr__(self, "probs", jnp.asarray(p, dtype=float_dtype()))
         if self.initial is None:
             init = np.full(num_states, 1.0 / num_states)
         else:
-            init = _as_array("initial", self.initial)
+            init = as_array("initial", self.initial)
             if init.shape != (num_states,):
                 raise ValueError(f"initial: expected shape [{num_states}], got {init.shape}")
             _check_probabilities("initial", init, axis=0)
-        object.__setattr__(self, "initial", jnp.asarray(init, dtype=_float()))
+        object.__setattr__(self, "initial", jnp.asarray(init, dtype=float_dtype()))
         if self.coords is not None:
-            c = _as_array("coords", self.coords)
+            c = as_array("coords", self.coords)
             if c.ndim != 2 or c.shape[0] != num_states:
                 raise ValueError(f"coords: expected shape [{num_states}, d], got {c.shape}")
             if c.dtype == np.bool_ or not (
@@ -154,7 +145,7 @@ class MDP(_Validated):
                 raise ValueError(f"coords: expected real numbers, got dtype {c.dtype}")
             if not np.all(np.isfinite(c)):
                 raise ValueError("coords: expected finite values, found NaN or inf")
-            object.__setattr__(self, "coords", jnp.asarray(c, dtype=_float()))
+            object.__setattr__(self, "coords", jnp.asarray(c, dtype=float_dtype()))
 
     # -- sizes ---------------------------------------------------------------------------
     @property
@@ -268,10 +259,6 @@ def _check_sizes(name: str, shape: tuple[int, ...]) -> None:
             raise ValueError(f"{name}: expected at least one {label}, got shape {shape}")
 
 
-def _float():
-    return jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
-
-
 def _check_probabilities(name: str, p: np.ndarray, axis: int) -> None:
     if p.dtype == np.bool_ or not (
         np.issubdtype(p.dtype, np.floating) or np.issubdtype(p.dtype, np.integer)
@@ -328,7 +315,7 @@ class Trajectories(_Validated):
                     f"states: rows have different lengths {sorted(lengths)}; pass a `mask` "
                     "for ragged trajectories, or build them with Trajectories.from_sequences"
                 )
-        states = _as_array("states", self.states)
+        states = as_array("states", self.states)
         if states.dtype == object:
             raise ValueError("states: rows have different lengths; pass a `mask`")
         if states.ndim not in (2, 3):
@@ -339,7 +326,7 @@ class Trajectories(_Validated):
         if self.mask is None:
             mask = np.ones((N, T), bool)
         else:
-            mask = _as_array("mask", self.mask)
+            mask = as_array("mask", self.mask)
             if mask.shape != (N, T):
                 raise ValueError(f"mask: expected shape [{N}, {T}], got {mask.shape}")
             mask = mask.astype(bool)
@@ -357,12 +344,12 @@ class Trajectories(_Validated):
             if not np.all(np.isfinite(states[mask])):
                 raise ValueError("states: continuous coordinates contain NaN or inf")
             states = np.where(mask[..., None], states, 0.0)
-            states = jnp.asarray(states, dtype=_float())
+            states = jnp.asarray(states, dtype=float_dtype())
         else:
             _check_ids("states", states, mask, minimum=0)
             states = jnp.asarray(np.where(mask, states, 0).astype(np.int64), dtype=jnp.int32)
         if self.actions is not None:
-            actions = _as_array("actions", self.actions)
+            actions = as_array("actions", self.actions)
             if actions.shape != (N, T):
                 raise ValueError(f"actions: expected shape [{N}, {T}], got {actions.shape}")
             _check_ids("actions", actions, mask, minimum=MISSING_ACTION)
@@ -422,7 +409,7 @@ class Trajectories(_Validated):
                 f"{argument}: continuous-state trajectories ([N, T, d] coordinates) were given "
                 "for a finite MDP, which needs integer state indices [N, T]"
             )
-        if not _is_concrete(self.states):
+        if not is_concrete(self.states):
             return
         mask = np.asarray(self.mask)
         states = np.asarray(self.states)[mask]
@@ -488,7 +475,7 @@ class Trajectories(_Validated):
             raise ValueError(f"scored: expected 'all', 'state-only' or 'none', got {scored!r}")
         arrays = (mdp.successors, mdp.probs) if mdp.is_sparse else (mdp.transitions,)
         traced = (self.states, self.actions, self.mask, *arrays)  # any leaf may be a tracer
-        if self.is_continuous or not all(_is_concrete(x) for x in traced):
+        if self.is_continuous or not all(is_concrete(x) for x in traced):
             return
         bad = self.impossible_steps(mdp)
         if bad.size == 0:

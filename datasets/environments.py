@@ -15,7 +15,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .core import MDP, _float
+from .checks import float_dtype
+from .core import MDP
 
 # Unit moves of the compass action sets, as (dx, dy) with y pointing north.
 _MOVES = {
@@ -294,7 +295,7 @@ class GaussianMotion:
 
     def sample_initial(self, rng_key, num: int) -> jax.Array:
         return jax.random.uniform(
-            rng_key, (num, self.dim), _float(), self.start_low, self.start_high
+            rng_key, (num, self.dim), float_dtype(), self.start_low, self.start_high
         )
 
 
@@ -302,7 +303,7 @@ def circular_task_continuous(
     num_actions: int = 16, step_size: float = 1.0, noise_std: float = 0.3, extent: float = 10.0
 ) -> GaussianMotion:
     """The continuous circular task (thesis ch. 6.1): 16 unit directions, σ = 0.3."""
-    dirs = jnp.asarray(_unit_directions(num_actions), _float())
+    dirs = jnp.asarray(_unit_directions(num_actions), float_dtype())
     return GaussianMotion(dirs, float(step_size), float(noise_std), -extent, extent)
 
 

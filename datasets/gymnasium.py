@@ -22,7 +22,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .core import MDP, _float
+from .checks import float_dtype
+from .core import MDP
 
 #: How a terminating transition is represented (see :func:`from_gymnasium`).
 TERMINAL_MODES = ("keep", "absorb")
@@ -164,7 +165,7 @@ def from_gymnasium(
     else:
         mdp = MDP(successors=successors, probs=probs, initial=init, coords=xy)
     return GymnasiumMDP(
-        mdp, jnp.asarray(reward, _float()), absorbing, np.array(sorted(kept), dtype=np.int64)
+        mdp, jnp.asarray(reward, float_dtype()), absorbing, np.array(sorted(kept), dtype=np.int64)
     )
 
 

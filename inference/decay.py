@@ -13,24 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-
-def is_distribution(value) -> bool:
-    """Duck test for a NumPyro distribution (algorithms never import numpyro)."""
-    return hasattr(value, "log_prob") and hasattr(value, "support")
-
-
-def _positive(name: str, value):
-    if isinstance(value, jax.core.Tracer):  # a sampled parameter inside a trace
-        return value
-    if is_distribution(value):  # a prior on the parameter; the model samples it
-        return value
-    try:
-        v = np.asarray(value, dtype=float)
-    except (TypeError, ValueError):
-        v = np.asarray(np.nan)
-    if isinstance(value, bool) or v.ndim != 0 or not np.isfinite(v) or v <= 0:
-        raise ValueError(f"{name}: expected a finite number > 0 (or a prior on it), got {value!r}")
-    return float(v)
+from behaviorzoo.datasets.checks import is_distribution, positive_parameter
 
 
 class Decay:
@@ -90,7 +73,7 @@ class ExponentialDecay(Decay):
     param_names = ("scale",)
 
     def __init__(self, scale):
-        self.scale = _positive("scale", scale)
+        self.scale = positive_parameter("scale", scale)
 
     def _log_weight(self, distances, scale):
         return -distances / scale
@@ -113,7 +96,7 @@ class WindowDecay(Decay):
                 "width: a WindowDecay's width fixes the candidate lists and cannot have a "
                 "prior; use LogisticDecay for a soft window with a sampled scale"
             )
-        self.width = _positive("width", width)
+        self.width = positive_parameter("width", width)
         self.support = self.width
 
     def spec(self) -> dict:
@@ -136,7 +119,7 @@ class LogisticDecay(Decay):
         if m.ndim != 0 or not np.isfinite(m):
             raise ValueError(f"midpoint: expected a finite number, got {midpoint!r}")
         self.midpoint = float(m)
-        self.width = _positive("width", width)
+        self.width = positive_parameter("width", width)
 
     def spec(self) -> dict:
         return {"kind": "LogisticDecay", "midpoint": self.midpoint, "width": self.width}

@@ -11,6 +11,7 @@ import numpy as np
 from jax import lax
 from numpyro.infer import MCMC
 
+from behaviorzoo.datasets.checks import integer
 from behaviorzoo.datasets.core import MDP, Trajectories
 
 from .compile_cache import release_compiled_code, use_process_cache
@@ -23,12 +24,6 @@ from .mcmc import (
     read_model,
 )
 from .samplers import actions as gibbs
-
-
-def _positive_int(name: str, value, minimum: int = 1) -> int:
-    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < minimum:
-        raise ValueError(f"{name}: expected an integer >= {minimum}, got {value!r}")
-    return int(value)
 
 
 def _check_model_kwargs(model, model_kwargs: dict[str, Any]) -> None:
@@ -111,10 +106,10 @@ def fit(
       >>> # idata = fit(policy_recognition.static_model, demos, mdp=mdp, num_samples=1000)
       >>> # pi = predictive_policy(idata)   # [S, A]
     """
-    num_samples = _positive_int("num_samples", num_samples)
-    num_warmup = _positive_int("num_warmup", num_warmup, minimum=0)
-    num_chains = _positive_int("num_chains", num_chains)
-    thinning = _positive_int("thinning", thinning)
+    num_samples = integer("num_samples", num_samples, minimum=1)
+    num_warmup = integer("num_warmup", num_warmup, minimum=0)
+    num_chains = integer("num_chains", num_chains, minimum=1)
+    thinning = integer("thinning", thinning, minimum=1)
     seed_key(seed)  # validates: an integer in [0, 2**64 - 1]
     if not isinstance(data, Trajectories):
         raise ValueError(f"data: expected a Trajectories object, got {type(data).__name__}")

@@ -25,12 +25,12 @@ import numpy as np
 import numpyro
 import numpyro.distributions as dist
 
+from behaviorzoo.datasets.checks import is_concrete
 from behaviorzoo.datasets.core import (
     MDP,
     MISSING_ACTION,
     Trajectories,
     UninformativeDataWarning,
-    _is_concrete,
 )
 
 from . import priors
@@ -93,7 +93,7 @@ def _check_alpha(alpha) -> bool:
 
 def _check_concentration(alpha, num_actions: int | None = None) -> None:
     """``alpha``: a prior on it, or finite values > 0 (a scalar, or ``[A]`` if sized)."""
-    if _check_alpha(alpha) or not _is_concrete(alpha):
+    if _check_alpha(alpha) or not is_concrete(alpha):
         return
     try:
         a = np.asarray(alpha, dtype=float)
@@ -125,7 +125,7 @@ def _check_inputs(demos, mdp, alpha) -> None:
 def _warn_if_uninformative(demos: Trajectories) -> None:
     """The local policies are learned from moves and observed actions; with neither, the
     posterior is the prior."""
-    if not _is_concrete(demos.states):
+    if not is_concrete(demos.states):
         return
     mask = np.asarray(demos.mask)
     moves = int((mask[:, :-1] & mask[:, 1:]).sum())

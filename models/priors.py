@@ -33,7 +33,7 @@ from jax import lax
 from jax.scipy.special import gammaln
 from numpyro.distributions import Distribution, constraints
 
-from behaviorzoo.datasets.core import _is_concrete
+from behaviorzoo.datasets.checks import is_concrete, positive_parameter
 from behaviorzoo.inference.decay import (
     DECAY_KINDS,
     Decay,
@@ -41,7 +41,6 @@ from behaviorzoo.inference.decay import (
     LogisticDecay,
     NearestNeighbourDecay,
     WindowDecay,
-    _positive,
     decay_from_spec,
 )
 from behaviorzoo.inference.samplers.partition import (
@@ -95,7 +94,7 @@ def check_distances(distances, num_customers: int, name: str = "distances") -> j
         raise ValueError(
             f"{name}: expected a [{num_customers}, {num_customers}] matrix, got shape {d.shape}"
         )
-    if _is_concrete(d):
+    if is_concrete(d):
         dn = np.asarray(d)
         if np.any(np.isnan(dn)):
             raise ValueError(f"{name}: expected no NaN entries")
@@ -199,7 +198,7 @@ def _param(name: str, value):
     if isinstance(value, Distribution):
         check_parameter_prior(name, value)
         return value
-    return _positive(name, value)
+    return positive_parameter(name, value)
 
 
 # -- partition priors ----------------------------------------------------------------------
@@ -489,7 +488,7 @@ class PottsPartition(_PartitionPrior):
         c = np.asarray(coupling)
         if c.ndim != 0 or not np.isfinite(c) or c < 0:
             raise ValueError(f"coupling: expected a finite number >= 0, got {coupling!r}")
-        if _is_concrete(nb) and (int(nb.max()) >= nb.shape[0] or int(nb.min()) < NO_NEIGHBOUR):
+        if is_concrete(nb) and (int(nb.max()) >= nb.shape[0] or int(nb.min()) < NO_NEIGHBOUR):
             raise ValueError(f"neighbours: expected indices in [0, {nb.shape[0]}) or -1")
         self.neighbours = nb
         self.num_clusters = int(num_clusters)
@@ -720,7 +719,7 @@ class DistanceDependentCRP(_PartitionPrior):
 
     def sampler_sweep(self) -> str:
         M = self.num_customers
-        if not _is_concrete(self.distances):  # traced (e.g. jax.eval_shape of the model)
+        if not is_concrete(self.distances):  # traced (e.g. jax.eval_shape of the model)
             return SWEEP_LINKS
         allowed = self._allowed()
         if self.decay.support is not None or 2 * int(allowed.sum(1).max()) <= M:

@@ -20,7 +20,6 @@ from __future__ import annotations
 import ast
 import subprocess
 import sys
-import tomllib
 from pathlib import Path
 from typing import NamedTuple
 
@@ -40,6 +39,8 @@ ALGORITHM_PACKAGES = ("behaviorzoo.inference.samplers",)
 WORKFLOW_PACKAGE = "behaviorzoo.inference.workflows"
 #: Third-party packages an algorithm may use (besides the standard library).
 ALGORITHM_EXTERNALS = {"jax", "jaxlib", "numpy", "scipy", "optax"}
+#: What the algorithms may import from ``datasets`` (the core types and the argument checks).
+ALGORITHMS_MAY_USE = {"behaviorzoo.datasets.core", "behaviorzoo.datasets.checks"}
 #: What ``datasets`` may import from ``behaviorzoo`` besides itself.
 DATASETS_MAY_USE = {"behaviorzoo.inference.planning"}
 #: Imported at module level by neither ``models`` nor ``inference`` (checked in a subprocess).
@@ -83,20 +84,21 @@ def layer_of(module: str) -> str:
 
 
 def _source_modules() -> dict[str, Path]:
-    """Every module of the installed packages, from ``pyproject.toml``'s ``package-dir``."""
-    config = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
+    """Every module of the package: the files under ``behaviorzoo/``, whose links lead to the
+    three code folders at the repository root (paths are given in those folders)."""
+    base = ROOT / "behaviorzoo"
     out = {}
-    for package, folder in config["package-dir"].items():
-        base = ROOT / folder
-        for path in sorted(base.rglob("*.py")):
-            rel = path.relative_to(base).with_suffix("").parts
+    for link in sorted(base.iterdir()):
+        folder = link.resolve()
+        if not folder.is_dir():
+            continue
+        for path in sorted(folder.rglob("*.py")):
+            rel = (link.name, *path.relative_to(folder).with_suffix("").parts)
             if rel[-1] == "__init__":
                 rel = rel[:-1]
-            if any(not part.isidentifier() for part in rel):
-                continue
-            name = ".".join((package, *rel))
-            # A folder mapped on its own (behaviorzoo.models -> models/) wins over a nested one.
-            out.setdefault(name, path)
+            if all(part.isidentifier() for part in rel):
+                out[".".join(("behaviorzoo", *rel))] = path
+    out["behaviorzoo"] = base / "__init__.py"
     return out
 
 
@@ -180,9 +182,9 @@ def _forbidden(importer_layer: str, target: str) -> str | None:
         if layer == "external":
             ok = _top(target) in ALGORITHM_EXTERNALS or _top(target) in sys.stdlib_module_names
             return None if ok else "algorithms use jax/numpy/scipy/optax and the stdlib only"
-        if layer == "algorithms" or target == "behaviorzoo.datasets.core":
+        if layer == "algorithms" or target in ALGORITHMS_MAY_USE:
             return None
-        return f"algorithms may not import {layer} (only other algorithms, datasets.core)"
+        return f"algorithms may import only algorithms and {sorted(ALGORITHMS_MAY_USE)}"
     if importer_layer == "glue":
         if layer in ("models", "workflows"):
             return f"the numpyro glue may not import {layer}"

@@ -295,7 +295,7 @@ def _write(out: Path, title: str, full: bool, rows, sections, intro=""):
 
 
 def _controller_figure(task, learned):
-    plt = report._pyplot()
+    plt = report.pyplot()
     fig, ax = plt.subplots(figsize=(6.5, 4.5))
     y = jnp.linspace(-1, 1, 201)
     for method, ws in learned.items():
@@ -312,7 +312,7 @@ def _controller_figure(task, learned):
 
 
 def _heatmap_figure(task, w, key, title):
-    plt = report._pyplot()
+    plt = report.pyplot()
     p_t, _, _ = task.pde_path(jnp.asarray(w))
     frames = 20
     every = max(1, task.num_steps // frames)
@@ -477,7 +477,7 @@ def reproduce_continuum_partial_observability(
         rows += r
         all_learned[eps] = learned["pde/gradient"]
     summary = _summary(rows, ["window"])
-    plt = report._pyplot()
+    plt = report.pyplot()
     fig, ax = plt.subplots(figsize=(6, 4))
     eps = [s["window"] for s in summary]
     for col, label in (("final_r_pde", "PDE"), ("final_r_agents", f"N = {cfg['eval_agents']}")):
@@ -489,7 +489,7 @@ def reproduce_continuum_partial_observability(
     ax.set_xticks(eps, [_angle_label(e) for e in eps])
     ax.minorticks_off()
     ax.legend()
-    fig2 = report._pyplot().figure(figsize=(6.5, 4.5))
+    fig2 = report.pyplot().figure(figsize=(6.5, 4.5))
     ax2 = fig2.gca()
     y = jnp.linspace(-1, 1, 201)
     for e, ws in all_learned.items():
@@ -528,7 +528,7 @@ def reproduce_continuum_localization(out, *, full=False, seed=0, log=print, targ
     # the target names the cells but is one number per run: the intro says it, the table not
     rows = [{k: v for k, v in r.items() if k != "target"} for r in rows]
     w = learned["pde/gradient"][0]
-    plt = report._pyplot()
+    plt = report.pyplot()
     fig, ax = plt.subplots(figsize=(6.5, 4.5))
     yy, aa = np.meshgrid(np.linspace(-1, 1, 81), np.linspace(-1, 1, 81))
     pol = task.policy(jnp.asarray(w))
@@ -956,7 +956,7 @@ def sbc_summary(result: SBCResult, cfg, level=0.9):
 
 
 def _rank_figure(result, cfg, summary):
-    plt = report._pyplot()
+    plt = report.pyplot()
     names = list(result.ranks)
     fig, axes = plt.subplots(1, len(names), figsize=(5.5 * len(names), 3.8), squeeze=False)
     num, nb = len(result.divergences), cfg["num_bins"]
@@ -981,7 +981,7 @@ def _rank_figure(result, cfg, summary):
 
 
 def _recovery_figure(result):
-    plt = report._pyplot()
+    plt = report.pyplot()
     names = list(result.draws)
     fig, axes = plt.subplots(1, len(names), figsize=(5 * len(names), 4.2), squeeze=False)
     for ax, name in zip(axes[0], names, strict=True):

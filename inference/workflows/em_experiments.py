@@ -85,7 +85,7 @@ def _fit(method, key, demos, task, num_restarts):
 
 
 def _figure(rows, epsilons):
-    plt = report._pyplot()
+    plt = report.pyplot()
     fig, axes = plt.subplots(1, len(epsilons), figsize=(3.2 * len(epsilons), 3.4), sharey=True)
     axes = np.atleast_1d(axes)
     for ax, eps in zip(axes, epsilons, strict=True):

@@ -351,7 +351,7 @@ def _example_saver(out: Path, mdp, settings: str):
     def save(m, idata):
         pi, sd = predictive_policy(idata, return_sd=True)
         coords = np.asarray(mdp.coords)
-        visits = report._visits(idata, mdp.num_states)
+        visits = report.visits(idata, mdp.num_states)
         figures = {
             "policy": report.policy_figure(
                 pi, sd, coords, np.asarray(mdp.action_displacement()), visits
@@ -442,7 +442,7 @@ def reproduce_circular_continuous(
 def _write_outputs(out: Path, rows, plan, settings, full, title, nuts_rows=()):
     """``results.csv``, ``emd.png``, ``report.html`` (and ``nuts_diagnostics.csv``) from the
     summary rows and the example figures the sweep saved under ``<out>/cells``."""
-    plt = report._pyplot()
+    plt = report.pyplot()
     fig, ax = plt.subplots(figsize=(7, 4.5))
     for m in dict.fromkeys(r["method"] for r in rows):
         sel = [r for r in rows if r["method"] == m]
@@ -478,7 +478,7 @@ def _write_outputs(out: Path, rows, plan, settings, full, title, nuts_rows=()):
 
     parts = [
         "<!doctype html><html><head><meta charset='utf-8'><title>circular grid</title>",
-        f"<style>{report._CSS}</style></head><body>",
+        f"<style>{report.CSS}</style></head><body>",
         f"<h1>{html.escape(title)}: EMD against the number of trajectories</h1>",
         f"<p>{'full' if full else 'quick'} setting; mean ± s.e. over repetitions.</p>",
         "<img src='data:image/png;base64," + base64.b64encode(png).decode() + "'>",

@@ -18,7 +18,8 @@ from behaviorzoo.inference import diagnostics
 from behaviorzoo.inference.runner import coclustering, predictive_policy, representative_partition
 
 
-def _pyplot():
+def pyplot():
+    """matplotlib.pyplot on the non-interactive Agg backend (imported on first use)."""
     import matplotlib
 
     matplotlib.use("Agg", force=False)
@@ -30,7 +31,7 @@ def _pyplot():
 def _png(fig) -> str:
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
-    _pyplot().close(fig)
+    pyplot().close(fig)
     return base64.b64encode(buf.getvalue()).decode("ascii")
 
 
@@ -38,7 +39,7 @@ def _img(alt: str, fig) -> str:
     return f"<img alt='{html.escape(alt)}' src='data:image/png;base64,{_png(fig)}'>"
 
 
-def _visits(idata, num_states: int) -> np.ndarray:
+def visits(idata, num_states: int) -> np.ndarray:
     obs = idata.observed_data
     states = np.asarray(obs["states"].values)
     mask = np.asarray(obs["mask"].values).astype(bool)
@@ -55,7 +56,7 @@ def policy_figure(policy: np.ndarray, sd: np.ndarray, coords, displacement, visi
     action shares (e.g. walls pushing inwards), so a uniform policy draws no arrow.  It works
     for any action set.
     """
-    plt = _pyplot()
+    plt = pyplot()
     S, A = policy.shape
     entropy = -np.sum(policy * np.log(np.clip(policy, 1e-300, None)), -1) / np.log(A)
     uncertainty = sd.mean(-1)
@@ -116,7 +117,7 @@ def policy_figure(policy: np.ndarray, sd: np.ndarray, coords, displacement, visi
 
 def partition_figure(idata, coords):
     """Partition map (best draw), boundary probability, co-clustering, number of tables."""
-    plt = _pyplot()
+    plt = pyplot()
     z = representative_partition(idata)
     co = coclustering(idata)
     M = len(z)
@@ -164,7 +165,7 @@ def _customers_are_states(idata) -> bool:
     return bool(np.array_equal(cust, np.asarray(cd["step_state"].values)))
 
 
-def _grid_scatter(ax, coords, values, cmap, **kw):
+def grid_scatter(ax, coords, values, cmap, **kw):
     x, y = coords[:, 0], coords[:, 1]
     spacing = np.min(np.diff(np.unique(x))) if len(np.unique(x)) > 1 else 1.0
     size = (260.0 / max(np.ptp(x) / spacing + 1, 1)) ** 2
@@ -182,7 +183,7 @@ def subgoal_figure(idata, coords):
     * right (customers are time steps): each trajectory's steps coloured by the table
       (intention) of the best draw -- the segmentation into intentions.
     """
-    plt = _pyplot()
+    plt = pyplot()
     pred, cd = idata.predictive, idata.constant_data
     post = np.asarray(pred["subgoal_posterior"].values)
     cand = np.asarray(cd["candidates"].values)
@@ -198,10 +199,10 @@ def subgoal_figure(idata, coords):
     fig, axes = plt.subplots(1, 3, figsize=(18, 5))
     colours = np.random.default_rng(0).permutation(max(int(z.max()) + 1, 1))
     if on_grid:
-        sc = _grid_scatter(axes[0], coords, marginal, "inferno", vmin=0)
+        sc = grid_scatter(axes[0], coords, marginal, "inferno", vmin=0)
         fig.colorbar(sc, ax=axes[0], shrink=0.85)
         if by_state:
-            _grid_scatter(axes[1], coords, colours[z], "tab20")
+            grid_scatter(axes[1], coords, colours[z], "tab20")
         else:
             axes[1].scatter(coords[:, 0], coords[:, 1], c="0.9", marker="s")
             axes[1].set_aspect("equal")
@@ -243,7 +244,7 @@ def reward_figure(idata, coords):
 
     A state-action reward ``R(s, a)`` is shown by its mean over actions.
     """
-    plt = _pyplot()
+    plt = pyplot()
     pred = idata.predictive
     mean = np.asarray(pred["reward_mean"].values)
     sd = np.asarray(pred["reward_sd"].values)
@@ -257,7 +258,7 @@ def reward_figure(idata, coords):
         if coords is not None and coords.shape[1] == 2:
             lim = float(np.abs(values).max()) or 1.0
             kw = {"vmin": -lim, "vmax": lim} if cmap == "RdBu_r" else {"vmin": 0}
-            sc = _grid_scatter(ax, coords, values, cmap, **kw)
+            sc = grid_scatter(ax, coords, values, cmap, **kw)
             fig.colorbar(sc, ax=ax, shrink=0.85)
         else:
             ax.bar(np.arange(len(values)), values, color="0.4")
@@ -337,7 +338,7 @@ def _table_html(rows: list[dict[str, Any]]) -> str:
     return f"<table>{head}{''.join(body)}</table>"
 
 
-_CSS = """
+CSS = """
 body { font-family: system-ui, sans-serif; margin: 2em auto; max-width: 1200px; color: #222; }
 table { border-collapse: collapse; margin: 1em 0; }
 td, th { border: 1px solid #bbb; padding: 4px 10px; text-align: right; }
@@ -355,7 +356,7 @@ def render_report(idata, *, title: str = "behaviorzoo posterior report") -> str:
     S = policy.shape[0]
     coords = np.asarray(cd["coords"].values) if "coords" in cd else None
     disp = np.asarray(cd["action_displacement"].values) if "action_displacement" in cd else None
-    visits = _visits(idata, S)
+    counts = visits(idata, S)
     rows = diagnostics.summary_table(idata)
     meta = {
         "model": attrs.get("model", "?"),
@@ -373,7 +374,7 @@ def render_report(idata, *, title: str = "behaviorzoo posterior report") -> str:
     }
     parts = [
         f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>",
-        f"<style>{_CSS}</style></head><body><h1>{html.escape(title)}</h1>",
+        f"<style>{CSS}</style></head><body><h1>{html.escape(title)}</h1>",
         "<table class='meta'>",
         *(
             f"<tr><th>{html.escape(k)}</th><td>{html.escape(str(v))}</td></tr>"
@@ -384,7 +385,7 @@ def render_report(idata, *, title: str = "behaviorzoo posterior report") -> str:
         f"<p>Flags: R-hat &gt; {diagnostics.RHAT_THRESHOLD}, or bulk/tail ESS below "
         f"{diagnostics.MIN_ESS_PER_CHAIN} per chain.</p>",
         "<h2>Posterior predictive policy</h2>",
-        _img("policy", policy_figure(policy, sd, coords, disp, visits)),
+        _img("policy", policy_figure(policy, sd, coords, disp, counts)),
     ]
     if "predictive" in idata.groups() and "reward_mean" in idata.predictive:
         parts += [
@@ -407,7 +408,7 @@ def render_report(idata, *, title: str = "behaviorzoo posterior report") -> str:
             )
             cur = np.asarray(pred["current_policy"].values[R - 1])
             parts.append(
-                _img("current", policy_figure(cur, np.zeros_like(cur), coords, disp, visits))
+                _img("current", policy_figure(cur, np.zeros_like(cur), coords, disp, counts))
             )
     if "partition" in posterior:
         parts += [

@@ -51,7 +51,7 @@ def figure_png(fig) -> bytes:
     """A matplotlib figure as PNG bytes (the figure is closed)."""
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=100, bbox_inches="tight")
-    report._pyplot().close(fig)
+    report.pyplot().close(fig)
     return buf.getvalue()
 
 
@@ -72,7 +72,7 @@ def write_results(
     out.mkdir(parents=True, exist_ok=True)
     parts = [
         f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>",
-        f"<style>{report._CSS}</style></head><body><h1>{html.escape(title)}</h1>",
+        f"<style>{report.CSS}</style></head><body><h1>{html.escape(title)}</h1>",
         f"<p>{'full' if full else 'quick'} setting. {intro}</p>",
         html_table(table),
     ]

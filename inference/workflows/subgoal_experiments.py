@@ -180,7 +180,7 @@ def _summarise(scores, methods, sizes, reps, key_name="num_demonstrations"):
 
 
 def _curve_figure(rows, x, ys, title, xlabel, logx=True):
-    plt = report._pyplot()
+    plt = report.pyplot()
     fig, axes = plt.subplots(1, len(ys), figsize=(6.5 * len(ys), 4.5), squeeze=False)
     for ax, (col, label) in zip(axes[0], ys, strict=True):
         for m in dict.fromkeys(r["method"] for r in rows):
@@ -329,10 +329,10 @@ def reproduce_subgoal_gridworld(
     coords = np.asarray(wall.mdp.coords)
     goal = int(wall.goals[0])
     lik_rows = []
-    plt = report._pyplot()
+    plt = report.pyplot()
     fig, axes = plt.subplots(1, 3, figsize=(18, 4.8))
     wv = np.bincount(np.asarray(wdemos.states).ravel(), minlength=wall.mdp.num_states)
-    sc = report._grid_scatter(axes[0], coords, wv, "Greys")
+    sc = report.grid_scatter(axes[0], coords, wv, "Greys")
     fig.colorbar(sc, ax=axes[0], shrink=0.8)
     axes[0].set_title("visits: the flow runs east, towards the wall")
     for ax, lik in zip(axes[1:], ("bnirl", "normalized"), strict=True):
@@ -351,7 +351,7 @@ def reproduce_subgoal_gridworld(
             f"  likelihood {lik:<10} P(true subgoal) {post[goal]:.3f}, mode {dist_mode:.0f} "
             "cells away"
         )
-        sc = report._grid_scatter(ax, coords, post, "inferno", vmin=0)
+        sc = report.grid_scatter(ax, coords, post, "inferno", vmin=0)
         fig.colorbar(sc, ax=ax, shrink=0.8)
         ax.scatter(*coords[goal], marker="*", s=250, c="cyan", edgecolors="black")
         ax.set_title(f"subgoal posterior, {lik} likelihood (star: truth)")
@@ -682,7 +682,7 @@ def _example_sections(task, example):
             out.append((f"{m}: subgoals and segmentation", report.subgoal_figure(idata, coords)))
     if example:
         _, _, truth, demos, intent = next(iter(example.values()))
-        plt = report._pyplot()
+        plt = report.pyplot()
         fig, ax = plt.subplots(figsize=(7, 3))
         seg = np.where(np.asarray(demos.mask), intent, -1).astype(float)
         seg[seg < 0] = np.nan
@@ -977,7 +977,7 @@ def _active_summary(curves, environments, lengths, reps, Q):
 
 
 def _active_figure(rows, environments, lengths):
-    plt = report._pyplot()
+    plt = report.pyplot()
     cols = [(e, L) for e in environments for L in lengths]
     fig, axes = plt.subplots(3, len(cols), figsize=(6 * len(cols), 12), squeeze=False)
     for c, (env, L) in enumerate(cols):

@@ -396,7 +396,7 @@ def _tick_labels(rows, parameter):
 
 def _metric_figure(rows):
     """The metric against the coupling parameter, one panel per sweep (mean, 10/90 % bars)."""
-    plt = report._pyplot()
+    plt = report.pyplot()
     params = _sweeps_present(rows)
     fig, axes = plt.subplots(
         1, len(params), figsize=(5.2 * len(params), 4.2), squeeze=False, layout="constrained"
@@ -422,7 +422,7 @@ def _metric_figure(rows):
 
 def _gap_figure(rows):
     """The paired gap expert − IRL with its 95 % interval, one panel per sweep."""
-    plt = report._pyplot()
+    plt = report.pyplot()
     params = _sweeps_present(rows)
     fig, axes = plt.subplots(
         1, len(params), figsize=(5.2 * len(params), 3.8), squeeze=False, layout="constrained"
@@ -447,7 +447,7 @@ def _gap_figure(rows):
 
 def _curve_figure(grid, systems, done, cfg):
     """Mean curves of the expert (solid) and IRL, swarm estimator (dashed), per sweep value."""
-    plt = report._pyplot()
+    plt = report.pyplot()
     params = [p for p in _SWEEP_LABELS if any(g[1] == p for g in grid)]
     fig, axes = plt.subplots(
         1, len(params), figsize=(5.2 * len(params), 3.8), squeeze=False, layout="constrained"

@@ -710,7 +710,7 @@ def _posterior_text(post_runs, post, cfg):
 
 
 def _posterior_figure(post, learned, curves, times, system, vicsek, ylabel):
-    plt = report._pyplot()
+    plt = report.pyplot()
     fig, (ax_w, ax_m) = plt.subplots(1, 2, figsize=(13, 4.5))
     O = system.num_observations
     s = {name: v[0] for name, v in post["summaries"].items()}
@@ -785,7 +785,7 @@ def _summary(curves, higher_is_better, tail, times):
 def _curve_figure(curves, ylabel, title, logx=False, times=None):
     """Mean and 10/90 % band of each ``curves[m] [R, G]`` over the steps ``times [G]``
     (default every step from 0)."""
-    plt = report._pyplot()
+    plt = report.pyplot()
     fig, ax = plt.subplots(figsize=(8, 4.8))
     for m, c in curves.items():
         t = np.arange(c.shape[1]) if times is None else np.asarray(times)
@@ -801,7 +801,7 @@ def _curve_figure(curves, ylabel, title, logx=False, times=None):
 
 
 def _reward_figure(learned, system, polar):
-    plt = report._pyplot()
+    plt = report.pyplot()
     O = system.num_observations
     fig = plt.figure(figsize=(11, 4.5))
     for i, est in enumerate(("irl_swarm", "irl_single")):
@@ -825,7 +825,7 @@ def _reward_figure(learned, system, polar):
 
 
 def _snapshots(system, policies, key, times):
-    plt = report._pyplot()
+    plt = report.pyplot()
     fig, axes = plt.subplots(
         len(policies), len(times), figsize=(2.6 * len(times), 2.6 * len(policies))
     )
@@ -850,7 +850,7 @@ def _snapshots(system, policies, key, times):
 
 
 def _margin_figure(learned):
-    plt = report._pyplot()
+    plt = report.pyplot()
     fig, ax = plt.subplots(figsize=(7, 4))
     for est, color in (("irl_swarm", "C0"), ("irl_single", "C1")):
         for i, res in enumerate(learned):

@@ -1,0 +1,106 @@
+"""Argument checks shared by every layer: one spelling of each rule and of its error message.
+
+Each check names the argument, says what was expected and what was given, and returns the
+value in its canonical Python type::
+
+    >>> integer("num_steps", 3, minimum=1)
+    3
+    >>> real("noise", "abc")
+    Traceback (most recent call last):
+    ValueError: noise: expected a real number, got 'abc'
+
+Values traced by JAX (inside ``jit`` or a NumPyro trace) cannot be inspected; the checks
+that meet one either pass it through (``allow_traced=True``, where the caller vouches for it)
+or say so.  This module imports only NumPy and JAX, so datasets, algorithms and models may
+all use it.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+def is_concrete(x: Any) -> bool:
+    """Whether ``x`` is a value (not a JAX tracer), so it can be inspected and checked."""
+    return not isinstance(x, jax.core.Tracer)
+
+
+def float_dtype():
+    """The floating dtype JAX computes in: float64 with ``jax_enable_x64``, else float32."""
+    return jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
+
+
+def as_array(name: str, value: Any) -> np.ndarray:
+    """``np.asarray(value)``, with an error naming ``name`` for what NumPy cannot convert
+    (ragged nested lists, unconvertible objects)."""
+    try:
+        return np.asarray(value)
+    except Exception as err:  # ragged nested lists end up here
+        raise ValueError(f"{name}: expected an array, got {type(value).__name__} ({err})") from err
+
+
+def integer(name: str, value: Any, minimum: int | None = None, maximum: int | None = None) -> int:
+    """``value`` as a Python ``int`` in ``[minimum, maximum]``; booleans, floats and strings
+    are refused (``3.0`` is not an integer argument)."""
+    if isinstance(value, bool) or not isinstance(value, int | np.integer):
+        bound = f" >= {minimum}" if minimum is not None else ""
+        raise ValueError(f"{name}: expected an integer{bound}, got {value!r}")
+    value = int(value)
+    if minimum is not None and value < minimum:
+        raise ValueError(f"{name}: expected an integer >= {minimum}, got {value!r}")
+    if maximum is not None and value > maximum:
+        raise ValueError(f"{name}: expected an integer <= {maximum}, got {value!r}")
+    return value
+
+
+def real(
+    name: str,
+    value: Any,
+    *,
+    positive: bool = False,
+    nonnegative: bool = False,
+    allow_traced: bool = False,
+):
+    """``value`` as a finite Python ``float`` (``> 0`` with ``positive``, ``>= 0`` with
+    ``nonnegative``); a 0-d array counts as a number, a boolean or a string does not.  With
+    ``allow_traced`` a JAX tracer is returned unchecked."""
+    if allow_traced and not is_concrete(value):
+        return value
+    try:
+        if isinstance(value, bool | str | bytes) or np.ndim(value) != 0:
+            raise TypeError
+        v = float(value)
+    except (TypeError, ValueError, jax.errors.ConcretizationTypeError) as err:
+        raise ValueError(f"{name}: expected a real number, got {value!r}") from err
+    if not math.isfinite(v):
+        raise ValueError(f"{name}: expected a finite number, got {value!r}")
+    if positive and v <= 0:
+        raise ValueError(f"{name}: expected a positive number, got {value!r}")
+    if nonnegative and v < 0:
+        raise ValueError(f"{name}: expected a non-negative number, got {value!r}")
+    return v
+
+
+def is_distribution(value: Any) -> bool:
+    """Duck test for a NumPyro distribution (code below the glue never imports numpyro)."""
+    return hasattr(value, "log_prob") and hasattr(value, "support")
+
+
+def positive_parameter(name: str, value: Any):
+    """A model parameter that must be ``> 0``: a finite positive number (returned as
+    ``float``), or a prior on it (a NumPyro distribution, returned as it is; the model samples
+    it), or a traced value inside a model's trace (returned unchecked)."""
+    if not is_concrete(value) or is_distribution(value):
+        return value
+    try:
+        v = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        v = np.asarray(np.nan)
+    if isinstance(value, bool) or v.ndim != 0 or not np.isfinite(v) or v <= 0:
+        raise ValueError(f"{name}: expected a finite number > 0 (or a prior on it), got {value!r}")
+    return float(v)
