@@ -8,6 +8,7 @@ written atomically.
 from __future__ import annotations
 
 import argparse
+import difflib
 import inspect
 import os
 import sys
@@ -202,6 +203,11 @@ def _write_outputs(idata, folder, title: str, manifest: dict) -> None:
     print(f"wrote {folder.path / 'posterior.nc'} and {folder.path / 'report.html'}")
 
 
+def _did_you_mean(name: str, choices) -> str:
+    close = difflib.get_close_matches(name, list(choices), n=1)
+    return f" (did you mean {close[0]!r}?)" if close else ""
+
+
 def cmd_list(args) -> None:
     from behaviorzoo.datasets import describe_datasets
     from behaviorzoo.inference.workflows.registry import describe_models
@@ -212,6 +218,12 @@ def cmd_list(args) -> None:
     print("datasets:")
     for name, doc in describe_datasets().items():
         print(f"  {name:<24} {doc}")
+    from behaviorzoo.inference.workflows.experiments import EXPERIMENTS
+
+    print("experiments (behaviorzoo reproduce NAME [--full]):")
+    for name, exp in EXPERIMENTS.items():
+        full = f", --full {exp.full_hours:g} h" if exp.full_hours is not None else ""
+        print(f"  {name:<32} {exp.source}: {exp.summary} (quick {exp.quick_minutes:g} min{full})")
 
 
 def cmd_fit(args) -> None:
@@ -263,40 +275,18 @@ def cmd_reproduce(args) -> None:
 
     if args.experiment not in EXPERIMENTS:
         raise ValueError(
-            f"experiment: unknown experiment {args.experiment!r}; expected one of "
-            f"{sorted(EXPERIMENTS)}"
+            f"experiment: unknown experiment {args.experiment!r}"
+            f"{_did_you_mean(args.experiment, EXPERIMENTS)}; expected one of {sorted(EXPERIMENTS)}"
         )
     seed = _check_seed(args.seed)
     check_writable_folder(args.out)
-    EXPERIMENTS[args.experiment](args.out, full=args.full, seed=seed)
+    EXPERIMENTS[args.experiment].run(args.out, full=args.full, seed=seed)
     print(f"wrote {Path(args.out) / 'results.csv'} and report.html (with figures) in {args.out}")
 
 
 def cmd_demo(args) -> None:
     args.model, args.data, args.mdp, args.set = "ddcrp", "circular-grid", None, []
     cmd_fit(args)
-
-
-#: The ``reproduce`` experiments and the part of the thesis each one reproduces (for ``--help``;
-#: a test checks these names against the experiment registry).
-EXPERIMENT_SOURCES = {
-    "circular-grid": "Part I, ch. 6.2",
-    "circular-continuous": "Part I, ch. 6.1",
-    "em-noisy-observations": "Part I, ch. 3.3",
-    "subgoal-gridworld": "Part II, ch. 11",
-    "subgoal-loop": "Part II, ch. 11",
-    "subgoal-random-mdp": "Part II, ch. 11",
-    "subgoal-random-mdp-local": "Part II, ch. 11, random MDPs with locality",
-    "subgoal-active": "Part II, ch. 10.4 and 11.4",
-    "subgoal-robot": "Part II, ch. 11, synthetic stand-in for the robot data",
-    "swarm-vicsek": "Part III",
-    "swarm-ising": "Part III",
-    "swarm-coupling": "Part III, coupling study (our design)",
-    "continuum-aggregation": "Part IV, ch. 18-22",
-    "continuum-partial-observability": "Part IV, ch. 18-22",
-    "continuum-localization": "Part IV, ch. 18-22",
-    "continuum-sbc": "Part IV, calibration of the behavioural inference",
-}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -417,8 +407,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     e.add_argument(
         "experiment",
-        help="one of: "
-        + "; ".join(f"{name} ({where})" for name, where in EXPERIMENT_SOURCES.items()),
+        help="experiment name; `behaviorzoo list` shows each with its thesis source and run time",
     )
     e.add_argument("--out", required=True, help="folder for results.csv, figures and report.html")
     e.add_argument(

@@ -310,11 +310,22 @@ def test_docstrings_and_notebooks_cite_no_outside_file():
     assert not bad, bad
 
 
-def test_reproduce_help_names_every_experiment():
+def test_list_shows_every_experiment_with_its_source(capsys):
     from behaviorzoo.inference.workflows.experiments import EXPERIMENTS
 
-    assert list(cli.EXPERIMENT_SOURCES) == list(EXPERIMENTS)
-    assert all("Part" in where for where in cli.EXPERIMENT_SOURCES.values())
+    assert cli.main(["list"]) == 0
+    out = capsys.readouterr().out
+    listed = out.split("experiments")[1]
+    for name, exp in EXPERIMENTS.items():
+        assert "Part" in exp.source and exp.quick_minutes > 0, name
+        assert name in listed and exp.source in listed, name
+
+
+def test_misspelled_experiment_gets_a_suggestion(tmp_path, capsys):
+    assert cli.main(["reproduce", "swarm-vicsk", "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert "unknown experiment 'swarm-vicsk' (did you mean 'swarm-vicsek'?)" in err, err
+    assert not (tmp_path / "o").exists()
 
 
 def test_misspelled_csv_column_exits_2_naming_the_closest_name(tmp_path, capsys):

@@ -25,11 +25,11 @@ from behaviorzoo.inference.metrics import circular_emd
 from behaviorzoo.inference.runner import fit, predictive_policy
 from behaviorzoo.models import priors
 
-from . import report
-from .registry import get_model
-from .results import CellStore, csv_text, figure_png, html_table, mean_se
-from .subgoal_experiments import _fit as subgoal_fit
-from .subgoal_experiments import nuts_convergence, nuts_log_text
+from .. import report
+from ..registry import get_model
+from ..results import CellStore, csv_text, figure_png, html_table, mean_se
+from ..subgoal_experiments import _fit as subgoal_fit
+from ..subgoal_experiments import nuts_convergence, nuts_log_text
 
 GRID_METHODS = (
     "static",
@@ -510,21 +510,3 @@ def _write_outputs(out: Path, rows, plan, settings, full, title, nuts_rows=()):
         tmp.write_bytes(png)
     with atomic_path(out / "report.html") as tmp:
         tmp.write_text("\n".join(parts), encoding="utf-8")
-
-
-EXPERIMENTS = {
-    "circular-grid": reproduce_circular_grid,
-    "circular-continuous": reproduce_circular_continuous,
-}
-
-from .continuum_experiments import EXPERIMENTS as _CONTINUUM_EXPERIMENTS  # noqa: E402
-from .em_experiments import EXPERIMENTS as _EM_EXPERIMENTS  # noqa: E402
-from .subgoal_experiments import EXPERIMENTS as _SUBGOAL_EXPERIMENTS  # noqa: E402
-from .swarm_coupling import EXPERIMENTS as _SWARM_COUPLING  # noqa: E402
-from .swarm_experiments import EXPERIMENTS as _SWARM_EXPERIMENTS  # noqa: E402
-
-EXPERIMENTS.update(_EM_EXPERIMENTS)
-EXPERIMENTS.update(_SUBGOAL_EXPERIMENTS)
-EXPERIMENTS.update(_SWARM_EXPERIMENTS)
-EXPERIMENTS.update(_SWARM_COUPLING)
-EXPERIMENTS.update(_CONTINUUM_EXPERIMENTS)
