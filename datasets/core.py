@@ -29,6 +29,8 @@ class UninformativeDataWarning(UserWarning):
 
 #: Sentinel for an action that was not observed (in ``Trajectories.actions``).
 MISSING_ACTION = -1
+#: Padding of fixed-width neighbour lists ``[S, K]``: no neighbour in this slot.
+NO_NEIGHBOUR = -1
 
 _ROW_SUM_TOL = 1e-5
 #: Sparse backups unroll over successor slots up to this many (beyond, one big gather).

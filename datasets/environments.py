@@ -18,8 +18,8 @@ import numpy as np
 from .checks import float_dtype
 from .core import MDP
 
-# Unit moves of the compass action sets, as (dx, dy) with y pointing north.
-_MOVES = {
+#: Unit moves of the compass action sets, as (dx, dy) with y pointing north.
+MOVES = {
     4: [(0, 1), (1, 0), (0, -1), (-1, 0)],  # N, E, S, W
     5: [(0, 1), (1, 0), (0, -1), (-1, 0), (0, 0)],  # ... and stay
     8: [(0, 1), (1, 1), (1, 0), (1, -1), (0, -1), (-1, -1), (-1, 0), (-1, 1)],
@@ -56,11 +56,11 @@ def gridworld(width: int, height: int, actions: int = 4, slip: float = 0.0) -> M
     """
     if int(width) < 1 or int(height) < 1:
         raise ValueError(f"width, height: expected integers >= 1, got {width}, {height}")
-    if actions not in _MOVES:
+    if actions not in MOVES:
         raise ValueError(f"actions: expected 4, 5 or 8, got {actions}")
     if not 0.0 <= float(slip) <= 1.0:
         raise ValueError(f"slip: expected a probability in [0, 1], got {slip}")
-    moves = np.array(_MOVES[actions])
+    moves = np.array(MOVES[actions])
     coords = grid_coords(width, height)
     S, A = width * height, actions
     xy = coords.astype(int)

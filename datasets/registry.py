@@ -18,7 +18,7 @@ import numpy as np
 
 from . import environments as env
 from . import subgoal_tasks
-from .core import MDP, Trajectories
+from .core import MDP, NO_NEIGHBOUR, Trajectories
 from .io import load_trajectories, save_trajectories
 from .simulate import sample_trajectories
 
@@ -31,9 +31,15 @@ class Dataset(NamedTuple):
     mdp: Any  # MDP or GaussianMotion
     demos: Trajectories
     expert_policy: Any  # [S, A] array, a callable, or None
+    source: str = ""
+    used_by: str = ""
 
 
-class _Spec(NamedTuple):
+class DatasetSpec(NamedTuple):
+    """How a bundled dataset is made: its environment, its expert and the simulation that
+    drew the shipped file (from ``seed``), with the thesis section it comes from and the
+    models or experiment it is meant for."""
+
     description: str
     make_env: Callable[[], Any]
     make_expert: Callable[[Any], Any]
@@ -43,6 +49,8 @@ class _Spec(NamedTuple):
     keep_actions: bool
     #: Custom simulator ``(rng_key, env) -> Trajectories`` (e.g. a time-varying expert).
     simulate: Callable[[Any, Any], Trajectories] | None = None
+    source: str = ""
+    used_by: str = ""
 
 
 class NoisyGridTask(NamedTuple):
@@ -51,7 +59,7 @@ class NoisyGridTask(NamedTuple):
 
     mdp: MDP
     expert: np.ndarray  # [S] the expert's action μ(s)
-    neighbours: np.ndarray  # [S, 4] 4-neighbour lists padded with -1
+    neighbours: np.ndarray  # [S, 4] 4-neighbour lists padded with NO_NEIGHBOUR
     observation: np.ndarray  # [S, S] O(y | s)
     epsilon: float
 
@@ -71,10 +79,10 @@ def noisy_grid_task(epsilon: float = 0.2, size: int = 10, slip: float = 0.1) -> 
     xy = np.asarray(mdp.coords)
     c = (size - 1) / 2
     tangent = np.stack([-(xy[:, 1] - c), xy[:, 0] - c], axis=1)
-    expert = np.argmax(tangent @ np.array(env._MOVES[4], float).T, axis=1)
+    expert = np.argmax(tangent @ np.array(env.MOVES[4], float).T, axis=1)
     d = np.abs(xy[:, None, :] - xy[None, :, :]).sum(-1)
     adj = d == 1
-    neighbours = np.full((len(xy), 4), -1, np.int32)
+    neighbours = np.full((len(xy), 4), NO_NEIGHBOUR, np.int32)
     for i in range(len(xy)):
         nb = np.flatnonzero(adj[i])
         neighbours[i, : len(nb)] = nb
@@ -99,7 +107,7 @@ def noisy_observations(
     s = np.asarray(truth.states)
     u = np.asarray(jax.random.uniform(k_flip, s.shape))
     pick = np.asarray(jax.random.uniform(k_pick, s.shape))
-    degree = (task.neighbours >= 0).sum(1)
+    degree = (task.neighbours != NO_NEIGHBOUR).sum(1)
     slot = np.minimum((pick * degree[s]).astype(int), degree[s] - 1)
     moved = task.neighbours[s, slot]
     levels = [task.epsilon] if epsilons is None else list(epsilons)
@@ -114,8 +122,9 @@ def noisy_observations(
 NOISY_GRID = {"epsilon": 0.2, "seed": 5, "num_trajectories": 20, "length": 20}
 
 
-_SPECS: dict[str, _Spec] = {
-    "circular-grid": _Spec(
+#: The bundled datasets by short name (``behaviorzoo list`` and ``--data NAME`` read it).
+DATASETS: dict[str, DatasetSpec] = {
+    "circular-grid": DatasetSpec(
         "Finite circular task (21x21 grid, 8 actions, sigma=1; thesis ch. 6.2): 100 state "
         "trajectories of length 10 from the stochastic circling expert (kappa=2); actions latent.",
         env.circular_task_grid,
@@ -124,8 +133,10 @@ _SPECS: dict[str, _Spec] = {
         num_trajectories=100,
         length=10,
         keep_actions=False,
+        source="Part I, ch. 6.2",
+        used_by="the Part I models (static, clustering, dpmm, ddcrp); `make demo`",
     ),
-    "circular-grid-actions": _Spec(
+    "circular-grid-actions": DatasetSpec(
         "The same finite circular task with the expert's actions observed (50 trajectories).",
         env.circular_task_grid,
         env.circular_grid_expert,
@@ -133,8 +144,10 @@ _SPECS: dict[str, _Spec] = {
         num_trajectories=50,
         length=10,
         keep_actions=True,
+        source="Part I, ch. 6.2",
+        used_by="the Part I models, with observed actions",
     ),
-    "circular-continuous": _Spec(
+    "circular-continuous": DatasetSpec(
         "Continuous circular task (R^2, 16 directions, sigma=0.3; thesis ch. 6.1): 20 state "
         "trajectories of length 10 from uniform starts in [-10, 10]^2; actions latent.",
         env.circular_task_continuous,
@@ -143,8 +156,10 @@ _SPECS: dict[str, _Spec] = {
         num_trajectories=20,
         length=10,
         keep_actions=False,
+        source="Part I, ch. 6.1",
+        used_by="the Part I models in a continuous state space (dpmm, ddcrp)",
     ),
-    "subgoal-grid": _Spec(
+    "subgoal-grid": DatasetSpec(
         "Subgoal grid world (10x10, 4 actions, slip 0.1; thesis ch. 11): three regions with "
         "their own subgoal; 20 state-action trajectories of length 12.",
         lambda: subgoal_tasks.subgoal_gridworld().mdp,
@@ -153,8 +168,10 @@ _SPECS: dict[str, _Spec] = {
         num_trajectories=20,
         length=12,
         keep_actions=True,
+        source="Part II, ch. 11",
+        used_by="the Part II models (bnirl, ddbnirl-s) and boltzmann-irl",
     ),
-    "subgoal-loop": _Spec(
+    "subgoal-loop": DatasetSpec(
         "Loop task (9x3 corridor walked back and forth between its ends; thesis ch. 11): "
         "every state is passed with two intentions; 8 state-action trajectories of length 20.",
         lambda: subgoal_tasks.loop_task().mdp,
@@ -166,8 +183,10 @@ _SPECS: dict[str, _Spec] = {
         simulate=lambda key, mdp: subgoal_tasks.sample_intention_trajectories(
             key, subgoal_tasks.loop_task(), 8, 20
         )[0],
+        source="Part II, ch. 11",
+        used_by="ddbnirl-t (time-varying subgoals)",
     ),
-    "noisy-grid": _Spec(
+    "noisy-grid": DatasetSpec(
         "Noisy observations (10x10 grid world, 4 actions, slip 0.1; thesis ch. 3.3): 20 "
         "trajectories of length 20 of a deterministic circling expert, each state observed "
         "through a channel that reports a random 4-neighbour with probability 0.2; the "
@@ -186,16 +205,27 @@ _SPECS: dict[str, _Spec] = {
             NOISY_GRID["num_trajectories"],
             NOISY_GRID["length"],
         )[1][0],
+        source="Part I, ch. 3.3",
+        used_by=(
+            "the EM experiment (`reproduce em-noisy-observations`), which models the channel: "
+            "some observed moves are impossible under the MDP, and the `fit` models take "
+            "states as exact"
+        ),
     ),
 }
 
 
 def dataset_names() -> list[str]:
-    return sorted(_SPECS)
+    return sorted(DATASETS)
 
 
 def describe_datasets() -> dict[str, str]:
-    return {name: _SPECS[name].description for name in dataset_names()}
+    """Short name -> description, with the thesis source and what the dataset is for."""
+    out = {}
+    for name in dataset_names():
+        spec = DATASETS[name]
+        out[name] = f"{spec.description} [{spec.source}; for {spec.used_by}]"
+    return out
 
 
 def _file(name: str) -> Path:
@@ -204,8 +234,9 @@ def _file(name: str) -> Path:
     )
 
 
-def _simulate(name: str) -> Trajectories:
-    spec = _SPECS[name]
+def simulate_dataset(name: str) -> Trajectories:
+    """Draw dataset ``name`` afresh from its seed (the shipped file equals this draw)."""
+    spec = DATASETS[name]
     mdp = spec.make_env()
     if spec.simulate is not None:
         return spec.simulate(jax.random.PRNGKey(spec.seed), mdp)
@@ -221,12 +252,13 @@ def _simulate(name: str) -> Trajectories:
 
 def load_dataset(name: str) -> Dataset:
     """Load the bundled dataset ``name`` (see :func:`dataset_names`)."""
-    if name not in _SPECS:
+    if name not in DATASETS:
         raise ValueError(f"dataset: unknown name {name!r}; expected one of {dataset_names()}")
-    spec = _SPECS[name]
+    spec = DATASETS[name]
     mdp = spec.make_env()
     demos = load_trajectories(_file(name))
-    return Dataset(name, spec.description, mdp, demos, spec.make_expert(mdp))
+    expert = spec.make_expert(mdp)
+    return Dataset(name, spec.description, mdp, demos, expert, spec.source, spec.used_by)
 
 
 def regenerate(directory: str | Path | None = None) -> list[Path]:
@@ -234,7 +266,7 @@ def regenerate(directory: str | Path | None = None) -> list[Path]:
     out = []
     for name in dataset_names():
         path = _file(name) if directory is None else Path(directory) / _file(name).name
-        save_trajectories(path, _simulate(name))
+        save_trajectories(path, simulate_dataset(name))
         out.append(path)
     return out
 

@@ -31,7 +31,7 @@ import numpy as np
 import optax
 from jax import lax
 
-from behaviorzoo.datasets.core import MDP, Trajectories
+from behaviorzoo.datasets.core import MDP, MISSING_ACTION, NO_NEIGHBOUR, Trajectories
 
 from . import planning
 
@@ -148,7 +148,9 @@ def em_policy(
     emission = O[:, y].transpose(1, 2, 0)  # [N, T, S]
     logT = jnp.log(jnp.maximum(T, jnp.finfo(T.dtype).tiny))
     log_rho = jnp.zeros(A) if action_prior is None else jnp.log(jnp.asarray(action_prior))
-    nb = jnp.zeros((S, 1), jnp.int32) - 1 if neighbours is None else jnp.asarray(neighbours)
+    nb = (
+        jnp.full((S, 1), NO_NEIGHBOUR, jnp.int32) if neighbours is None else jnp.asarray(neighbours)
+    )
     mus, lls, hist, objectives = _em_restarts(
         jax.random.split(rng_key, num_restarts),
         T,
@@ -200,8 +202,8 @@ def _em_restarts(
 
     def log_prior(mu):
         """``log p(μ)`` up to a constant: Potts agreements over neighbour pairs + ``Σ log ρ``."""
-        nbv = jnp.where(nb >= 0, mu[jnp.clip(nb, 0)], UNDECIDED)
-        agree = jnp.sum((nbv == mu[:, None]) & (nb >= 0)) / 2  # each pair counted twice
+        nbv = jnp.where(nb != NO_NEIGHBOUR, mu[jnp.clip(nb, 0)], UNDECIDED)
+        agree = jnp.sum((nbv == mu[:, None]) & (nb != NO_NEIGHBOUR)) / 2  # each pair counted twice
         return coupling * agree + jnp.sum(log_rho[mu])
 
     def icm_order(visited):
@@ -209,7 +211,7 @@ def _em_restarts(
         carries the data outwards instead of freezing the random start at unvisited states."""
 
         def grow(reached, _):
-            nbr = jnp.where(nb >= 0, reached[jnp.clip(nb, 0)], False)
+            nbr = jnp.where(nb != NO_NEIGHBOUR, reached[jnp.clip(nb, 0)], False)
             return reached | jnp.any(nbr, axis=1), reached
 
         _, layers = lax.scan(grow, visited, None, length=S)
@@ -227,9 +229,8 @@ def _em_restarts(
 
         def sweep(mu, tie):
             def site(mu, i):
-                votes = jnp.sum(
-                    jax.nn.one_hot(jnp.where(nb[i] >= 0, mu[jnp.clip(nb[i], 0)], -1), A), 0
-                )
+                decided = jnp.where(nb[i] != NO_NEIGHBOUR, mu[jnp.clip(nb[i], 0)], UNDECIDED)
+                votes = jnp.sum(jax.nn.one_hot(decided, A), 0)  # UNDECIDED votes for nothing
                 best = jnp.argmax(score[i] + coupling * votes + tie[i])
                 # An unvisited state with no decided neighbour stays undecided.
                 keep = ~visited[i] & (jnp.sum(votes) == 0)
@@ -305,10 +306,10 @@ def maxent_irl(
     mask = jnp.asarray(demos.mask)
     states = jnp.asarray(demos.states)
     if demos.actions is None or not use_actions:
-        actions = jnp.full(states.shape, -1, jnp.int32)
+        actions = jnp.full(states.shape, MISSING_ACTION, jnp.int32)
     else:
         actions = jnp.asarray(demos.actions)
-    observed = mask & (actions >= 0)  # [N, T]
+    observed = mask & (actions != MISSING_ACTION)  # [N, T]
     summed = moved & ~observed[:, :-1]  # moves scored with the action summed out
     num_terms = jnp.maximum(jnp.sum(observed) + jnp.sum(summed), 1)
     num_iter = planning.default_num_iterations(discount, 1e-6)

@@ -140,6 +140,15 @@ def test_bundled_datasets_are_deterministic(tmp_path):
         load_dataset("nope")
 
 
+def test_every_bundled_dataset_names_its_source_and_use():
+    for name, spec in registry.DATASETS.items():
+        assert spec.source.startswith("Part "), name
+        assert spec.used_by, name
+        ds = load_dataset(name)
+        assert (ds.source, ds.used_by) == (spec.source, spec.used_by)
+    assert "em-noisy-observations" in registry.DATASETS["noisy-grid"].used_by
+
+
 def test_csv_time_index_must_be_consecutive_and_rows_may_interleave(tmp_path):
     p = tmp_path / "gap.csv"
     p.write_text("trajectory,t,state,action\na,0,1,0\na,1,2,0\na,3,3,0\n")
