@@ -174,7 +174,7 @@ def bench_vs_discrete_hmc_gibbs(num_samples):
     K = 3
     from numpyro.infer import MCMC as _MCMC
 
-    from behaviorzoo.inference.mcmc import kernel_for
+    from behaviorzoo.inference import kernel_for
 
     kw = {"mdp": mdp, "num_clusters": K, "alpha": 1.0}
     ours, fields = kernel_for(policy_recognition.clustering_model, (demos,), kw)
@@ -244,38 +244,41 @@ def bench_vs_discrete_hmc_gibbs(num_samples):
 # -- the demo's mixing: latent-action sweeps per iteration ---------------------------------------
 def bench_demo_mixing(num_samples):
     """ESS/s of the log joint on the demo problem (ddCRP, circular grid), with one latent-action
-    sweep per iteration (the kernel before this change) and with the default; same seed."""
+    sweep per iteration (the kernel before this change) and with the default; same seed.  The
+    kernel runs under ``numpyro.infer.MCMC`` as ``fit`` runs it (two chains, parallel where
+    there are devices for them, the process compilation cache on)."""
+    from numpyro.infer import MCMC
+
     from behaviorzoo.datasets import load_dataset
-    from behaviorzoo.inference import fit
+    from behaviorzoo.inference.compile_cache import use_process_cache
     from behaviorzoo.inference.diagnostics import draw_diagnostics
+    from behaviorzoo.inference.keys import seed_key
+    from behaviorzoo.inference.numpyro.kernels import CollapsedGibbs
     from behaviorzoo.inference.samplers.components import LATENT_SWEEPS
 
     ds = load_dataset("circular-grid")
+    use_process_cache()
+    chain_method = "parallel" if jax.local_device_count() >= 2 else "sequential"
     print(f"\n[demo mixing: ddCRP on circular-grid, 2 chains x {num_samples} draws, 200 warm-up]")
-    for sweeps in (1, LATENT_SWEEPS):
-        from behaviorzoo.inference import mcmc
 
-        defaults = mcmc.CollapsedGibbs.__init__.__kwdefaults__
-        old = defaults["latent_sweeps"]
-        defaults["latent_sweeps"] = sweeps
-        try:
-            fit(
-                pr_ddcrp(), ds.demos, mdp=ds.mdp, num_samples=200, num_warmup=20, progress_bar=False
-            )  # compile (the timed fit below reads the compiled sampler)
-            t0 = time.perf_counter()
-            idata = fit(
-                pr_ddcrp(),
-                ds.demos,
-                mdp=ds.mdp,
-                num_samples=num_samples,
-                num_warmup=200,
-                progress_bar=False,
-                seed=0,
-            )
-            wall = time.perf_counter() - t0
-        finally:
-            defaults["latent_sweeps"] = old
-        diag = draw_diagnostics(idata.sample_stats["log_joint"].values)
+    def run(sweeps, samples, warmup):
+        mcmc = MCMC(
+            CollapsedGibbs(pr_ddcrp(), latent_sweeps=sweeps),
+            num_warmup=warmup,
+            num_samples=samples,
+            num_chains=2,
+            chain_method=chain_method,
+            progress_bar=False,
+        )
+        mcmc.run(seed_key(0), ds.demos, mdp=ds.mdp, extra_fields=("log_joint",))
+        return np.asarray(mcmc.get_extra_fields(group_by_chain=True)["log_joint"])
+
+    for sweeps in (1, LATENT_SWEEPS):
+        run(sweeps, 200, 20)  # compile (the timed run below reads the compiled sampler)
+        t0 = time.perf_counter()
+        log_joint = run(sweeps, num_samples, 200)
+        wall = time.perf_counter() - t0
+        diag = draw_diagnostics(log_joint)
         ess = float(diag["ess_bulk"])
         print(
             f"  latent sweeps {sweeps:2d}: {wall:6.1f} s, log joint R-hat "

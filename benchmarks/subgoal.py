@@ -22,7 +22,7 @@ import numpy as np
 
 from behaviorzoo.datasets import gridworld, sample_trajectories
 from behaviorzoo.datasets import subgoal_tasks as tasks
-from behaviorzoo.inference.mcmc import kernel_for, read_model
+from behaviorzoo.inference.numpyro.kernels import kernel_for
 from behaviorzoo.models import subgoal as sg
 
 sys.path.insert(0, str(Path(__file__).parent))
@@ -47,7 +47,7 @@ def bench_sweeps(label, mdp, demos, num_sweeps):
     for name, model in MODELS.items():
         kw = {"mdp": mdp}
         kernel, _ = kernel_for(model, (demos,), kw)
-        problem = read_model(model, (demos,), kw)
+        problem = kernel.problem  # the one read of the model
         state = kernel.init(jax.random.PRNGKey(0), 0, None, (demos,), kw)
         step = jax.jit(lambda s, k=kernel, kw=kw: k.sample(s, (demos,), kw))
         t0 = time.perf_counter()
@@ -79,7 +79,7 @@ def memory_report(label, mdp, demos):
     visited = sg.candidate_states("visited", mdp, steps)
     print(f"\n[memory] {label}: G = {G}, S = {S}, A = {A}, N = {n} steps")
     print(
-        f"  score table Q• [G, S, A]        {mib(scores.nbytes)}  (one copy, cached per dataset;"
+        f"  score table Q• [G, S, A]        {mib(scores.nbytes)}  (one copy per fit, or passed in;"
         " Q* itself is not kept)"
     )
     print(

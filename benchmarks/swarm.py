@@ -45,6 +45,7 @@ from jax import lax
 from scipy.spatial import cKDTree
 
 from behaviorzoo.datasets import swarm as sw
+from behaviorzoo.datasets.swarm import neighbours as nb
 from behaviorzoo.inference import swarm as irl
 
 
@@ -109,7 +110,7 @@ class SortOnlyVicsek(sw.VicsekSystem):
     def vector_sums(self, positions, vectors):
         M = self.num_cells
         ij = jnp.floor(positions / (self.box / M)).astype(jnp.int32) % M
-        order = sw._sort_packed(ij[:, 0] * M + ij[:, 1], M * M)
+        order = nb.sort_packed(ij[:, 0] * M + ij[:, 1], M * M)
         return jnp.zeros_like(vectors).at[order].set(vectors[order]), jnp.asarray(False)
 
 
@@ -207,15 +208,15 @@ def ising_rates(steps):
 
 
 def _old_disagreements(system, spins):
-    """Disagreements as ``IsingSystem.disagreements`` computed them before issue #9's fast
-    path: int32 spins, box sums by cumulative sums (``sw._box_sum``)."""
+    """Disagreements as ``IsingSystem.disagreements`` computed them before the fast path:
+    int32 spins, box sums by cumulative sums (``neighbours.box_sum``)."""
     spins = spins.astype(jnp.int32)
-    total = sw._box_sum(sw._box_sum(spins, system.block, 0), system.block, 1) - spins
+    total = nb.box_sum(nb.box_sum(spins, system.block, 0), system.block, 1) - spins
     return (system.num_neighbours - spins * total) // 2
 
 
 def _old_ising_rollout(key, system, table, num_steps):
-    """The metric curve of one Ising rollout as ``sw._simulate`` computed it before the fast
+    """The metric curve of one Ising rollout as ``simulate`` computed it before the fast
     path: int32 spins, the disagreements of each state for the observations and again for
     the metric, actions looked up (deterministic table) or drawn by ``jax.random.categorical``
     from log-probabilities (stochastic), keys split as there."""
@@ -259,7 +260,7 @@ def ising_fast_path(steps, runs=100):
     old = jax.jit(jax.vmap(lambda k, t: _old_ising_rollout(k, system, t, steps), (0, None)))
     keys = jax.random.split(jax.random.key(2), runs)
     for name, policy in (("expert", sw.ising_expert(system)), ("random", sw.random_policy(system))):
-        table = sw._policy_table(system, policy)
+        table = sw.policy_table(system, policy)
         key = jax.random.key(3)
         t_new = cpu_seconds(
             lambda p=policy, k=key: sw.simulate_runs(k, system, p, steps, runs).metric_t
@@ -276,7 +277,7 @@ def ising_fast_path(steps, runs=100):
 
 
 def _old_vicsek_rollout(key, system, table, num_steps):
-    """The metric curve of one Vicsek rollout as ``sw._simulate`` computed it before simulator 2
+    """The metric curve of one Vicsek rollout as ``simulate`` computed it before simulator 2
     (kept here as the reference): a categorical draw for a stochastic table (``[O, A]``
     log-probabilities; ``[O]`` actions are looked up), headings wrapped by ``atan2``,
     positions by ``mod``, heading vectors recomputed for each use, the dense neighbour sums
@@ -285,10 +286,10 @@ def _old_vicsek_rollout(key, system, table, num_steps):
     def observe(pos, head):
         vec = jnp.stack([jnp.cos(head), jnp.sin(head)], -1)
         if system.neighbours == "dense":
-            sums = sw._dense_within(system.box, system.radius, pos).astype(vec.dtype) @ vec
+            sums = nb.dense_within(system.box, system.radius, pos).astype(vec.dtype) @ vec
         else:
             M, K = system.num_cells, system.cell_capacity
-            sums = sw._cell_sums(system.box, system.radius, M, K, pos, vec)[0]
+            sums = nb.cell_sums(system.box, system.radius, M, K, pos, vec)[0]
         c, s = jnp.cos(head), jnp.sin(head)
         delta = jnp.arctan2(-sums[:, 0] * s + sums[:, 1] * c, sums[:, 0] * c + sums[:, 1] * s)
         return jnp.round(delta / system.bin_width).astype(jnp.int32) % system.num_observations
@@ -331,7 +332,7 @@ def vicsek_fast_path(steps, runs=100):
     keys = jax.random.split(jax.random.key(2), runs)
     per_eval = 500 / steps * 100 / runs  # to 100 runs x 500 steps
     for name, policy in (("expert", sw.vicsek_expert(ref)), ("random", sw.random_policy(ref))):
-        table = sw._policy_table(ref, policy)
+        table = sw.policy_table(ref, policy)
         t_old = cpu_seconds(lambda t=table: old(keys, t))
         times = {
             nb: cpu_seconds(
@@ -352,9 +353,7 @@ def vicsek_fast_path(steps, runs=100):
 
 
 def irl_iteration(system, label, horizon=50):
-    expert = (
-        sw.vicsek_expert(system) if isinstance(system, sw.VicsekSystem) else sw.ising_expert(system)
-    )
+    expert = system.expert_policy()
     demo = sw.simulate(jax.random.key(3), system, expert, horizon, keep="observations")
     O = system.num_observations
     mu_e = np.asarray(irl.feature_expectations(demo.observations, O, 0.9))

@@ -37,7 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from .checks import real
+from .checks import integer, is_concrete, real
 
 __all__ = [
     "AgentTrajectory",
@@ -60,11 +60,9 @@ TWO_PI = 2.0 * math.pi
 
 
 def _window_ok(window):
-    try:
-        v = float(window)
-    except (TypeError, jax.errors.ConcretizationTypeError):
-        return
-    if not (0.0 < v <= math.pi * (1 + 1e-6)):  # float32 π rounds up
+    """A window half-width ``ε ∈ (0, π]`` (a traced one passes unchecked)."""
+    v = real("window", window, positive=True, allow_traced=True)
+    if is_concrete(v) and v > math.pi * (1 + 1e-6):  # float32 π rounds up
         raise ValueError(f"window: expected a half-width ε in (0, π], got {window}")
 
 
@@ -102,14 +100,11 @@ def circle_system(*, num_cells: int = 256, diffusion, window=math.pi) -> CircleS
     Example:
       >>> system = circle_system(num_cells=128, diffusion=0.5, window=math.pi / 2)
     """
-    if isinstance(num_cells, bool) or not isinstance(num_cells, int | np.integer):
-        raise ValueError(f"num_cells: expected an int ≥ 8, got {num_cells!r}")
-    if num_cells < 8:
-        raise ValueError(f"num_cells: expected an int ≥ 8, got {num_cells}")
+    num_cells = integer("num_cells", num_cells, minimum=8)
     real("diffusion", diffusion, positive=True, allow_traced=True)
     _window_ok(window)
     return CircleSystem(
-        int(num_cells), jnp.asarray(diffusion, dtype=float), jnp.asarray(window, dtype=float)
+        num_cells, jnp.asarray(diffusion, dtype=float), jnp.asarray(window, dtype=float)
     )
 
 
@@ -386,9 +381,8 @@ def simulate_agents(
       >>> traj.order_t.shape
       (51,)
     """
-    for name, v in (("num_agents", num_agents), ("num_steps", num_steps)):
-        if isinstance(v, bool) or not isinstance(v, int | np.integer) or v < 1:
-            raise ValueError(f"{name}: expected a positive int, got {v!r}")
+    num_agents = integer("num_agents", num_agents, minimum=1)
+    num_steps = integer("num_steps", num_steps, minimum=1)
     if not isinstance(system, CircleSystem):
         raise ValueError(f"system: expected a CircleSystem, got {type(system).__name__}")
     real("dt", dt, positive=True, allow_traced=True)
@@ -396,13 +390,14 @@ def simulate_agents(
         raise ValueError(f"policy: expected a callable policy(y, x), got {type(policy).__name__}")
     if method not in ("sorted", "dense"):
         raise ValueError(f"method: expected 'sorted' or 'dense', got {method!r}")
-    if record_every < 1 or num_steps % record_every:
+    record_every = integer("record_every", record_every, minimum=1)
+    if num_steps % record_every:
         raise ValueError(
             f"record_every: expected a positive divisor of num_steps={num_steps}, "
             f"got {record_every}"
         )
-    if num_runs is not None and (not isinstance(num_runs, int | np.integer) or num_runs < 1):
-        raise ValueError(f"num_runs: expected a positive int or None, got {num_runs!r}")
+    if num_runs is not None:
+        num_runs = integer("num_runs", num_runs, minimum=1)
     if initial is not None and initial_density is not None:
         raise ValueError("initial/initial_density: give at most one of them, got both")
     if initial is not None:
@@ -429,10 +424,9 @@ def simulate_agents(
         else:
             x0 = jax.random.uniform(k0, (num_agents,), minval=0.0, maxval=TWO_PI)
         return _simulate(
-            k1, system, policy, x0, jnp.asarray(dt, x0.dtype), int(num_steps),
-            int(record_every), method,
+            k1, system, policy, x0, jnp.asarray(dt, x0.dtype), num_steps, record_every, method
         )  # fmt: skip
 
     if num_runs is None:
         return one(key)
-    return jax.vmap(one)(jax.random.split(key, int(num_runs)))
+    return jax.vmap(one)(jax.random.split(key, num_runs))

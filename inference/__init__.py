@@ -2,12 +2,12 @@
 
 Three layers (``tests/test_layers.py`` checks them):
 
-* algorithms -- :mod:`.planning`, :mod:`.decay`, :mod:`.baselines`, :mod:`.metrics`,
-  ``samplers/``: jax/numpy only, arrays and functions in, arrays out;
-* the numpyro glue -- the other modules here (trace reading, kernels, ``fit``, predictions,
-  diagnostics); it never imports :mod:`behaviorzoo.models` (models are found through the
-  protocols their objects implement, and by short name through the ``behaviorzoo.models``
-  entry-point group);
+* algorithms -- :mod:`.planning`, :mod:`.baselines`, :mod:`.metrics`, :mod:`.swarm`,
+  :mod:`.continuum`, ``samplers/``: jax/numpy only, arrays and functions in, arrays out;
+* the numpyro glue -- ``numpyro/`` (trace reading, kernels, ``fit``, predictions) and the
+  other modules here (diagnostics, the compilation cache, seeds); it never imports
+  :mod:`behaviorzoo.models` (models are found through the protocols their objects implement,
+  and by short name through the ``behaviorzoo.models`` entry-point group);
 * :mod:`.workflows` -- the CLI, reports, active learning and the thesis experiments, which
   may import anything, ``models`` included.
 
@@ -29,16 +29,15 @@ _LAZY = {
     "continuum": ".continuum",
     "swarm": ".swarm",
     "partition": ".samplers.partition",
-    "gibbs": ".samplers.actions",
     # numpyro glue
-    "CollapsedActionGibbs": ".mcmc:CollapsedActionGibbs",
-    "kernel_for": ".mcmc:kernel_for",
-    "nuts_within_gibbs": ".hmc_gibbs:nuts_within_gibbs",
-    "SubgoalGibbs": ".mcmc:SubgoalGibbs",
-    "fit": ".runner:fit",
-    "predictive_policy": ".runner:predictive_policy",
-    "coclustering": ".runner:coclustering",
-    "representative_partition": ".runner:representative_partition",
+    "CollapsedGibbs": ".numpyro.kernels:CollapsedGibbs",
+    "kernel_for": ".numpyro.kernels:kernel_for",
+    "read_model": ".numpyro.trace:read_model",
+    "nuts_within_gibbs": ".numpyro.nuts_within_gibbs:nuts_within_gibbs",
+    "fit": ".numpyro.fit:fit",
+    "predictive_policy": ".numpyro.predict:predictive_policy",
+    "coclustering": ".numpyro.predict:coclustering",
+    "representative_partition": ".numpyro.predict:representative_partition",
     "load_posterior": ".diagnostics:load_posterior",
     "save_posterior": ".diagnostics:save_posterior",
     "summary_table": ".diagnostics:summary_table",
@@ -52,7 +51,7 @@ __all__ = sorted(_LAZY)
 def __getattr__(name: str):
     target = _LAZY.get(name)
     if target is None:
-        # Any other submodule (``behaviorzoo.inference.runner`` ...) on attribute access.
+        # Any other submodule (``behaviorzoo.inference.keys`` ...) on attribute access.
         if not name.startswith("_") and importlib.util.find_spec(f"{__name__}.{name}"):
             return importlib.import_module(f".{name}", __name__)
         raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

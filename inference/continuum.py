@@ -49,6 +49,8 @@ import numpy as np
 import optax
 from jax import lax
 
+from behaviorzoo.datasets.checks import integer, is_concrete, real
+
 __all__ = [
     "TrainResult",
     "cfl_max_dt",
@@ -230,21 +232,13 @@ def _validate(system, policy, density0, num_steps, dt):
         raise ValueError(
             f"policy: expected a policy(y, x) with `max_speed`, got {type(policy).__name__}"
         )
-    if isinstance(num_steps, bool) or not isinstance(num_steps, int | np.integer) or num_steps < 1:
-        raise ValueError(f"num_steps: expected a positive int, got {num_steps!r}")
-    for name, value, low in (
-        ("dt", dt, 0.0),
-        ("diffusion", system.diffusion, 0.0),
-        ("window", system.window, 0.0),
-    ):
-        try:
-            v = float(value)
-        except (TypeError, jax.errors.ConcretizationTypeError):
-            continue  # traced: checked where it was concrete
-        if not (math.isfinite(v) and v > low):
-            raise ValueError(f"{name}: expected a positive finite number, got {value}")
-        if name == "window" and v > math.pi * (1 + 1e-6):  # float32 π rounds up
-            raise ValueError(f"window: expected a half-width ε in (0, π], got {value}")
+    integer("num_steps", num_steps, minimum=1)
+    # a traced step, noise or window is checked where it was concrete
+    real("dt", dt, positive=True, allow_traced=True)
+    real("diffusion", system.diffusion, positive=True, allow_traced=True)
+    window = real("window", system.window, positive=True, allow_traced=True)
+    if is_concrete(window) and window > math.pi * (1 + 1e-6):  # float32 π rounds up
+        raise ValueError(f"window: expected a half-width ε in (0, π], got {system.window}")
     try:
         density0 = np.asarray(density0, dtype=float)
     except (TypeError, jax.errors.TracerArrayConversionError):
@@ -375,6 +369,7 @@ def gradient_ascent(
     On agent simulations the gradient is the pathwise (reparameterised) derivative of the
     estimate with its noise held fixed.
     """
+    num_iterations = integer("num_iterations", num_iterations, minimum=1)
     params0 = jnp.asarray(params0, dtype=float)
     opt = optax.adam(learning_rate)
     vg = jax.value_and_grad(lambda p, k: -value_fn(p, k))
@@ -413,8 +408,10 @@ def openes(
     common key (common random numbers for noisy estimates), replaces scores by centred ranks
     and steps Adam along ``ĝ = Σ_i rank_i ε_i / (population σ)``.
     """
-    if population < 2 or population % 2:
+    population = integer("population", population, minimum=2)
+    if population % 2:
         raise ValueError(f"population: expected an even int ≥ 2, got {population}")
+    num_iterations = integer("num_iterations", num_iterations, minimum=1)
     params0 = jnp.asarray(params0, dtype=float)
     opt = optax.adam(learning_rate)
     half = population // 2

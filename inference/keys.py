@@ -29,3 +29,15 @@ def seed_key(seed) -> jax.Array:
     key = jax.random.PRNGKey(seed & 0xFFFFFFFF)
     high = seed >> 32
     return key if high == 0 else jax.random.fold_in(key, high)
+
+
+def seed_of(key) -> int:
+    """The integer seed in ``[0, 2**30)`` drawn from the PRNG key ``key``
+    (``randint(key, (), 0, 2**30)``): a fit whose seed comes from its own key depends on that
+    key only, never on the fits before it.
+
+    Example:
+      >>> seed_of(jax.random.PRNGKey(0)) == seed_of(jax.random.key(0))
+      True
+    """
+    return int(jax.random.randint(key, (), 0, 2**30))

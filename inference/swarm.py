@@ -1,10 +1,12 @@
 """Inverse reinforcement learning in swarms (Šošić et al., AAMAS 2017; thesis Part III).
 
-Algorithms only (jax/numpy/scipy).  A *system* is any object with the swarm protocol of
-:mod:`behaviorzoo.datasets.swarm` -- ``num_agents``, ``num_observations``, ``num_actions``,
-``init(key)``, ``observe(state) -> (obs [N], overflow)``, ``transition(key, state, actions)``
--- hashable, so it is a static ``jit`` argument.  Rewards live on the local observation,
-``R(o) = wᵀφ(o)`` with one-hot features φ, so a reward is a vector ``w [O]``.
+Algorithms only (jax/numpy/scipy).  A *system* is any object with the part of the swarm
+protocol of :mod:`behaviorzoo.datasets.swarm` that learning needs -- ``num_agents``,
+``num_observations``, ``num_actions``, ``init(key)``, ``observe(state) -> (obs [N],
+overflow)``, ``transition(key, state, actions)`` -- hashable, so it is a static ``jit``
+argument; an object without them is refused with the names of what it lacks.  Rewards live
+on the local observation, ``R(o) = wᵀφ(o)`` with one-hot features φ, so a reward is a vector
+``w [O]``.
 
 **Heterogeneous Q-learning** (:func:`heterogeneous_q_learning`).  One shared table ``Q(o, a)``.
 At iteration k = 0…K−1 (one system step each) with ``c_k = (1 − k/K)²``, the first
@@ -43,7 +45,6 @@ a demonstration (:func:`action_counts`).
 
 from __future__ import annotations
 
-import math
 from functools import partial
 from typing import Any, NamedTuple
 
@@ -51,6 +52,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
+
+from behaviorzoo.datasets.checks import integer, real
 
 __all__ = [
     "IRLResult",
@@ -87,6 +90,29 @@ class QLearningResult(NamedTuple):
     overflow: jax.Array
 
 
+#: What the learners use of a swarm system (the rest of the protocol they do not need).
+_LEARNING_MEMBERS = ("num_agents", "num_observations", "num_actions", "init", "observe",
+                     "transition")  # fmt: skip
+
+
+def _check_system(system):
+    missing = [m for m in _LEARNING_MEMBERS if not hasattr(system, m)]
+    if missing:
+        raise ValueError(
+            f"system: expected a swarm system (num_agents, num_observations, num_actions, "
+            f"init, observe, transition), got {type(system).__name__}, which lacks "
+            + ", ".join(missing)
+        )
+    try:
+        hash(system)
+    except TypeError as err:
+        raise ValueError(
+            f"system: expected a hashable (frozen) system, a static jit argument; "
+            f"{type(system).__name__} is not hashable"
+        ) from err
+    return system
+
+
 def _check_reward(system, reward):
     r = np.asarray(reward, dtype=float)
     if r.shape != (system.num_observations,):
@@ -100,9 +126,9 @@ def _check_reward(system, reward):
 
 
 def _check_unit(name, value, lo, hi, *, closed_hi=True):
-    v = float(value)
+    v = real(name, value)
     ok = lo <= v <= hi if closed_hi else lo <= v < hi
-    if not (math.isfinite(v) and ok):
+    if not ok:
         raise ValueError(
             f"{name}: expected a value in [{lo}, {hi}{']' if closed_hi else ')'}, got {value}"
         )
@@ -192,11 +218,9 @@ def heterogeneous_q_learning(
       >>> res.q.shape, res.policy.shape
       ((25, 2), (25,))
     """
+    _check_system(system)
     reward = _check_reward(system, reward)
-    if isinstance(num_iterations, bool) or not isinstance(num_iterations, int | np.integer):
-        raise ValueError(f"num_iterations: expected an integer, got {num_iterations!r}")
-    if num_iterations < 1:
-        raise ValueError(f"num_iterations: expected at least 1, got {num_iterations}")
+    num_iterations = integer("num_iterations", num_iterations, minimum=1)
     discount = _check_unit("discount", discount, 0.0, 1.0, closed_hi=False)
     initial_explore = _check_unit("initial_explore", initial_explore, 0.0, 1.0)
     initial_learning_rate = _check_unit("initial_learning_rate", initial_learning_rate, 0.0, 1.0)
@@ -247,8 +271,10 @@ def _rollout(rng_key, system, policy, num_steps):
 
 def rollout_observations(rng_key, system, policy, num_steps: int):
     """Observations ``[T+1, N]`` of one rollout from ``system.init`` under a table ``[O]``."""
+    _check_system(system)
     policy = _check_policy(system, policy)
-    obs, overflow = _rollout(rng_key, system, policy, int(num_steps))
+    num_steps = integer("num_steps", num_steps, minimum=1)
+    obs, overflow = _rollout(rng_key, system, policy, num_steps)
     _raise_overflow(overflow)
     return obs
 
@@ -455,6 +481,7 @@ def swarm_irl(
       q_learning: keyword arguments of :func:`heterogeneous_q_learning`.
       log: optional callable receiving one progress line per iteration.
     """
+    _check_system(system)
     obs_e = jnp.asarray(expert_observations)
     if obs_e.ndim != 2 or obs_e.shape[1] != system.num_agents:
         raise ValueError(
@@ -467,7 +494,7 @@ def swarm_irl(
     qkw = {"discount": discount, **(q_learning or {})}
     mus, ws, margins, policies = [], [], [], []
     best_margin, stale = np.inf, 0
-    for j in range(int(num_iterations)):
+    for j in range(integer("num_iterations", num_iterations, minimum=1)):
         rng_key, k_q, k_roll = jax.random.split(rng_key, 3)
         res = heterogeneous_q_learning(k_q, system, w, **qkw)
         policy = np.asarray(res.policy)
@@ -576,11 +603,14 @@ def successor_features(
     ``P_E(o'|o) = P(o'|o, π_E(o))``; ``ψ(o, a) = φ(o) + γ P(·|o, a) ψ_E``.  A pair never tried
     has ``ψ(o, a) = φ(o)`` (its row of ``counts`` sums to 0).  Returns ``(psi, counts)``.
     """
+    _check_system(system)
     policy = _check_policy(system, expert_policy)
     discount = _check_unit("discount", discount, 0.0, 1.0, closed_hi=False)
-    keys = jax.random.split(rng_key, int(num_runs))
+    num_steps = integer("num_steps", num_steps, minimum=1)
+    explore_fraction = _check_unit("explore_fraction", explore_fraction, 0.0, 1.0)
+    keys = jax.random.split(rng_key, integer("num_runs", num_runs, minimum=1))
     counts, overflow = jax.vmap(
-        lambda k: _transition_counts(k, system, policy, float(explore_fraction), int(num_steps))
+        lambda k: _transition_counts(k, system, policy, explore_fraction, num_steps)
     )(keys)
     _raise_overflow(jnp.any(overflow))
     counts = np.asarray(counts).sum(0)

@@ -29,6 +29,7 @@ import numpyro.distributions as dist
 from numpyro.distributions import constraints
 
 from behaviorzoo.datasets import continuum as dc
+from behaviorzoo.datasets.checks import integer, real
 from behaviorzoo.inference import continuum as ic
 
 __all__ = ["PeriodicGridDensity", "continuum_model", "model_dt"]
@@ -47,7 +48,7 @@ class PeriodicGridDensity(dist.Distribution):
 
     def __init__(self, density, num_points: int, *, validate_args=None):
         self.density = jnp.asarray(density)
-        self.num_points = int(num_points)
+        self.num_points = integer("num_points", num_points, minimum=1)
         *batch, k, _ = self.density.shape
         super().__init__(
             batch_shape=tuple(batch), event_shape=(k, self.num_points), validate_args=validate_args
@@ -92,7 +93,8 @@ class PeriodicGridDensity(dist.Distribution):
 def model_dt(system, *, max_speed, dt_max=0.05) -> float:
     """The step the model's solver uses: ``dt_max`` capped by the CFL limit at the prior's
     largest speed (the traced gain cannot be checked inside NUTS)."""
-    return min(float(dt_max), ic.MAX_COURANT * (TWO_PI / system.num_cells) / float(max_speed))
+    max_speed = real("max_speed", max_speed, positive=True)
+    return min(float(dt_max), ic.MAX_COURANT * (TWO_PI / system.num_cells) / max_speed)
 
 
 def continuum_model(
@@ -148,8 +150,10 @@ def continuum_model(
         or steps[-1] < 1
     ):
         raise ValueError(f"snapshot_steps: expected increasing non-negative ints, got {steps}")
-    if snapshots is None and num_points is None:
-        raise ValueError("num_points: needed when snapshots is None, got None")
+    if snapshots is None:
+        if num_points is None:
+            raise ValueError("num_points: needed when snapshots is None, got None")
+        integer("num_points", num_points, minimum=1)
     if snapshots is not None:
         snapshots = jnp.asarray(snapshots)
         if snapshots.ndim not in (2, 3) or snapshots.shape[-2] != len(steps):
@@ -160,19 +164,25 @@ def continuum_model(
         num_points = snapshots.shape[-1]
         num_swarms = snapshots.shape[0] if snapshots.ndim == 3 else None
     if policy == "linear":
+        real("gain_max", gain_max, positive=True)
         limit = model_dt(system, max_speed=gain_max, dt_max=math.inf)
     elif policy == "rbf":
         if centers is None:
             raise ValueError("centers: the rbf policy needs its centres [C], got None")
         centers = jnp.asarray(centers, dtype=float)
+        real("u_max", u_max, positive=True)
+        real("weight_scale", weight_scale, positive=True)
         limit = model_dt(system, max_speed=u_max, dt_max=math.inf)
     else:
         raise ValueError(f"policy: expected 'linear' or 'rbf', got {policy!r}")
-    if float(dt) > limit * (1 + 1e-9):
+    if real("dt", dt, positive=True) > limit * (1 + 1e-9):
         raise ValueError(
             f"dt: {dt} violates the CFL condition at the prior's largest speed; "
             f"the largest stable dt is {limit:.6g}"
         )
+    if infer_diffusion:
+        real("diffusion_loc", diffusion_loc, positive=True)
+        real("diffusion_scale", diffusion_scale, positive=True)
     density0 = jnp.asarray(density0, dtype=float)
     plate = (
         numpyro.plate("swarms", num_swarms) if num_swarms is not None else contextlib.nullcontext()

@@ -172,20 +172,6 @@ def _link_valued(prior) -> bool:
     return bool(getattr(prior, "link_valued", False))
 
 
-def _check_prior(prior, num_customers: int, what: str):
-    if not priors.is_partition_prior(prior):
-        raise ValueError(
-            "prior: expected a partition prior (e.g. priors.ChineseRestaurantProcess, "
-            "priors.DistanceDependentCRP, or an object implementing "
-            f"priors.PartitionPriorProtocol), got {type(prior).__name__}"
-        )
-    if prior.num_customers != num_customers:
-        raise ValueError(
-            f"prior: expected a prior over the {num_customers} {what}, got one over "
-            f"{prior.num_customers} customers"
-        )
-
-
 def partition_model(demos: Trajectories, *, mdp, prior, alpha=1.0):
     """Policy recognition with any partition prior over the customers (thesis ch. 4-5).
 
@@ -201,10 +187,11 @@ def partition_model(demos: Trajectories, *, mdp, prior, alpha=1.0):
       mdp: the known transition model (finite :class:`MDP` or ``GaussianMotion``).
       prior: any partition prior over the customers: ``priors.FiniteDirichletPartition``,
         ``PottsPartition``, ``ChineseRestaurantProcess``, ``PitmanYorProcess``,
-        ``DistanceDependentCRP``, ``SingletonPartition`` or your own object implementing
-        ``priors.PartitionPriorProtocol``.  Its scalar parameters may be distributions
-        (sampled by slice steps).  On a continuous space, also a callable
-        ``prior(num_customers, points [M, d])`` returning one.
+        ``DistanceDependentCRP``, ``SingletonPartition`` or your own (a subclass of
+        ``behaviorzoo.models.PartitionPrior``).  Its scalar parameters may be distributions
+        (sampled by slice steps).  Or a factory ``prior(num_customers, points)`` returning one,
+        with ``points [M, d]`` the customers' coordinates (``mdp.coords`` on a finite MDP, or
+        None; the data points on a continuous space) -- the call the subgoal models make.
       alpha: Dirichlet concentration ``α > 0`` (scalar or ``[A]``), or a prior on it.
 
     Example:
@@ -216,13 +203,10 @@ def partition_model(demos: Trajectories, *, mdp, prior, alpha=1.0):
       >>> # idata = fit(partition_model, demos, mdp=mdp, prior=prior)
     """
     if _is_continuous(mdp):
-        make = prior if callable(prior) and not priors.is_partition_prior(prior) else None
-        _continuous_partition_model(
-            demos, mdp, alpha, make or (lambda M, points: prior), with_points=True
-        )
+        _continuous_partition_model(demos, mdp, alpha, prior)
         return
     _check_inputs(demos, mdp, alpha)
-    _check_prior(prior, mdp.num_states, "states")
+    prior = priors.resolve_prior(prior, mdp.num_states, mdp.coords, "states")
     _finite_policy_model(demos, mdp, alpha, prior)
 
 
@@ -275,15 +259,21 @@ def clustering_model(
     mdp: MDP,
     num_clusters: int,
     alpha=1.0,
-    concentration=1.0,
+    concentration=None,
     partition_prior=None,
 ):
     """Policy recognition by clustering states (thesis ch. 4.2).
 
     :func:`partition_model` with ``priors.FiniteDirichletPartition(S, num_clusters,
-    concentration)`` (weights ``Dir(γ/K)`` integrated out), or ``partition_prior`` (e.g. a
-    ``priors.PottsPartition`` on the grid graph) over the ``S`` states with ``K`` clusters.
+    concentration)`` (weights ``Dir(γ/K)`` integrated out; ``concentration`` γ, default 1.0,
+    or a prior on it), or ``partition_prior`` (e.g. a ``priors.PottsPartition`` on the grid
+    graph) over the ``S`` states with ``K`` clusters, which replaces the finite Dirichlet
+    prior (so ``concentration`` is not given with it).
     """
+    priors.check_no_prior_options(
+        partition_prior, name="partition_prior", concentration=concentration
+    )
+    concentration = 1.0 if concentration is None else concentration
     if _is_continuous(mdp):
         if partition_prior is not None:
             raise ValueError(
@@ -403,7 +393,7 @@ def continuous_customers(demos: Trajectories) -> tuple[jnp.ndarray, jnp.ndarray]
     return jnp.asarray(points, jnp.int32), jnp.asarray(customer)
 
 
-def _continuous_partition_model(demos, env, alpha, make_prior, with_points=True):
+def _continuous_partition_model(demos, env, alpha, prior):
     """Partition models on a continuous space: the customers are the data points."""
     if not isinstance(demos, Trajectories) or not demos.is_continuous:
         raise ValueError(
@@ -425,8 +415,7 @@ def _continuous_partition_model(demos, env, alpha, make_prior, with_points=True)
     M = int(points.shape[0])
     if M == 0:
         raise ValueError("demos: no step has a successor, so there is nothing to learn from")
-    prior = make_prior(M, flat[points])
-    _check_prior(prior, M, "data points with a successor")
+    prior = priors.resolve_prior(prior, M, flat[points], "data points with a successor")
     site = "links" if _link_valued(prior) else "partition"
     alpha = priors.sample_parameter("alpha", alpha, site="policy")
     prior = priors.sample_parameters(site, prior)

@@ -5,7 +5,8 @@
 The expert explains its behaviour locally: in each context it pursues one subgoal ``g`` from a
 candidate set ``G``.  Subgoal ``g`` induces the reward ``R_g(s) = 1[s = g]`` (collected at every
 visit) and the optimal Q-function ``Q_g`` of that subgoal MDP; all candidates are planned in
-one batched call, once per dataset (:func:`subgoal_scores` caches the result).  A step's action
+one batched call (:func:`score_tables`).  A model plans them when it runs, or is handed tables
+planned once by the caller (``scores=``, e.g. for many fits of one task).  A step's action
 follows ``p(a | s, g) ∝ exp(β · score_g(s, a))`` with
 
 * ``likelihood="normalized"`` (default, thesis §10.1): ``score = Q•_g``, the per-state min-max
@@ -25,9 +26,7 @@ sampler of Part I with that evidence; nothing here says how to sample.
 
 from __future__ import annotations
 
-import hashlib
 import math
-from collections import OrderedDict
 from typing import NamedTuple
 
 import jax
@@ -51,11 +50,13 @@ DEFAULT_BETA = math.log(100.0)
 __all__ = [
     "DEFAULT_BETA",
     "ObservedSteps",
+    "SubgoalScores",
     "bnirl_model",
     "candidate_states",
     "ddbnirl_s_model",
     "ddbnirl_t_model",
     "observed_steps",
+    "score_tables",
     "sequential_distances",
     "subgoal_scores",
 ]
@@ -134,27 +135,31 @@ def candidate_states(candidates, mdp: MDP, steps: ObservedSteps) -> np.ndarray:
     return c.astype(np.int32)
 
 
-# -- the subgoal Q tables, computed once per dataset -------------------------------------------
+# -- the subgoal score tables ---------------------------------------------------------------
+class SubgoalScores(NamedTuple):
+    """Score tables of the candidate subgoals and the settings they were planned with.
 
-_CACHE: OrderedDict = OrderedDict()
-_CACHE_SIZE = 4
+    ``tables [G, S, A]`` (``Q•_g`` or ``Q*_g``) for the states ``candidates [G]``; a model
+    handed these (``scores=``) checks that its own settings are the same ones.
+    """
+
+    tables: np.ndarray
+    candidates: np.ndarray
+    discount: float
+    likelihood: str
+    q: str
+    temperature: float
 
 
-def _mdp_fingerprint(mdp: MDP) -> str:
-    h = hashlib.sha1()
+def _check_concrete_mdp(mdp: MDP) -> None:
     if any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(mdp)):
         raise ValueError(
-            "mdp: subgoal models plan once per dataset and need a concrete MDP, got one traced "
-            "under a JAX transformation"
+            "mdp: subgoal models plan from the MDP's arrays and need a concrete MDP, got one "
+            "traced under a JAX transformation"
         )
-    for leaf in jax.tree.leaves(mdp):
-        a = np.asarray(leaf)
-        h.update(str((a.shape, a.dtype)).encode())
-        h.update(np.ascontiguousarray(a).tobytes())
-    return h.hexdigest()
 
 
-def subgoal_scores(
+def score_tables(
     mdp: MDP,
     candidates: np.ndarray,
     *,
@@ -162,12 +167,14 @@ def subgoal_scores(
     likelihood: str = "normalized",
     q: str = "hard",
     temperature: float = 1.0,
-) -> np.ndarray:
-    """Score tables ``[G, S, A]`` of the candidate subgoals (``Q•_g`` or ``Q*_g``).
+) -> SubgoalScores:
+    """Plan every candidate subgoal: one batched
+    :func:`~behaviorzoo.inference.planning.subgoal_q_values` call, scored by ``likelihood``.
 
-    One batched :func:`~behaviorzoo.inference.planning.subgoal_q_values` call; the result is
-    cached (keyed by the MDP's contents and the arguments), so tracing a model again -- as the
-    kernel and the predictions do -- plans nothing twice.  Only the scores are kept.
+    Planning runs eagerly (``jax.ensure_compile_time_eval``) even while a model is traced
+    under ``jit`` (NUTS traces its potential), so the tables are concrete data; nothing is
+    cached, and only the scores are kept.  A caller fitting one task many times plans once and
+    passes the result to the model (``scores=``).
     """
     if likelihood not in LIKELIHOODS:
         raise ValueError(f"likelihood: expected one of {LIKELIHOODS}, got {likelihood!r}")
@@ -179,28 +186,33 @@ def subgoal_scores(
     t = _number("temperature", temperature, "a finite number > 0")
     if not np.isfinite(t) or t <= 0:
         raise ValueError(f"temperature: expected a finite number > 0, got {temperature!r}")
-    key = (
-        _mdp_fingerprint(mdp),
-        np.asarray(candidates, np.int32).tobytes(),
-        float(discount),
-        likelihood,
-        q,
-        float(temperature),
-    )
-    if key in _CACHE:
-        _CACHE.move_to_end(key)
-        return _CACHE[key]
-    qv = planning.subgoal_q_values(
-        mdp, jnp.asarray(candidates), float(discount), soft=(q == "soft"), temperature=temperature
-    )
-    scores = planning.normalized_q(qv) if likelihood == "normalized" else qv
-    scores = np.asarray(scores)
+    _check_concrete_mdp(mdp)
+    cand = np.asarray(candidates, np.int32)
+    with jax.ensure_compile_time_eval():
+        qv = planning.subgoal_q_values(
+            mdp, jnp.asarray(cand), float(discount), soft=(q == "soft"), temperature=temperature
+        )
+        scores = planning.normalized_q(qv) if likelihood == "normalized" else qv
+        scores = np.asarray(scores)
     if not np.all(np.isfinite(scores)):
         raise ValueError("mdp: the subgoal Q-values are not finite (check the transition model)")
-    _CACHE[key] = scores
-    if len(_CACHE) > _CACHE_SIZE:
-        _CACHE.popitem(last=False)
-    return scores
+    return SubgoalScores(scores, cand, float(discount), likelihood, q, float(temperature))
+
+
+def subgoal_scores(
+    mdp: MDP,
+    candidates: np.ndarray,
+    *,
+    discount: float = 0.9,
+    likelihood: str = "normalized",
+    q: str = "hard",
+    temperature: float = 1.0,
+) -> np.ndarray:
+    """Score tables ``[G, S, A]`` of the candidate subgoals (``Q•_g`` or ``Q*_g``): the
+    ``tables`` of :func:`score_tables`."""
+    return score_tables(
+        mdp, candidates, discount=discount, likelihood=likelihood, q=q, temperature=temperature
+    ).tables
 
 
 def _check_beta(beta) -> None:
@@ -224,23 +236,9 @@ def _number(name: str, value, expected: str) -> float:
     return float(v)
 
 
-def _resolve_prior(prior, default, num_customers: int, what: str):
-    """``prior`` (an object, or a callable of the number of customers) or the default."""
-    if prior is None:
-        prior = default
-    elif callable(prior) and not priors.is_partition_prior(prior):
-        prior = prior(num_customers)
-    if not priors.is_partition_prior(prior):
-        raise ValueError(
-            "prior: expected a partition prior (or a callable num_customers -> prior), got "
-            f"{type(prior).__name__}"
-        )
-    if prior.num_customers != num_customers:
-        raise ValueError(
-            f"prior: expected a prior over the {num_customers} {what}, got one over "
-            f"{prior.num_customers} customers"
-        )
-    return prior
+def _state_points(mdp: MDP, states):
+    """The customers' coordinates for a prior factory: ``mdp.coords`` at ``states``, or None."""
+    return None if mdp.coords is None else np.asarray(mdp.coords)[np.asarray(states)]
 
 
 def _subgoal_story(steps, scores, beta, prior, customer, extra_infer):
@@ -270,17 +268,43 @@ def _subgoal_story(steps, scores, beta, prior, customer, extra_infer):
         )
 
 
-def _setup(demos, mdp, discount, beta, candidates, likelihood, q, temperature):
+def _setup(demos, mdp, discount, beta, candidates, likelihood, q, temperature, scores):
     steps = observed_steps(demos, mdp)
     _check_beta(beta)
     cand = candidate_states(candidates, mdp, steps)
-    scores = subgoal_scores(
-        mdp, cand, discount=discount, likelihood=likelihood, q=q, temperature=temperature
-    )
-    return steps, cand, scores
+    settings = {"discount": discount, "likelihood": likelihood, "q": q}
+    settings["temperature"] = temperature
+    if scores is None:
+        return steps, cand, score_tables(mdp, cand, **settings).tables
+    if not isinstance(scores, SubgoalScores):
+        raise ValueError(
+            f"scores: expected the SubgoalScores of score_tables(mdp, candidates, ...), got "
+            f"{type(scores).__name__}"
+        )
+    if not np.array_equal(np.asarray(scores.candidates), cand):
+        raise ValueError(
+            f"scores: planned for the candidates {np.asarray(scores.candidates).tolist()}, the "
+            f"model's candidates are {cand.tolist()}"
+        )
+    for name, value in settings.items():
+        planned = getattr(scores, name)
+        if (planned != value) if isinstance(value, str) else (planned != float(value)):
+            raise ValueError(
+                f"{name}: the scores were planned with {name}={planned!r}, the model has "
+                f"{name}={value!r}; pass the same settings or leave scores out"
+            )
+    shape = (len(cand), mdp.num_states, mdp.num_actions)
+    if np.shape(scores.tables) != shape:
+        raise ValueError(
+            f"scores: expected tables of shape {list(shape)} for this MDP, got "
+            f"{list(np.shape(scores.tables))}"
+        )
+    return steps, cand, np.asarray(scores.tables)
 
 
-def _ddcrp_infer(cand, likelihood, q, discount, customers):
+def _subgoal_site_infer(cand, likelihood, q, discount, customers):
+    """The ``infer`` dict of the collapsed action site: what the kernel reads besides the
+    likelihood (the candidate set, who the customers are) and what the posterior records."""
     return {
         "candidates": InferArray(cand),
         "likelihood": likelihood,
@@ -296,12 +320,13 @@ def bnirl_model(
     mdp: MDP,
     discount: float = 0.9,
     beta=DEFAULT_BETA,
-    concentration: float = 1.0,
+    concentration=None,
     candidates=None,
     likelihood: str = "normalized",
     q: str = "hard",
     temperature: float = 1.0,
     prior=None,
+    scores: SubgoalScores | None = None,
 ):
     """Bayesian nonparametric IRL (Michini & How 2012; thesis ch. 9).
 
@@ -313,37 +338,34 @@ def bnirl_model(
       demos: state-action demonstrations of ``mdp`` (every step needs its action).
       discount: γ of the subgoal MDPs (default 0.9).
       beta: rationality ``β > 0``, or a prior on it (then sampled by a slice-sampling block).
+      concentration: η of the default CRP (default 1.0), or a prior on it.
       candidates: ``None`` (all states), ``"visited"`` (BNIRL's choice) or state indices.
       likelihood: ``"normalized"`` (``exp(β Q•)``) or ``"bnirl"`` (``exp(β Q*)``).
       q: ``"hard"`` (optimal Q) or ``"soft"`` (soft value iteration at ``temperature``).
-      prior: another partition prior over the ``N`` observations (an object, or a callable
-        ``num_customers -> prior``), e.g. ``lambda n: priors.PitmanYorProcess(n, 1.0, 0.3)``;
-        default ``priors.ChineseRestaurantProcess(N, concentration)``.
+      prior: another partition prior over the ``N`` observations, or a factory
+        ``prior(num_customers, points)`` (``points``: the observed states' ``mdp.coords``, or
+        None), e.g. ``lambda n, _: priors.PitmanYorProcess(n, 1.0, 0.3)``; it replaces the
+        default CRP, so ``concentration`` is not given with it.
+      scores: the candidates' score tables planned once by the caller
+        (:func:`score_tables` with the same ``candidates``, ``discount``, ``likelihood``,
+        ``q`` and ``temperature``); default: planned here.
     """
-    steps, cand, scores = _setup(demos, mdp, discount, beta, candidates, likelihood, q, temperature)
+    priors.check_no_prior_options(prior, concentration=concentration)
+    setup = (discount, beta, candidates, likelihood, q, temperature, scores)
+    steps, cand, tables = _setup(demos, mdp, *setup)
     N = steps.state.shape[0]
-    default = priors.ChineseRestaurantProcess(N, concentration) if prior is None else None
-    prior = _resolve_prior(prior, default, N, "observations")
-    infer = _ddcrp_infer(cand, likelihood, q, discount, "observations")
-    _subgoal_story(steps, scores, beta, prior, np.arange(N), infer)
-
-
-_DISTANCE_CACHE: OrderedDict = OrderedDict()
-
-
-def _hitting_times(mdp: MDP) -> np.ndarray:
-    """``planning.hitting_time_distance`` cached like the score tables (traces repeat)."""
-    key = _mdp_fingerprint(mdp)
-    if key not in _DISTANCE_CACHE:
-        _DISTANCE_CACHE[key] = np.asarray(planning.hitting_time_distance(mdp))
-        if len(_DISTANCE_CACHE) > _CACHE_SIZE:
-            _DISTANCE_CACHE.popitem(last=False)
-    return _DISTANCE_CACHE[key]
+    if prior is None:
+        prior = priors.ChineseRestaurantProcess(N, 1.0 if concentration is None else concentration)
+    prior = priors.resolve_prior(prior, N, _state_points(mdp, steps.state), "observations")
+    infer = _subgoal_site_infer(cand, likelihood, q, discount, "observations")
+    _subgoal_story(steps, tables, beta, prior, np.arange(N), infer)
 
 
 def _state_distances(mdp: MDP, distances):
     if distances is None or (isinstance(distances, str) and distances == "hitting-time"):
-        return _hitting_times(mdp)
+        _check_concrete_mdp(mdp)
+        with jax.ensure_compile_time_eval():  # data, even while the model is traced
+            return np.asarray(planning.hitting_time_distance(mdp))
     if isinstance(distances, str):
         if distances not in ("grid", "euclidean"):
             raise ValueError(
@@ -361,7 +383,7 @@ def ddbnirl_s_model(
     mdp: MDP,
     discount: float = 0.9,
     beta=DEFAULT_BETA,
-    self_weight: float = 1.0,
+    self_weight=None,
     decay=None,
     distances=None,
     candidates=None,
@@ -369,7 +391,8 @@ def ddbnirl_s_model(
     q: str = "hard",
     temperature: float = 1.0,
     prior=None,
-    relative_self_weight: bool = False,
+    relative_self_weight: bool | None = None,
+    scores: SubgoalScores | None = None,
 ):
     """ddBNIRL-S: time-invariant intentions (thesis §10.2).
 
@@ -379,7 +402,7 @@ def ddbnirl_s_model(
     unvisited states.
 
     Args:
-      self_weight: ``η > 0``.
+      self_weight: ``η > 0`` (default 1.0), or a prior on it.
       decay: a ``priors`` decay (default ``ExponentialDecay(2.0)``); ``NearestNeighbourDecay(k)``
         links each state only to its ``k`` nearest states, so every state has candidates
         however far apart the states are.
@@ -388,20 +411,35 @@ def ddbnirl_s_model(
         ``mdp.coords``), or a ``[S, S]`` matrix.
       relative_self_weight: ``η`` relative to each state's largest link weight (``η = 1``:
         sitting alone is as likely as linking to the nearest state, whatever the distances'
-        scale; see :class:`~behaviorzoo.models.priors.DistanceDependentCRP`).
+        scale; see :class:`~behaviorzoo.models.ddcrp.DistanceDependentCRP`); default False.
+      prior: another partition prior over the ``S`` states, or a factory
+        ``prior(num_customers, points)`` (``points``: ``mdp.coords`` or None); it replaces the
+        default ddCRP, so ``self_weight``, ``decay``, ``distances`` and
+        ``relative_self_weight`` are not given with it.
       Others as :func:`bnirl_model`.
     """
-    steps, cand, scores = _setup(demos, mdp, discount, beta, candidates, likelihood, q, temperature)
-    default = None
+    priors.check_no_prior_options(
+        prior,
+        self_weight=self_weight,
+        decay=decay,
+        distances=distances,
+        relative_self_weight=relative_self_weight,
+    )
+    setup = (discount, beta, candidates, likelihood, q, temperature, scores)
+    steps, cand, tables = _setup(demos, mdp, *setup)
     if prior is None:
         decay = priors.ExponentialDecay(2.0) if decay is None else decay
         d = priors.check_distances(_state_distances(mdp, distances), mdp.num_states)
-        default = priors.DistanceDependentCRP(
-            self_weight, decay, d, relative_self_weight=relative_self_weight
+        prior = priors.DistanceDependentCRP(
+            1.0 if self_weight is None else self_weight,
+            decay,
+            d,
+            relative_self_weight=False if relative_self_weight is None else relative_self_weight,
         )
-    prior = _resolve_prior(prior, default, mdp.num_states, "states")
-    infer = _ddcrp_infer(cand, likelihood, q, discount, "states")
-    _subgoal_story(steps, scores, beta, prior, steps.state, infer)
+    S = mdp.num_states
+    prior = priors.resolve_prior(prior, S, _state_points(mdp, np.arange(S)), "states")
+    infer = _subgoal_site_infer(cand, likelihood, q, discount, "states")
+    _subgoal_story(steps, tables, beta, prior, steps.state, infer)
 
 
 def sequential_distances(trajectory: np.ndarray, time: np.ndarray) -> np.ndarray:
@@ -425,14 +463,15 @@ def ddbnirl_t_model(
     mdp: MDP,
     discount: float = 0.9,
     beta=DEFAULT_BETA,
-    self_weight: float = 1.0,
+    self_weight=None,
     decay=None,
     candidates=None,
     likelihood: str = "normalized",
     q: str = "hard",
     temperature: float = 1.0,
     prior=None,
-    relative_self_weight: bool = False,
+    relative_self_weight: bool | None = None,
+    scores: SubgoalScores | None = None,
 ):
     """ddBNIRL-T: time-varying intentions (thesis §10.3).
 
@@ -442,25 +481,37 @@ def ddbnirl_t_model(
     wider decays let the expert return to an earlier intention (loops, periodic tasks).
 
     Args:
+      self_weight: ``η > 0`` (default 1.0), or a prior on it.
       decay: a ``priors`` decay of the time lag (default ``ExponentialDecay(3.0)``).
-      relative_self_weight: ``η`` relative to each step's largest link weight.
+      relative_self_weight: ``η`` relative to each step's largest link weight (default False).
+      prior: another link prior over the ``N`` steps (a ddCRP-type prior: the next step is
+        predicted by links back in time), or a factory ``prior(num_customers, points)``
+        (``points``: the steps' states' ``mdp.coords``, or None); it replaces the default
+        sequential ddCRP, so ``self_weight``, ``decay`` and ``relative_self_weight`` are not
+        given with it.
       Others as :func:`bnirl_model`.
     """
-    steps, cand, scores = _setup(demos, mdp, discount, beta, candidates, likelihood, q, temperature)
+    priors.check_no_prior_options(
+        prior, self_weight=self_weight, decay=decay, relative_self_weight=relative_self_weight
+    )
+    setup = (discount, beta, candidates, likelihood, q, temperature, scores)
+    steps, cand, tables = _setup(demos, mdp, *setup)
     N = steps.state.shape[0]
-    default = None
     if prior is None:
         decay = priors.ExponentialDecay(3.0) if decay is None else decay
         d = sequential_distances(steps.trajectory, steps.time)
-        default = priors.DistanceDependentCRP(
-            self_weight, decay, d, relative_self_weight=relative_self_weight
+        prior = priors.DistanceDependentCRP(
+            1.0 if self_weight is None else self_weight,
+            decay,
+            d,
+            relative_self_weight=False if relative_self_weight is None else relative_self_weight,
         )
-    prior = _resolve_prior(prior, default, N, "time steps")
+    prior = priors.resolve_prior(prior, N, _state_points(mdp, steps.state), "time steps")
     if not getattr(prior, "link_valued", False):
         raise ValueError(
             "prior: ddBNIRL-T predicts the next step by links back in time; expected a "
             f"ddCRP-type (link) prior over the {N} steps, got {type(prior).__name__}"
         )
-    infer = _ddcrp_infer(cand, likelihood, q, discount, "time steps")
+    infer = _subgoal_site_infer(cand, likelihood, q, discount, "time steps")
     infer.update(trajectory=InferArray(steps.trajectory), time=InferArray(steps.time))
-    _subgoal_story(steps, scores, beta, prior, np.arange(N), infer)
+    _subgoal_story(steps, tables, beta, prior, np.arange(N), infer)

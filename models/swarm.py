@@ -51,6 +51,8 @@ import numpy as np
 import numpyro
 import numpyro.distributions as dist
 
+from behaviorzoo.datasets.checks import is_concrete, real
+
 __all__ = ["count_log_joint", "reward_policy", "swarm_reward_count_model", "swarm_reward_model"]
 
 
@@ -78,9 +80,8 @@ def _check(psi, observations, actions, beta, prior_scale):
             )
         if act.size and (act.min() < 0 or act.max() >= psi.shape[1]):
             raise ValueError(f"actions: expected values in 0..{psi.shape[1] - 1}")
-    for name, v in (("beta", beta), ("prior_scale", prior_scale)):
-        if not (np.isfinite(v) and v > 0):
-            raise ValueError(f"{name}: expected a positive finite number, got {v}")
+    real("beta", beta, positive=True)
+    real("prior_scale", prior_scale, positive=True)
 
 
 def _weights(num_features, num_datasets, prior_scale):
@@ -115,7 +116,7 @@ def swarm_reward_model(psi, observations, actions=None, *, beta=1.0, prior_scale
       >>> draws["w"].shape, draws["actions"].shape
       ((2, 3), (2, 3))
     """
-    if not isinstance(observations, jax.core.Tracer):
+    if is_concrete(observations):
         _check(psi, observations, actions, beta, prior_scale)
     psi = jnp.asarray(psi)
     obs = jnp.asarray(observations)
@@ -146,9 +147,8 @@ def _check_counts(psi, action_counts, beta, prior_scale):
         )
     if n.size and n.min() < 0:
         raise ValueError("action_counts: expected non-negative counts")
-    for name, v in (("beta", beta), ("prior_scale", prior_scale)):
-        if not (np.isfinite(v) and v > 0):
-            raise ValueError(f"{name}: expected a positive finite number, got {v}")
+    real("beta", beta, positive=True)
+    real("prior_scale", prior_scale, positive=True)
 
 
 def swarm_reward_count_model(psi, action_counts, *, beta=1.0, prior_scale=1.0):
@@ -172,7 +172,7 @@ def swarm_reward_count_model(psi, action_counts, *, beta=1.0, prior_scale=1.0):
       >>> bool(np.isfinite(lp))
       True
     """
-    if not isinstance(action_counts, jax.core.Tracer):
+    if is_concrete(action_counts):
         _check_counts(psi, action_counts, beta, prior_scale)
     psi = jnp.asarray(psi)
     counts = jnp.asarray(action_counts)

@@ -108,7 +108,7 @@ ddbnirl_t = fit(
     mdp=loop.mdp,
     seed=0,
     decay=priors.ExponentialDecay(10.0),  # the prior chosen on held-out loop tasks
-    self_weight=0.001,  # (subgoal_experiments.TIME_VARYING_SETTINGS)
+    self_weight=0.001,  # (subgoal_time_varying.TIME_VARYING_SETTINGS)
     **sampling,
 )
 per_state = fit(subgoal.ddbnirl_s_model, ldemos, mdp=loop.mdp, seed=0, **sampling)

@@ -70,7 +70,7 @@ from behaviorzoo.datasets import swarm as sw
 from behaviorzoo.datasets.io import atomic_path
 from behaviorzoo.inference import swarm as irl
 from behaviorzoo.inference.diagnostics import draw_diagnostics
-from behaviorzoo.inference.workflows import swarm_experiments as sx
+from behaviorzoo.inference.workflows.experiments.swarm_paper import curve_figure, snapshot_figure
 from behaviorzoo.inference.workflows.results import figure_png
 from behaviorzoo.models import swarm as sm
 
@@ -105,7 +105,7 @@ curves = {
     "random": np.asarray(sw.simulate_runs(k_random, system, random, EVAL_STEPS, ROLLOUTS).metric_t),
 }
 print(f"ω(0) = {curves['expert'][:, 0].mean():.3f} (theory {np.sqrt(np.pi / (4 * N)):.3f})")
-fig = sx._curve_figure(curves, "ω_t", f"Vicsek, N = {N}: expert vs random")
+fig = curve_figure(curves, "ω_t", f"Vicsek, N = {N}: expert vs random")
 figures["order parameter of the expert and of the random policy (mean, 10/90 % band)"] = fig
 
 # %% [markdown]
@@ -131,8 +131,7 @@ for name, k, estimator in (("irl_swarm", k_swarm, "swarm"), ("irl_single", k_sin
         q_learning={"num_iterations": Q_ITERATIONS},
         log=print,
     )
-hand_reward = np.zeros(system.num_observations)
-hand_reward[0] = 1.0
+hand_reward = system.handcrafted_reward()  # 1 in the 0° bin, 0 elsewhere
 hand = irl.heterogeneous_q_learning(
     k_hand, system, hand_reward, discount=GAMMA, num_iterations=Q_ITERATIONS
 )
@@ -286,9 +285,9 @@ tail = min(100, EVAL_STEPS // 2)
 ending = {m: c[:, -tail:].mean() for m, c in curves.items()}
 for m in sorted(ending, key=ending.get, reverse=True):
     print(f"{m:<16} ω over the last {tail} steps: {ending[m]:.3f}")
-fig = sx._curve_figure(curves, "ω_t", f"Vicsek, N = {N}: all policies")
+fig = curve_figure(curves, "ω_t", f"Vicsek, N = {N}: all policies")
 figures["order parameter of every policy (mean, 10/90 % band)"] = fig
-figures["snapshots from one start: expert vs IRL (swarm estimator)"] = sx._snapshots(
+figures["snapshots from one start: expert vs IRL (swarm estimator)"] = snapshot_figure(
     system,
     {"expert": expert, "irl_swarm": learned["irl_swarm"].best_policy},
     jax.random.key(1),

@@ -63,7 +63,8 @@ from behaviorzoo.datasets import continuum as dc  # noqa: E402
 from behaviorzoo.datasets.io import atomic_path  # noqa: E402
 from behaviorzoo.inference import continuum as ic  # noqa: E402
 from behaviorzoo.inference.diagnostics import draw_diagnostics  # noqa: E402
-from behaviorzoo.inference.workflows import continuum_experiments as cx  # noqa: E402
+from behaviorzoo.inference.keys import seed_key  # noqa: E402
+from behaviorzoo.inference.workflows.experiments import continuum_tasks as ct  # noqa: E402
 from behaviorzoo.inference.workflows.results import figure_png
 from behaviorzoo.models import continuum as mc  # noqa: E402
 
@@ -83,7 +84,7 @@ else:
     SNAP_TIMES, INFER_D = (0.5, 1.0, 2.0), True
 figures = {}  # caption -> figure, for the report
 facts = {}  # name -> printed number, for the report
-key = jax.random.key(0)
+key = seed_key(0)
 
 # %% [markdown]
 # ## Agents vs the density equation: the noisy Kuramoto model
@@ -194,13 +195,13 @@ figures["Noisy Kuramoto: order parameter over time (PDE vs agents) and densities
 # method; OpenES (antithetic pairs, centred ranks) is the gradient-free baseline.
 
 # %%
-system = dc.circle_system(num_cells=CELLS, diffusion=cx.DIFFUSION)  # ε = π
-centers = jnp.linspace(-1.0, 1.0, cx.RBF_CENTERS)
-density0 = cx.near_uniform(CELLS)
+system = dc.circle_system(num_cells=CELLS, diffusion=ct.DIFFUSION)  # ε = π
+centers = jnp.linspace(-1.0, 1.0, ct.RBF_CENTERS)
+density0 = ct.near_uniform(CELLS)
 
 
 def controller(w):
-    return dc.rbf_policy(w, centers=centers, width=cx.RBF_WIDTH, u_max=cx.U_MAX)
+    return dc.rbf_policy(w, centers=centers, width=ct.RBF_WIDTH, u_max=ct.U_MAX)
 
 
 rl_steps = int(math.ceil(HORIZON / ic.cfl_max_dt(system, controller(jnp.zeros(7)))))
@@ -212,7 +213,7 @@ def pde_return(w, key=None):
 
 
 key, k0, k1, k2 = jax.random.split(key, 4)
-w0 = 0.1 * jax.random.normal(k0, (cx.RBF_CENTERS,))
+w0 = 0.1 * jax.random.normal(k0, (ct.RBF_CENTERS,))
 t0 = time.perf_counter()
 grad_fit = ic.gradient_ascent(k1, pde_return, w0, num_iterations=ITERATIONS, learning_rate=0.1)
 t_grad = time.perf_counter() - t0
@@ -243,7 +244,7 @@ axes[0].plot(y, np.asarray(controller(es_fit.params)(y, 0 * y)), lw=2, label="Op
 axes[0].plot(y, np.asarray(controller(w0)(y, 0 * y)), "k:", label="initial")
 axes[0].axhline(0, color="k", lw=0.5)
 axes[0].axvline(0, color="k", lw=0.5)
-axes[0].set(xlim=(-1, 1), ylim=(-1.05 * cx.U_MAX, 1.05 * cx.U_MAX), xlabel="observation y",
+axes[0].set(xlim=(-1, 1), ylim=(-1.05 * ct.U_MAX, 1.05 * ct.U_MAX), xlabel="observation y",
             ylabel="control u", title="learned aggregation controllers")  # fmt: skip
 axes[0].legend(fontsize=8)
 axes[1].plot(np.asarray(grad_fit.value_t), label="gradient")
@@ -438,7 +439,7 @@ parts = [
     "<!doctype html><html><head><meta charset='utf-8'><title>Continuum of agents</title></head>",
     "<body><h1>A continuum of agents (Šošić, Zoubir, Koeppl, Swarm Intelligence 2018)</h1>",
     f"<p>{'toy' if TOY else 'full'} size: {CELLS} cells; Kuramoto D = {D_K}, {AGENTS} agents × "
-    f"{AGENT_RUNS} runs, T = {KURAMOTO_T}; aggregation D = {cx.DIFFUSION}, u_max = {cx.U_MAX}, "
+    f"{AGENT_RUNS} runs, T = {KURAMOTO_T}; aggregation D = {ct.DIFFUSION}, u_max = {ct.U_MAX}, "
     f"T = {HORIZON}, {ITERATIONS} gradient / {ES_ITERATIONS} OpenES iterations, evaluated with "
     f"{EVAL_AGENTS} agents × {EVAL_RUNS} runs; inference: {NUM_SWARMS} swarms of "
     f"{SNAP_AGENTS} agents at t = {SNAP_TIMES}, D {'inferred' if INFER_D else 'known'}, "

@@ -1,12 +1,13 @@
-"""The package's layers (DESIGN.md, "Layout"), checked on the source with ``ast``.
+"""The package's layers (``docs/design.md``), checked on the source with ``ast``.
 
 * datasets    -- ``behaviorzoo.datasets``: environments and data; may use the planning
   algorithms to build experts.
-* algorithms  -- ``inference/planning.py``, ``decay.py``, ``baselines.py``, ``metrics.py``,
-  ``swarm.py``, ``continuum.py`` and ``inference/samplers/``: jax/numpy/scipy/optax and the
-  standard library only.
-* glue        -- every other module directly in ``inference/`` (the numpyro glue, diagnostics,
-  the package ``__init__``): never imports ``models`` or the workflows.
+* algorithms  -- ``inference/planning.py``, ``baselines.py``, ``metrics.py``, ``swarm.py``,
+  ``continuum.py`` and ``inference/samplers/``: jax/numpy/scipy/optax and the standard library
+  only (and the core types and argument checks of ``datasets``).
+* glue        -- ``inference/numpyro/`` and every other module directly in ``inference/``
+  (diagnostics, keys, the compile cache, the package ``__init__``): never imports ``models``
+  or the workflows.
 * models      -- ``behaviorzoo.models``: the stories and the priors; may use datasets, numpyro
   and the algorithms, never the glue or the workflows.
 * workflows   -- ``inference/workflows/``: may import anything.
@@ -29,7 +30,6 @@ ROOT = Path(__file__).resolve().parents[1]
 
 ALGORITHM_MODULES = {
     "behaviorzoo.inference.planning",
-    "behaviorzoo.inference.decay",
     "behaviorzoo.inference.baselines",
     "behaviorzoo.inference.metrics",
     "behaviorzoo.inference.swarm",

@@ -152,10 +152,27 @@ def init(spec: CollapsedSpec, rng_key, data: CollapsedData, params: dict) -> Col
     else:
         labels = jnp.arange(M, dtype=jnp.int32)
     links = jnp.arange(M, dtype=jnp.int32)
-    return _finish(spec, k_tables, data, params, labels, links, latent)
+    return assemble_state(spec, k_tables, data, params, labels, links, latent)
 
 
-def _finish(spec, rng_key, data, params, labels, links, latent, stats=None) -> CollapsedState:
+def assemble_state(
+    spec: CollapsedSpec,
+    rng_key,
+    data: CollapsedData,
+    params: dict,
+    labels,
+    links,
+    latent,
+    stats=None,
+) -> CollapsedState:
+    """The state at a given partition (``labels [M]``, ``links [M]``) and latent values.
+
+    Builds the tables (statistics, sizes, evidences) from the customers' statistics (``stats
+    [M, D]``, computed from ``latent`` and ``params`` when not given), draws the per-table
+    values with ``rng_key`` and evaluates the collapsed log joint.  :func:`init` and
+    :func:`step` end with it; a Gibbs block that moves the partition elsewhere (NUTS within
+    Gibbs) rebuilds its state with it.
+    """
     comp = spec.component
     if stats is None:
         stats = comp.customer_stats(data.component, params, latent, spec.num_customers)
@@ -203,7 +220,7 @@ def step(spec: CollapsedSpec, rng_key, state: CollapsedState):
     # The statistics change only with the latent values or a sampled parameter.
     unchanged = not spec.hyper_names and not getattr(comp, "latent_blocks", True)
     stats = state.stats if unchanged else None
-    new = _finish(spec, k_tables, data, params, pst.labels, pst.links, latent, stats)
+    new = assemble_state(spec, k_tables, data, params, pst.labels, pst.links, latent, stats)
     return new, _info(new.partition, num_changed, num_accepted)
 
 

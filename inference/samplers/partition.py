@@ -38,16 +38,24 @@ SWEEP_FIXED = "fixed"  # a partition that is not sampled (e.g. every customer al
 SWEEPS = (SWEEP_LABELS, SWEEP_LINKS, SWEEP_LINKS_LOCAL, SWEEP_FIXED)
 
 
+#: Padding entry of a candidate list (:class:`LinkArrays`), and "no customer" in the in-link
+#: lists of the link sweep (the end of a list, a customer without in-links).
+NO_CANDIDATE = -1
+NO_CUSTOMER = -1
+
+
 @runtime_checkable
 class PartitionPriorProtocol(Protocol):
-    """What a partition prior tells the collapsed sampler (implemented in ``models.priors``).
+    """Everything the collapsed sampler, ``fit`` and the predictions ask of a partition prior.
 
     A prior is an object with a table capacity and the maths of its own conditionals; the
-    sampler calls these methods and never looks at the prior's class.  ``data`` is what
+    numpyro glue calls these methods and never looks at the prior's class.  ``data`` is what
     :meth:`sampler_data` returned (a pytree of arrays built once, outside any JAX
     transformation); ``params`` is a dict of the prior's scalar parameters (fixed numbers or
     the current values of sampled ones), so every method is a pure function of
     ``(data, params, partition)`` that ``jit``, ``vmap`` and ``grad`` see through.
+    ``behaviorzoo.models.PartitionPrior`` implements the plumbing (and
+    ``behaviorzoo.models.check_prior`` exercises the whole contract on a tiny problem).
 
     Attributes:
       num_customers: ``M``.
@@ -58,7 +66,7 @@ class PartitionPriorProtocol(Protocol):
       link_valued: (optional, default False) values are customer links whose components are
         the tables (ddCRP-type), not table labels; ``table_labels(value)`` gives the labels.
 
-    Methods:
+    Methods (every prior):
       sampler_sweep(): one of :data:`SWEEPS`.
       table_labels(value): table labels ``[M]`` of a value of the prior (for model files).
       sampler_params(): ``{name: value}`` for every scalar parameter; a value may be a NumPyro
@@ -67,16 +75,25 @@ class PartitionPriorProtocol(Protocol):
       sampler_data(): static arrays for the methods below.
       partition_log_prob(data, params, labels, links, sizes): ``log p(partition)``; exact in
         every parameter that may carry a prior (normalising constants included).
-      label_log_weights(data, params, i, labels, sizes) -> [T]  (label sweeps): the log prior
-        weight of customer ``i`` joining each slot given everyone else (``sizes`` exclude
-        ``i``; ``-inf`` where impossible), i.e. ``log p(z_i = k | z_{-i}) + const``.
-      link_log_weights(data, params) -> (candidates [M, Kn], log_weights [M, Kn])  (link
-        sweeps): every customer's candidate links (``-1`` padding) and their log weights.
       predictive_log_weights(params, *, sizes=None, distances=None): the rule for a new
         customer at prediction time: label priors return ``(log w [T] of joining each slot,
         log w of a new table)`` from the table ``sizes``; link priors return ``(log w [Q, M]
         of linking to each customer, log w [Q] of a self link)`` from the new customers'
-        ``distances [Q, M]``.
+        ``distances [Q, M]``.  A prior without such a rule raises ``ValueError``.
+      spec(): a JSON-able dict describing the prior, stored with a posterior: ``"prior"`` (a
+        name), ``"class"`` (``"module:qualname"``, the key of :func:`register_prior_class`),
+        ``"num_customers"``, ``"num_slots"`` and every scalar parameter (``None`` where it is
+        sampled: its draws are in the posterior).
+      for_prediction(spec) (a classmethod): the prior rebuilt from :meth:`spec` far enough to
+        evaluate ``predictive_log_weights`` (no data arrays).
+
+    Methods (by sweep):
+      label_log_weights(data, params, i, labels, sizes) -> [T]  (``"labels"``): the log prior
+        weight of customer ``i`` joining each slot given everyone else (``sizes`` exclude
+        ``i``; ``-inf`` where impossible), i.e. ``log p(z_i = k | z_{-i}) + const``.
+      link_log_weights(data, params) -> (candidates [M, Kn], log_weights [M, Kn])
+        (``"links"``, ``"links-local"``): every customer's candidate links
+        (:data:`NO_CANDIDATE` padding) and their log weights.
     """
 
     num_customers: int
@@ -84,7 +101,11 @@ class PartitionPriorProtocol(Protocol):
 
     def sampler_sweep(self) -> str: ...
 
+    def table_labels(self, value) -> jax.Array: ...
+
     def sampler_params(self) -> dict[str, Any]: ...
+
+    def with_params(self, params: dict[str, Any]) -> Any: ...
 
     def sampler_data(self) -> Any: ...
 
@@ -92,10 +113,66 @@ class PartitionPriorProtocol(Protocol):
 
     def predictive_log_weights(self, params, *, sizes=None, distances=None): ...
 
+    def spec(self) -> dict[str, Any]: ...
+
+    @classmethod
+    def for_prediction(cls, spec: dict[str, Any]) -> Any: ...
+
+
+#: The attributes and methods of :class:`PartitionPriorProtocol`, in its order.
+PROTOCOL_MEMBERS = (
+    "num_customers",
+    "num_slots",
+    "sampler_sweep",
+    "table_labels",
+    "sampler_params",
+    "with_params",
+    "sampler_data",
+    "partition_log_prob",
+    "predictive_log_weights",
+    "spec",
+    "for_prediction",
+)
+#: The method each sweep needs besides the protocol's.
+SWEEP_METHODS = {
+    SWEEP_LABELS: ("label_log_weights",),
+    SWEEP_LINKS: ("link_log_weights",),
+    SWEEP_LINKS_LOCAL: ("link_log_weights",),
+    SWEEP_FIXED: (),
+}
+
 
 def is_partition_prior(obj) -> bool:
-    """True if ``obj`` implements :class:`PartitionPriorProtocol`."""
+    """True if ``obj`` implements :class:`PartitionPriorProtocol` (every method listed there;
+    the sweep's own method is checked where the sweep is chosen)."""
     return isinstance(obj, PartitionPriorProtocol)
+
+
+#: Prior classes by the ``"module:qualname"`` their ``spec()`` stores under ``"class"``.
+_PRIOR_CLASSES: dict[str, type] = {}
+
+
+def prior_class_key(cls: type) -> str:
+    """``"module:qualname"``: how a posterior names the class of its prior."""
+    return f"{cls.__module__}:{cls.__qualname__}"
+
+
+def register_prior_class(cls: type) -> type:
+    """Make ``cls`` findable by :func:`registered_prior_class` (usable as a decorator).
+
+    Subclasses of ``behaviorzoo.models.PartitionPrior`` join when they are defined; a prior
+    written against the protocol alone registers itself with this function.  A later class
+    of the same module and name replaces an earlier one (a re-run notebook cell).
+    """
+    if not isinstance(cls, type):
+        raise ValueError(f"cls: expected a class, got {type(cls).__name__}")
+    _PRIOR_CLASSES[prior_class_key(cls)] = cls
+    return cls
+
+
+def registered_prior_class(key: str) -> type | None:
+    """The prior class registered under ``key`` (``"module:qualname"``), or None."""
+    return _PRIOR_CLASSES.get(key)
 
 
 def sweep_inputs(prior, data=None, params=None, sweep=None) -> dict:
@@ -126,7 +203,8 @@ def log_prior(prior, state: PartitionState, data=None, params=None) -> jax.Array
 
 
 class LinkArrays(NamedTuple):
-    """Candidate links of every customer: ``candidates [M, Kn]`` (-1 padding), log weights."""
+    """Candidate links of every customer: ``candidates [M, Kn]`` (:data:`NO_CANDIDATE`
+    padding) and their log weights."""
 
     candidates: jax.Array
     log_weights: jax.Array
@@ -411,8 +489,9 @@ def _relabel(labels, when, value, queue, count, stamp, mark):
 
 def _child_lists(links: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
     """Doubly linked lists of every customer's in-links: ``first[v]`` (the first ``u`` with
-    ``links[u] = v ≠ u``, or -1), ``next_[u]`` and ``prev[u]`` (u's siblings under ``links[u]``,
-    -1 at the ends).  Built in O(M log M) by one sort of the customers by link target."""
+    ``links[u] = v ≠ u``, or :data:`NO_CUSTOMER`), ``next_[u]`` and ``prev[u]`` (u's siblings
+    under ``links[u]``, :data:`NO_CUSTOMER` at the ends).  Built in O(M log M) by one sort of
+    the customers by link target."""
     M = links.shape[0]
     i32 = links.dtype
     idx = jnp.arange(M, dtype=i32)
@@ -423,12 +502,12 @@ def _child_lists(links: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
     same = (k_sorted[1:] == k_sorted[:-1]) & (k_sorted[1:] < M)  # neighbours in one list
     same_next = jnp.concatenate([same, jnp.zeros(1, bool)])
     same_prev = jnp.concatenate([jnp.zeros(1, bool), same])
-    nxt_sorted = jnp.where(same_next, jnp.roll(order, -1), -1).astype(i32)
-    prv_sorted = jnp.where(same_prev, jnp.roll(order, 1), -1).astype(i32)
-    next_ = jnp.full(M, -1, i32).at[order].set(nxt_sorted)
-    prev = jnp.full(M, -1, i32).at[order].set(prv_sorted)
+    nxt_sorted = jnp.where(same_next, jnp.roll(order, -1), NO_CUSTOMER).astype(i32)
+    prv_sorted = jnp.where(same_prev, jnp.roll(order, 1), NO_CUSTOMER).astype(i32)
+    next_ = jnp.full(M, NO_CUSTOMER, i32).at[order].set(nxt_sorted)
+    prev = jnp.full(M, NO_CUSTOMER, i32).at[order].set(prv_sorted)
     first_pos = jnp.where(~same_prev & (k_sorted < M), k_sorted, M)
-    first = jnp.full(M, -1, i32).at[first_pos].set(order, mode="drop")
+    first = jnp.full(M, NO_CUSTOMER, i32).at[first_pos].set(order, mode="drop")
     return first, next_, prev
 
 
@@ -447,8 +526,8 @@ def _link_child(first, next_, prev, u, parent):
     live = parent != u
     M = first.shape[0]
     head = first[parent]
-    next_ = next_.at[u].set(jnp.where(live, head, -1))
-    prev = prev.at[u].set(-1)
+    next_ = next_.at[u].set(jnp.where(live, head, NO_CUSTOMER))
+    prev = prev.at[u].set(NO_CUSTOMER)
     prev = prev.at[jnp.where(live & (head >= 0), head, M)].set(u, mode="drop")
     first = first.at[jnp.where(live, parent, M)].set(u, mode="drop")
     return first, next_, prev

@@ -25,8 +25,10 @@ import jax
 import numpy as np
 
 from behaviorzoo.datasets.core import MDP, Trajectories
+from behaviorzoo.inference.keys import seed_of
 from behaviorzoo.inference.metrics import policy_error
-from behaviorzoo.inference.runner import fit, predictive_policy
+from behaviorzoo.inference.numpyro.fit import fit
+from behaviorzoo.inference.numpyro.predict import predictive_policy
 
 STRATEGIES = ("entropy", "information", "random")
 
@@ -266,7 +268,7 @@ def active_learning(
     idata = None
     first = None
     for q in range(num_queries + 1):
-        seed = int(jax.random.randint(jax.random.fold_in(k_fit, q), (), 0, 2**30))
+        seed = seed_of(jax.random.fold_in(k_fit, q))
         if q == 0 and initial_posterior is not None:
             _check_initial_posterior(
                 initial_posterior, model, demos, seed, fit_kwargs, model_kwargs

@@ -63,7 +63,7 @@ def _parse_flag(key: str):
 
 
 def _parse_decay(text: str):
-    from behaviorzoo.inference.decay import parse_decay
+    from behaviorzoo.models.decay import parse_decay
 
     return parse_decay(text)
 
@@ -210,11 +210,12 @@ def _did_you_mean(name: str, choices) -> str:
 
 def cmd_list(args) -> None:
     from behaviorzoo.datasets import describe_datasets
-    from behaviorzoo.inference.workflows.registry import describe_models
+    from behaviorzoo.inference.workflows.registry import model_entries
 
-    print("models:")
-    for name, doc in describe_models().items():
-        print(f"  {name:<24} {doc}")
+    print("models (behaviorzoo fit NAME):")
+    for name, entry in model_entries().items():
+        about = "; ".join(x for x in (entry.source, entry.cost and f"fit: {entry.cost}") if x)
+        print(f"  {name:<24} {entry.summary}" + (f" [{about}]" if about else ""))
     print("datasets:")
     for name, doc in describe_datasets().items():
         print(f"  {name:<24} {doc}")
@@ -227,7 +228,7 @@ def cmd_list(args) -> None:
 
 
 def cmd_fit(args) -> None:
-    from behaviorzoo.inference.runner import fit
+    from behaviorzoo.inference.numpyro.fit import fit
     from behaviorzoo.inference.workflows.outputs import RunFolder
     from behaviorzoo.inference.workflows.registry import get_model
 

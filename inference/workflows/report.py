@@ -15,7 +15,11 @@ import numpy as np
 
 from behaviorzoo.datasets.io import atomic_path
 from behaviorzoo.inference import diagnostics
-from behaviorzoo.inference.runner import coclustering, predictive_policy, representative_partition
+from behaviorzoo.inference.numpyro.predict import (
+    coclustering,
+    predictive_policy,
+    representative_partition,
+)
 
 
 def pyplot():

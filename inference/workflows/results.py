@@ -19,6 +19,19 @@ from behaviorzoo.datasets.io import atomic_path
 from behaviorzoo.inference.compile_cache import release_compiled_code
 
 from . import report
+from .stats import mean_se
+
+__all__ = [
+    "ArrayCellStore",
+    "CellStore",
+    "csv_text",
+    "figure_png",
+    "html_table",
+    "mean_se",  # defined in :mod:`.stats`; kept here for the modules that import it from here
+    "read_cells",
+    "write_cells",
+    "write_results",
+]
 
 
 def _fields(rows: list[dict]) -> list[str]:
@@ -91,16 +104,6 @@ def write_results(
             tmp.write_bytes(first_png)
     with atomic_path(out / "report.html") as tmp:
         tmp.write_text("\n".join(parts), encoding="utf-8")
-
-
-def mean_se(values) -> tuple[float, float]:
-    """Mean and standard error of the finite ``values`` (NaN, NaN if none; the error is NaN
-    for a single value)."""
-    v = np.asarray([x for x in values if np.isfinite(x)], float)
-    if v.size == 0:
-        return float("nan"), float("nan")
-    se = v.std(ddof=1) / np.sqrt(v.size) if v.size > 1 else float("nan")
-    return float(v.mean()), float(se)
 
 
 def read_cells(path: Path, fields, experiment: str) -> list[dict]:

@@ -134,6 +134,17 @@ def test_simulate_rejects_bad_input():
         dc.simulate_agents(key, system, pol, 10, 5, 0.1, initial=jnp.zeros(3))
     with pytest.raises(ValueError, match="method"):
         dc.simulate_agents(key, system, pol, 10, 5, 0.1, method="fast")
+    with pytest.raises(ValueError, match="num_steps"):
+        dc.simulate_agents(key, system, pol, 10, 5.0, 0.1)
+    with pytest.raises(ValueError, match="num_runs"):
+        dc.simulate_agents(key, system, pol, 10, 5, 0.1, num_runs=0)
+    with pytest.raises(ValueError, match="record_every"):
+        dc.simulate_agents(key, system, pol, 10, 5, 0.1, record_every=0)
+    with pytest.raises(ValueError, match="window"):
+        dc.window_observation(jnp.zeros(4), 4.0)
+    # a traced window (inside jit) is not inspected; the observation still computes
+    obs = jax.jit(lambda w: dc.window_observation(jnp.array([0.0, 0.5, 3.0]), w))(1.0)
+    np.testing.assert_allclose(obs, dc.window_observation(jnp.array([0.0, 0.5, 3.0]), 1.0))
     with pytest.raises(ValueError, match="centers"):
         dc.rbf_policy(jnp.zeros(3), centers=jnp.zeros(4), width=0.3, u_max=1.0)
     with pytest.raises(ValueError, match="u_max"):

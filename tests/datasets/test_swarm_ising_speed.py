@@ -1,4 +1,4 @@
-"""The fast Ising rollout path of ``datasets/swarm.py`` (issue #9): exact box sums and table
+"""The fast Ising rollout path (:meth:`IsingSystem.rollout`): exact box sums and table
 reads, the random words, and the distribution of the threshold draw."""
 
 from functools import partial
@@ -10,6 +10,11 @@ import pytest
 from scipy import stats
 
 from behaviorzoo.datasets import swarm as sw
+from behaviorzoo.datasets.swarm import base
+from behaviorzoo.datasets.swarm import ising as isg
+from behaviorzoo.datasets.swarm import neighbours as nb
+from behaviorzoo.datasets.swarm import random as rnd
+from behaviorzoo.datasets.swarm import simulation as ss
 
 
 def _disagreements_by_roll(spins, block):
@@ -27,13 +32,13 @@ def _random_spins(rng, shape):
     return np.where(rng.uniform(size=shape) < 0.5, 1, -1)
 
 
-_DISAGREEMENTS = jax.jit(sw._ising_disagreements, static_argnums=1)
+_DISAGREEMENTS = jax.jit(isg._ising_disagreements, static_argnums=1)
 
 
 @jax.jit
 def _cumsum_disagreements(spins):
     """The formulation before the shifted slices (block 5)."""
-    total = sw._box_sum(sw._box_sum(spins, 5, 1), 5, 2) - spins
+    total = nb.box_sum(nb.box_sum(spins, 5, 1), 5, 2) - spins
     return (24 - spins * total) // 2
 
 
@@ -46,7 +51,7 @@ def test_disagreements_match_a_numpy_oracle_across_the_seam(side, block):
     spins[1, :, : block // 2] = -1  # a stripe across the seam
     expected = _disagreements_by_roll(spins, block)
     fast = _DISAGREEMENTS(jnp.asarray(spins, jnp.int32), block)
-    assert fast.dtype == sw._ising_int(block)
+    assert fast.dtype == isg._ising_int(block)
     np.testing.assert_array_equal(np.asarray(fast), expected)
     if block == 5:  # the public method: one grid, int32
         d = jax.jit(sw.ising_system(side, block=block).disagreements)(jnp.asarray(spins[2]))
@@ -62,7 +67,7 @@ def test_shifted_box_sums_agree_with_the_cumulative_sums():
 
 
 def test_narrow_types():
-    assert [sw._ising_int(b) for b in (3, 5, 7, 9, 11, 127, 129)] == [
+    assert [isg._ising_int(b) for b in (3, 5, 7, 9, 11, 127, 129)] == [
         jnp.int8, jnp.int8, jnp.int8, jnp.int16, jnp.int16, jnp.int16, jnp.int32
     ]  # fmt: skip
 
@@ -72,14 +77,14 @@ def _words_and_bits(key, legacy, rbg):
     bits = partial(jax.random.bits, dtype=jnp.uint32)  # uint64 by default under x64
     keys = jax.random.split(key, 5)  # batched, as in the rollouts
     return [
-        (sw._random_words(key, (1,)), bits(key, (1,))),
-        (sw._random_words(key, (7, 13)), bits(key, (7, 13))),
+        (rnd.random_words(key, (1,)), bits(key, (1,))),
+        (rnd.random_words(key, (7, 13)), bits(key, (7, 13))),
         (
-            jax.vmap(lambda k: sw._random_words(k, (6, 6)))(keys),
+            jax.vmap(lambda k: rnd.random_words(k, (6, 6)))(keys),
             jax.vmap(partial(bits, shape=(6, 6)))(keys),
         ),
-        (sw._random_words(legacy, (4, 5)), bits(legacy, (4, 5))),  # a raw uint32 key
-        (sw._random_words(rbg, (4, 5)), bits(rbg, (4, 5))),  # other PRNGs: jax.random.bits
+        (rnd.random_words(legacy, (4, 5)), bits(legacy, (4, 5))),  # a raw uint32 key
+        (rnd.random_words(rbg, (4, 5)), bits(rbg, (4, 5))),  # other PRNGs: jax.random.bits
     ]
 
 
@@ -92,7 +97,7 @@ def test_random_words_are_jax_random_bits():
         np.testing.assert_array_equal(words, bits)
 
 
-_LOOKUP = jax.jit(sw._lookup)
+_LOOKUP = jax.jit(base.lookup)
 
 
 @pytest.mark.parametrize("size", [2, 25, 65])
@@ -110,10 +115,10 @@ def test_flip_thresholds():
     p = np.array([0.0, 1.0, 0.5, 0.75, 2.0**-20, 1 - 2.0**-20, 0.3])
     with np.errstate(divide="ignore"):
         log_p = jnp.asarray(np.log(np.stack([1 - p, p], 1)), jnp.float32)
-    t = np.asarray(sw._flip_thresholds(log_p))
+    t = np.asarray(rnd.flip_thresholds(log_p))
     assert t.dtype == np.uint32
-    assert t[0] == 0 and t[1] == sw._ALWAYS and t[2] == 2**31  # never, always, a fair coin
-    assert np.all(t[3:] < sw._ALWAYS)  # p < 1 never reads as "always"
+    assert t[0] == 0 and t[1] == rnd.ALWAYS and t[2] == 2**31  # never, always, a fair coin
+    assert np.all(t[3:] < rnd.ALWAYS)  # p < 1 never reads as "always"
     np.testing.assert_allclose(t[3:] / 2.0**32, p[3:], rtol=1e-6)
 
 
@@ -197,7 +202,7 @@ def test_deterministic_rows_stay_deterministic(stochastic_rollout):
     key = jax.random.key(5)
     T = traj.actions.shape[0]
     looked_up = sw.simulate(key, system, expert, T)
-    drawn = sw._simulate_one(key, system, sw.policy_log_table(system, expert), T, None, "all")
+    drawn = ss._simulate_one(key, system, sw.policy_log_table(system, expert), T, None, "all")
     looked_up, drawn = jax.tree.map(np.asarray, (looked_up, drawn))
     for a, b in zip(looked_up[:4], drawn[:4], strict=True):
         assert a.dtype == b.dtype

@@ -9,6 +9,8 @@ import numpy as np
 import pytest
 
 from behaviorzoo.datasets import swarm as sw
+from behaviorzoo.datasets.swarm import neighbours as nb
+from behaviorzoo.datasets.swarm import simulation as ss
 
 
 def test_order_parameter_of_random_headings():
@@ -75,17 +77,17 @@ def test_cell_sums_exact_on_a_crowded_swarm():
     np.add.at(occ, (ij[:, 0], ij[:, 1]), 1)
     need = sum(np.roll(occ, (a, b), (0, 1)) for a in (-1, 0, 1) for b in (-1, 0, 1))
     K = int(need[ij[:, 0], ij[:, 1]].max())
-    assert K > 8 * sw._CHUNK and np.median(need[ij[:, 0], ij[:, 1]]) < sw._CHUNK
+    assert K > 8 * nb._CHUNK and np.median(need[ij[:, 0], ij[:, 1]]) < nb._CHUNK
     system = sw.vicsek_system(N, box=box, radius=radius, neighbours="cells", cell_capacity=K)
     pos = jnp.asarray(pos)
     dense, _ = sw.neighbour_mask(system, pos, method="dense")
-    counts = jax.jit(partial(sw._cell_sums, box, radius, M, K))
+    counts = jax.jit(partial(nb.cell_sums, box, radius, M, K))
     ones = jnp.ones((N, 1))
     got, overflow = counts(pos, ones)
     np.testing.assert_array_equal(np.asarray(got[:, 0]), np.asarray(dense).sum(1))
     assert not bool(overflow)
     # overflow: exactly when some agent has more candidates than the capacity
-    assert bool(jax.jit(partial(sw._cell_sums, box, radius, M, K - 1))(pos, ones)[1])
+    assert bool(jax.jit(partial(nb.cell_sums, box, radius, M, K - 1))(pos, ones)[1])
     # vmap: the crowded swarm beside a uniform one
     both = jnp.stack([pos, jnp.asarray(rng.uniform(0, box, (N, 2)))])
     batched, _ = jax.vmap(counts, in_axes=(0, None))(both, ones)
@@ -97,29 +99,29 @@ def test_cell_sums_exact_on_a_crowded_swarm():
 @pytest.mark.parametrize("num_keys", [5, 2**21, 2**22, 2**40])  # int32, int32, uint32, int64
 def test_packed_sort(num_keys):
     key = jnp.asarray(np.random.default_rng(0).integers(0, num_keys, 1000) % 2**31, jnp.int32)
-    order = np.asarray(sw._sort_packed(key, num_keys))
+    order = np.asarray(nb.sort_packed(key, num_keys))
     np.testing.assert_array_equal(np.sort(order), np.arange(1000))
     assert np.all(np.diff(np.asarray(key)[order]) >= 0)
 
 
 def test_cells_per_side():
     # side >= radius; a few fewer cells at N = 10^5 so that cell * N + agent fits 32 bits
-    assert sw._num_cells(10_000, math.sqrt(50), 0.1) == 70
-    assert sw._num_cells(100_000, math.sqrt(500), 0.1) == 207
+    assert nb.num_cells(10_000, math.sqrt(50), 0.1) == 70
+    assert nb.num_cells(100_000, math.sqrt(500), 0.1) == 207
     assert 207**2 * 100_000 <= 2**32 < 208**2 * 100_000
-    assert sw._num_cells(10**7, math.sqrt(5e4), 0.1) == 2233  # shrinking would cost too much
+    assert nb.num_cells(10**7, math.sqrt(5e4), 0.1) == 2233  # shrinking would cost too much
 
 
 def test_deterministic_policy_skips_the_draw_with_the_same_actions():
     system = sw.vicsek_system(100)
     expert = sw.vicsek_expert(system)
-    table = sw._policy_table(system, expert)
+    table = sw.policy_table(system, expert)
     assert table.shape == (36,) and table.dtype == jnp.int32
-    assert sw._policy_table(system, np.eye(13)[expert]).shape == (36,)
-    assert sw._policy_table(system, sw.random_policy(system)).shape == (36, 13)
+    assert sw.policy_table(system, np.eye(13)[expert]).shape == (36,)
+    assert sw.policy_table(system, sw.random_policy(system)).shape == (36, 13)
     key = jax.random.key(4)  # the program of the rollout test below (same static arguments)
-    looked_up = sw._simulate_one(key, system, table, 60, None, "observations")
-    drawn = sw._simulate_one(
+    looked_up = ss._simulate_one(key, system, table, 60, None, "observations")
+    drawn = ss._simulate_one(
         key, system, sw.policy_log_table(system, expert), 60, None, "observations"
     )
     np.testing.assert_array_equal(np.asarray(looked_up.actions), np.asarray(drawn.actions))
@@ -294,10 +296,10 @@ def test_simulate_policies_is_one_rollout_per_table():
         np.testing.assert_allclose(traj.metric_t[j], one.metric_t, rtol=1e-6)
     assert traj.metric_t[0, -1] > 0.8 > traj.metric_t[1, -1]  # the expert aligns, spinning does not
     # a list mixing the two kinds runs as log-probability tables (one-hot rows: same actions)
-    mixed = sw._policy_tables(system, [expert, rand])
+    mixed = sw.policy_tables(system, [expert, rand])
     assert mixed.shape == (2, 36, 13)
     np.testing.assert_array_equal(mixed[0], sw.policy_log_table(system, expert))
-    assert sw._policy_tables(system, [expert, turn_left]).shape == (2, 36)
+    assert sw.policy_tables(system, [expert, turn_left]).shape == (2, 36)
     with pytest.raises(ValueError, match=r"policies\[1\]: policy: expected a table of 36"):
         run(policies=[expert, np.zeros(25, int)])
     with pytest.raises(ValueError, match=r"policies: expected a stack \[J, 36\].*\(2, 25\)"):

@@ -1,4 +1,4 @@
-"""The Vicsek rollout path of ``datasets/swarm.py`` (issue #9, simulator 2): the noise is
+"""The Vicsek rollout path (:meth:`VicsekSystem.rollout`, simulator 2): the noise is
 ``jax.random.normal`` bit for bit, the inverse-CDF action draw has the table's distribution,
 the dense neighbour sums use the oracle's pairs, and a deterministic rollout steps exactly as
 ``system.transition`` / ``system.observe``."""
@@ -13,15 +13,18 @@ from jax import lax
 from scipy import stats
 
 from behaviorzoo.datasets import swarm as sw
+from behaviorzoo.datasets.swarm import neighbours as nb
+from behaviorzoo.datasets.swarm import random as rnd
+from behaviorzoo.datasets.swarm import vicsek as vk
 
 
 @partial(jax.jit, static_argnums=(1, 2))
 def _normals(key, shape, dtype):
     keys = jax.random.split(key, 3)  # batched keys, as in the rollouts
     return (
-        (sw._normal(key, shape, dtype), jax.random.normal(key, shape, dtype)),
+        (rnd.normal(key, shape, dtype), jax.random.normal(key, shape, dtype)),
         (
-            jax.vmap(lambda k: sw._normal(k, shape, dtype))(keys),
+            jax.vmap(lambda k: rnd.normal(k, shape, dtype))(keys),
             jax.vmap(lambda k: jax.random.normal(k, shape, dtype))(keys),
         ),
     )
@@ -52,7 +55,7 @@ def _table(rng, O=36, A=13):
 
 @jax.jit
 def _draws(key, log_table, obs):
-    return sw._draw_actions(sw._action_thresholds(log_table), obs, sw._random_words(key, obs.shape))
+    return rnd.draw_actions(rnd.action_thresholds(log_table), obs, rnd.random_words(key, obs.shape))
 
 
 def _chi2_pvalue(p, actions, obs):
@@ -82,7 +85,7 @@ def test_inverse_cdf_draw_has_the_table_distribution():
     assert set(np.unique(actions[4 * per_obs : 5 * per_obs])) == {2, 5, 11}  # zeros never
     assert _chi2_pvalue(p, actions, np.asarray(obs)) > 1e-3
     # the thresholds: non-decreasing, 2^31 F rounded down
-    t = np.asarray(sw._action_thresholds(log_table), dtype=np.int64)
+    t = np.asarray(rnd.action_thresholds(log_table), dtype=np.int64)
     assert np.all(np.diff(t, axis=1) >= 0) and t.max() <= 2**31
     np.testing.assert_allclose(t / 2**31, np.cumsum(p, 1)[:, :-1], atol=1e-6)
 
@@ -106,27 +109,27 @@ def test_dense_sums_use_the_oracle_pairs(box):
     pos[4] = pos[5] + [radius, 0.0]  # exactly at the radius
     pos[6] = pos[7] + [0.0, radius - box]  # at the radius across the seam
     pos = jnp.asarray(pos % box if box != 1.0 else pos)
-    mask = jax.jit(sw._dense_sums, static_argnums=(0, 1))(box, radius, pos, jnp.eye(N))
-    oracle = np.asarray(sw._dense_within(box, radius, pos))
+    mask = jax.jit(nb.dense_sums, static_argnums=(0, 1))(box, radius, pos, jnp.eye(N))
+    oracle = np.asarray(nb.dense_within(box, radius, pos))
     np.testing.assert_array_equal(np.asarray(mask) == 1.0, oracle)
     assert np.all(np.isin(np.asarray(mask), (0.0, 1.0))) and oracle.sum() > 3 * N
 
 
 def test_wraps():
     x = jnp.asarray(np.r_[np.linspace(-4 * np.pi, 4 * np.pi, 1001), -np.pi, np.pi])
-    w = np.asarray(sw._wrap_angle(x))
+    w = np.asarray(vk._wrap_angle(x))
     assert np.all(np.abs(w) <= np.pi + 1e-12)
     np.testing.assert_allclose(np.cos(w), np.cos(np.asarray(x)), atol=1e-12)
     np.testing.assert_allclose(np.sin(w), np.sin(np.asarray(x)), atol=1e-12)
     y = jnp.asarray([-0.1, -1e-12, 0.0, 0.5, 1.0, 1.05])
     np.testing.assert_allclose(
-        np.asarray(sw._wrap_positions(1.0, 0.1, y)), [0.9, 1 - 1e-12, 0.0, 0.5, 0.0, 0.05]
+        np.asarray(vk._wrap_positions(1.0, 0.1, y)), [0.9, 1 - 1e-12, 0.0, 0.5, 0.0, 0.05]
     )
 
 
 def _by_the_system(key, system, table, num_steps):
     """A deterministic rollout by ``system.observe`` and ``system.transition`` (the keys of
-    :func:`swarm._simulate`): observations and order parameters ``[T]``."""
+    :func:`sw.simulate`): observations and order parameters ``[T]``."""
     k0, krun = jax.random.split(key)
     state = system.init(k0)
     obs, _ = system.observe(state)

@@ -7,8 +7,8 @@ import pytest
 
 from behaviorzoo.datasets import subgoal_tasks as tasks
 from behaviorzoo.inference import active_learning
-from behaviorzoo.inference.workflows import subgoal_experiments as sx
 from behaviorzoo.inference.workflows.active import STRATEGIES
+from behaviorzoo.inference.workflows.experiments import subgoal_active as sx
 from behaviorzoo.models import subgoal as sg
 
 TOY = {"num_samples": 20, "num_warmup": 5, "num_chains": 1}
@@ -193,14 +193,3 @@ def test_bad_arguments_name_the_argument(task):
     ):
         with pytest.raises(ValueError, match=match):
             sx.reproduce_subgoal_active("unused", **kw)
-
-
-def test_paired_interval_matches_the_t_distribution():
-    st = pytest.importorskip("scipy.stats")
-    for df in (1, 2, 9, 29):
-        assert sx._t_quantile(0.975, df) == pytest.approx(st.t.ppf(0.975, df), rel=1e-6)
-    d = np.array([0.03, -0.01, 0.05, 0.02, 0.00, np.nan])
-    m, lo, hi = sx._paired_interval(d)
-    ref = st.t.interval(0.95, 4, loc=np.nanmean(d), scale=st.sem(d[:-1]))
-    assert m == pytest.approx(np.nanmean(d)) and (lo, hi) == pytest.approx(ref, rel=1e-6)
-    assert np.isnan(sx._paired_interval([0.1])[1])

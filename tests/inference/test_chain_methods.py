@@ -39,7 +39,8 @@ import numpy as np
 from numpyro.infer import MCMC
 from scipy.sparse.csgraph import connected_components
 from behaviorzoo.datasets import MDP, Trajectories
-from behaviorzoo.inference.mcmc import CollapsedGibbs, read_model
+from behaviorzoo.inference.numpyro.kernels import CollapsedGibbs
+from behaviorzoo.inference.numpyro.trace import read_model
 from behaviorzoo.inference.samplers import collapsed, partition as part
 from behaviorzoo.models import policy_recognition as pr, priors, subgoal as sg
 

@@ -175,6 +175,17 @@ def test_bad_input_is_rejected():
         ic.propagate(system.replace(window=4.0), pol, p0, num_steps=5, dt=0.01)
     with pytest.raises(ValueError, match="objective"):
         ic.return_of(jnp.ones(5), dt=0.1, objective="best")
+    with pytest.raises(ValueError, match="num_steps"):
+        ic.propagate(system, pol, p0, num_steps=0, dt=0.01)
+    with pytest.raises(ValueError, match="window"):
+        ic.propagate(system.replace(window=float("nan")), pol, p0, num_steps=5, dt=0.01)
+    for population in (1, 3, 4.0):
+        with pytest.raises(ValueError, match="population"):
+            ic.openes(jax.random.key(0), lambda w, k: -jnp.sum(w**2), jnp.zeros(2),
+                      num_iterations=2, population=population)  # fmt: skip
+    with pytest.raises(ValueError, match="num_iterations"):
+        ic.gradient_ascent(jax.random.key(0), lambda w, k: -jnp.sum(w**2), jnp.zeros(2),
+                           num_iterations=0)  # fmt: skip
 
 
 def test_returns():

@@ -1,6 +1,7 @@
-"""Simulation-based calibration of the continuum behavioural-inference model: the rank and
-interval statistics against SciPy, the ArviZ draw diagnostics, and a small SBC run that passes
-with the model's own prior and fails when the data come from a prior twice as wide."""
+"""Simulation-based calibration of the continuum behavioural-inference model: its settings,
+the sampler's chart, both charts' NUTS programs, and a small SBC run that passes with the
+model's own prior and fails when the data come from a prior twice as wide (the generic
+machinery is tested in ``test_sbc.py``)."""
 
 import csv
 
@@ -8,10 +9,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from scipy import stats
 
-from behaviorzoo.inference.diagnostics import draw_diagnostics
-from behaviorzoo.inference.workflows import continuum_experiments as cx
+from behaviorzoo.inference.workflows import sbc
+from behaviorzoo.inference.workflows.experiments import continuum_sbc as cs
 
 #: false-alarm rate of every statistical check here
 ALPHA = 1e-3
@@ -37,55 +37,77 @@ TINY = {
 }
 
 
-def test_chi_square_and_clopper_pearson_match_scipy():
-    for x, dof in ((0.3, 1), (3.2, 4), (12.0, 9), (40.0, 9), (7.5, 20)):
-        assert cx._chi2_sf(x, dof) == pytest.approx(stats.chi2.sf(x, dof), rel=1e-10, abs=1e-300)
-    for k, n in ((0, 20), (7, 20), (18, 20), (20, 20), (90, 100)):
-        lo, hi = cx.clopper_pearson(k, n)
-        assert lo == pytest.approx(stats.beta.ppf(0.025, k, n - k + 1) if k else 0.0, abs=1e-10)
-        assert hi == pytest.approx(stats.beta.ppf(0.975, k + 1, n - k) if k < n else 1.0, abs=1e-10)
-
-
-def test_rank_histogram_and_uniformity():
-    # 101 rank values in 10 bins: one bin holds 11 values, its probability is exact
-    counts, probs = cx.rank_histogram(np.arange(101), 101, 10)
-    assert counts.sum() == 101 and probs.sum() == pytest.approx(1.0)
-    np.testing.assert_allclose(probs * 101, counts)
-    assert cx.rank_uniformity_pvalue(np.repeat(np.arange(101), 3), 101, 10) == pytest.approx(1.0)
-    assert cx.rank_uniformity_pvalue(np.full(50, 100), 101, 10) < 1e-20  # all at the top
-    with pytest.raises(ValueError, match="ranks"):
-        cx.rank_histogram(np.array([101]), 101, 10)
+def test_settings_are_checked():
     with pytest.raises(ValueError, match="prior_width"):
-        cx.sbc_settings(prior_width=0.0)
+        cs.sbc_settings(prior_width=0.0)
     with pytest.raises(ValueError, match="unknown settings"):
-        cx.sbc_settings(num_chains=2)
+        cs.sbc_settings(num_chains=2)
+    with pytest.raises(ValueError, match="thinning"):
+        cs.sbc_settings(num_samples=400, thinning=3)
+    with pytest.raises(ValueError, match="chart"):
+        cs.sbc_settings(chart="polar")
+    with pytest.raises(ValueError, match="simulator"):
+        cs.sbc_settings(simulator="ode")
 
 
 def test_sampler_chart_is_a_bijection_with_its_log_jacobian():
     w = jnp.linspace(-2.0, 5.0, 141)
-    k, log_jac = cx._soft_interval(w, 0.0, 3.0, 0.1)
+    k, log_jac = cs._soft_interval(w, 0.0, 3.0, 0.1)
     assert jnp.all((k > 0) & (k < 3)) and jnp.all(jnp.diff(k) > 0)
     inside = (w > 1.0) & (w < 2.0)
     np.testing.assert_allclose(k[inside], w[inside], atol=1e-4)  # the identity away from bounds
-    slope = jax.vmap(jax.grad(lambda v: cx._soft_interval(v, 0.0, 3.0, 0.1)[0]))(w)
+    slope = jax.vmap(jax.grad(lambda v: cs._soft_interval(v, 0.0, 3.0, 0.1)[0]))(w)
     # (far outside, autodiff of the value loses digits to cancellation; the closed form does not)
     np.testing.assert_allclose(log_jac, jnp.log(slope), rtol=1e-6, atol=1e-12)
-    d, log_jac_d = cx._soft_positive(w, 0.1)
-    slope_d = jax.vmap(jax.grad(lambda v: cx._soft_positive(v, 0.1)[0]))(w)
+    d, log_jac_d = cs._soft_positive(w, 0.1)
+    slope_d = jax.vmap(jax.grad(lambda v: cs._soft_positive(v, 0.1)[0]))(w)
     assert jnp.all(d > 0)
     np.testing.assert_allclose(log_jac_d, jnp.log(slope_d), rtol=1e-6, atol=1e-12)
 
 
-def test_draw_diagnostics(rng):
-    iid = draw_diagnostics(rng.normal(size=(1, 400, 3)))
-    assert np.all(np.abs(iid["r_hat"] - 1) < 0.05) and np.all(iid["ess_bulk"] > 200)
-    shifted = rng.normal(size=(1, 400, 1))
-    shifted[0, 200:] += 3.0  # the two halves disagree
-    assert draw_diagnostics(shifted)["r_hat"][0] > 1.5
-    walk = np.cumsum(rng.normal(size=(2, 400)), axis=1)
-    assert draw_diagnostics(walk)["ess_bulk"] < 40
-    stuck = draw_diagnostics(np.ones((1, 100, 2)))
-    assert all(np.isnan(v).all() for v in stuck.values())
+def test_both_charts_target_the_same_posterior():
+    """The log joint density of ``(K, D)`` recovered from either chart's potential (minus its
+    log-Jacobian) is the same: the charts differ in geometry only.  Dropping D's Jacobian
+    (``chart_jacobian=False``) changes the target by exactly that term."""
+    from numpyro.distributions.transforms import biject_to
+
+    cfg = cs.sbc_settings(num_cells=16, num_points=20, snapshot_times=(0.5, 1.0))
+    truth, snapshots = cs.simulate_sbc_datasets(jax.random.PRNGKey(1), {**cfg, "num_datasets": 1})
+    gen_lin, init_lin, to_params = cs._sampler_target(cfg)
+    gen_np, init_np, constrain_np = cs._sampler_target({**cfg, "chart": "numpyro"})
+    gen_broken, _, _ = cs._sampler_target({**cfg, "chart_jacobian": False})
+    bend = cfg["chart_bend"]
+    # the linear chart starts at the prior median; the numpyro one at a median of 101 prior draws
+    np.testing.assert_allclose(to_params(init_lin)["gain"], cfg["gain_max"] / 2)
+    np.testing.assert_allclose(to_params(init_lin)["diffusion"], cfg["diffusion_loc"])
+    assert 0 < constrain_np(init_np)["gain"] < cfg["gain_max"]
+    supports = _supports(cfg)
+    for w in ({"gain": 0.05, "diffusion": 0.3}, {"gain": 1.7, "diffusion": 0.02},
+              {"gain": 2.98, "diffusion": 1.5}):  # fmt: skip
+        w = {k: jnp.asarray(v) for k, v in w.items()}
+        params = to_params(w)
+        z = {n: biject_to(supports[n]).inv(v) for n, v in params.items()}
+        log_jac_np = sum(
+            biject_to(supports[n]).log_abs_det_jacobian(z[n], v) for n, v in params.items()
+        )
+        log_jac_lin = cs._soft_interval(w["gain"], 0.0, cfg["gain_max"], bend)[1]
+        log_jac_lin = log_jac_lin + cs._soft_positive(w["diffusion"], bend)[1]
+        potential_lin = gen_lin(snapshots[0])(w)
+        joint_lin = -potential_lin - log_jac_lin
+        joint_np = -gen_np(snapshots[0])(z) - log_jac_np
+        np.testing.assert_allclose(joint_lin, joint_np, rtol=1e-10)
+        dropped = gen_broken(snapshots[0])(w) - potential_lin
+        # (a difference of two potentials: round-off of their size, not of the term's)
+        np.testing.assert_allclose(
+            dropped, cs._soft_positive(w["diffusion"], bend)[1], atol=1e-12 * abs(potential_lin)
+        )
+    assert set(truth) == {"gain", "diffusion"}
+
+
+def _supports(cfg):
+    from numpyro.distributions import constraints
+
+    return {"gain": constraints.interval(0.0, cfg["gain_max"]), "diffusion": constraints.positive}
 
 
 @pytest.fixture(scope="module")
@@ -93,14 +115,14 @@ def wide_prior_run(tmp_path_factory):
     """The experiment end to end on data from the twice-as-wide prior, and its per-data-set
     table."""
     out = tmp_path_factory.mktemp("sbc")
-    (summary,) = cx.reproduce_continuum_sbc(out, log=lambda s: None, **TINY)
+    (summary,) = cs.reproduce_continuum_sbc(out, log=lambda s: None, **TINY)
     with open(out / "datasets.csv") as f:
         rows = list(csv.DictReader(f))
     return out, summary, rows
 
 
 def _coverage_consistent(num_covered, num, level=0.9):
-    lo, hi = cx.clopper_pearson(num_covered, num, level=1 - ALPHA)
+    lo, hi = sbc.clopper_pearson(num_covered, num, level=1 - ALPHA)
     return lo <= level <= hi
 
 
@@ -112,7 +134,7 @@ def test_sbc_passes_with_the_model_prior_and_fails_with_a_wider_one(wide_prior_r
     assert 25 <= len(correct) <= 55  # about half of the 80
     ranks = np.array([int(r["rank"]) for r in correct])
     covered = sum(r["covered_90"] == "True" for r in correct)
-    p_correct = cx.rank_uniformity_pvalue(ranks, num_ranks, TINY["num_bins"])
+    p_correct = sbc.rank_uniformity_pvalue(ranks, num_ranks, TINY["num_bins"])
     assert p_correct > ALPHA, (p_correct, np.sort(ranks))
     assert _coverage_consistent(covered, len(correct)), (covered, len(correct))
     # all 80: half the planted gains lie outside the model's support, their ranks pile up at L

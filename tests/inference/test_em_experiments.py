@@ -9,7 +9,7 @@ import pytest
 from behaviorzoo.datasets import load_dataset
 from behaviorzoo.datasets import registry as reg
 from behaviorzoo.inference import baselines
-from behaviorzoo.inference.workflows import em_experiments as ex
+from behaviorzoo.inference.workflows.experiments import em as ex
 
 
 @pytest.fixture(scope="module")

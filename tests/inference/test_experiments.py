@@ -9,9 +9,11 @@ import pytest
 from behaviorzoo.datasets import circular_grid_expert, circular_task_grid, sample_trajectories
 from behaviorzoo.inference.keys import seed_key
 from behaviorzoo.inference.metrics import circular_emd
-from behaviorzoo.inference.runner import coclustering, fit, predictive_policy
-from behaviorzoo.inference.workflows import cli, experiments
-from behaviorzoo.inference.workflows.experiments import (
+from behaviorzoo.inference.numpyro.fit import fit
+from behaviorzoo.inference.numpyro.predict import coclustering, predictive_policy
+from behaviorzoo.inference.workflows import cli
+from behaviorzoo.inference.workflows.experiments import policy_recognition as pr
+from behaviorzoo.inference.workflows.experiments.policy_recognition import (
     reproduce_circular_continuous,
     reproduce_circular_grid,
 )
@@ -45,7 +47,7 @@ def test_circular_grid_bayesian_irl_row(tmp_path, monkeypatch):
     not "better".  The fit seed is the data set's ``k_fit``, the key every method of the
     experiment gets."""
     small = circular_task_grid(radius=2)
-    monkeypatch.setattr(experiments, "circular_task_grid", lambda: small)
+    monkeypatch.setattr(pr, "circular_task_grid", lambda: small)
     rows = reproduce_circular_grid(
         tmp_path,
         methods=("bayesian_irl",),
@@ -75,7 +77,7 @@ def test_circular_grid_potts_row(tmp_path, monkeypatch):
     share a cluster much more often than under the same model with J = 0 (on the 5 × 5 grid,
     40 draws, K = 16, J = 4: edge agreement 0.999 against 0.069)."""
     small = circular_task_grid(radius=2)
-    monkeypatch.setattr(experiments, "circular_task_grid", lambda: small)
+    monkeypatch.setattr(pr, "circular_task_grid", lambda: small)
     sampling = {"num_samples": 40, "num_warmup": 10, "num_chains": 1}
     (row,) = reproduce_circular_grid(
         tmp_path,
@@ -90,7 +92,7 @@ def test_circular_grid_potts_row(tmp_path, monkeypatch):
     k_data, k_fit = jax.random.split(jax.random.fold_in(jax.random.fold_in(seed_key(0), 4), 0))
     demos = sample_trajectories(k_data, small, expert, 4, 10).replace(actions=None)
     nb = priors.grid_neighbours(small.coords)
-    K = experiments.GRID_POTTS["num_clusters"]
+    K = pr.GRID_POTTS["num_clusters"]
 
     def potts_fit(coupling):
         return fit(
@@ -104,7 +106,7 @@ def test_circular_grid_potts_row(tmp_path, monkeypatch):
             **sampling,
         )
 
-    coupled = potts_fit(experiments.GRID_POTTS["coupling"])
+    coupled = potts_fit(pr.GRID_POTTS["coupling"])
     emd = float(circular_emd(predictive_policy(coupled), expert).mean())
     assert emd == pytest.approx(row["emd_mean"], abs=1e-9)
     edges = np.array([(i, j) for i in range(len(nb)) for j in nb[i] if j > i])
@@ -113,7 +115,7 @@ def test_circular_grid_potts_row(tmp_path, monkeypatch):
         return float(coclustering(idata)[edges[:, 0], edges[:, 1]].mean())
 
     smooth, free = agreement(coupled), agreement(potts_fit(0.0))
-    print(f"edge agreement: J = {experiments.GRID_POTTS['coupling']}: {smooth:.3f}, 0: {free:.3f}")
+    print(f"edge agreement: J = {pr.GRID_POTTS['coupling']}: {smooth:.3f}, 0: {free:.3f}")
     assert smooth > free + 0.15
 
 

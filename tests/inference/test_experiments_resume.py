@@ -6,7 +6,7 @@ import csv
 import pytest
 
 from behaviorzoo.datasets import circular_task_grid
-from behaviorzoo.inference.workflows import experiments
+from behaviorzoo.inference.workflows.experiments import policy_recognition
 
 SAMPLING = {"num_samples": 20, "num_warmup": 5, "num_chains": 1}
 
@@ -23,7 +23,7 @@ def _run(out, log, **kw):
         "sampling": SAMPLING,
         **kw,
     }
-    return experiments.reproduce_circular_grid(out, log=log, **settings)
+    return policy_recognition.reproduce_circular_grid(out, log=log, **settings)
 
 
 def _fitted(lines):
@@ -38,7 +38,7 @@ def test_circular_grid_resumes_to_the_straight_run(tmp_path, monkeypatch):
     and fit keys come from its own (size, repetition) and not from the cells fitted before
     it."""
     small = circular_task_grid(radius=2)
-    monkeypatch.setattr(experiments, "circular_task_grid", lambda: small)
+    monkeypatch.setattr(policy_recognition, "circular_task_grid", lambda: small)
     straight = []
     _run(tmp_path / "straight", straight.append)
     assert len(_fitted(straight)) == 6

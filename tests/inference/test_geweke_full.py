@@ -4,7 +4,7 @@ The other Geweke tests check one block at a time (a partition sweep, the latent-
 a subgoal sweep with fixed parameters).  Here one iteration is everything a user's ``fit``
 runs -- the partition sweep, the split-merge move, the latent-action sweeps (Part I), a slice
 step for every parameter that carries a prior, and the table draws (Part II) -- read from the
-model file by :func:`~behaviorzoo.inference.mcmc.read_model`, hyperpriors included:
+model file by :func:`~behaviorzoo.inference.numpyro.trace.read_model`, hyperpriors included:
 
 * Part I, the DPMM (``policy_recognition.dpmm_model``) with priors on the Dirichlet
   concentration ``α`` and the CRP concentration ``γ``;
@@ -42,7 +42,7 @@ from scipy.special import gammaln, logsumexp
 from stats_helpers import geweke_z
 
 from behaviorzoo.datasets import MDP, Trajectories
-from behaviorzoo.inference.mcmc import read_model
+from behaviorzoo.inference.numpyro.trace import read_model
 from behaviorzoo.inference.samplers import collapsed, partition, split_merge
 from behaviorzoo.models import policy_recognition as pr
 from behaviorzoo.models import priors

@@ -4,7 +4,8 @@
 and split-merge moves); ``test_partition.py`` checks one link sweep with fixed counts.  Here
 one iteration is everything ``CollapsedGibbs`` runs for ``policy_recognition.ddcrp_model`` --
 the ddCRP link sweep, the latent-action sweeps and, where the decay's scale carries a prior,
-its slice step -- read from the model file by :func:`~behaviorzoo.inference.mcmc.read_model`:
+its slice step -- read from the model file by
+:func:`~behaviorzoo.inference.numpyro.trace.read_model`:
 
 * ``exponential``: ``ExponentialDecay`` at a fixed scale, whose candidate lists are dense
   (``SWEEP_LINKS``; at ``M = 5`` the float32-resolution truncation drops no link, which the
@@ -50,7 +51,7 @@ from scipy.special import gammaln
 from stats_helpers import geweke_z
 
 from behaviorzoo.datasets import MDP, Trajectories
-from behaviorzoo.inference.mcmc import read_model
+from behaviorzoo.inference.numpyro.trace import read_model
 from behaviorzoo.inference.samplers import collapsed, partition
 from behaviorzoo.models import policy_recognition as pr
 from behaviorzoo.models import priors

@@ -12,7 +12,7 @@ from scipy.stats import dirichlet
 from stats_helpers import chi_square_pvalue
 
 from behaviorzoo.datasets import MDP, MISSING_ACTION, Trajectories
-from behaviorzoo.inference.mcmc import action_problem
+from behaviorzoo.inference.numpyro.trace import action_problem
 from behaviorzoo.inference.samplers import actions as gibbs
 from behaviorzoo.models.policy_recognition import static_model
 

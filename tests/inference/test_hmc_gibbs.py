@@ -1,4 +1,5 @@
-"""NUTS within the collapsed Gibbs sweep (inference/hmc_gibbs.py) against the slice block.
+"""NUTS within the collapsed Gibbs sweep (``inference/numpyro/nuts_within_gibbs.py``) against
+the slice block.
 
 The parameter given a prior (β of BNIRL; α and the CRP concentration of the DPMM policy
 model) is sampled two ways -- NUTS-in-HMCGibbs (one long chain, thinned by its effective
@@ -21,9 +22,10 @@ from scipy.stats import ks_2samp
 from stats_helpers import chi_square_pvalue, set_partitions
 
 from behaviorzoo.datasets import MDP, Trajectories
-from behaviorzoo.inference import fit, hmc_gibbs, predictive_policy, summary_table
-from behaviorzoo.inference.hmc_gibbs import collapsed_gibbs_sites, nuts_within_gibbs
-from behaviorzoo.inference.mcmc import trace_model
+from behaviorzoo.inference import fit, predictive_policy, summary_table
+from behaviorzoo.inference.numpyro import nuts_within_gibbs as nwg
+from behaviorzoo.inference.numpyro.nuts_within_gibbs import collapsed_gibbs_sites, nuts_within_gibbs
+from behaviorzoo.inference.numpyro.trace import trace_model
 from behaviorzoo.models import policy_recognition as pr
 from behaviorzoo.models import subgoal as sg
 
@@ -172,12 +174,12 @@ def test_slot_permutation_maps_sampler_slots_to_the_model_tables():
     spec = SimpleNamespace(
         sweep=part.SWEEP_LINKS, prior=SimpleNamespace(table_labels=link_components)
     )
-    perm = np.asarray(hmc_gibbs._slot_permutation(spec, pst))
+    perm = np.asarray(nwg._slot_permutation(spec, pst))
     canon = np.asarray(link_components(links))
     assert sorted(perm) == list(range(6))
     np.testing.assert_array_equal(perm[np.asarray(labels)], canon)
     spec_labels = SimpleNamespace(sweep=part.SWEEP_LABELS, prior=None)
-    np.testing.assert_array_equal(hmc_gibbs._slot_permutation(spec_labels, pst), np.arange(6))
+    np.testing.assert_array_equal(nwg._slot_permutation(spec_labels, pst), np.arange(6))
 
 
 def _stale_beta(update):
@@ -207,7 +209,7 @@ def _stale_subgoals(update):
 def test_beta_check_fails_for_a_broken_gibbs_block(breakage, monkeypatch):
     """The quadrature check of the test above has power: it rejects a block that sweeps the
     partition at a stale β, and one that leaves the table subgoals stale."""
-    monkeypatch.setattr(hmc_gibbs, "_update", breakage(hmc_gibbs._update))
+    monkeypatch.setattr(nwg, "_update", breakage(nwg._update))
     _, p_quad, _ = bnirl_beta_pvalues(against_slice=False)
     assert p_quad < FALSE_ALARM / 2, p_quad
 

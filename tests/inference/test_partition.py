@@ -279,7 +279,7 @@ def test_knn_decay_and_relative_self_weight_by_hand():
         0.9, priors.ExponentialDecay(1.5), DIST5, relative_self_weight=True
     )
     for data in (
-        rel._density_data(),
+        rel.log_prob_data(),
         dict(
             zip(("candidates", "distances"), map(jnp.asarray, rel.neighbour_lists()), strict=True)
         ),
@@ -324,7 +324,7 @@ def test_relative_self_weight_keeps_the_strongest_link_when_eta_is_huge():
 
 
 def test_knn_decay_spec_parse_and_bad_input():
-    from behaviorzoo.inference.decay import decay_from_spec, parse_decay
+    from behaviorzoo.models.decay import decay_from_spec, parse_decay
 
     decay = parse_decay("knn:3")
     assert isinstance(decay, priors.NearestNeighbourDecay) and decay.k == 3
@@ -359,7 +359,7 @@ def test_ddcrp_matches_enumeration_over_link_vectors(case):
         lp = lw - logsumexp(logw, axis=1).sum() + partition_evidence(z)
         exact[z] = np.logaddexp(exact.get(z, -np.inf), lp)
     # Dense candidate lists (every customer) and sparse ones (finite weights only).
-    dense = ddcrp._density_data()
+    dense = ddcrp.log_prob_data()
     idx, dist_c = ddcrp.neighbour_lists()
     sparse = {"candidates": jnp.asarray(idx), "distances": jnp.asarray(dist_c)}
     assert part.symmetric_candidates(idx)

@@ -21,14 +21,14 @@ from behaviorzoo.datasets import (
     load_trajectories,
     save_mdp,
 )
-from behaviorzoo.inference.decay import ExponentialDecay, LogisticDecay, WindowDecay, parse_decay
 from behaviorzoo.inference.keys import seed_key
-from behaviorzoo.inference.mcmc import trace_model
+from behaviorzoo.inference.numpyro.trace import trace_model
 from behaviorzoo.inference.workflows import cli
 from behaviorzoo.inference.workflows.outputs import RUN_FILES as RUN
 from behaviorzoo.inference.workflows.outputs import RunFolder
 from behaviorzoo.models import policy_recognition as pr
 from behaviorzoo.models import subgoal as sg
+from behaviorzoo.models.decay import ExponentialDecay, LogisticDecay, WindowDecay, parse_decay
 
 
 def chain_mdp(num_states=4):

@@ -12,7 +12,7 @@ from numpyro.infer import NUTS
 
 from behaviorzoo.datasets import Trajectories, gridworld, sample_trajectories
 from behaviorzoo.inference import fit, load_posterior, planning, predictive_policy, save_posterior
-from behaviorzoo.inference.mcmc import NUTS_FIELDS, CollapsedGibbs, kernel_for
+from behaviorzoo.inference.numpyro.kernels import NUTS_FIELDS, CollapsedGibbs, kernel_for
 from behaviorzoo.inference.workflows.report import render_report
 from behaviorzoo.models.reward import boltzmann_irl_model
 

@@ -7,7 +7,7 @@ from numpyro.infer import MCMC
 
 from behaviorzoo.datasets import MISSING_ACTION, Trajectories, gridworld, sample_trajectories
 from behaviorzoo.inference import (
-    CollapsedActionGibbs,
+    CollapsedGibbs,
     fit,
     load_posterior,
     predictive_policy,
@@ -214,7 +214,7 @@ def test_kernel_works_with_plain_numpyro_mcmc_and_arviz(small_problem):
 
     mdp, demos, _ = small_problem
     mcmc = MCMC(
-        CollapsedActionGibbs(policy_recognition.static_model),
+        CollapsedGibbs(policy_recognition.static_model),
         num_warmup=10,
         num_samples=30,
         num_chains=2,
@@ -248,3 +248,91 @@ def test_fit_bad_arguments(small_problem):
         fit(model, demos, mdp="grid")
     with pytest.raises(ValueError, match="continuous-state"):
         fit(model, Trajectories(states=np.zeros((1, 3, 2))), mdp=mdp)
+
+
+def _counting(model):
+    """``model`` and a list that grows by one each time its body runs (traces included)."""
+    calls = []
+
+    def counted(*args, **kwargs):
+        calls.append(1)
+        return model(*args, **kwargs)
+
+    counted.__name__ = model.__name__
+    return counted, calls
+
+
+@pytest.mark.parametrize("name", ["static", "bnirl"])
+def test_fit_reads_the_model_once(name):
+    """``fit`` runs the model's body exactly as often as one ``read_model`` does: the kernel's
+    init and sample, the NUTS-within-Gibbs block and the predictions are handed that read."""
+    from behaviorzoo.datasets import gridworld as grid
+    from behaviorzoo.inference import read_model
+    from behaviorzoo.models import subgoal
+
+    mdp = grid(3, 3, actions=4, slip=0.1)
+    demos = sample_trajectories(jax.random.PRNGKey(2), mdp, np.full((9, 4), 0.25), 3, 4)
+    model = {"static": policy_recognition.static_model, "bnirl": subgoal.bnirl_model}[name]
+    if name == "static":
+        demos = demos.replace(actions=None)
+    counted, calls = _counting(model)
+    read_model(counted, (demos,), {"mdp": mdp})
+    one_read = len(calls)
+    assert one_read >= 1
+    calls.clear()
+    fit(
+        counted,
+        demos,
+        mdp=mdp,
+        num_samples=5,
+        num_warmup=2,
+        num_chains=2,
+        chain_method="sequential",
+        progress_bar=False,
+    )
+    # kernel_for traces once to choose the kernel and hands that trace to read_model.
+    assert len(calls) == one_read
+
+
+def test_collapsed_gibbs_is_exported_and_the_old_names_are_gone():
+    import behaviorzoo.inference as inference
+    from behaviorzoo.inference.numpyro.kernels import CollapsedGibbs as kernel_class
+
+    assert inference.CollapsedGibbs is kernel_class
+    for old in ("CollapsedActionGibbs", "PartitionActionGibbs", "SubgoalGibbs", "gibbs"):
+        assert old not in inference.__all__
+        with pytest.raises(AttributeError):
+            getattr(inference, old)
+
+
+def test_the_glue_package_named_numpyro_leaves_numpyro_the_library():
+    """``behaviorzoo/inference/numpyro/`` is a subpackage; inside the project every import is
+    absolute or explicitly relative, so ``import numpyro`` is the library everywhere."""
+    import subprocess
+    import sys
+
+    code = (
+        "import numpyro, numpyro.infer\n"
+        "import behaviorzoo.inference.numpyro.fit as f\n"
+        "import behaviorzoo.inference.numpyro.kernels as k\n"
+        "import behaviorzoo.inference.numpyro as glue\n"
+        "assert f.MCMC is numpyro.infer.MCMC, f.MCMC\n"
+        "assert k.NUTS is numpyro.infer.NUTS\n"
+        "assert 'site-packages' in numpyro.__file__ or 'dist-packages' in numpyro.__file__\n"
+        "assert glue.__name__ == 'behaviorzoo.inference.numpyro' and glue is not numpyro\n"
+        "print('ok')\n"
+    )
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0 and res.stdout.strip() == "ok", res.stderr[-2000:]
+
+
+def test_a_kernel_given_its_problem_takes_no_reading_options(small_problem):
+    from behaviorzoo.inference import read_model
+
+    mdp, demos, _ = small_problem
+    problem = read_model(policy_recognition.static_model, (demos,), {"mdp": mdp})
+    assert CollapsedGibbs(policy_recognition.static_model, problem=problem).problem is problem
+    with pytest.raises(ValueError, match="problem: given together with split_merge_moves"):
+        CollapsedGibbs(policy_recognition.static_model, problem=problem, latent_sweeps=2)
+    with pytest.raises(ValueError, match="problem: expected a CollapsedProblem"):
+        CollapsedGibbs(policy_recognition.static_model, problem={"spec": None})

@@ -7,9 +7,13 @@ import numpy as np
 import pytest
 
 from behaviorzoo.datasets import subgoal_tasks as tasks
-from behaviorzoo.inference.keys import seed_key
+from behaviorzoo.inference.keys import seed_key, seed_of
 from behaviorzoo.inference.metrics import policy_error
-from behaviorzoo.inference.workflows import subgoal_experiments as sx
+from behaviorzoo.inference.workflows.experiments import common
+from behaviorzoo.inference.workflows.experiments import subgoal_active as sa
+from behaviorzoo.inference.workflows.experiments import subgoal_gridworld as sgw
+from behaviorzoo.inference.workflows.experiments import subgoal_random_mdp as srm
+from behaviorzoo.inference.workflows.experiments import subgoal_time_varying as stv
 
 TOY = {"num_samples": 20, "num_warmup": 5, "num_chains": 1}
 #: NUTS (the ``bayesian_irl`` rows): two chains, so that R-hat compares chains.
@@ -32,7 +36,7 @@ def _table(path):
 
 
 def test_subgoal_gridworld_smoke(tmp_path):
-    rows = sx.reproduce_subgoal_gridworld(
+    rows = sgw.reproduce_subgoal_gridworld(
         tmp_path, sampling=TOY, num_demonstrations=3, log=lambda s: None
     )
     assert {r["method"] for r in rows} == {"bnirl", "ddbnirl_s"}
@@ -46,7 +50,7 @@ def test_subgoal_gridworld_smoke(tmp_path):
 
 def test_subgoal_loop_and_robot_smoke(tmp_path):
     methods = ("ddbnirl_t", "maxent_irl")
-    rows = sx.reproduce_subgoal_loop(
+    rows = stv.reproduce_subgoal_loop(
         tmp_path / "loop",
         methods=methods,
         sizes=(2,),
@@ -61,7 +65,7 @@ def test_subgoal_loop_and_robot_smoke(tmp_path):
     seg = _table(tmp_path / "loop" / "segmentation.csv")
     assert seg[0]["method"] == "ddbnirl_t" and -1.0 <= float(seg[0]["ari_mean"]) <= 1.0
     assert not (tmp_path / "loop" / "nuts_diagnostics.csv").exists()  # no NUTS fit
-    sx.reproduce_subgoal_robot(
+    stv.reproduce_subgoal_robot(
         tmp_path / "robot",
         methods=("ddbnirl_t",),
         sizes=(1,),
@@ -96,15 +100,15 @@ def test_segmentation_scores_each_demonstration_apart():
             posterior={"partition": SimpleNamespace(values=z)},
         )
 
-    good = sx._segmentation(fake(perfect), demos, intent, task.mdp)
+    good = stv._segmentation(fake(perfect), demos, intent, task.mdp)
     assert good["ari_within_mean"] == pytest.approx(1.0) and good["ari_mean"] < 0.5
-    bad = sx._segmentation(fake(noise), demos, intent, task.mdp)
+    bad = stv._segmentation(fake(noise), demos, intent, task.mdp)
     assert abs(bad["ari_within_mean"]) < 0.1 and abs(bad["ari_mean"]) < 0.1
 
 
 def test_subgoal_random_mdp_smoke(tmp_path):
     methods = ("ddbnirl_s_bnirl_likelihood", "maxent_irl")
-    rows = sx.reproduce_subgoal_random_mdp(
+    rows = srm.reproduce_subgoal_random_mdp(
         tmp_path,
         methods=methods,
         sizes=(2,),
@@ -116,7 +120,7 @@ def test_subgoal_random_mdp_smoke(tmp_path):
     assert {r["method"] for r in rows} == set(methods)
     assert list(_table(tmp_path / "results.csv")[0]) == COLUMNS
     with pytest.raises(ValueError, match="methods: unknown"):
-        sx.reproduce_subgoal_random_mdp(tmp_path, methods=("nope",))
+        srm.reproduce_subgoal_random_mdp(tmp_path, methods=("nope",))
 
 
 class _Stop(Exception):
@@ -149,13 +153,13 @@ def test_random_mdp_resumed_run_equals_a_straight_run(tmp_path):
         sampling=TOY,
         num_states=20,
     )
-    sx.reproduce_subgoal_random_mdp(tmp_path / "straight", log=lambda s: None, **kw)
+    srm.reproduce_subgoal_random_mdp(tmp_path / "straight", log=lambda s: None, **kw)
     lines = []
     with pytest.raises(_Stop):
-        sx.reproduce_subgoal_random_mdp(tmp_path / "resumed", log=_stop_after(2, lines), **kw)
+        srm.reproduce_subgoal_random_mdp(tmp_path / "resumed", log=_stop_after(2, lines), **kw)
     assert not (tmp_path / "resumed" / "results.csv").exists()
     lines.clear()
-    sx.reproduce_subgoal_random_mdp(tmp_path / "resumed", log=lines.append, **kw)
+    srm.reproduce_subgoal_random_mdp(tmp_path / "resumed", log=lines.append, **kw)
     kept = [x for x in lines if "kept from cells.csv" in x]
     assert len(kept) == 2 and len(lines) == 4
     assert kept[-1].startswith("  mdp=0 n=  2 maxent_irl")
@@ -163,12 +167,12 @@ def test_random_mdp_resumed_run_equals_a_straight_run(tmp_path):
     assert (tmp_path / "resumed" / "results.csv").read_bytes() == straight
     # A second rerun computes nothing and rewrites the same table.
     lines.clear()
-    sx.reproduce_subgoal_random_mdp(tmp_path / "resumed", log=lines.append, **kw)
+    srm.reproduce_subgoal_random_mdp(tmp_path / "resumed", log=lines.append, **kw)
     assert len(lines) == 4 and all("kept" in x for x in lines)
     assert (tmp_path / "resumed" / "results.csv").read_bytes() == straight
     # Other settings (here the sampler's) never read these cells.
     lines.clear()
-    sx.reproduce_subgoal_random_mdp(
+    srm.reproduce_subgoal_random_mdp(
         tmp_path / "resumed",
         log=lines.append,
         **{**kw, "methods": ("maxent_irl",), "sampling": {**TOY, "num_samples": 21}},
@@ -186,7 +190,7 @@ def test_bayesian_irl_row_beats_the_uniform_policy_on_a_random_mdp(tmp_path):
     0.60 / 0.63 / 0.60 (MaxEnt IRL 0.23 / 0.32 / 0.25).  Broken versions fail the bound: the
     predicted policy's action axis reversed gave 0.69, a fit that sees only the first step
     of the data (the prior's predictive, nearly) 0.59."""
-    rows = sx.reproduce_subgoal_random_mdp(
+    rows = srm.reproduce_subgoal_random_mdp(
         tmp_path,
         methods=("bayesian_irl",),
         sizes=(10,),
@@ -208,8 +212,8 @@ def test_bayesian_irl_row_beats_the_uniform_policy_on_a_random_mdp(tmp_path):
     # The fit key is the one the full method list gives bayesian_irl (its place in
     # RANDOM_METHODS), so rows of separate runs share data and seeds.
     _, k_fit = jax.random.split(jax.random.fold_in(jax.random.fold_in(root, 10), 0))
-    index = sx.RANDOM_METHODS.index("bayesian_irl")
-    assert int(nuts["seed"]) == sx._seed(jax.random.fold_in(k_fit, index))
+    index = srm.RANDOM_METHODS.index("bayesian_irl")
+    assert int(nuts["seed"]) == seed_of(jax.random.fold_in(k_fit, index))
 
 
 def test_subgoal_active_pairs_strategies_and_resumes_from_its_cells(tmp_path):
@@ -228,7 +232,7 @@ def test_subgoal_active_pairs_strategies_and_resumes_from_its_cells(tmp_path):
         # fit's process cache neither compiles again when that module ran first.
     )
     lines = []
-    rows = sx.reproduce_subgoal_active(tmp_path / "run", log=lines.append, **kw)
+    rows = sa.reproduce_subgoal_active(tmp_path / "run", log=lines.append, **kw)
     assert len(lines) == 6 and not any("kept" in line for line in lines)
     table = _table(tmp_path / "run" / "results.csv")
     assert {"diff_vs_random_all_ci_low", "diff_vs_random_unvisited_ci_high"} <= set(table[0])
@@ -254,7 +258,7 @@ def test_subgoal_active_pairs_strategies_and_resumes_from_its_cells(tmp_path):
         writer.writeheader()
         writer.writerows(kept)
     lines.clear()
-    again = sx.reproduce_subgoal_active(tmp_path / "run", log=lines.append, **kw)
+    again = sa.reproduce_subgoal_active(tmp_path / "run", log=lines.append, **kw)
     assert sum("kept from cells.csv" in line for line in lines) == 5
     assert [line for line in lines if "kept" not in line][0].startswith("  local L=3 mdp=1 entropy")
     assert str(again) == str(rows)  # the same numbers (str: NaN == NaN)
@@ -278,7 +282,7 @@ def test_the_bnirl_row_is_michini_and_hows_original():
     visited = np.unique(np.asarray(demos.states)[np.asarray(demos.mask)])
     found = {}
     for method in ("bnirl", "bnirl_normalized"):
-        idata = sx._fit(method, jax.random.PRNGKey(1), demos, task.mdp, TOY)
+        idata = common.fit_method(method, jax.random.PRNGKey(1), demos, task.mdp, TOY)
         spec = json.loads(idata.posterior.attrs["prior_spec"])
         found[method] = (spec["likelihood"], np.unique(idata.posterior["subgoal"].values))
     assert found["bnirl"][0] == "bnirl" and np.isin(found["bnirl"][1], visited).all()

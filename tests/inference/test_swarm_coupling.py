@@ -13,7 +13,8 @@ import math
 import numpy as np
 import pytest
 
-from behaviorzoo.inference.workflows import swarm_coupling as sc
+from behaviorzoo.datasets import swarm as sw
+from behaviorzoo.inference.workflows.experiments import swarm_coupling as sc
 
 TINY = {
     "num_agents": 20,
@@ -32,6 +33,8 @@ TINY = {
     "blocks": (),
 }
 COLUMNS = ["system", "parameter", "value", "method", "metric_mean", "metric_q10", "metric_q90"]
+#: the paper's Vicsek setting's name, as the committed cells key it
+PAPER_SETTING = "vicsek radius=0.1 noise_deg=10.0"
 
 
 def _table(path):
@@ -98,15 +101,12 @@ def test_policies_of_a_learning_run_share_their_rollout_keys(straight):
     out, _ = straight
     cells = sc._Cells(out, sc._settings(False, TINY), 4)
     for r in range(3):
-        v = cells.get(sc._setting_name("vicsek", 0.1, 10.0), r)
+        v = cells.get(PAPER_SETTING, r)
         starts = [v[f"curve_{m}"][0] for m in sc.METHODS]
         assert np.ptp(starts) == 0.0
         # ... while each learning run has rollout keys of its own
         if r:
-            assert (
-                v["curve_expert"][0]
-                != cells.get(sc._setting_name("vicsek", 0.1, 10.0), 0)["curve_expert"][0]
-            )
+            assert v["curve_expert"][0] != cells.get(PAPER_SETTING, 0)["curve_expert"][0]
 
 
 def test_a_stopped_run_resumes_to_the_straight_runs_results(straight, tmp_path):
@@ -144,19 +144,35 @@ def test_a_stopped_run_resumes_to_the_straight_runs_results(straight, tmp_path):
     assert _table(tmp_path / "results.csv") == radius
     # another seed is other cells
     cells = sc._Cells(tmp_path, sc._settings(False, TINY), 5)
-    assert cells.get(sc._setting_name("vicsek", 0.1, 10.0), 0) is None
+    assert cells.get(PAPER_SETTING, 0) is None
 
 
 def test_ising_energy_is_normalised_at_its_start_and_read_at_the_end():
-    system = sc.sw.ising_system(10, block=3)
+    system = sw.ising_system(10, block=3)
     metric_t = np.array([[200.0, 150.0, 50.0], [100.0, 100.0, 80.0]])
-    end, curves = sc._end_metric(system, metric_t, {"vicsek_tail": 2})
-    np.testing.assert_allclose(end, [0.25, 0.8])
+    cfg = sc._settings(False, {})
+    steps, tail = sc._steps_and_tail("ising", cfg)
+    assert (steps, tail) == (1000, 1)  # no ising_tail: the last step
+    end, curves = sc._end_metric(system, metric_t, tail)
+    np.testing.assert_array_equal(end, [0.25, 0.8])  # exactly E_T / E_0
     np.testing.assert_allclose(curves, [[1.0, 0.75, 0.25], [1.0, 1.0, 0.8]])
-    vicsek = sc.sw.vicsek_system(10)
-    end, curves = sc._end_metric(vicsek, metric_t / 200, {"vicsek_tail": 2})
+    vicsek = sw.vicsek_system(10)
+    assert sc._steps_and_tail("vicsek", cfg) == (500, 50)
+    end, curves = sc._end_metric(vicsek, metric_t / 200, 2)
     np.testing.assert_allclose(end, [0.5, 0.45])  # mean of the last two steps, unnormalised
-    assert sc._neighbours(system) == 8.0
+    assert system.mean_neighbours == 8.0
+
+
+def test_setting_names_are_the_committed_cells_keys():
+    """The grid's setting names, as the committed cells key them (the shared paper setting
+    of both Vicsek sweeps is one name)."""
+    names = [name for _, _, name in sc._grid(sc._settings(False, {}))]
+    assert names == [
+        "vicsek radius=0.03 noise_deg=10.0", "vicsek radius=0.05 noise_deg=10.0",
+        PAPER_SETTING, "vicsek radius=0.2 noise_deg=10.0", "vicsek radius=0.1 noise_deg=0.0",
+        PAPER_SETTING, "vicsek radius=0.1 noise_deg=30.0", "vicsek radius=0.1 noise_deg=60.0",
+        "ising block=3", "ising block=5", "ising block=7",
+    ]  # fmt: skip
 
 
 def test_an_ising_block_sweep_is_tabled_and_drawn(tmp_path, monkeypatch):
@@ -165,13 +181,13 @@ def test_an_ising_block_sweep_is_tabled_and_drawn(tmp_path, monkeypatch):
     method's energy falls to its own level, so the table's order and gaps are known."""
     level = {"expert": 0.1, "irl_swarm": 0.3, "irl_single": 0.6, "random": 1.0}
 
-    def cell(key, system, expert, cfg):
+    def cell(key, system, cfg, steps, tail):
         u = np.asarray(sc.jax.random.uniform(key, (cfg["rollouts"],)))
         arrays = {}
         for m, v in level.items():
             e0 = 100.0 * (1 + u)[:, None]
-            metric_t = e0 * np.linspace(1.0, v, cfg["ising_steps"] + 1)[None, :]
-            arrays[f"end_{m}"], curves = sc._end_metric(system, metric_t, cfg)
+            metric_t = e0 * np.linspace(1.0, v, steps + 1)[None, :]
+            arrays[f"end_{m}"], curves = sc._end_metric(system, metric_t, tail)
             arrays[f"curve_{m}"] = curves.mean(0)
         for m in sc.IRL_METHODS:
             arrays[f"{m}_iterations"] = np.int64(2)

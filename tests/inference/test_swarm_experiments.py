@@ -1,14 +1,19 @@
-"""Part III experiments end to end at toy size (seconds; the quick setting takes minutes)."""
+"""Part III experiments (``reproduce swarm-<system>``) end to end at toy size (seconds; the
+quick setting takes minutes), on every registered swarm system."""
 
 import csv
 import math
+from html import escape
 
 import jax
 import numpy as np
 import pytest
 
 from behaviorzoo.datasets import swarm as sw
-from behaviorzoo.inference.workflows import swarm_experiments as se
+from behaviorzoo.inference.keys import seed_key
+from behaviorzoo.inference.workflows.experiments import EXPERIMENTS
+from behaviorzoo.inference.workflows.experiments import swarm_paper as se
+from behaviorzoo.inference.workflows.experiments import swarm_posterior as sp
 
 TINY = {
     "num_steps": 12,
@@ -34,15 +39,40 @@ def _table(path):
         return list(csv.DictReader(f))
 
 
+def _settings(name, full=False, **overrides):
+    return se._settings(sw.SYSTEMS[name], full, overrides)
+
+
+def test_every_registered_system_has_its_experiment():
+    """``reproduce swarm-<name>`` for each system of the registry, with the entry's source and
+    run-time class, and each entry's quick system implements the described protocol."""
+    for name, entry in sw.SYSTEMS.items():
+        exp = EXPERIMENTS[f"swarm-{name}"]
+        assert (exp.source, exp.summary, exp.quick_minutes) == (
+            entry.source,
+            entry.summary,
+            entry.quick_minutes,
+        )
+        assert exp.run.args == (name,) and exp.run.func is se.reproduce_swarm
+        system = sw.check_system(entry.build(_settings(name)), described=True)
+        assert system.handcrafted_reward().shape == (system.num_observations,)
+        assert np.asarray(system.observation_values()).shape == (system.num_observations,)
+        sw.policy_table(system, system.expert_policy())  # a valid policy table
+    assert {"swarm-vicsek", "swarm-ising", "swarm-topological"} <= set(EXPERIMENTS)
+    with pytest.raises(ValueError, match="system: expected one of"):
+        se.reproduce_swarm("boids", "out")
+
+
 @pytest.mark.parametrize(
     ("name", "size"),
     [
         ("swarm-vicsek", {"num_agents": 20}),  # every step, float64 cells (the quick format)
         ("swarm-ising", {"side": ISING_SIDE, "record_times": "log 4", "cell_dtype": "float32"}),
+        ("swarm-topological", {"num_agents": 20, "num_neighbours": 3}),
     ],
 )
 def test_swarm_experiment_writes_its_outputs(tmp_path, name, size):
-    rows = se.EXPERIMENTS[name](tmp_path, seed=1, log=lambda s: None, **TINY, **size)
+    rows = EXPERIMENTS[name](tmp_path, seed=1, log=lambda s: None, **TINY, **size)
     table = _table(tmp_path / "results.csv")
     times = se.record_times(size.get("record_times", "all"), TINY["num_steps"])
     assert list(table[0]) == COLUMNS and len(table) == len(rows) == 6 * len(times)
@@ -67,7 +97,7 @@ def test_swarm_experiment_writes_its_outputs(tmp_path, name, size):
     runs = _table(tmp_path / "irl_runs.csv")
     assert len(runs) == 2 * TINY["learning_runs"]
     # the reward posterior: one row per learning run and observation, diagnostics per run
-    num_obs = 36 if name == "swarm-vicsek" else 25
+    num_obs = 25 if name == "swarm-ising" else 36
     post = _table(tmp_path / "posterior.csv")
     assert len(post) == TINY["learning_runs"] * num_obs
     for r in post:
@@ -82,7 +112,9 @@ def test_swarm_experiment_writes_its_outputs(tmp_path, name, size):
         assert math.isfinite(float(r["r_hat_max"])) and int(r["divergences"]) >= 0
     html = (tmp_path / "report.html").read_text()
     assert html.count("data:image/png;base64,") == 5 and (tmp_path / "figure.png").exists()
-    assert "paper" in html and "Measured ranking" in html and "R-hat" in html
+    assert "Measured ranking" in html and "R-hat" in html
+    ranking = sw.SYSTEMS[name.removeprefix("swarm-")].ranking
+    assert (escape(f"The paper's: {ranking}.") if ranking else "No published ranking") in html
     assert not list(tmp_path.glob(".*.tmp*"))  # atomic writes leave no temporaries
 
 
@@ -101,25 +133,28 @@ def test_posterior_predictive_of_an_expert_swarm_beats_random():
     the energy unchanged.)"""
     system = sw.ising_system(ISING_SIDE)
     expert = sw.ising_expert(system)
-    cfg = se._settings(False, "ising", {**TINY, "side": ISING_SIDE, "posterior_draws": 4})
+    cfg = _settings("ising", **{**TINY, "side": ISING_SIDE, "posterior_draws": 4})
+    times = se.record_times(cfg["record_times"], cfg["num_steps"])
     keys = jax.random.split(jax.random.key(0), 4)
     learned = [
         {"demo": sw.simulate(k, system, expert, cfg["demo_steps"], keep="observations")}
         for k in keys[:2]
     ]
-    post = se._reward_posterior(keys[2], system, expert, learned, cfg, lambda s: None, True)
+    post = sp.reward_posterior(
+        keys[2], system, expert, learned, cfg, lambda s: None, times=times, discount=se.DISCOUNT
+    )
     assert post["curves"].shape == (2 * 4, cfg["num_steps"] + 1)
     random_end = [
-        se._metric_curves(k, system, sw.random_policy(system), cfg, True)[0, -1]
+        se._metric_curves(k, system, sw.random_policy(system), cfg)[0, -1]
         for k in jax.random.split(keys[3], 8)
     ]
     assert post["curves"][:, -1].max() < min(random_end)
 
 
 def test_record_times_are_the_full_settings_grids():
-    vicsek = se.record_times(se._settings(True, "vicsek", {})["record_times"], 500)
+    vicsek = se.record_times(_settings("vicsek", True)["record_times"], 500)
     np.testing.assert_array_equal(vicsek, np.arange(0, 501, 10))
-    ising = se.record_times(se._settings(True, "ising", {})["record_times"], 1000)
+    ising = se.record_times(_settings("ising", True)["record_times"], 1000)
     assert len(ising) == 61 and ising[0] == 0 and ising[-1] == 1000
     assert np.all(np.diff(ising) > 0) and ising.dtype.kind == "i"
     np.testing.assert_array_equal(ising[:15], np.arange(15))  # the first steps all kept
@@ -128,14 +163,34 @@ def test_record_times_are_the_full_settings_grids():
     assert se.record_times("every 7", 20).tolist() == [0, 7, 14, 20]  # T always recorded
     np.testing.assert_array_equal(se.record_times("log 50", 30), np.arange(31))
     np.testing.assert_array_equal(se.record_times("all", 12), np.arange(13))
-    for quick in ("vicsek", "ising"):
-        cfg = se._settings(False, quick, {})
+    for quick in sw.SYSTEMS:
+        cfg = _settings(quick)
         assert (cfg["record_times"], cfg["cell_dtype"]) == ("all", "float64")
     for bad in ("every 0", "log", "every -5", "sometimes", "log 2.5"):
         with pytest.raises(ValueError, match="record_times"):
-            se._settings(True, "ising", {"record_times": bad})
+            _settings("ising", True, record_times=bad)
     with pytest.raises(ValueError, match="cell_dtype"):
-        se._settings(True, "vicsek", {"cell_dtype": "int8"})
+        _settings("vicsek", True, cell_dtype="int8")
+
+
+def test_settings_text_is_the_committed_cells():
+    """The settings of the quick runs, in order, as the committed cells name them (their
+    file names hash this text: a change would orphan every committed cell)."""
+    vicsek = _settings("vicsek")
+    assert list(vicsek) == [
+        "num_agents", "num_steps", "demo_steps", "irl_iterations", "q_iterations",
+        "learning_runs", "rollouts", "neighbours", "record_times", "psi_steps", "psi_runs",
+        "posterior_chains", "posterior_warmup", "posterior_samples", "posterior_draws",
+        "posterior_policy", "cell_dtype", "simulator",
+    ]  # fmt: skip
+    assert vicsek["simulator"] == sw.VICSEK_SIMULATOR == 2
+    assert list(_settings("ising"))[:8] == [
+        "side", "num_steps", "demo_steps", "irl_iterations", "q_iterations", "learning_runs",
+        "rollouts", "record_times",
+    ]  # fmt: skip
+    assert "simulator" not in _settings("ising")
+    with pytest.raises(ValueError, match="unknown setting"):
+        _settings("vicsek", simulator=1)
 
 
 def test_a_recorded_step_has_the_statistics_of_the_every_step_curves():
@@ -166,10 +221,25 @@ def test_the_end_of_the_runs_is_the_last_100_steps_on_any_grid():
     assert row["metric_end_mean"] == 1000.0
 
 
+def test_learning_keys_are_the_typed_key_stream_and_tell_large_seeds_apart():
+    """The keys of learning run r come from ``seed_key(seed)``: below 2**32 the stream of
+    ``jax.random.key(seed)`` (that the committed quick runs used) bit for bit, and seeds that
+    agree in their low 32 bits get different keys."""
+    for seed, run in ((0, 0), (7, 3), (2**32 - 1, 1)):
+        key = jax.random.key(seed)
+        for _ in range(run + 1):
+            key, k_learn, k_eval = jax.random.split(key, 3)
+        got = se._learn_keys(seed, run)
+        for a, b in zip(got, (k_learn, k_eval), strict=True):
+            np.testing.assert_array_equal(jax.random.key_data(a), jax.random.key_data(b))
+    low, high = se._learn_keys(5, 0)[0], se._learn_keys(5 + 2**32, 0)[0]
+    assert not np.array_equal(jax.random.key_data(low), jax.random.key_data(high))
+
+
 def test_normalised_reward_removes_shift_and_scale():
     w = np.array([[1.0, 2.0, 4.0], [3.0, 3.0, 3.0]])
-    n = se.normalised_reward(w)
-    np.testing.assert_allclose(n[0], se.normalised_reward(5.0 * w[0] - 7.0))
+    n = sp.normalised_reward(w)
+    np.testing.assert_allclose(n[0], sp.normalised_reward(5.0 * w[0] - 7.0))
     np.testing.assert_allclose([n[0].sum(), np.linalg.norm(n[0])], [0.0, 1.0], atol=1e-12)
     np.testing.assert_array_equal(n[1], 0.0)  # a constant reward says nothing
 
@@ -207,17 +277,20 @@ def test_a_stopped_run_resumes_to_the_straight_runs_results(tmp_path, cell_forma
     :func:`se._learn_keys` change the resumed curves)."""
     system = sw.ising_system(ISING_SIDE)
     expert = sw.ising_expert(system)
-    cfg = se._settings(False, "ising", {**TINY, "side": ISING_SIDE, **cell_format})
+    cfg = _settings("ising", **TINY, side=ISING_SIDE, **cell_format)
     times = se.record_times(cfg["record_times"], cfg["num_steps"])
 
     def run(out, log):
         cells = se._Cells(out, "swarm-ising", cfg, 3)
-        curves, runs, learned = se._run(system, expert, cfg, 3, log, True, cells)
-        key = jax.random.fold_in(jax.random.key(3), 1)
-        post = se._reward_posterior(key, system, expert, learned, cfg, log, True, cells)
+        curves, runs, learned = se._run(system, expert, cfg, 3, log, cells)
+        key = jax.random.fold_in(seed_key(3), 1)
+        post = sp.reward_posterior(
+            key, system, expert, learned, cfg, log, times=times, discount=se.DISCOUNT,
+            cells=cells,
+        )  # fmt: skip
         curves["bayesian_posterior"] = post["curves"]
         rows = [row for m in se.METHODS for row in se._quantile_rows(m, curves[m], times)]
-        return rows, runs, se._posterior_tables(post, learned, cfg)
+        return rows, runs, sp.posterior_tables(post, learned, cfg)
 
     straight = run(tmp_path / "straight", lambda s: None)
     out = tmp_path / "resumed"

@@ -63,6 +63,18 @@ def test_prior_predictive_and_bad_input():
         )
     with pytest.raises(ValueError, match="snapshots"):
         mc.continuum_model(jnp.zeros((3, 4)), **kw)
+    rbf = {"policy": "rbf", "centers": jnp.zeros(3)}
+    for bad, name in (
+        ({"num_points": 0}, "num_points"),
+        ({"gain_max": 0.0}, "gain_max"),
+        ({"diffusion_scale": -1.0}, "diffusion_scale"),
+        ({"dt": "0.1"}, "dt"),
+        ({**rbf, "u_max": 0.0}, "u_max"),
+    ):
+        with pytest.raises(ValueError, match=name):
+            mc.continuum_model(**{**kw, "num_points": 7, **bad})
+    with pytest.raises(ValueError, match="max_speed"):
+        mc.model_dt(system, max_speed=0.0)
 
 
 @pytest.fixture(scope="module")

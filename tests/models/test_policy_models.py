@@ -15,7 +15,8 @@ from stats_helpers import canon, chi_square_pvalue, set_partitions
 from behaviorzoo.datasets import MDP, Trajectories, circular_task_continuous, sample_trajectories
 from behaviorzoo.datasets import circular_continuous_expert as cont_expert
 from behaviorzoo.inference import coclustering, fit, predictive_policy
-from behaviorzoo.inference.mcmc import CollapsedGibbs, kernel_for, read_model
+from behaviorzoo.inference.numpyro.kernels import CollapsedGibbs, kernel_for
+from behaviorzoo.inference.numpyro.trace import read_model
 from behaviorzoo.inference.samplers import actions as gibbs
 from behaviorzoo.inference.samplers import partition
 from behaviorzoo.models import policy_recognition as pr
@@ -370,3 +371,30 @@ def _exact_with(mdp, demos, eta, alpha, decay):
             lp += sum(lb(alpha + c) - lb(np.full(2, alpha)) for c in counts.values())
             out[(z, acts)] = lp
     return out, None
+
+
+def test_prior_factory_and_prior_options():
+    """``partition_model`` calls a prior factory as ``prior(num_customers, points)`` on a finite
+    MDP too (``points``: its coords), the call the subgoal models make; ``clustering_model``
+    refuses a ``partition_prior`` together with the concentration of the prior it replaces."""
+    from numpyro import handlers
+
+    mdp, demos = tiny()
+    seen = []
+
+    def factory(num_customers, points):
+        seen.append((num_customers, np.asarray(points)))
+        return priors.ChineseRestaurantProcess(num_customers, 0.7)
+
+    handlers.trace(handlers.seed(pr.partition_model, 0)).get_trace(demos, mdp=mdp, prior=factory)
+    assert seen[0][0] == 3 and np.array_equal(seen[0][1], np.asarray(mdp.coords))
+    potts = priors.PottsPartition(2, 0.5, priors.grid_neighbours(mdp.coords))
+    with pytest.raises(ValueError, match="partition_prior: given together with concentration"):
+        fit(
+            pr.clustering_model,
+            demos,
+            mdp=mdp,
+            num_clusters=2,
+            partition_prior=potts,
+            concentration=2.0,
+        )

@@ -409,7 +409,7 @@ def test_nuts_fit_with_a_move_the_observed_action_cannot_produce():
     import warnings
 
     from behaviorzoo.datasets import Trajectories, gridworld
-    from behaviorzoo.inference.runner import fit
+    from behaviorzoo.inference import fit
     from behaviorzoo.models.reward import boltzmann_irl_model
 
     mdp = gridworld(3, 1, actions=4)  # deterministic moves

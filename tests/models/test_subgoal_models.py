@@ -18,7 +18,8 @@ from stats_helpers import canon, chi_square_pvalue, set_partitions
 
 from behaviorzoo.datasets import MDP, Trajectories, gridworld
 from behaviorzoo.inference import fit, planning, predictive_policy
-from behaviorzoo.inference.mcmc import CollapsedGibbs, kernel_for, read_model
+from behaviorzoo.inference.numpyro.kernels import CollapsedGibbs, kernel_for
+from behaviorzoo.inference.numpyro.trace import read_model
 from behaviorzoo.inference.samplers import collapsed, partition
 from behaviorzoo.models import priors
 from behaviorzoo.models import subgoal as sg
@@ -526,3 +527,108 @@ def test_soft_q_scores_against_numpy_soft_value_iteration():
             Q = R[:, None] + GAMMA * T @ V
             V = tau * logsumexp(Q / tau, axis=1)
         np.testing.assert_allclose(got[g], Q, rtol=1e-4, atol=1e-5)
+
+
+def _trace(model, demos, **kwargs):
+    return handlers.trace(handlers.seed(model, rng_seed=0)).get_trace(demos, **kwargs)
+
+
+def test_score_tables_are_planned_at_each_trace_or_passed_in(monkeypatch):
+    """No hidden cache: every trace of a subgoal model plans its tables, unless the caller
+    passes the tables it planned (``scores=``), which gives the model the same tables."""
+    mdp, demos = tiny()
+    calls = []
+    real = planning.subgoal_q_values
+
+    def counted(*args, **kwargs):
+        calls.append(1)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(planning, "subgoal_q_values", counted)
+    planned = [_trace(sg.bnirl_model, demos, mdp=mdp, discount=GAMMA) for _ in range(2)]
+    assert len(calls) == 2
+    scores = sg.score_tables(mdp, np.arange(3), discount=GAMMA)
+    assert len(calls) == 3
+    given = _trace(sg.bnirl_model, demos, mdp=mdp, discount=GAMMA, scores=scores)
+    assert len(calls) == 3
+    np.testing.assert_array_equal(
+        np.asarray(given["actions"]["fn"].scores), np.asarray(planned[0]["actions"]["fn"].scores)
+    )
+    np.testing.assert_array_equal(scores.tables, sg.subgoal_scores(mdp, [0, 1, 2], discount=GAMMA))
+
+
+def test_passed_in_scores_give_the_same_fit_and_must_match_the_settings():
+    mdp, demos = tiny()
+    kw = dict(num_samples=15, num_warmup=5, num_chains=1, seed=4, progress_bar=False)
+    scores = sg.score_tables(mdp, np.arange(3), discount=GAMMA)
+    a = fit(sg.ddbnirl_s_model, demos, mdp=mdp, discount=GAMMA, **kw)
+    b = fit(sg.ddbnirl_s_model, demos, mdp=mdp, discount=GAMMA, scores=scores, **kw)
+    np.testing.assert_array_equal(a.posterior["partition"], b.posterior["partition"])
+    np.testing.assert_array_equal(a.predictive["policy"], b.predictive["policy"])
+    with pytest.raises(ValueError, match="discount: the scores were planned with discount=0.8"):
+        _trace(sg.ddbnirl_s_model, demos, mdp=mdp, scores=scores)
+    with pytest.raises(ValueError, match="likelihood: the scores were planned with"):
+        _trace(sg.bnirl_model, demos, mdp=mdp, discount=GAMMA, likelihood="bnirl", scores=scores)
+    with pytest.raises(ValueError, match=r"scores: planned for the candidates \[0, 1, 2\]"):
+        _trace(sg.bnirl_model, demos, mdp=mdp, discount=GAMMA, candidates=[0, 2], scores=scores)
+    with pytest.raises(ValueError, match="scores: expected the SubgoalScores"):
+        _trace(sg.bnirl_model, demos, mdp=mdp, discount=GAMMA, scores=scores.tables)
+
+
+def test_prior_given_with_the_default_priors_options_is_an_error():
+    """``prior=`` replaces the default prior; an option of the default prior given as well is
+    named, with which to keep, instead of being ignored."""
+    mdp, demos = tiny()
+    N = int(np.asarray(demos.mask).sum())
+    ddcrp_states = priors.DistanceDependentCRP(1.0, priors.ExponentialDecay(2.0), DIST_S)
+    cases = [
+        (sg.bnirl_model, priors.ChineseRestaurantProcess(N), {"concentration": 2.0}),
+        (sg.ddbnirl_s_model, ddcrp_states, {"decay": priors.WindowDecay(1.0)}),
+        (sg.ddbnirl_s_model, ddcrp_states, {"self_weight": 0.5, "distances": "grid"}),
+        (sg.ddbnirl_s_model, ddcrp_states, {"relative_self_weight": True}),
+        (sg.ddbnirl_t_model, None, {"self_weight": 0.5}),
+    ]
+    for model, prior, options in cases:
+        if prior is None:
+            steps = sg.observed_steps(demos, mdp)
+            d = sg.sequential_distances(steps.trajectory, steps.time)
+            prior = priors.DistanceDependentCRP(1.0, priors.ExponentialDecay(3.0), d)
+        names = ", ".join(options)
+        with pytest.raises(ValueError, match=f"prior: given together with {names}.*keep prior="):
+            _trace(model, demos, mdp=mdp, discount=GAMMA, prior=prior, **options)
+        _trace(model, demos, mdp=mdp, discount=GAMMA, prior=prior)  # alone: fine
+
+
+def test_prior_factories_get_the_customers_and_their_points():
+    """Every subgoal model calls a prior factory as ``prior(num_customers, points)``, the same
+    call as the policy-recognition models."""
+    mdp, demos = tiny()
+    steps = sg.observed_steps(demos, mdp)
+    N = steps.state.shape[0]
+    coords = np.asarray(mdp.coords)
+    seen = {}
+
+    def factory(name, make):
+        def prior(num_customers, points):
+            seen[name] = (num_customers, np.asarray(points))
+            return make(num_customers)
+
+        return prior
+
+    d_t = sg.sequential_distances(steps.trajectory, steps.time)
+    _trace(sg.bnirl_model, demos, mdp=mdp, prior=factory("bnirl", priors.ChineseRestaurantProcess))
+    _trace(
+        sg.ddbnirl_s_model,
+        demos,
+        mdp=mdp,
+        prior=factory("s", lambda n: priors.ChineseRestaurantProcess(n, 0.5)),
+    )
+    _trace(
+        sg.ddbnirl_t_model,
+        demos,
+        mdp=mdp,
+        prior=factory("t", lambda n: priors.DistanceDependentCRP(1.0, DECAY, d_t)),
+    )
+    assert seen["bnirl"][0] == N and np.array_equal(seen["bnirl"][1], coords[steps.state])
+    assert seen["s"][0] == 3 and np.array_equal(seen["s"][1], coords)
+    assert seen["t"][0] == N and np.array_equal(seen["t"][1], coords[steps.state])

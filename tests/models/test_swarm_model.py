@@ -11,7 +11,7 @@ from scipy.special import gammaln
 from behaviorzoo.datasets import swarm as sw
 from behaviorzoo.inference import swarm as irl
 from behaviorzoo.inference.diagnostics import draw_diagnostics
-from behaviorzoo.inference.workflows.swarm_experiments import _nuts_chains
+from behaviorzoo.inference.workflows.experiments.swarm_posterior import _nuts_chains
 from behaviorzoo.models import swarm as sm
 
 BETA = 3.0

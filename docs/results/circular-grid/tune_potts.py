@@ -14,7 +14,7 @@ import time
 
 import numpy as np
 
-from behaviorzoo.inference.workflows.experiments import reproduce_circular_grid
+from behaviorzoo.inference.workflows.experiments.policy_recognition import reproduce_circular_grid
 
 TUNING_SEED = 1000
 #: K around the ``clustering`` row's 8; J from below to above the library's example value 1

@@ -36,7 +36,8 @@ import numpy as np
 from behaviorzoo.datasets import subgoal_tasks as tasks
 from behaviorzoo.inference.keys import seed_key
 from behaviorzoo.inference.metrics import adjusted_rand_index
-from behaviorzoo.inference.workflows import subgoal_experiments as se
+from behaviorzoo.inference.workflows.experiments import common
+from behaviorzoo.inference.workflows.experiments import subgoal_time_varying as stv
 from behaviorzoo.models import priors
 from behaviorzoo.models import subgoal as sg
 
@@ -49,7 +50,7 @@ def _runs(x):
 
 
 #: The ddBNIRL-T prior of the cells this check refitted (segmentation_check.csv): η = 0.1, the
-#: setting before the held-out choice (se.TIME_VARYING_SETTINGS, η = 0.001) replaced it.
+#: setting before the held-out choice (stv.TIME_VARYING_SETTINGS, η = 0.001) replaced it.
 EARLIER_PRIOR = {"decay": priors.ExponentialDecay(10.0), "self_weight": 0.1}
 
 
@@ -57,8 +58,8 @@ def check_cell(task, n, r, sampling):
     mdp = task.mdp
     k_data, k_fit = jax.random.split(jax.random.fold_in(jax.random.fold_in(seed_key(0), n), r))
     demos, intent = tasks.sample_intention_trajectories(k_data, task, n, LENGTH)
-    key = jax.random.fold_in(k_fit, se.LOOP_METHODS.index("ddbnirl_t"))
-    idata = se._fit("ddbnirl_t", key, demos, mdp, sampling, **EARLIER_PRIOR)
+    key = jax.random.fold_in(k_fit, stv.LOOP_METHODS.index("ddbnirl_t"))
+    idata = common.fit_method("ddbnirl_t", key, demos, mdp, sampling, **EARLIER_PRIOR)
     steps = sg.observed_steps(demos, mdp)
     true = np.asarray(intent)[steps.trajectory, steps.time]
     lj = idata.sample_stats["log_joint"].values.reshape(-1)
@@ -92,7 +93,7 @@ def check_cell(task, n, r, sampling):
 def main(argv):
     plan = [tuple(int(v) for v in a.split(":")) for a in (argv or "1:1 2:1 5:1 10:1 20:3".split())]
     task = tasks.loop_task()
-    sampling = se._sampling(True, None, vectorized=True)
+    sampling = common.collapsed_sampling(True, None, vectorized=True)
     rows = []
     for n, reps in plan:
         for r in range(reps):

@@ -4,7 +4,7 @@ The scored ``subgoal-loop`` runs use root seed 0 (quick and full).  This script 
 alone on root seeds 1000, 1001, ... (one repetition each, so every seed gives one data set per
 size and the settings can be compared seed by seed), never on seed 0: the quick sizes (2 and 6
 demonstrations of 20 steps) and the quick sampling (one chain, 50 warm-up + 150 draws), through
-the experiment's own sweep (``_time_varying_sweep``, with the prior as its ``t_kwargs``), so
+the experiment's own sweep (``time_varying_sweep``, with the prior as its ``t_kwargs``), so
 the data, the fit keys and the metric are those of ``reproduce subgoal-loop``.
 
 Grid: the decay of the time lag, exponential with scale 3, 5, 10, 20 × the self-link weight
@@ -35,13 +35,12 @@ from pathlib import Path
 import numpy as np
 
 from behaviorzoo.datasets import subgoal_tasks as tasks
-from behaviorzoo.inference.workflows.results import CellStore, mean_se
-from behaviorzoo.inference.workflows.subgoal_experiments import (
+from behaviorzoo.inference.workflows.experiments.common import collapsed_sampling, sampling_text
+from behaviorzoo.inference.workflows.experiments.subgoal_time_varying import (
     LOOP_METHODS,
-    _sampling,
-    _settings_text,
-    _time_varying_sweep,
+    time_varying_sweep,
 )
+from behaviorzoo.inference.workflows.results import CellStore, mean_se
 from behaviorzoo.models import priors
 
 #: Root seeds 1000, 1001, ...; the scored runs use 0.
@@ -79,10 +78,10 @@ def _score(work, kind, parameter, eta, seeds, sampling):
             Path(work) / f"{kind}_{parameter:g}_eta{eta:g}" / f"seed{seed}",
             experiment="tune-ddbnirl-t",
             key_fields=("method", "num_demonstrations", "repetition"),
-            settings=f"subgoal-loop seed={seed} length={LENGTH} {_settings_text(sampling)} "
+            settings=f"subgoal-loop seed={seed} length={LENGTH} {sampling_text(sampling)} "
             + " ".join(f"t_{k}={v!r}" for k, v in sorted(t_kwargs.items())),
         )
-        rows, *_ = _time_varying_sweep(
+        rows, *_ = time_varying_sweep(
             store,
             tasks.loop_task(),
             ("ddbnirl_t",),
@@ -122,7 +121,7 @@ if __name__ == "__main__":
     out = Path(__file__).with_suffix(".csv")
     num_seeds = int(sys.argv[2]) if len(sys.argv) > 2 else NUM_SEEDS
     seeds = range(FIRST_TUNING_SEED, FIRST_TUNING_SEED + num_seeds)
-    sampling = _sampling(False, None)
+    sampling = collapsed_sampling(False, None)
     grid = [
         (kind, p, eta)
         for kind, params in DECAYS.items()

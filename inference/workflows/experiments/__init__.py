@@ -8,7 +8,9 @@ family of experiments holds the runs; shared cell bookkeeping lives in
 :mod:`~behaviorzoo.inference.workflows.results` and paired statistics in
 :mod:`~behaviorzoo.inference.workflows.stats`.
 
-Adding an experiment is one function in a family module and one entry here.
+Adding an experiment is one function in a family module and one entry here; the Part III
+experiment of each registered swarm system (``swarm-<name>``) is generated from
+:data:`behaviorzoo.datasets.swarm.SYSTEMS`.
 """
 
 from __future__ import annotations
@@ -17,23 +19,20 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from functools import partial
 
-from ..continuum_experiments import (
+from .continuum_sbc import reproduce_continuum_sbc
+from .continuum_tasks import (
     reproduce_continuum_aggregation,
     reproduce_continuum_localization,
     reproduce_continuum_partial_observability,
-    reproduce_continuum_sbc,
 )
-from ..em_experiments import reproduce_em_noisy_observations
-from ..subgoal_experiments import (
-    reproduce_subgoal_active,
-    reproduce_subgoal_gridworld,
-    reproduce_subgoal_loop,
-    reproduce_subgoal_random_mdp,
-    reproduce_subgoal_robot,
-)
-from ..swarm_coupling import reproduce_swarm_coupling
-from ..swarm_experiments import reproduce_swarm_ising, reproduce_swarm_vicsek
+from .em import reproduce_em_noisy_observations
 from .policy_recognition import reproduce_circular_continuous, reproduce_circular_grid
+from .subgoal_active import reproduce_subgoal_active
+from .subgoal_gridworld import reproduce_subgoal_gridworld
+from .subgoal_random_mdp import reproduce_subgoal_random_mdp
+from .subgoal_time_varying import reproduce_subgoal_loop, reproduce_subgoal_robot
+from .swarm_coupling import reproduce_swarm_coupling
+from .swarm_paper import registered_experiments as swarm_paper_experiments
 
 
 @dataclass(frozen=True)
@@ -47,7 +46,8 @@ class Experiment:
       quick_minutes: wall time of the quick default on the 2-core development machine
         (rounded, from the committed quick runs).
       full_hours: CPU time of ``--full`` on one core of that machine (the sum of the committed
-        full run's cell times), or ``None`` where the experiment has no separate full size.
+        full run's cell times), or ``None`` where no full run has been measured (no committed
+        full run, or no separate full size).
     """
 
     run: Callable[..., object]
@@ -124,20 +124,8 @@ EXPERIMENTS: dict[str, Experiment] = {
         17,
         1.0,
     ),
-    "swarm-vicsek": Experiment(
-        reproduce_swarm_vicsek,
-        "Part III",
-        "swarm IRL on the Vicsek model: learned vs expert vs hand-crafted policies",
-        3,
-        1.6,
-    ),
-    "swarm-ising": Experiment(
-        reproduce_swarm_ising,
-        "Part III",
-        "swarm IRL on the Ising model",
-        2,
-        0.8,
-    ),
+    # swarm-vicsek, swarm-ising, ...: one per system of behaviorzoo.datasets.swarm.SYSTEMS
+    **{name: Experiment(**spec) for name, spec in swarm_paper_experiments().items()},
     "swarm-coupling": Experiment(
         reproduce_swarm_coupling,
         "Part III, coupling study (our design)",
@@ -170,8 +158,8 @@ EXPERIMENTS: dict[str, Experiment] = {
         reproduce_continuum_sbc,
         "Part IV, calibration of the behavioural inference",
         "simulation-based calibration of the behavioural inference",
-        13,
-        None,
+        3,
+        0.2,
     ),
 }
 

@@ -1,8 +1,11 @@
-"""Thesis experiments, one function (and one ``behaviorzoo reproduce`` command) each.
+"""Part I experiments (thesis ch. 6): policy recognition on the circular task, finite
+(``reproduce circular-grid``) and continuous (``reproduce circular-continuous``).
 
-Models are looked up by short name through the model registry, as the CLI does.  Every
-experiment is deterministic given its seed, writes ``results.csv``, a figure and a
-self-contained HTML report, and has a quick default and a ``full`` setting.
+Both score each method's predicted local policies by their earth mover's distance to the
+circling expert, one resumable cell per method × number of trajectories × repetition
+(:func:`_emd_sweep`).  Models are looked up by short name through the model registry, as the
+CLI does.  Every experiment is deterministic given its seed, writes ``results.csv``, a figure
+and a self-contained HTML report, and has a quick default and a ``full`` setting.
 """
 
 from __future__ import annotations
@@ -20,16 +23,17 @@ import numpy as np
 from behaviorzoo.datasets import circular_grid_expert, circular_task_grid, sample_trajectories
 from behaviorzoo.datasets.io import atomic_path
 from behaviorzoo.inference import baselines
-from behaviorzoo.inference.keys import seed_key
+from behaviorzoo.inference.keys import seed_key, seed_of
 from behaviorzoo.inference.metrics import circular_emd
-from behaviorzoo.inference.runner import fit, predictive_policy
+from behaviorzoo.inference.numpyro.fit import fit
+from behaviorzoo.inference.numpyro.predict import predictive_policy
 from behaviorzoo.models import priors
 
 from .. import report
 from ..registry import get_model
-from ..results import CellStore, csv_text, figure_png, html_table, mean_se
-from ..subgoal_experiments import _fit as subgoal_fit
-from ..subgoal_experiments import nuts_convergence, nuts_log_text
+from ..results import CellStore, csv_text, figure_png, html_table
+from ..stats import mean_se
+from .common import fit_method, nuts_convergence, nuts_log_text
 
 GRID_METHODS = (
     "static",
@@ -44,8 +48,11 @@ GRID_METHODS = (
 )
 
 
-def _settings(full, sizes, repetitions, sampling):
-    """Quick or full sizes, repetitions and ``fit`` settings, with overrides."""
+def sweep_design(full: bool, sizes, repetitions, sampling) -> tuple[tuple, int, dict]:
+    """``(sizes, repetitions, sampling)`` of a Part I run: the quick (2 and 20 trajectories ×
+    2 repetitions, 150 draws after 50 warm-up, 1 chain) or the full setting (1, 2, 5, 10, 20,
+    50, 100 trajectories × 10 repetitions, 1000 draws after 200 warm-up, 2 chains), each part
+    replaced by the argument given (not None)."""
     if sizes is None:
         sizes = (1, 2, 5, 10, 20, 50, 100) if full else (2, 20)
     reps = repetitions if repetitions is not None else (10 if full else 2)
@@ -103,15 +110,15 @@ def _grid_policy(method, key, demos, mdp, sampling, nuts_sampling, irl_features,
     """Predicted policy ``[S, A]`` of one method (and the posterior, for Bayesian ones)."""
     if method == "bayesian_irl":
         # The demonstrations are state-only: the model sums the action out of every move,
-        # p(s'|s) = Σ_a π(a|s) T(s'|s, a).  Seed randint(key), as for the collapsed models.
-        idata = subgoal_fit(method, key, demos, mdp, nuts_sampling, features=irl_features)
+        # p(s'|s) = Σ_a π(a|s) T(s'|s, a).  Seed seed_of(key), as for the collapsed models.
+        idata = fit_method(method, key, demos, mdp, nuts_sampling, features=irl_features)
         return predictive_policy(idata), idata
     if method in ("static", "clustering", "dpmm", "ddcrp", "potts"):
         extra = {"num_clusters": 8} if method == "clustering" else {}
         model = method
         if method == "potts":
             model, extra = "clustering", _potts_arguments(mdp, **potts)
-        seed = int(jax.random.randint(key, (), 0, 2**30))
+        seed = seed_of(key)
         idata = fit(
             get_model(model), demos, mdp=mdp, seed=seed, progress_bar=False, **sampling, **extra
         )
@@ -178,7 +185,7 @@ def reproduce_circular_grid(
     if unknown:
         raise ValueError(f"methods: unknown {unknown}; expected some of {list(GRID_METHODS)}")
     design_given = sizes is not None or repetitions is not None
-    sizes, reps, sampling = _settings(full, sizes, repetitions, sampling)
+    sizes, reps, sampling = sweep_design(full, sizes, repetitions, sampling)
     if nuts_sampling is None:
         nuts_sampling = dict(GRID_NUTS_SAMPLING["full" if full else "quick"])
     unknown = sorted(set(potts or {}) - set(GRID_POTTS))
@@ -202,7 +209,7 @@ def reproduce_circular_grid(
             GRID_BAYESIAN_IRL_FULL["sizes"],
             GRID_BAYESIAN_IRL_FULL["repetitions"],
         )
-    settings = _settings_text(
+    settings = cell_settings_text(
         seed,
         sampling=sampling,
         nuts=nuts_sampling,
@@ -224,7 +231,7 @@ CELL_KEY = ("method", "num_trajectories", "repetition")
 _NUTS_INT_FIELDS = ("seed", "num_chains", "num_draws", "num_weights", "num_divergences")
 
 
-def _settings_text(seed, **parts) -> str:
+def cell_settings_text(seed, **parts) -> str:
     """The ``settings`` text of a run's cells: everything a cell's result depends on besides
     its key (the seed, the precision and each method's settings), so cells of the quick and
     the full setting, of two seeds or of float32 and float64 runs never mix.  The sizes and
@@ -395,7 +402,7 @@ def reproduce_circular_continuous(
     unknown = sorted(set(methods) - set(CONTINUOUS_METHODS))
     if unknown:
         raise ValueError(f"methods: unknown {unknown}; expected some of {list(CONTINUOUS_METHODS)}")
-    sizes, reps, sampling = _settings(full, sizes, repetitions, sampling)
+    sizes, reps, sampling = sweep_design(full, sizes, repetitions, sampling)
     env = circular_task_continuous()
     expert_fn = circular_continuous_expert(env)
     grid = circular_task_grid(radius=10, noise_std=env.noise_std, num_actions=env.num_actions)
@@ -412,7 +419,7 @@ def reproduce_circular_continuous(
         return Trajectories(states=xy[..., 0] + 21 * xy[..., 1], mask=demos.mask)
 
     def predict(m, key, demos):
-        seed_ = int(jax.random.randint(key, (), 0, 2**30))
+        seed_ = seed_of(key)
         common = {"seed": seed_, "progress_bar": False, **sampling}
         if m == "static":
             idata = fit(get_model("static"), to_cells(demos), mdp=grid, **common)
@@ -426,7 +433,7 @@ def reproduce_circular_continuous(
         return predictive_policy(idata, query_points=test_points), idata
 
     plan = {m: (tuple(sizes), reps) for m in methods}
-    settings = _settings_text(seed, sampling=sampling)
+    settings = cell_settings_text(seed, sampling=sampling)
     store = CellStore(out, experiment="circular-continuous", key_fields=CELL_KEY, settings=settings)
     save = _example_saver(out, grid, settings)
 

@@ -41,9 +41,10 @@ from behaviorzoo.datasets import sample_trajectories
 from behaviorzoo.datasets import subgoal_tasks as tasks
 from behaviorzoo.inference.keys import seed_key
 from behaviorzoo.inference.metrics import policy_error
-from behaviorzoo.inference.runner import predictive_policy
-from behaviorzoo.inference.workflows import subgoal_experiments as se
-from behaviorzoo.inference.workflows.results import CellStore, csv_text, mean_se
+from behaviorzoo.inference.numpyro.predict import predictive_policy
+from behaviorzoo.inference.workflows.experiments import common
+from behaviorzoo.inference.workflows.results import CellStore, csv_text
+from behaviorzoo.inference.workflows.stats import mean_se, paired_interval
 from behaviorzoo.models import priors
 
 HERE = Path(__file__).resolve().parent
@@ -76,13 +77,13 @@ VARIANTS = {
 
 
 def main(num_mdps: int = 8, root_seed: int = ROOT_SEED) -> None:
-    sampling = se._sampling(False, None)
+    sampling = common.collapsed_sampling(False, None)
     folder = HERE / f"seed{root_seed}"
     store = CellStore(
         folder,
         experiment="compare-eta",
         key_fields=("variant", "mdp"),
-        settings=f"seed={root_seed} n={NUM_DEMOS} {se._settings_text(sampling)}",
+        settings=f"seed={root_seed} n={NUM_DEMOS} {common.sampling_text(sampling)}",
     )
     root = seed_key(root_seed)
     for r in range(num_mdps):
@@ -92,13 +93,15 @@ def main(num_mdps: int = 8, root_seed: int = ROOT_SEED) -> None:
         demos = sample_trajectories(
             k_data, mdp, task.expert, NUM_DEMOS, 10, initial=np.full(100, 0.01)
         )
-        unvisited = ~se._visited(demos, mdp.num_states)
+        unvisited = ~common.visited_states(demos, mdp.num_states)
         for name, kw in VARIANTS.items():
             if store.get(variant=name, mdp=r) is not None:
                 print(f"mdp={r} {name}: kept")
                 continue
             t0 = time.perf_counter()
-            pi = predictive_policy(se._fit("ddbnirl_s", k_fit, demos, mdp, sampling, **kw))
+            pi = predictive_policy(
+                common.fit_method("ddbnirl_s", k_fit, demos, mdp, sampling, **kw)
+            )
             row = {
                 "variant": name,
                 "mdp": r,
@@ -116,7 +119,7 @@ def main(num_mdps: int = 8, root_seed: int = ROOT_SEED) -> None:
             vals = [float(cells[(name, r)][metric]) for r in range(num_mdps)]
             base = [float(cells[("absolute_0.01", r)][metric]) for r in range(num_mdps)]
             out[metric], out[metric + "_se"] = mean_se(vals)
-            d, lo, hi = se._paired_interval(np.subtract(vals, base))
+            d, lo, hi = paired_interval(np.subtract(vals, base))
             out.update({f"{metric}_diff": d, f"{metric}_diff_low": lo, f"{metric}_diff_high": hi})
         rows.append(out)
     (folder / "results.csv").write_text(csv_text(rows))

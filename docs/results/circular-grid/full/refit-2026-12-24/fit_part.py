@@ -1,6 +1,6 @@
 import sys
 
-from behaviorzoo.inference.workflows import experiments as ex
+from behaviorzoo.inference.workflows.experiments import policy_recognition as ex
 
 n = int(sys.argv[1])
 ex.reproduce_circular_grid(

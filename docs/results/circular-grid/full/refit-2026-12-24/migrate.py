@@ -6,14 +6,14 @@ import csv
 import hashlib
 from pathlib import Path
 
-from behaviorzoo.inference.workflows import experiments as ex
+from behaviorzoo.inference.workflows.experiments import policy_recognition as ex
 
 out = Path("docs/results/circular-grid/full")
-sizes, reps, sampling = ex._settings(True, None, None, None)
+sizes, reps, sampling = ex.sweep_design(True, None, None, None)
 
 
 def text(nuts):
-    return ex._settings_text(
+    return ex.cell_settings_text(
         0,
         sampling=sampling,
         nuts=nuts,

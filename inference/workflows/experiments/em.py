@@ -37,12 +37,14 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from behaviorzoo.datasets.checks import integer
 from behaviorzoo.datasets.registry import noisy_grid_task, noisy_observations
 from behaviorzoo.inference import baselines
 from behaviorzoo.inference.keys import seed_key
 
-from . import report
-from .results import mean_se, read_cells, write_cells, write_results
+from .. import report
+from ..results import read_cells, write_cells, write_results
+from ..stats import mean_se
 
 EM_METHODS = ("ml_em", "map_em", "naive_ml_em", "naive_map_em")
 #: Potts coupling J of the MAP-EM rows (the circular-grid experiment's; not tuned here).
@@ -146,7 +148,9 @@ def reproduce_em_noisy_observations(
         raise ValueError(f"methods: unknown {unknown}; expected some of {list(EM_METHODS)}")
     epsilons = tuple(epsilons or ((0.0, 0.1, 0.2, 0.4) if full else (0.0, 0.2, 0.4)))
     sizes = tuple(sizes or ((2, 5, 10, 20, 50) if full else (5, 20)))
-    reps = repetitions or (10 if full else 3)
+    reps = integer("repetitions", repetitions or (10 if full else 3), minimum=1)
+    length = integer("length", length, minimum=2)  # one transition at least
+    num_restarts = integer("num_restarts", num_restarts, minimum=1)
     if any(not 0 <= e <= 1 for e in epsilons):
         raise ValueError(f"epsilons: expected probabilities in [0, 1], got {epsilons}")
     settings = f"seed={seed} length={length} restarts={num_restarts} coupling={EM_COUPLING}"
@@ -258,6 +262,3 @@ def reproduce_em_noisy_observations(
         ),
     )
     return rows
-
-
-EXPERIMENTS = {"em-noisy-observations": reproduce_em_noisy_observations}

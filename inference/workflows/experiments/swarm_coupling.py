@@ -1,7 +1,7 @@
 """Part III, the coupling study: ``behaviorzoo reproduce swarm-coupling``.
 
-Issue #9 asks for the coupling study of the paper (Šošić et al., AAMAS 2017); its design and
-numbers are not available to us.  **This is our design**: how well
+The paper's coupling study (Šošić et al., AAMAS 2017) is not available to us: its design and
+numbers are not published.  **This is our design**: how well
 max-margin IRL with the swarm estimator recovers the expert's behaviour as the strength of the
 agents' coupling changes, each setting learned from its own expert demonstrations.
 
@@ -24,9 +24,13 @@ selection), then ``rollouts`` Monte Carlo runs of the expert, of each IRL policy
 uniform random policy.  Every policy of a learning run is rolled out with *the same keys* (the
 same start states and heading noise), so the differences between methods are paired.
 
-Metric of a rollout: the order parameter ``ω_t`` averaged over the last ``vicsek_tail`` = 50
-steps of ``vicsek_steps`` = 500 (Vicsek; higher is better), or the global energy at
-``t = ising_steps`` = 10³ divided by the energy at t = 0 (Ising; lower is better).
+Metric of a rollout: the system's reported metric (normalised by its start value when the
+system says so) averaged over the last ``<system>_tail`` steps of ``<system>_steps``: the order
+parameter ``ω_t`` over the last ``vicsek_tail`` = 50 of ``vicsek_steps`` = 500 (Vicsek; higher
+is better), the global energy at ``t = ising_steps`` = 10³ divided by the energy at t = 0
+(Ising, a tail of one step; lower is better).  Each sweep (:data:`SWEEPS`) names its system in
+the registry ``behaviorzoo.datasets.swarm.SYSTEMS`` and the system's parameters at each swept
+value; nothing else depends on the system's kind.
 ``results.csv`` has one row per (sweep, value, method): the mean and the 10 / 90 % quantiles
 of the metric over all (learning run × rollout) pairs and, on the IRL rows, the gap
 ``metric(expert) − metric(IRL)`` with a 95 % paired interval: each learning run's mean paired
@@ -59,7 +63,9 @@ import hashlib
 import html
 import math
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import NamedTuple
 
 import jax
 import numpy as np
@@ -69,9 +75,9 @@ from behaviorzoo.datasets import swarm as sw
 from behaviorzoo.inference import swarm as irl
 from behaviorzoo.inference.keys import seed_key
 
-from . import report
-from .results import ArrayCellStore, write_results
-from .swarm_experiments import DISCOUNT
+from .. import report
+from ..results import ArrayCellStore, write_results
+from .swarm_paper import DISCOUNT
 
 #: every row of results.csv, in order (``irl_single`` only when enabled)
 METHODS = ("expert", "irl_swarm", "irl_single", "random")
@@ -80,10 +86,47 @@ IRL_METHODS = ("irl_swarm", "irl_single")
 PAPER_RADIUS = 0.1
 PAPER_NOISE_DEG = 10.0
 PAPER_BLOCK = 5
-#: the sweeps: (system, swept parameter, settings key holding its values)
-SWEEPS = (("vicsek", "radius", "radii"), ("vicsek", "noise_deg", "noises"),
-          ("ising", "block", "blocks"))  # fmt: skip
 GAP_LEVEL = 0.95
+
+
+class Sweep(NamedTuple):
+    """One sweep of the study: a parameter of one registered system, swept over the values of
+    the settings key ``values``.
+
+    ``cast`` turns a given value into the one results.csv reports (None: as given);
+    ``parameters(value)`` are the system's keyword parameters at a swept value (the other
+    swept parameter at the paper's value); the system is ``SYSTEMS[system].factory(size,
+    **parameters)`` with ``size`` the setting ``sizes`` names, and its neighbour search the
+    setting ``neighbours`` when ``neighbours`` is True.  Rollouts run ``<system>_steps`` steps and
+    score the mean of the last ``<system>_tail`` (1 when the settings have no such key);
+    ``metric`` names the score in results.csv; ``title`` and ``ylabel`` label the figures."""
+
+    system: str
+    parameter: str
+    values: str
+    paper_value: float
+    cast: Callable[[object], float] | None
+    parameters: Callable[[float], dict]
+    size: str
+    neighbours: bool
+    metric: str
+    title: str
+    ylabel: str
+
+
+#: the sweeps of the study
+SWEEPS = (
+    Sweep("vicsek", "radius", "radii", PAPER_RADIUS, float,
+          lambda v: {"radius": float(v), "noise_deg": float(PAPER_NOISE_DEG)},
+          "num_agents", True, "order_parameter_last",
+          "Vicsek: neighbourhood radius ρ (σ = 10°)", "ω, mean of the last steps"),
+    Sweep("vicsek", "noise_deg", "noises", PAPER_NOISE_DEG, float,
+          lambda v: {"radius": float(PAPER_RADIUS), "noise_deg": float(v)},
+          "num_agents", True, "order_parameter_last",
+          "Vicsek: heading noise σ, degrees (ρ = 0.1)", "ω, mean of the last steps"),
+    Sweep("ising", "block", "blocks", PAPER_BLOCK, None, lambda v: {"block": v},
+          "side", False, "energy_ratio_end", "Ising: neighbourhood block b", "E_T / E_0"),
+)  # fmt: skip
 
 
 def _settings(full, overrides):
@@ -108,14 +151,14 @@ def _settings(full, overrides):
     if unknown:
         raise ValueError(f"unknown setting(s) {sorted(unknown)}; expected some of {sorted(base)}")
     base.update(overrides)
-    for _, _, name in SWEEPS:
+    for name in (s.values for s in SWEEPS):
         values = base[name]
         if isinstance(values, str) or not hasattr(values, "__len__"):
             raise ValueError(f"{name}: expected a sequence of values, got {values!r}")
         base[name] = tuple(values)
         if len(set(base[name])) != len(base[name]):
             raise ValueError(f"{name}: expected distinct values, got {base[name]}")
-    if not any(base[name] for _, _, name in SWEEPS):
+    if not any(base[s.values] for s in SWEEPS):
         raise ValueError("radii, noises, blocks: expected at least one value to sweep, got none")
     for name in ("learning_runs", "rollouts", "vicsek_tail", "irl_iterations", "q_iterations"):
         v = base[name]
@@ -131,53 +174,44 @@ def _settings(full, overrides):
     return base
 
 
-def _setting_name(system, radius=None, noise_deg=None, block=None):
-    if system == "vicsek":
-        return f"vicsek radius={float(radius)!r} noise_deg={float(noise_deg)!r}"
-    return f"ising block={int(block)}"
+def _setting_name(system, parameters):
+    """``"<system> <k>=<v> ..."`` of a setting's parameters (its key in the cells): integers
+    as integers, anything else as the ``repr`` of a float."""
+
+    def text(v):
+        return str(int(v)) if isinstance(v, int | np.integer) else repr(float(v))
+
+    return " ".join([system] + [f"{k}={text(v)}" for k, v in parameters.items()])
 
 
 def _grid(cfg):
-    """The rows of the study: ``(system, parameter, value, setting name)`` per sweep value."""
+    """The rows of the study: ``(sweep, value, setting name)`` per sweep value."""
     out = []
-    for r in cfg["radii"]:
-        out.append(("vicsek", "radius", float(r), _setting_name("vicsek", r, PAPER_NOISE_DEG)))
-    for n in cfg["noises"]:
-        out.append(("vicsek", "noise_deg", float(n), _setting_name("vicsek", PAPER_RADIUS, n)))
-    for b in cfg["blocks"]:
-        out.append(("ising", "block", b, _setting_name("ising", block=b)))
+    for sweep in SWEEPS:
+        for v in cfg[sweep.values]:
+            value = v if sweep.cast is None else sweep.cast(v)
+            out.append((sweep, value, _setting_name(sweep.system, sweep.parameters(v))))
     return out
 
 
 def _systems(cfg, grid):
-    """Every distinct setting's system and expert, built (and so validated) before any cell
-    runs: a bad sweep value fails at once, naming its sweep."""
+    """Every distinct setting's system, built (and so validated) before any cell runs: a bad
+    sweep value fails at once, naming its sweep."""
     systems = {}
-    for system, parameter, value, name in grid:
+    for sweep, value, name in grid:
         if name in systems:
             continue
-        sweep = next(s for k, p, s in SWEEPS if (k, p) == (system, parameter))
+        sizes = {sweep.size: cfg[sweep.size]}
+        if sweep.neighbours:
+            sizes["neighbours"] = cfg["neighbours"]
         try:
-            if system == "vicsek":
-                radius = value if parameter == "radius" else PAPER_RADIUS
-                noise = value if parameter == "noise_deg" else PAPER_NOISE_DEG
-                s = sw.vicsek_system(
-                    cfg["num_agents"], radius=radius, noise_deg=noise, neighbours=cfg["neighbours"]
-                )
-                systems[name] = (s, sw.vicsek_expert(s))
-            else:
-                s = sw.ising_system(cfg["side"], block=value)
-                systems[name] = (s, sw.ising_expert(s))
+            system = sw.SYSTEMS[sweep.system].factory(**sizes, **sweep.parameters(value))
         except ValueError as err:
-            raise ValueError(f"{sweep}: the value {value!r} gives no valid system ({err})") from err
+            raise ValueError(
+                f"{sweep.values}: the value {value!r} gives no valid system ({err})"
+            ) from err
+        systems[name] = sw.check_system(system, described=True)
     return systems
-
-
-def _neighbours(system):
-    """The mean number of *other* agents an agent observes (the coupling's size)."""
-    if isinstance(system, sw.VicsekSystem):
-        return (system.num_agents - 1) * math.pi * system.radius**2 / system.box**2
-    return float(system.num_neighbours)
 
 
 def _setting_id(name):
@@ -191,17 +225,22 @@ def cell_key(seed, setting, run):
     return jax.random.fold_in(jax.random.fold_in(seed_key(seed), _setting_id(setting)), run)
 
 
-def _end_metric(system, metric_t, cfg):
-    """``metric_t [R, T+1]`` -> the per-rollout metric ``[R]`` and the curves (normalised for
-    Ising)."""
+def _steps_and_tail(system_name, cfg):
+    """The rollout length and the scored tail of a system's settings (a tail of 1 step, the
+    last, when the settings have no ``<system>_tail``)."""
+    return cfg[f"{system_name}_steps"], cfg.get(f"{system_name}_tail", 1)
+
+
+def _end_metric(system, metric_t, tail):
+    """``metric_t [R, T+1]`` -> the per-rollout score ``[R]`` (the mean of the last ``tail``
+    steps) and the curves, normalised by their start when the system's metric is."""
     m = np.asarray(metric_t, dtype=float)
-    if isinstance(system, sw.VicsekSystem):
-        return m[:, -cfg["vicsek_tail"] :].mean(1), m
-    m = m / m[:, :1]
-    return m[:, -1], m
+    if system.normalise_metric:
+        m = m / m[:, :1]
+    return m[:, -tail:].mean(1), m
 
 
-def _learning_cell(key, system, expert, cfg):
+def _learning_cell(key, system, cfg, steps, tail):
     """One learning run of one setting, as the arrays of its cell.
 
     ``end_<method> [rollouts]`` (the metric of every rollout, the same rollout keys for every
@@ -209,7 +248,7 @@ def _learning_cell(key, system, expert, cfg):
     policy, its reward, its iteration, the number of iterations and ``‖μ_E − μ_j‖ / ‖μ_E‖``.
     """
     k_demo, k_swarm, k_single, k_eval = jax.random.split(key, 4)
-    vicsek = isinstance(system, sw.VicsekSystem)
+    expert = system.expert_policy()
     # the expert's observations, by the rollout IRL uses for its own policies (one compiled
     # program for both)
     demo = irl.rollout_observations(k_demo, system, expert, cfg["demo_steps"])
@@ -235,10 +274,9 @@ def _learning_cell(key, system, expert, cfg):
         arrays[f"{method}_iterations"] = np.int64(len(res.margins))
         arrays[f"{method}_distances"] = res.distances / np.linalg.norm(res.expert_mu)
     policies["random"] = sw.random_policy(system)
-    steps = cfg["vicsek_steps"] if vicsek else cfg["ising_steps"]
     for method, policy in policies.items():
         traj = sw.simulate_runs(k_eval, system, policy, steps, cfg["rollouts"])
-        end, curves = _end_metric(system, traj.metric_t, cfg)
+        end, curves = _end_metric(system, traj.metric_t, tail)
         arrays[f"end_{method}"] = end
         arrays[f"curve_{method}"] = curves.mean(0)
     return arrays
@@ -280,13 +318,15 @@ def _methods(arrays):
 def _run_cells(cfg, grid, systems, seed, log, cells):
     """Every (setting, learning run) cell, setting by setting (one compilation each)."""
     R = cfg["learning_runs"]
+    kinds = {name: sweep.system for sweep, _, name in grid}
     done = {}
-    for name, (system, expert) in systems.items():
+    for name, system in systems.items():
+        steps, tail = _steps_and_tail(kinds[name], cfg)
         for r in range(R):
             arrays = cells.get(name, r)
             if arrays is None:
                 t0 = time.perf_counter()
-                arrays = _learning_cell(cell_key(seed, name, r), system, expert, cfg)
+                arrays = _learning_cell(cell_key(seed, name, r), system, cfg, steps, tail)
                 seconds = time.perf_counter() - t0
                 cells.put(name, r, arrays, seconds)
                 means = ", ".join(f"{m} {arrays[f'end_{m}'].mean():.3f}" for m in _methods(arrays))
@@ -313,22 +353,19 @@ def _tables(cfg, grid, systems, done):
     """results.csv, summary.csv and irl_runs.csv rows, from the cells alone."""
     R = cfg["learning_runs"]
     rows, summary, runs, logged = [], [], [], set()
-    for system_kind, parameter, value, name in grid:
-        system = systems[name][0]
+    for sweep, value, name in grid:
+        system = systems[name]
         cells = [done[name, r] for r in range(R)]
         methods = _methods(cells[0])
         ends = {m: np.stack([c[f"end_{m}"] for c in cells]) for m in methods}  # [R, M]
         common = {
-            "system": system_kind,
-            "parameter": parameter,
+            "system": sweep.system,
+            "parameter": sweep.parameter,
             "value": value,
-            "paper_setting": value
-            == {"radius": PAPER_RADIUS, "noise_deg": PAPER_NOISE_DEG, "block": PAPER_BLOCK}[
-                parameter
-            ],
-            "neighbours": _neighbours(system),
+            "paper_setting": value == sweep.paper_value,
+            "neighbours": system.mean_neighbours,
         }
-        metric = "order_parameter_last" if system_kind == "vicsek" else "energy_ratio_end"
+        metric = sweep.metric
         line = {**common}
         for m in methods:
             e = ends[m]
@@ -359,8 +396,8 @@ def _tables(cfg, grid, systems, done):
             for m in (m for m in methods if m in IRL_METHODS):
                 runs.append(
                     {
-                        "system": system_kind,
-                        "parameter": parameter,
+                        "system": sweep.system,
+                        "parameter": sweep.parameter,
                         "value": value,
                         "run": r,
                         "method": m,
@@ -374,15 +411,8 @@ def _tables(cfg, grid, systems, done):
     return rows, summary, runs
 
 
-_SWEEP_LABELS = {
-    "radius": ("Vicsek: neighbourhood radius ρ (σ = 10°)", "ω, mean of the last steps"),
-    "noise_deg": ("Vicsek: heading noise σ, degrees (ρ = 0.1)", "ω, mean of the last steps"),
-    "block": ("Ising: neighbourhood block b", "E_T / E_0"),
-}
-
-
 def _sweeps_present(rows):
-    return [p for p in _SWEEP_LABELS if any(r["parameter"] == p for r in rows)]
+    return [s for s in SWEEPS if any(r["parameter"] == s.parameter for r in rows)]
 
 
 def _tick_labels(rows, parameter):
@@ -401,7 +431,8 @@ def _metric_figure(rows):
     fig, axes = plt.subplots(
         1, len(params), figsize=(5.2 * len(params), 4.2), squeeze=False, layout="constrained"
     )
-    for ax, p in zip(axes[0], params, strict=True):
+    for ax, sweep in zip(axes[0], params, strict=True):
+        p = sweep.parameter
         methods = [m for m in METHODS if any(r["method"] == m for r in rows)]
         for i, m in enumerate(methods):
             sel = [r for r in rows if r["parameter"] == p and r["method"] == m]
@@ -411,10 +442,9 @@ def _metric_figure(rows):
             err = np.maximum(0.0, [[r["metric_mean"] - r["metric_q10"] for r in sel],
                                    [r["metric_q90"] - r["metric_mean"] for r in sel]])  # fmt: skip
             ax.errorbar(x, mean, yerr=err, marker="o", ms=4, capsize=3, label=m)
-        title, ylabel = _SWEEP_LABELS[p]
         ticks = _tick_labels(rows, p)
         ax.set_xticks(np.arange(len(ticks)), ticks, fontsize=8)
-        ax.set(title=title, ylabel=ylabel)
+        ax.set(title=sweep.title, ylabel=sweep.ylabel)
         ax.legend(fontsize=7)
     fig.suptitle("mean and 10/90 % quantiles over learning runs × rollouts (* the paper's value)")
     return fig
@@ -427,7 +457,8 @@ def _gap_figure(rows):
     fig, axes = plt.subplots(
         1, len(params), figsize=(5.2 * len(params), 3.8), squeeze=False, layout="constrained"
     )
-    for ax, p in zip(axes[0], params, strict=True):
+    for ax, sweep in zip(axes[0], params, strict=True):
+        p = sweep.parameter
         for i, m in enumerate(m for m in IRL_METHODS if any(r["method"] == m for r in rows)):
             sel = [r for r in rows if r["parameter"] == p and r["method"] == m]
             x = np.arange(len(sel)) + 0.1 * (i - 0.5)
@@ -439,7 +470,7 @@ def _gap_figure(rows):
         ax.axhline(0, color="k", lw=0.6)
         ticks = _tick_labels(rows, p)
         ax.set_xticks(np.arange(len(ticks)), ticks, fontsize=8)
-        ax.set(title=_SWEEP_LABELS[p][0], ylabel="expert − IRL (metric)")
+        ax.set(title=sweep.title, ylabel="expert − IRL (metric)")
         ax.legend(fontsize=7)
     fig.suptitle("paired gap expert − IRL, 95 % interval over learning runs")
     return fig
@@ -448,27 +479,24 @@ def _gap_figure(rows):
 def _curve_figure(grid, systems, done, cfg):
     """Mean curves of the expert (solid) and IRL, swarm estimator (dashed), per sweep value."""
     plt = report.pyplot()
-    params = [p for p in _SWEEP_LABELS if any(g[1] == p for g in grid)]
+    params = [s for s in SWEEPS if any(g[0] is s for g in grid)]
     fig, axes = plt.subplots(
         1, len(params), figsize=(5.2 * len(params), 3.8), squeeze=False, layout="constrained"
     )
     R = cfg["learning_runs"]
-    for ax, p in zip(axes[0], params, strict=True):
-        sel = [g for g in grid if g[1] == p]
-        for i, (_, _, value, name) in enumerate(sel):
+    for ax, sweep in zip(axes[0], params, strict=True):
+        sel = [g for g in grid if g[0] is sweep]
+        system = systems[sel[0][2]]  # every value of a sweep: the same kind of system
+        logx = system.log_time
+        for i, (_, value, name) in enumerate(sel):
             color = f"C{i}"
             for m, style in (("expert", "-"), ("irl_swarm", "--")):
                 c = np.mean([done[name, r][f"curve_{m}"] for r in range(R)], 0)
-                logx = p == "block"
                 t = np.arange(c.size) + (1 if logx else 0)
                 ax.plot(t, c, style, color=color, label=f"{value:g}" if m == "expert" else None)
-        if p == "block":
+        if logx:
             ax.set_xscale("log")
-        ax.set(
-            title=_SWEEP_LABELS[p][0],
-            xlabel="t + 1" if p == "block" else "t",
-            ylabel="E_t / E_0" if p == "block" else "ω_t",
-        )
+        ax.set(title=sweep.title, xlabel="t + 1" if logx else "t", ylabel=system.metric_label)
         ax.legend(fontsize=7, title="solid expert, dashed irl_swarm", title_fontsize=7)
     return fig
 
@@ -542,6 +570,3 @@ def reproduce_swarm_coupling(out, *, full: bool = False, seed: int = 0, log=prin
         intro=intro,
     )
     return rows
-
-
-EXPERIMENTS = {"swarm-coupling": reproduce_swarm_coupling}

@@ -32,7 +32,7 @@ same holds for the latent actions (their sweep is collapsed over ``θ``) followe
 blocks alternate (``numpyro.infer.Gibbs``; NUTS first, so that a step ends with the collapsed
 block and its derived draws and log joint describe the reported ``h``), so the chain targets
 the joint posterior, whose ``h``-marginal is the one the slice block of
-:class:`~.mcmc.CollapsedGibbs` samples.
+:class:`~.kernels.CollapsedGibbs` samples.
 
 Only one chain per key (``numpyro.infer.Gibbs`` refuses batched keys): run several chains with
 ``chain_method="sequential"`` or ``"parallel"``.
@@ -50,16 +50,18 @@ from numpyro.infer import NUTS, HMCGibbs
 from numpyro.infer.gibbs import GIBBS_SITES_KWARG, Gibbs
 from numpyro.infer.mcmc import MCMCKernel
 
-from .mcmc import (
+from behaviorzoo.inference.samplers import collapsed
+from behaviorzoo.inference.samplers import partition as part
+
+from .kernels import collapsed_draws
+from .trace import (
     COMPONENT_READERS,
     DIRICHLET_CATEGORICAL,
     HYPER,
     SPLIT_MERGE_MOVES,
-    _draws,
+    CollapsedProblem,
     read_model,
 )
-from .samplers import collapsed
-from .samplers import partition as part
 
 __all__ = ["CollapsedBlockState", "collapsed_gibbs_sites", "nuts_within_gibbs"]
 
@@ -153,7 +155,7 @@ def _current_state(problem_spec, info, rng_key, data, params, gibbs_sites, hmc_s
         latent = latent.astype(jnp.int32)
     else:
         latent = comp.init_latent(None, data.component, params)
-    return spec, collapsed._finish(spec, rng_key, data, params, labels, links, latent)
+    return spec, collapsed.assemble_state(spec, rng_key, data, params, labels, links, latent)
 
 
 def _log_joint(problem_spec, state) -> jax.Array:
@@ -163,6 +165,10 @@ def _log_joint(problem_spec, state) -> jax.Array:
     for name, prior in zip(problem_spec.hyper_names, problem_spec.hyper_priors, strict=True):
         lj = lj + prior.log_prob(state.params[name])
     return lj
+
+
+#: The model label of a slot no customer sits at (:func:`_slot_permutation`).
+EMPTY_SLOT = -1
 
 
 def _slot_permutation(spec, pst) -> jax.Array:
@@ -177,8 +183,8 @@ def _slot_permutation(spec, pst) -> jax.Array:
     if not _link_sweep(spec):
         return jnp.arange(T, dtype=jnp.int32)
     canon = spec.prior.table_labels(pst.links).astype(jnp.int32)  # [M] the model's labels
-    slot_label = jnp.full(T, -1, jnp.int32).at[pst.labels].set(canon)
-    used = slot_label >= 0
+    slot_label = jnp.full(T, EMPTY_SLOT, jnp.int32).at[pst.labels].set(canon)
+    used = slot_label != EMPTY_SLOT
     taken = jnp.zeros(T, bool).at[canon].set(True)
     free = jnp.argsort(taken, stable=True).astype(jnp.int32)  # untaken labels first, ascending
     return jnp.where(used, slot_label, free[jnp.cumsum(~used) - 1])
@@ -214,7 +220,8 @@ def collapsed_gibbs_update(problem_spec, info, rng_key, data, params, gibbs_site
     """One collapsed Gibbs update of the discrete sites given the continuous ones.
 
     Args:
-      problem_spec: the model's :class:`~.samplers.collapsed.CollapsedSpec`.
+      problem_spec: the model's
+        :class:`~behaviorzoo.inference.samplers.collapsed.CollapsedSpec`.
       info: ``CollapsedProblem.info`` (site names).
       data: ``CollapsedData``; ``params``: the fixed scalar parameters.
       gibbs_sites: current values of the block's sites; ``hmc_sites``: the others (the sampled
@@ -230,27 +237,29 @@ def collapsed_gibbs_update(problem_spec, info, rng_key, data, params, gibbs_site
 class _CollapsedBlock(MCMCKernel):
     """The collapsed block of :func:`nuts_within_gibbs` (a ``numpyro.infer.Gibbs`` block).
 
-    It holds the model privately (not as ``.model``: the composite would wrap it) and reads the
-    problem from the model's trace; the arrays travel in :class:`CollapsedBlockState`.
+    It holds the model privately (not as ``.model``: the composite would wrap it) and reads
+    the problem from the model's trace once per run (at ``init``, unless it was given the
+    problem); the arrays travel in :class:`CollapsedBlockState`.
     """
 
     sample_field = "z"
 
-    def __init__(self, model, split_merge_moves: int):
+    def __init__(self, model, split_merge_moves: int, problem: CollapsedProblem | None = None):
         self._collapsed_model = model
         self._split_merge_moves = split_merge_moves
-
-    def _problem(self, model_args, model_kwargs, with_data):
-        return read_model(
-            self._collapsed_model,
-            model_args,
-            _plain_kwargs(model_kwargs),
-            with_data=with_data,
-            split_merge_moves=self._split_merge_moves,
-        )
+        self._given = problem
+        self._problem = problem  # of the current run
 
     def init(self, rng_key, num_warmup, init_params, model_args, model_kwargs):
-        problem = self._problem(model_args, model_kwargs, True)
+        problem = self._given
+        if problem is None:
+            problem = read_model(
+                self._collapsed_model,
+                model_args,
+                _plain_kwargs(model_kwargs),
+                split_merge_moves=self._split_merge_moves,
+            )
+        self._problem = problem
         given = set((model_kwargs or {}).get(GIBBS_SITES_KWARG, {}))
         missing = set(problem.spec.hyper_names) - given
         if missing:
@@ -268,11 +277,20 @@ class _CollapsedBlock(MCMCKernel):
             model_kwargs[GIBBS_SITES_KWARG],
         )
         return CollapsedBlockState(
-            z, problem.data, params, rng_key, _draws(problem.spec, st), _log_joint(problem.spec, st)
+            z,
+            problem.data,
+            params,
+            rng_key,
+            collapsed_draws(problem.spec, st),
+            _log_joint(problem.spec, st),
         )
 
     def sample(self, state, model_args, model_kwargs):
-        problem = self._problem(model_args, model_kwargs, False)
+        problem = self._problem
+        if problem is None:
+            raise ValueError(
+                "state: the collapsed block samples after init (which reads the model)"
+            )
         key, sub = jax.random.split(state.rng_key)
         z, new = _update(
             problem.spec,
@@ -284,7 +302,9 @@ class _CollapsedBlock(MCMCKernel):
             (model_kwargs or {}).get(GIBBS_SITES_KWARG, {}),
         )
         z = {k: v.astype(jnp.asarray(state.z[k]).dtype) for k, v in z.items()}
-        draws = jax.tree.map(lambda a, b: a.astype(b.dtype), _draws(problem.spec, new), state.draws)
+        draws = jax.tree.map(
+            lambda a, b: a.astype(b.dtype), collapsed_draws(problem.spec, new), state.draws
+        )
         log_joint = _log_joint(problem.spec, new).astype(state.log_joint.dtype)
         return state._replace(z=z, rng_key=key, draws=draws, log_joint=log_joint)
 
@@ -312,11 +332,15 @@ class _CollapsedHMCGibbs(HMCGibbs):
 
 
 def nuts_within_gibbs(
-    model, *, split_merge_moves: int = SPLIT_MERGE_MOVES, **nuts_kwargs
+    model,
+    *,
+    split_merge_moves: int = SPLIT_MERGE_MOVES,
+    problem: CollapsedProblem | None = None,
+    **nuts_kwargs,
 ) -> HMCGibbs:
     """NUTS on a collapsed model's parameter sites within its collapsed Gibbs sweep.
 
-    An alternative to the slice block of :class:`~.mcmc.CollapsedGibbs` for the parameters
+    An alternative to the slice block of :class:`~.kernels.CollapsedGibbs` for the parameters
     given priors (``beta`` of the subgoal models, ``alpha`` or a prior's ``concentration``
     for Part I): NUTS moves them on the model's joint density given the discrete sites; the
     Gibbs block runs the collapsed partition sweep, split-merge (exchangeable priors), latent
@@ -327,6 +351,9 @@ def nuts_within_gibbs(
       model: a collapsed model of the zoo (a site marked ``infer={"collapsed": ...}``) with at
         least one parameter given a prior.
       split_merge_moves: split-merge moves per iteration for exchangeable priors (>= 0).
+      problem: the model's problem as ``read_model`` returned it for the arguments the kernel
+        will be run with (``fit`` passes the one it read); default: read at ``init``.  It
+        fixes the split-merge moves, so ``split_merge_moves`` is left at its default then.
       **nuts_kwargs: passed to ``numpyro.infer.NUTS`` (e.g. ``target_accept_prob``).
 
     Returns:
@@ -345,4 +372,9 @@ def nuts_within_gibbs(
         raise ValueError(f"split_merge_moves: expected an integer >= 0, got {split_merge_moves}")
     if not callable(model):
         raise ValueError(f"model: expected a model function, got {type(model).__name__}")
-    return _CollapsedHMCGibbs(NUTS(model, **nuts_kwargs), _CollapsedBlock(model, split_merge_moves))
+    if problem is not None and not isinstance(problem, CollapsedProblem):
+        raise ValueError(
+            f"problem: expected a CollapsedProblem (from read_model), got {type(problem).__name__}"
+        )
+    block = _CollapsedBlock(model, split_merge_moves, problem)
+    return _CollapsedHMCGibbs(NUTS(model, **nuts_kwargs), block)

@@ -1,10 +1,12 @@
-"""ddCRP decay functions ``f(d)`` (thesis ch. 5.2).
+"""ddCRP decay functions ``f(d)`` (thesis ch. 5.2), the distance half of a ddCRP prior.
 
-They live with the algorithms because samplers and predictions evaluate them; model files use
-them through :mod:`behaviorzoo.models.priors`, which re-exports them.  A decay's positive
-parameters may be given as a prior distribution (any object with ``log_prob`` and
-``support``); the ddCRP then samples them like any other scalar parameter
-(``DistanceDependentCRP.sampler_params`` names them ``decay_<name>``).
+A :class:`~behaviorzoo.models.ddcrp.DistanceDependentCRP` holds one and evaluates it: in its
+link weights, in its log prior and in its rule for a new customer (the predictions reach the
+decay through the prior object, never by name).  Model files use the decays through
+:mod:`behaviorzoo.models.priors`, which re-exports them.  A decay's positive parameters may be
+given as a prior distribution (any object with ``log_prob`` and ``support``); the ddCRP then
+samples them like any other scalar parameter (``DistanceDependentCRP.sampler_params`` names
+them ``decay_<name>``).
 """
 
 from __future__ import annotations
@@ -40,6 +42,15 @@ class Decay:
     def spec(self) -> dict:
         """Plain-data description (stored with a posterior); see :func:`decay_from_spec`."""
         return {"kind": type(self).__name__, **self.params()}
+
+    @classmethod
+    def for_prediction(cls, spec: dict) -> Decay:
+        """The decay rebuilt from :meth:`spec` (without ``"kind"``) for a saved posterior's
+        predictions: a sampled parameter is ``None`` there (its draws come with the
+        posterior, in ``log_weight``'s ``params``), which the constructor would refuse."""
+        new = object.__new__(cls)
+        new.__dict__.update(spec)
+        return new
 
     def restrict(self, distances, *, square: bool):
         """The distances a ddCRP stores for this decay: unchanged here.  A decay that depends
@@ -101,6 +112,12 @@ class WindowDecay(Decay):
 
     def spec(self) -> dict:
         return {"kind": "WindowDecay", "width": self.width}
+
+    @classmethod
+    def for_prediction(cls, spec: dict) -> Decay:
+        new = super().for_prediction(spec)
+        new.support = new.width
+        return new
 
     def _log_weight(self, distances):
         return jnp.where(distances <= self.width, 0.0, -jnp.inf)

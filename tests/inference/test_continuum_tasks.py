@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from behaviorzoo.inference.workflows import continuum_experiments as cx
+from behaviorzoo.inference.workflows.experiments import continuum_tasks as cx
 
 TINY = {
     "num_cells": 32,

@@ -1,6 +1,6 @@
-"""NumPyro glue: read a model's trace, build the collapsed problem, run it under ``MCMC``.
+"""Reading a model's trace: what a model states may be integrated out, as a problem to run.
 
-A model *states* what may be integrated out, and the kernel reads it from the trace:
+A model *states* what may be integrated out, and :func:`read_model` reads it from the trace:
 
 * a partition site whose distribution implements
   :class:`~behaviorzoo.inference.samplers.partition.PartitionPriorProtocol` (recognised by the
@@ -13,8 +13,9 @@ A model *states* what may be integrated out, and the kernel reads it from the tr
   the prior at site ``S`` (its ``sampler_params`` name) or of the collapsed likelihood.
 
 :func:`read_model` turns that into a :class:`CollapsedProblem` (static spec + arrays) for the
-pure kernel of :mod:`.samplers.collapsed`; :class:`CollapsedGibbs` is the thin
-``numpyro.infer.MCMCKernel`` adapter over it.
+pure kernel of :mod:`behaviorzoo.inference.samplers.collapsed`.  It reads the model once: the
+kernels (:mod:`.kernels`, :mod:`.nuts_within_gibbs`), ``fit`` and the predictions are handed
+the problem it returns, and nothing is cached between calls.
 """
 
 from __future__ import annotations
@@ -26,11 +27,25 @@ import jax.numpy as jnp
 import numpy as np
 import numpyro.distributions as dist
 from numpyro import handlers
-from numpyro.infer import NUTS
-from numpyro.infer.mcmc import MCMCKernel
 
-from .samplers import actions, collapsed, components
-from .samplers import partition as part
+from behaviorzoo.inference.samplers import actions, collapsed, components
+from behaviorzoo.inference.samplers import partition as part
+
+__all__ = [
+    "COLLAPSED_SUBGOAL",
+    "COMPONENT_READERS",
+    "DIRICHLET_CATEGORICAL",
+    "HYPER",
+    "SPLIT_MERGE_MOVES",
+    "ActionModelInfo",
+    "CollapsedProblem",
+    "action_problem",
+    "component_tag",
+    "gradient_sites",
+    "model_constant_data",
+    "read_model",
+    "trace_model",
+]
 
 DIRICHLET_CATEGORICAL = "dirichlet-categorical"
 COLLAPSED_SUBGOAL = "subgoal"
@@ -107,7 +122,7 @@ class CollapsedProblem(NamedTuple):
 
 
 # -- components, read from the trace -----------------------------------------------------------
-def _read_dirichlet_categorical(model, model_args, model_kwargs, tr, with_data=True):
+def _read_dirichlet_categorical(model, model_args, model_kwargs, tr):
     """Part I: latent/observed action sites whose probabilities are rows of a Dirichlet.
 
     The likelihood of each candidate action value is found by re-running the model with the
@@ -157,10 +172,7 @@ def _read_dirichlet_categorical(model, model_args, model_kwargs, tr, with_data=T
             total = total + jnp.broadcast_to(s["fn"].log_prob(s["value"]), (num_steps,))
         return total
 
-    if with_data:
-        log_lik = jax.vmap(child_log_lik)(jnp.arange(num_actions)).T  # [N, A]
-    else:
-        log_lik = None
+    log_lik = jax.vmap(child_log_lik)(jnp.arange(num_actions)).T  # [N, A]
     customer = jnp.asarray(site["infer"]["customer"], jnp.int32)
     data = {
         "customer": customer,
@@ -192,7 +204,7 @@ def _read_dirichlet_categorical(model, model_args, model_kwargs, tr, with_data=T
     }
 
 
-def _read_subgoal(model, model_args, model_kwargs, tr, with_data=True):
+def _read_subgoal(model, model_args, model_kwargs, tr):
     """Part II: an observed action site whose distribution scores every candidate subgoal."""
     latent_names, observed_names = _collapsed_sites(tr, COLLAPSED_SUBGOAL)
     if latent_names or len(observed_names) != 1:
@@ -251,7 +263,9 @@ COMPONENT_READERS = {
 }
 
 
-def _component_tag(tr) -> str | None:
+def component_tag(tr) -> str | None:
+    """The collapsed component a model trace declares (a key of :data:`COMPONENT_READERS`),
+    or None for a model without a collapsed site."""
     tags = {s["infer"].get("collapsed") for s in tr.values() if s["type"] == "sample"}
     found = sorted(t for t in tags if t in COMPONENT_READERS)
     if len(found) > 1:
@@ -268,65 +282,34 @@ def read_model(
     model_args,
     model_kwargs,
     *,
-    with_data: bool = True,
+    model_trace=None,
     split_merge_moves: int = SPLIT_MERGE_MOVES,
     latent_sweeps: int | None = None,
 ) -> CollapsedProblem:
     """Read the collapsed problem of ``model`` from its trace (concrete, even under ``pmap``).
 
-    ``with_data=False`` skips the arrays that only ``init`` needs (the kernel's ``sample``
-    reads the static spec alone).  ``latent_sweeps`` (Part I: latent-action sweeps per
-    iteration) defaults to ``components.LATENT_SWEEPS``.
+    ``model_trace``: the model's :func:`trace_model` at these arguments, when the caller has
+    it already (``kernel_for`` traced the model to choose the kernel).  ``latent_sweeps``
+    (Part I: latent-action sweeps per iteration) defaults to ``components.LATENT_SWEEPS``.
+    Every call reads the model again (nothing is cached): read once, pass the problem along.
     """
     latent_sweeps = components.LATENT_SWEEPS if latent_sweeps is None else latent_sweeps
-    options = (split_merge_moves, latent_sweeps)
-    key = (model, tuple(model_args), tuple(sorted(model_kwargs.items())), options)
-    for entry_key, entry in _READ_CACHE:
-        if _same_call(entry_key, key) and (entry[1] or not with_data):
-            return entry[0]
     with jax.ensure_compile_time_eval():
-        problem = _read_model(model, model_args, model_kwargs, with_data, *options)
-    _READ_CACHE.insert(0, (key, (problem, with_data)))
-    del _READ_CACHE[_READ_CACHE_SIZE:]
-    return problem
-
-
-# The kernel's init (under numpyro's pmap too), its sample and fit read the same model with the
-# same arguments; the last few reads are kept, keyed by the identity of the model and of every
-# argument (the entry holds them, so an id cannot be reused while it lives).
-_READ_CACHE: list = []
-_READ_CACHE_SIZE = 4
-
-
-def _same_call(a, b) -> bool:
-    (model_a, args_a, kw_a, sm_a), (model_b, args_b, kw_b, sm_b) = a, b
-    return (
-        model_a is model_b
-        and sm_a == sm_b
-        and len(args_a) == len(args_b)
-        and all(x is y for x, y in zip(args_a, args_b, strict=True))
-        and len(kw_a) == len(kw_b)
-        and all(ka == kb and va is vb for (ka, va), (kb, vb) in zip(kw_a, kw_b, strict=True))
-    )
+        tr = trace_model(model, model_args, model_kwargs) if model_trace is None else model_trace
+        return _read_model(model, model_args, model_kwargs, tr, split_merge_moves, latent_sweeps)
 
 
 def _read_model(
-    model,
-    model_args,
-    model_kwargs,
-    with_data=True,
-    split_merge_moves=SPLIT_MERGE_MOVES,
-    latent_sweeps=None,
+    model, model_args, model_kwargs, tr, split_merge_moves, latent_sweeps
 ) -> CollapsedProblem:
-    tr = trace_model(model, model_args, model_kwargs)
-    tag = _component_tag(tr)
+    tag = component_tag(tr)
     if tag is None:
         raise ValueError(
             f"model: {getattr(model, '__name__', model)!r} declares no site that a behaviorzoo "
             f"kernel can sample (expected a site marked infer={{'collapsed': ...}} with one of "
             f"{sorted(COMPONENT_READERS)})"
         )
-    comp = COMPONENT_READERS[tag](model, model_args, model_kwargs, tr, with_data)
+    comp = COMPONENT_READERS[tag](model, model_args, model_kwargs, tr)
     psite = comp["partition_site"]
     if psite is None or psite not in tr:
         raise ValueError(f"model: the collapsed site names no partition site (got {psite!r})")
@@ -395,132 +378,13 @@ def _read_model(
         hyper_priors=tuple(hyper_priors),
         split_merge_moves=int(split_merge_moves),
     )
-    data = collapsed.CollapsedData(prior.sampler_data() if with_data else None, comp_data)
+    data = collapsed.CollapsedData(prior.sampler_data(), comp_data)
     info = {**comp["info"], **extra_info, "partition_site": psite, "prior": prior}
     info["component_tag"] = tag
     return CollapsedProblem(spec, data, params, constant, info)
 
 
-# -- the MCMC adapter ------------------------------------------------------------------------------
-class CollapsedMCMCState(NamedTuple):
-    z: dict  # what MCMC collects
-    inner: collapsed.CollapsedState
-    info: collapsed.CollapsedInfo  # of the last iteration
-    rng_key: jax.Array
-
-    @property
-    def num_changed(self):
-        return self.info.num_changed
-
-    @property
-    def split_merge_accepted(self):
-        return self.info.split_merge_accepted
-
-    @property
-    def log_joint(self):
-        return self.inner.log_joint
-
-    @property
-    def num_tables(self):
-        return jnp.sum(self.inner.partition.table_sizes > 0, -1)
-
-
-def _draws(spec: collapsed.CollapsedSpec, st: collapsed.CollapsedState) -> dict:
-    pst = st.partition
-    out = dict(spec.component.outputs(st.data.component, pst.labels, st.latent, st.table_draws))
-    if spec.sweep != part.SWEEP_FIXED:
-        out["partition"] = part.canonical_labels(pst.labels, spec.num_slots)
-        out["num_tables"] = jnp.sum(pst.table_sizes > 0)
-    if spec.sweep in (part.SWEEP_LINKS, part.SWEEP_LINKS_LOCAL):
-        out["links"] = pst.links
-    out.update({name: st.params[name] for name in spec.hyper_names})
-    return out
-
-
-class CollapsedGibbs(MCMCKernel):
-    """``numpyro.infer.MCMC`` kernel for every collapsed model of the zoo.
-
-    Reads the model's partition prior, collapsed component and parameter priors from its
-    trace at ``init`` and runs :func:`behaviorzoo.inference.samplers.collapsed.step`; see that
-    module for the blocks (``read_model(...).spec.blocks`` lists them for a given model, and
-    ``fit`` stores them in the posterior's ``blocks`` attribute).  Nothing but the model and
-    two numbers is stored on the kernel -- ``split_merge_moves`` (per iteration, exchangeable
-    priors) and ``latent_sweeps`` (Part I latent-action sweeps per iteration) -- so a second
-    ``run``, ``pmap`` or ``vmap`` sees only the state.
-
-    Example:
-      >>> # mcmc = MCMC(CollapsedGibbs(ddcrp_model), num_warmup=200, num_samples=1000,
-      >>> #             num_chains=2, chain_method="parallel")
-      >>> # mcmc.run(jax.random.PRNGKey(0), demos, mdp=mdp, extra_fields=("log_joint",))
-      >>> # idata = arviz.from_numpyro(mcmc)
-    """
-
-    sample_field = "z"
-
-    def __init__(
-        self,
-        model,
-        *,
-        split_merge_moves: int = SPLIT_MERGE_MOVES,
-        latent_sweeps: int = components.LATENT_SWEEPS,
-    ):
-        for name, value, least in (
-            ("split_merge_moves", split_merge_moves, 0),
-            ("latent_sweeps", latent_sweeps, 1),
-        ):
-            if isinstance(value, bool) or not isinstance(value, int):
-                raise ValueError(f"{name}: expected an integer >= {least}, got {value!r}")
-            if value < least:
-                raise ValueError(f"{name}: expected an integer >= {least}, got {value}")
-        self._model = model
-        # Configuration, fixed at construction.
-        self._options = {"split_merge_moves": split_merge_moves, "latent_sweeps": latent_sweeps}
-
-    @property
-    def model(self):
-        return self._model
-
-    def init(self, rng_key, num_warmup, init_params, model_args, model_kwargs):
-        problem = read_model(self._model, model_args, model_kwargs, **self._options)
-        spec = problem.spec
-
-        def one(key):
-            k_init, k_next = jax.random.split(key)
-            st = collapsed.init(spec, k_init, problem.data, problem.params)
-            return CollapsedMCMCState(_draws(spec, st), st, collapsed.initial_info(st), k_next)
-
-        # numpyro's "vectorized" chain method passes a batch of keys [C, 2].
-        return jax.vmap(one)(rng_key) if jnp.ndim(rng_key) > 1 else one(rng_key)
-
-    def sample(self, state, model_args, model_kwargs):
-        # The static spec (which prior, which component, which parameters) is read from the
-        # model again -- the arrays travel in the state -- so the kernel object holds nothing.
-        spec = read_model(
-            self._model, model_args, model_kwargs, with_data=False, **self._options
-        ).spec
-
-        def one(s):
-            key, sub = jax.random.split(s.rng_key)
-            st, info = collapsed.step(spec, sub, s.inner)
-            return CollapsedMCMCState(_draws(spec, st), st, info, key)
-
-        return jax.vmap(one)(state) if jnp.ndim(state.rng_key) > 1 else one(state)
-
-    def postprocess_fn(self, model_args, model_kwargs):
-        return lambda z: z
-
-    def get_diagnostics_str(self, state):
-        return (
-            f"log joint {float(jnp.mean(state.log_joint)):.1f}, "
-            f"tables {float(jnp.mean(state.num_tables)):.1f}"
-        )
-
-
-#: What ``fit`` collects from NUTS per draw (``log_joint`` is derived from the potential).
-NUTS_FIELDS = ("diverging", "num_steps", "accept_prob", "potential_energy", "energy")
-
-
-def _gradient_sites(tr) -> list[str] | None:
+def gradient_sites(tr) -> list[str] | None:
     """The latent sites of a model NUTS can sample (all continuous), or None."""
     latent = [n for n, s in tr.items() if s["type"] == "sample" and not s["is_observed"]]
     if not latent or any(tr[n]["fn"].support.is_discrete for n in latent):
@@ -528,40 +392,9 @@ def _gradient_sites(tr) -> list[str] | None:
     return latent
 
 
-def kernel_for(model, model_args, model_kwargs) -> tuple[MCMCKernel, tuple[str, ...]]:
-    """The kernel that belongs to ``model`` (read from its trace) and its extra fields.
-
-    A model with a collapsed site gets :class:`CollapsedGibbs`; a model without one whose
-    latent sites are all continuous (e.g. ``models.reward.boltzmann_irl_model``) gets
-    ``numpyro.infer.NUTS`` and the fields :data:`NUTS_FIELDS`.
-    """
-    tr = trace_model(model, model_args, model_kwargs)
-    if _component_tag(tr) is None:
-        if _gradient_sites(tr) is not None:
-            return NUTS(model), NUTS_FIELDS
-        latent = [n for n, s in tr.items() if s["type"] == "sample" and not s["is_observed"]]
-        raise ValueError(
-            f"model: {getattr(model, '__name__', model)!r} declares no site that a behaviorzoo "
-            "kernel can sample (expected a latent site marked infer={'collapsed': ...}, or only "
-            f"continuous latent sites for NUTS; its latent sites are {latent})"
-        )
-    # A full read here (cached) spares the kernel's init the eager set-up work inside pmap.
-    spec = read_model(model, model_args, model_kwargs).spec
-    fields = ["log_joint"]
-    if spec.component.latent_blocks:
-        fields.append("num_changed")
-    if spec.split_merge_moves:
-        fields.append("split_merge_accepted")
-    return CollapsedGibbs(model), tuple(fields)
-
-
 def model_constant_data(problem: CollapsedProblem) -> dict[str, Any]:
     """Arrays describing the sampled problem, for ``constant_data`` and predictions."""
     return {k: np.asarray(v) for k, v in problem.constant_data.items()}
-
-
-# Names kept for code written against the earlier, separate kernels.
-CollapsedActionGibbs = PartitionActionGibbs = SubgoalGibbs = CollapsedGibbs
 
 
 class ActionModelInfo(NamedTuple):
@@ -575,7 +408,7 @@ class ActionModelInfo(NamedTuple):
 
 def action_problem(model, model_args, model_kwargs):
     """The latent-action problem of a Dirichlet-categorical model (each step's row is its
-    customer's), for using :mod:`.samplers.actions` on its own."""
+    customer's), for using :mod:`behaviorzoo.inference.samplers.actions` on its own."""
     problem = read_model(model, model_args, model_kwargs)
     if problem.info["component_tag"] != DIRICHLET_CATEGORICAL:
         raise ValueError("model: expected a model with Dirichlet-categorical action sites")
