@@ -1,6 +1,6 @@
-"""README result tables agree with the committed result files under ``docs/results/``.
+"""The result tables of ``docs/results.md`` agree with the committed files under docs/results.
 
-Every result table in README.md carries, just above it, an HTML comment (invisible on GitHub)
+Every result table in docs/results.md carries, just above it, an HTML comment (invisible on GitHub)
 naming its source and how its cells map to that source::
 
     <!-- results: docs/results/subgoal-loop/results.csv
@@ -37,7 +37,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-README = ROOT / "README.md"
+README = ROOT / "docs" / "results.md"
 
 # Result tables that legitimately have no marker: (start of the section heading, index of the
 # table within that section) -> why.
