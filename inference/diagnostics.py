@@ -64,8 +64,11 @@ def to_inference_data(
     constant_data: dict[str, np.ndarray],
     attrs: dict[str, Any],
     predictive: dict[str, np.ndarray] | None = None,
+    log_likelihood: dict[str, np.ndarray] | None = None,
 ):
-    """Assemble an ``arviz.InferenceData`` (``[chain, draw, ...]`` arrays in the first two)."""
+    """Assemble an ``arviz.InferenceData`` (``[chain, draw, ...]`` arrays in the first two and
+    in ``log_likelihood``: one term per trajectory at each observed site, dimension
+    ``"trajectory"``)."""
     dims = dict(_DIMS)
     if observed_data["states"].ndim == 3:
         dims["states"] = ["trajectory", "time", "coord"]
@@ -78,7 +81,8 @@ def to_inference_data(
         sample_stats=sample_stats,
         observed_data=observed_data,
         constant_data=constant_data,
-        dims=dims,
+        log_likelihood=log_likelihood or None,
+        dims={**dims, **{k: ["trajectory"] for k in (log_likelihood or {})}},
         attrs=attrs,
     )
     if predictive:
@@ -314,3 +318,67 @@ def draw_diagnostics(values) -> dict[str, np.ndarray]:
         name: np.where(constant, np.nan, np.asarray(v, dtype=float))
         for name, v in (("r_hat", r_hat), ("ess_bulk", ess_bulk), ("ess_tail", ess_tail))
     }
+
+
+def _pareto_quiet():
+    ctx = warnings.catch_warnings()
+    ctx.__enter__()
+    # ArviZ warns once per call when some Pareto k is large; the table's "warning" column and
+    # the returned k values say the same per model.
+    warnings.filterwarnings("ignore", "Estimated shape parameter of Pareto", UserWarning)
+    # ArviZ 0.23's compare sorts with pandas' deprecated inplace keyword (its own code).
+    warnings.filterwarnings("ignore", "The inplace keyword in DataFrame.sort_values")
+    return ctx
+
+
+def loo(idata, *, pointwise: bool = False):
+    """PSIS-LOO of a posterior with a ``log_likelihood`` group (``arviz.loo``): the expected
+    log predictive density of a left-out *trajectory* (the pointwise term is ``log p(
+    trajectory i | draw)``), its standard error and the Pareto ``k`` of every trajectory."""
+    if "log_likelihood" not in idata.groups():
+        raise ValueError(
+            "idata: expected an InferenceData with a log_likelihood group (fit, or "
+            "arviz.from_numpyro on an MCMC run of a behaviorzoo model), got groups "
+            f"{list(idata.groups())}"
+        )
+    ctx = _pareto_quiet()
+    try:
+        return az.loo(idata, pointwise=pointwise)
+    finally:
+        ctx.__exit__(None, None, None)
+
+
+def compare(posteriors: dict[str, Any], *, ic: str = "loo"):
+    """``arviz.compare`` of named posteriors fitted to the same trajectories: a table ranked by
+    ``elpd_loo`` (or ``elpd_waic`` with ``ic="waic"``), with the difference to the best model
+    and its standard error (``dse``), the stacking weights and a warning flag.
+
+    Args:
+      posteriors: ``{name: InferenceData}``, each with a ``log_likelihood`` group over the same
+        ``trajectory`` dimension (the same data).
+      ic: ``"loo"`` or ``"waic"``.
+
+    Returns:
+      a ``pandas.DataFrame`` indexed by model name.
+    """
+    if ic not in ("loo", "waic"):
+        raise ValueError(f"ic: expected 'loo' or 'waic', got {ic!r}")
+    if not isinstance(posteriors, dict) or len(posteriors) < 2:
+        raise ValueError(
+            f"posteriors: expected a dict of at least two named posteriors, got {posteriors!r}"
+        )
+    sizes = {}
+    for name, idata in posteriors.items():
+        if "log_likelihood" not in idata.groups():
+            raise ValueError(f"posteriors[{name!r}]: has no log_likelihood group")
+        (var,) = list(idata.log_likelihood.data_vars)[:1] or [None]
+        sizes[name] = idata.log_likelihood[var].shape[2:]
+    if len(set(sizes.values())) > 1:
+        raise ValueError(
+            f"posteriors: the models were fitted to different data (pointwise shapes {sizes})"
+        )
+    ctx = _pareto_quiet()
+    try:
+        return az.compare(posteriors, ic=ic)
+    finally:
+        ctx.__exit__(None, None, None)

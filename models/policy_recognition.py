@@ -5,14 +5,15 @@ possibly, some of its actions.  One trajectory has the joint
 
     p(s, a | π) = p(s_1) Π_t π(a_t | s_t) T(s_{t+1} | s_t, a_t),
 
-and the start state is conditioned on (not modelled).  Each step is one entry of a
-``"steps"`` plate over the flattened ``(trajectory, t)`` grid; padding steps are masked out.
-
-Latent actions sit at the site ``"actions"``; observed ones at ``"observed_actions"``.  Both
-carry ``infer={"collapsed": "dirichlet-categorical", "parent": ..., "parent_index": ...}``:
-the model's statement that the action's distribution is a Dirichlet-distributed row of the
-``parent`` site, so that inference may integrate that row out (the kernel reads this from
-the trace; nothing here says how to sample).
+and the start state is conditioned on (not modelled).  The actions are summed out of the
+likelihood: the observed site ``"trajectories"`` (batch ``[N]``, one term per trajectory)
+scores each trajectory's successors given the policy rows of its steps,
+``Π_t Σ_a π(a|s_t) T(s_{t+1}|s_t, a)`` where an action is latent and ``π(a_t|s_t)
+T(s_{t+1}|s_t, a_t)`` where it is observed (:class:`~.distributions.PolicyTrajectories`).  The
+site carries ``infer={"collapsed": "dirichlet-categorical", "parent": ..., "customer": ...}``:
+the model's statement that every step's action distribution is a Dirichlet-distributed row of
+the ``parent`` site, so that inference may integrate those rows out (augmenting the latent
+actions; the kernel reads this from the trace; nothing here says how to sample).
 """
 
 from __future__ import annotations
@@ -34,7 +35,12 @@ from behaviorzoo.datasets.core import (
 )
 
 from . import priors
-from .distributions import InferArray, TransitionDistribution
+from .distributions import (
+    InferArray,
+    PolicyTrajectories,
+    finite_move_log_prob,
+    gaussian_move_log_prob,
+)
 
 COLLAPSED_DIRICHLET_CATEGORICAL = "dirichlet-categorical"
 
@@ -139,33 +145,49 @@ def _warn_if_uninformative(demos: Trajectories) -> None:
         )
 
 
-def _action_sites(
-    policy_rows, steps: Steps, parent: str, customer, partition: str | None = None
-) -> jnp.ndarray:
-    """The latent and observed action sites of a Dirichlet-categorical policy; returns a_t.
+def _trajectory_site(
+    policy_rows,
+    steps: Steps,
+    move_log_prob,
+    successors,
+    parent: str,
+    customer,
+    partition: str | None = None,
+    support=None,
+) -> None:
+    """The observed ``"trajectories"`` site: each trajectory's successors given the steps'
+    policy rows, with the latent actions summed out (:class:`PolicyTrajectories`).
 
-    ``customer [N]`` names the customer (a state, or a data point) of every step; with a
+    ``customer [N·T]`` names the customer (a state, or a data point) of every step; with a
     ``partition`` site, the step's policy row is that customer's table, otherwise the
-    customer's own row.
+    customer's own row.  ``successors`` is the ``[N, T, ...]`` grid of ``s_{t+1}``.
     """
-    probs = policy_rows
     infer = {
         "collapsed": COLLAPSED_DIRICHLET_CATEGORICAL,
         "parent": parent,
         "customer": InferArray(jnp.asarray(customer, jnp.int32)),
+        "event_dims": ["time"] if successors.ndim == 2 else ["time", "coord"],
     }
     if partition is not None:
         infer["partition"] = partition
-    latent = numpyro.sample(
-        "actions", dist.Categorical(probs=probs).mask(steps.latent), infer=dict(infer)
-    )
-    numpyro.sample(
-        "observed_actions",
-        dist.Categorical(probs=probs).mask(steps.observed),
-        obs=steps.observed_action,
-        infer=dict(infer),
-    )
-    return jnp.where(steps.observed, steps.observed_action, latent)
+    with numpyro.plate("trajectory", successors.shape[0]):
+        numpyro.sample(
+            "trajectories",
+            PolicyTrajectories(
+                policy_rows,
+                move_log_prob,
+                observed=steps.observed,
+                observed_action=steps.observed_action,
+                latent=steps.latent,
+                has_next=steps.has_next,
+                trajectory=steps.trajectory,
+                time=steps.time,
+                grid_shape=successors.shape,
+                support=support,
+            ),
+            obs=successors,
+            infer=infer,
+        )
 
 
 def _link_valued(prior) -> bool:
@@ -243,14 +265,17 @@ def _finite_policy_model(demos, mdp, alpha, prior):
     concentration = jnp.broadcast_to(jnp.asarray(alpha, mdp.initial.dtype), (prior.num_slots, A))
     with numpyro.plate("tables", prior.num_slots):
         policy = numpyro.sample("policy", dist.Dirichlet(concentration))
-    with numpyro.plate("steps", steps.state.shape[0]):
-        rows = policy[labels[steps.state]]
-        action = _action_sites(rows, steps, "policy", steps.state, partition=site)
-        numpyro.sample(
-            "next_state",
-            TransitionDistribution(mdp, steps.state, action).mask(steps.has_next),
-            obs=steps.next_state,
-        )
+    N, T = demos.states.shape[:2]
+    _trajectory_site(
+        policy[labels[steps.state]],
+        steps,
+        finite_move_log_prob(mdp, steps.state),
+        steps.next_state.reshape(N, T),
+        "policy",
+        steps.state,
+        partition=site,
+        support=dist.constraints.integer_interval(0, mdp.num_states - 1),
+    )
 
 
 def clustering_model(
@@ -269,6 +294,14 @@ def clustering_model(
     or a prior on it), or ``partition_prior`` (e.g. a ``priors.PottsPartition`` on the grid
     graph) over the ``S`` states with ``K`` clusters, which replaces the finite Dirichlet
     prior (so ``concentration`` is not given with it).
+
+    Args:
+      num_clusters: ``K``, the number of clusters (local policies); required.
+      alpha: Dirichlet concentration of the local policies, or a prior on it.
+      concentration: ``γ > 0`` of the cluster weights ``Dir(γ/K)`` (default 1.0), or a prior
+        on it.
+      partition_prior: a cluster-label prior over the states with ``K`` clusters (e.g.
+        ``priors.PottsPartition``) instead of the finite Dirichlet one.
     """
     priors.check_no_prior_options(
         partition_prior, name="partition_prior", concentration=concentration
@@ -311,6 +344,11 @@ def dpmm_model(demos: Trajectories, *, mdp: MDP, alpha=1.0, concentration=1.0):
     :func:`partition_model` with ``priors.ChineseRestaurantProcess(S, concentration)``: it
     learns how many local policies there are, but the CRP is exchangeable, so at unvisited
     states the prediction is the same global mixture everywhere.
+
+    Args:
+      alpha: Dirichlet concentration of the local policies, or a prior on it.
+      concentration: the CRP's concentration ``> 0`` (new tables are opened in proportion to
+        it), or a prior on it.
     """
     if _is_continuous(mdp):
         prior = lambda M, _: priors.ChineseRestaurantProcess(M, concentration)  # noqa: E731
@@ -433,11 +471,12 @@ def _continuous_partition_model(demos, env, alpha, prior):
         trajectory=jnp.repeat(jnp.arange(N), T),
         time=jnp.tile(jnp.arange(T), N),
     )
-    with numpyro.plate("steps", N * T):
-        rows = policy[labels[customer]]
-        action = _action_sites(rows, steps, "policy", customer, partition=site)
-        numpyro.sample(
-            "next_state",
-            dist.Normal(env.mean(flat, action), env.noise_std).to_event(1).mask(informative),
-            obs=nxt,
-        )
+    _trajectory_site(
+        policy[labels[customer]],
+        steps,
+        gaussian_move_log_prob(env, flat),
+        nxt.reshape(N, T, d),
+        "policy",
+        customer,
+        partition=site,
+    )

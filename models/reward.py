@@ -19,7 +19,9 @@ action is summed out exactly: the step contributes the next-state probability
 which is as differentiable in ``w`` as the action likelihood (a ``logsumexp`` of
 ``log π + log T``).  A step with an observed action contributes ``π(a_t | s_t)``; its
 transition factor ``T(s_{t+1} | s_t, a_t)`` does not depend on ``w`` and is left out, as is the
-start state.  Padding (``mask``) contributes nothing.
+start state.  Padding (``mask``) contributes nothing.  The observed site ``"trajectories"``
+(:class:`~.distributions.PolicyTrajectories`) adds each trajectory's steps: one pointwise term
+per trajectory, the unit a leave-one-out estimate leaves out.
 
 The planner is :func:`behaviorzoo.inference.planning.soft_bellman_fixed_point`, differentiated
 implicitly at the fixed point by default, so gradient-based samplers (NUTS) pay about one extra
@@ -44,6 +46,7 @@ from behaviorzoo.datasets.core import MDP, MISSING_ACTION, Trajectories
 from behaviorzoo.inference import planning
 
 from . import priors
+from .distributions import PolicyTrajectories, finite_move_log_prob
 
 __all__ = ["FEATURE_SETS", "boltzmann_irl_model", "check_features", "one_hot_state_features"]
 
@@ -183,17 +186,6 @@ def _steps(demos: Trajectories) -> _Steps:
     )
 
 
-def _log_transitions(mdp: MDP, steps: _Steps) -> jax.Array:
-    """``log T(s_{t+1} | s_t, a)`` for every action ``[N·T, A]`` (0 where no transition counts,
-    so that no ``-inf`` row reaches a gradient)."""
-    A = mdp.num_actions
-    probs = mdp.transition_prob(
-        steps.state[:, None], jnp.arange(A)[None, :], steps.next_state[:, None]
-    )
-    safe = jnp.where(steps.transition[:, None], probs, 1.0)
-    return jnp.where(safe > 0, jnp.log(jnp.where(safe > 0, safe, 1.0)), -jnp.inf)
-
-
 def boltzmann_irl_model(
     demos: Trajectories,
     *,
@@ -247,13 +239,28 @@ def boltzmann_irl_model(
     )
     log_pi = jax.nn.log_softmax(b * q, axis=-1)  # [S, A]
     steps = _steps(demos)
-    log_t = _log_transitions(mdp, steps)
-    with numpyro.plate("steps", steps.state.shape[0]):
+    N, T = demos.states.shape[:2]
+    traj, time = jnp.meshgrid(jnp.arange(N), jnp.arange(T), indexing="ij")
+    # One term per trajectory: log π(a_t|s_t) where the action is observed (the move is not
+    # scored), log Σ_a π(a|s_t) T(s_{t+1}|s_t, a) where it is missing and a successor exists.
+    with numpyro.plate("trajectory", N):
         numpyro.sample(
-            "actions",
-            dist.Categorical(logits=log_pi[steps.state]).mask(steps.with_action),
-            obs=steps.action,
+            "trajectories",
+            PolicyTrajectories(
+                None,
+                finite_move_log_prob(mdp, steps.state),
+                log_rows=log_pi[steps.state],
+                score_observed_moves=False,
+                observed=steps.with_action,
+                observed_action=steps.action,
+                latent=steps.transition,
+                has_next=steps.transition,
+                trajectory=traj.ravel(),
+                time=time.ravel(),
+                grid_shape=(N, T),
+                support=dist.constraints.integer_interval(0, mdp.num_states - 1),
+            ),
+            obs=steps.next_state.reshape(N, T),
+            infer={"event_dims": ["time"]},
         )
-        log_next = jax.nn.logsumexp(log_pi[steps.state] + log_t, axis=-1)
-        numpyro.factor("next_states", jnp.where(steps.transition, log_next, 0.0))
     return {"policy": jnp.exp(log_pi), "reward": reward, "constant": {"features": phi}}

@@ -39,9 +39,11 @@ from behaviorzoo.datasets.core import MDP, MISSING_ACTION, Trajectories
 from behaviorzoo.inference import planning
 
 from . import priors
-from .distributions import InferArray, SubgoalPolicy
+from .distributions import InferArray, SubgoalTrajectories
 
 COLLAPSED_SUBGOAL = "subgoal"
+#: The model site of the tables' subgoals (an index into the candidates, one per table).
+TABLE_SUBGOAL_SITE = "table_subgoal"
 LIKELIHOODS = ("normalized", "bnirl")
 Q_KINDS = ("hard", "soft")
 #: Default rationality: the best action is chosen 100 times as often as the worst.
@@ -241,8 +243,12 @@ def _state_points(mdp: MDP, states):
     return None if mdp.coords is None else np.asarray(mdp.coords)[np.asarray(states)]
 
 
-def _subgoal_story(steps, scores, beta, prior, customer, extra_infer):
-    """Partition → one subgoal per table → every step's action given its table's subgoal."""
+def _subgoal_story(steps, scores, beta, prior, customer, extra_infer, grid_shape):
+    """Partition → one subgoal per table → every step's action given its table's subgoal.
+
+    The actions are observed at one site ``"actions"`` of batch ``[N]`` (one term per
+    trajectory, :class:`~.distributions.SubgoalTrajectories`), its value the ``[N, T]`` action
+    grid (0 at padding steps, which are not scored)."""
     G = scores.shape[0]
     site = "links" if getattr(prior, "link_valued", False) else "partition"
     beta = priors.sample_parameter("beta", beta, site="actions")
@@ -250,20 +256,31 @@ def _subgoal_story(steps, scores, beta, prior, customer, extra_infer):
     labels = prior.table_labels(numpyro.sample(site, prior))
     with numpyro.plate("tables", prior.num_slots):
         goals = numpyro.sample(
-            "subgoal", dist.Categorical(logits=jnp.zeros((prior.num_slots, G)))
+            TABLE_SUBGOAL_SITE, dist.Categorical(logits=jnp.zeros((prior.num_slots, G)))
         )  # index into the candidate set, uniform prior
     infer = {
         "collapsed": COLLAPSED_SUBGOAL,
         "partition": site,
-        "subgoal": "subgoal",
+        "subgoal": TABLE_SUBGOAL_SITE,
         "customer": InferArray(np.asarray(customer, np.int32)),
+        "event_dims": ["time"],
         **extra_infer,
     }
-    with numpyro.plate("steps", steps.state.shape[0]):
+    grid = np.zeros(grid_shape, np.int32)
+    grid[steps.trajectory, steps.time] = steps.action
+    with numpyro.plate("trajectory", grid_shape[0]):
         numpyro.sample(
             "actions",
-            SubgoalPolicy(scores, beta, steps.state, goals[labels[customer]]),
-            obs=steps.action,
+            SubgoalTrajectories(
+                scores,
+                beta,
+                steps.state,
+                goals[labels[customer]],
+                steps.trajectory,
+                steps.time,
+                grid_shape,
+            ),
+            obs=grid,
             infer=infer,
         )
 
@@ -342,6 +359,7 @@ def bnirl_model(
       candidates: ``None`` (all states), ``"visited"`` (BNIRL's choice) or state indices.
       likelihood: ``"normalized"`` (``exp(β Q•)``) or ``"bnirl"`` (``exp(β Q*)``).
       q: ``"hard"`` (optimal Q) or ``"soft"`` (soft value iteration at ``temperature``).
+      temperature: the temperature of soft value iteration (``q="soft"`` only; default 1.0).
       prior: another partition prior over the ``N`` observations, or a factory
         ``prior(num_customers, points)`` (``points``: the observed states' ``mdp.coords``, or
         None), e.g. ``lambda n, _: priors.PitmanYorProcess(n, 1.0, 0.3)``; it replaces the
@@ -358,7 +376,7 @@ def bnirl_model(
         prior = priors.ChineseRestaurantProcess(N, 1.0 if concentration is None else concentration)
     prior = priors.resolve_prior(prior, N, _state_points(mdp, steps.state), "observations")
     infer = _subgoal_site_infer(cand, likelihood, q, discount, "observations")
-    _subgoal_story(steps, tables, beta, prior, np.arange(N), infer)
+    _subgoal_story(steps, tables, beta, prior, np.arange(N), infer, demos.states.shape[:2])
 
 
 def _state_distances(mdp: MDP, distances):
@@ -439,7 +457,7 @@ def ddbnirl_s_model(
     S = mdp.num_states
     prior = priors.resolve_prior(prior, S, _state_points(mdp, np.arange(S)), "states")
     infer = _subgoal_site_infer(cand, likelihood, q, discount, "states")
-    _subgoal_story(steps, tables, beta, prior, steps.state, infer)
+    _subgoal_story(steps, tables, beta, prior, steps.state, infer, demos.states.shape[:2])
 
 
 def sequential_distances(trajectory: np.ndarray, time: np.ndarray) -> np.ndarray:
@@ -514,4 +532,4 @@ def ddbnirl_t_model(
         )
     infer = _subgoal_site_infer(cand, likelihood, q, discount, "time steps")
     infer.update(trajectory=InferArray(steps.trajectory), time=InferArray(steps.time))
-    _subgoal_story(steps, tables, beta, prior, np.arange(N), infer)
+    _subgoal_story(steps, tables, beta, prior, np.arange(N), infer, demos.states.shape[:2])

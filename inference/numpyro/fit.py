@@ -105,8 +105,11 @@ def fit(
 
     Returns:
       ``InferenceData`` with groups ``posterior`` (sampled latent sites and label-invariant
-      summaries), ``sample_stats`` (``log_joint``, ...), ``observed_data`` and
-      ``constant_data`` (sizes and the arrays predictions need).
+      summaries), ``sample_stats`` (``log_joint``, ...), ``log_likelihood`` (the model's
+      observed site, one term ``log p(trajectory i | draw)`` per trajectory, the values
+      ``arviz.from_numpyro`` computes on a plain ``MCMC`` run: ready for ``az.loo`` and
+      ``az.compare``), ``observed_data`` and ``constant_data`` (sizes and the arrays
+      predictions need).  The attribute ``model_arguments`` records every model argument.
 
     Example:
       >>> # idata = fit(policy_recognition.static_model, demos, mdp=mdp, num_samples=1000)
@@ -150,7 +153,9 @@ def fit(
     )
     mcmc.run(seed_key(seed), *args, extra_fields=extra_fields, **model_kwargs)
     posterior = {k: np.asarray(v) for k, v in mcmc.get_samples(group_by_chain=True).items()}
-    extras = mcmc.get_extra_fields(group_by_chain=True)
+    extras = dict(mcmc.get_extra_fields(group_by_chain=True))
+    # A default field of CollapsedGibbs: reported in the posterior (where the partition moves)
+    extras.pop("num_tables", None)
     if nuts_block:
         posterior, extras = _nuts_block_draws(posterior, extras)
     sample_stats = {k: np.asarray(v) for k, v in extras.items()}
@@ -175,6 +180,11 @@ def fit(
                 "entropy"
             ]
         )
+    log_lik = pointwise_log_likelihood(model, args, model_kwargs, posterior)
+    # The per-table draws (each table's policy or subgoal) are indexed by table, so they
+    # switch labels; they served the pointwise likelihood and are not kept.
+    table_site = getattr(problem.spec.component, "table_site", None)
+    posterior.pop(table_site, None)
     attrs_spec = json.dumps(spec_dict, default=_plain)
     if data.is_continuous:
         flat = np.asarray(data.states).reshape(-1, data.states.shape[-1])
@@ -199,6 +209,7 @@ def fit(
         "model_kwargs": repr(
             {k: v for k, v in model_kwargs.items() if isinstance(v, int | float | str)}
         ),
+        "model_arguments": model_arguments(model_kwargs),
     }
     from behaviorzoo.inference import diagnostics  # ArviZ is loaded only here
 
@@ -209,6 +220,7 @@ def fit(
         constant_data=constant,
         attrs=attrs,
         predictive=predictive,
+        log_likelihood=log_lik,
     )
 
 
@@ -313,6 +325,7 @@ def _gradient_fit_data(
         "model_kwargs": repr(
             {k: v for k, v in model_kwargs.items() if isinstance(v, int | float | str)}
         ),
+        "model_arguments": model_arguments(model_kwargs),
     }
     from behaviorzoo.inference import diagnostics  # ArviZ is loaded only here
 
@@ -323,11 +336,61 @@ def _gradient_fit_data(
         constant_data=constant,
         attrs=attrs,
         predictive=predictive,
+        log_likelihood=pointwise_log_likelihood(model, args, model_kwargs, posterior),
     )
     for name, value in reward_stats.items():
         dims = ("state",) if value.ndim == 1 else ("state", "action")
         idata.predictive[name] = (dims, value)
     return idata
+
+
+#: Posterior draws per batch when ``fit`` evaluates the pointwise log-likelihood.
+LOG_LIKELIHOOD_CHUNK = 256
+
+
+def pointwise_log_likelihood(model, args, model_kwargs, posterior) -> dict[str, np.ndarray]:
+    """``log p(y_i | draw)`` at every observed site of ``model``, ``[chain, draw, ...]`` each:
+    the model re-run with every draw substituted, as ``numpyro.infer.log_likelihood`` (and so
+    ``arviz.from_numpyro``) computes it.  For the zoo's models the observed site has one term
+    per trajectory, with Part I's latent actions summed out inside it.  Draws are evaluated
+    in batches of :data:`LOG_LIKELIHOOD_CHUNK` (what does not depend on the draw, such as a
+    subgoal model's planning, is computed once per batch)."""
+    from numpyro.infer import log_likelihood
+
+    chains, draws = next(iter(posterior.values())).shape[:2]
+    flat = {k: np.asarray(v).reshape((chains * draws,) + v.shape[2:]) for k, v in posterior.items()}
+    total = chains * draws
+    pieces: dict[str, list[np.ndarray]] = {}
+    for start in range(0, total, LOG_LIKELIHOOD_CHUNK):
+        chunk = {k: jnp.asarray(v[start : start + LOG_LIKELIHOOD_CHUNK]) for k, v in flat.items()}
+        out = log_likelihood(model, chunk, *args, parallel=True, **model_kwargs)
+        for name, value in out.items():
+            pieces.setdefault(name, []).append(np.asarray(value))
+    result = {}
+    for name, parts in pieces.items():
+        value = np.concatenate(parts)
+        result[name] = value.reshape((chains, draws) + value.shape[1:])
+    return result
+
+
+def model_arguments(model_kwargs: dict[str, Any]) -> str:
+    """Every keyword argument given to the model, as JSON of readable strings (a prior or
+    decay object by its description, an array by its shape), for reports and provenance."""
+
+    def describe(value) -> str:
+        if hasattr(value, "spec") and callable(value.spec):
+            try:
+                return json.dumps(value.spec(), default=_plain)
+            except (TypeError, ValueError):
+                pass
+        if isinstance(value, MDP):
+            return f"MDP({value.num_states} states, {value.num_actions} actions)"
+        if isinstance(value, np.ndarray | jax.Array) and np.ndim(value) > 0:
+            return f"array{list(np.shape(value))}"
+        text = repr(value)
+        return text if len(text) <= 200 else text[:197] + "..."
+
+    return json.dumps({k: describe(v) for k, v in model_kwargs.items()})
 
 
 def _add_mdp_constants(constant: dict, mdp) -> None:

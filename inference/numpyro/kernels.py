@@ -28,11 +28,14 @@ from .trace import (
 )
 
 __all__ = [
+    "EMPTY_SLOT",
     "NUTS_FIELDS",
     "CollapsedGibbs",
     "CollapsedMCMCState",
+    "by_model_table",
     "collapsed_draws",
     "kernel_for",
+    "model_table_permutation",
 ]
 
 
@@ -59,19 +62,59 @@ class CollapsedMCMCState(NamedTuple):
         return jnp.sum(self.inner.partition.table_sizes > 0, -1)
 
 
+#: The model table of a slot no customer sits at (:func:`model_table_permutation`).
+EMPTY_SLOT = -1
+
+
+def model_table_permutation(pst, model_labels) -> jax.Array:
+    """``perm [T]``: the model's table index of each slot of the sampler's partition state.
+
+    The sampler keeps its tables in slots of its own, while a model indexes its per-table
+    sites (each table's policy or subgoal) by the table labels it computes from the partition
+    site's value (``model_labels [M]``: the labels themselves, canonical labels, or
+    ``prior.table_labels(links)``).  A used slot maps to its customers' model label and the
+    empty slots, in order, to the labels left over: a bijection, so an empty slot's prior draw
+    fills a table index no customer uses."""
+    T = pst.table_sizes.shape[0]
+    model_labels = jnp.asarray(model_labels, jnp.int32)
+    slot_label = jnp.full(T, EMPTY_SLOT, jnp.int32).at[pst.labels].set(model_labels)
+    used = slot_label != EMPTY_SLOT
+    taken = jnp.zeros(T, bool).at[model_labels].set(True)
+    free = jnp.argsort(taken, stable=True).astype(jnp.int32)  # untaken labels first, ascending
+    return jnp.where(used, slot_label, free[jnp.cumsum(~used) - 1])
+
+
+def by_model_table(perm, x) -> jax.Array:
+    """Per-slot values ``x [T, ...]`` reordered to the model's table index (see
+    :func:`model_table_permutation`)."""
+    return jnp.zeros_like(x).at[perm].set(x, unique_indices=True)
+
+
 def collapsed_draws(spec: collapsed.CollapsedSpec, state: collapsed.CollapsedState) -> dict:
     """What a collapsed state reports per draw: the component's outputs (latent actions,
-    table subgoals ...), the canonical ``partition`` and ``num_tables`` (unless the partition
-    is fixed), the ddCRP ``links`` and every sampled parameter."""
+    each customer's subgoal ...), the canonical ``partition`` and ``num_tables`` (unless the
+    partition is fixed), the ddCRP ``links``, every sampled parameter, and the per-table draws
+    under the model's per-table site (``component.table_site``: each table's policy or
+    subgoal, indexed as the model indexes its tables at the reported partition).
+
+    These are values of the model's own sites wherever the model has one (the partition site,
+    the per-table site, the parameters), so the model re-run with them substituted gives the
+    likelihood of the draw (``numpyro.infer.log_likelihood``, ``arviz.from_numpyro``)."""
     pst = state.partition
     out = dict(
         spec.component.outputs(state.data.component, pst.labels, state.latent, state.table_draws)
     )
+    model_labels = pst.labels
     if spec.sweep != part.SWEEP_FIXED:
-        out["partition"] = part.canonical_labels(pst.labels, spec.num_slots)
+        model_labels = out["partition"] = part.canonical_labels(pst.labels, spec.num_slots)
         out["num_tables"] = jnp.sum(pst.table_sizes > 0)
     if spec.sweep in (part.SWEEP_LINKS, part.SWEEP_LINKS_LOCAL):
         out["links"] = pst.links
+        model_labels = spec.prior.table_labels(pst.links)
+    table_site = getattr(spec.component, "table_site", None)
+    if table_site is not None:
+        perm = model_table_permutation(pst, model_labels)
+        out[table_site] = by_model_table(perm, state.table_draws)
     out.update({name: state.params[name] for name in spec.hyper_names})
     return out
 
@@ -107,6 +150,12 @@ class CollapsedGibbs(MCMCKernel):
     """
 
     sample_field = "z"
+
+    @property
+    def default_fields(self):
+        """Collected on every run (``sample_stats`` of ``arviz.from_numpyro``): the draws,
+        the collapsed log joint and the number of occupied tables."""
+        return ("z", "log_joint", "num_tables")
 
     def __init__(
         self,

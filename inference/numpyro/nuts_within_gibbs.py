@@ -6,8 +6,9 @@
    integrates out): the partition site (labels or ddCRP links), and
 
    * Part II (subgoal models): the per-table subgoals ``g [T]``;
-   * Part I (Dirichlet-categorical): the latent actions ``a [N]`` and the table policies
-     ``θ [T, A]``.
+   * Part I (Dirichlet-categorical): the table policies ``θ [T, A]`` (the model sums the
+     actions out; the block augments them, drawing ``a ~ p(a | z, θ, D)`` exactly at the start
+     of each update).
 
    Given the current values ``h`` of the continuous sites, the block rebuilds the collapsed
    state (customer statistics at ``h``, tables from the labels or links, the latent actions)
@@ -19,7 +20,7 @@
    (``beta``, ``alpha``, a prior's ``concentration`` ...) -- on the model's own joint density
    with every site of block 1 held fixed.
 
-Why this targets ``p(h, z, g | D)`` (or ``p(h, z, a, θ | D)``): block 1 is the composition
+Why this targets ``p(h, z, g | D)`` (or ``p(h, z, θ | D)``): block 1 is the composition
 ``K_z(z → z' | h) p(g' | z', h, D)``.  ``K_z`` leaves the *collapsed* conditional
 ``p(z | h, D) = Σ_g p(z, g | h, D)`` invariant and ignores the old ``g``, so
 
@@ -27,11 +28,13 @@ Why this targets ``p(h, z, g | D)`` (or ``p(h, z, a, θ | D)``): block 1 is the 
 
 i.e. block 1 leaves the joint conditional of the discrete sites invariant, provided the table
 draws are fresh (a stale ``g`` paired with a new ``z`` is not a draw of ``p(g | z', h)``).  The
-same holds for the latent actions (their sweep is collapsed over ``θ``) followed by the exact
-``θ`` draw.  Block 2 is NUTS on ``p(h | z, g, D)``, read from the model's trace.  The two
-blocks alternate (``numpyro.infer.Gibbs``; NUTS first, so that a step ends with the collapsed
-block and its derived draws and log joint describe the reported ``h``), so the chain targets
-the joint posterior, whose ``h``-marginal is the one the slice block of
+same holds in Part I: from ``(z, θ) ~ p(z, θ | h, D)`` the exact draw ``a ~ p(a | z, θ, D)``
+gives the joint ``(z, θ, a)``; dropping ``θ``, the sweeps of ``z`` and ``a`` (collapsed over
+``θ``) keep ``p(z, a | h, D)``, and the exact ``θ`` draw restores ``p(z, a, θ | h, D)``, whose
+``(z, θ)``-marginal is the target.  Block 2 is NUTS on ``p(h | z, g, D)``, read from the
+model's trace.  The two blocks alternate (``numpyro.infer.Gibbs``; NUTS first, so that a step
+ends with the collapsed block and its derived draws and log joint describe the reported
+``h``), so the chain targets the joint posterior, whose ``h``-marginal is the one the slice block of
 :class:`~.kernels.CollapsedGibbs` samples.
 
 Only one chain per key (``numpyro.infer.Gibbs`` refuses batched keys): run several chains with
@@ -45,7 +48,6 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpyro.distributions as dist
 from numpyro.infer import NUTS, HMCGibbs
 from numpyro.infer.gibbs import GIBBS_SITES_KWARG, Gibbs
 from numpyro.infer.mcmc import MCMCKernel
@@ -53,7 +55,7 @@ from numpyro.infer.mcmc import MCMCKernel
 from behaviorzoo.inference.samplers import collapsed
 from behaviorzoo.inference.samplers import partition as part
 
-from .kernels import collapsed_draws
+from .kernels import by_model_table, collapsed_draws, model_table_permutation
 from .trace import (
     COMPONENT_READERS,
     DIRICHLET_CATEGORICAL,
@@ -70,18 +72,17 @@ def collapsed_gibbs_sites(model_trace) -> tuple[str, ...]:
     """The sites the collapsed block owns, read from a model trace (a ``Gibbs`` selector).
 
     The partition site (the one named by the collapsed likelihood's ``infer["partition"]``);
-    Part II: the per-table subgoal site (``infer["subgoal"]``); Part I: the latent action site
-    and its Dirichlet ``parent``.  Everything else latent must be a parameter site marked
+    Part II: the per-table subgoal site (``infer["subgoal"]``); Part I: the table policies,
+    the Dirichlet ``parent`` (the model sums the actions out).  Everything else latent must be
+    a parameter site marked
     ``infer={"hyper": ...}`` (left to NUTS).
     """
     names: list[str] = []
-    for name, site in model_trace.items():
+    for site in model_trace.values():
         if site["type"] != "sample" or site["infer"].get("collapsed") not in COMPONENT_READERS:
             continue
         infer = site["infer"]
-        extra = [infer.get("partition"), infer.get("subgoal")]
-        if not site["is_observed"]:
-            extra += [name, infer.get("parent")]
+        extra = [infer.get("partition"), infer.get("subgoal"), infer.get("parent")]
         names += [n for n in extra if n is not None and n not in names]
     if not names:
         raise ValueError(
@@ -150,9 +151,15 @@ def _current_state(problem_spec, info, rng_key, data, params, gibbs_sites, hmc_s
     else:
         labels, links = value, jnp.arange(M, dtype=jnp.int32)
     if info["component_tag"] == DIRICHLET_CATEGORICAL:
+        # The model sums the actions out; the collapsed sweep augments them: draw them from
+        # their exact conditional p(a_n | z, θ, D) ∝ θ_{z(c_n)}(a) exp(log_lik[n, a]).
+        rng_key, k_actions = jax.random.split(rng_key)
         d = data.component
-        latent = jnp.where(d["latent"], gibbs_sites[info["action_site"]], d["observed_actions"])
-        latent = latent.astype(jnp.int32)
+        theta = jnp.asarray(gibbs_sites[info["policy_site"]])
+        rows = theta[spec.prior.table_labels(value) if _link_sweep(spec) else labels]
+        logits = jnp.log(rows[d["customer"]]) + d["log_lik"]
+        drawn = jax.random.categorical(k_actions, logits)
+        latent = jnp.where(d["latent"], drawn, d["observed_actions"]).astype(jnp.int32)
     else:
         latent = comp.init_latent(None, data.component, params)
     return spec, collapsed.assemble_state(spec, rng_key, data, params, labels, links, latent)
@@ -167,52 +174,21 @@ def _log_joint(problem_spec, state) -> jax.Array:
     return lj
 
 
-#: The model label of a slot no customer sits at (:func:`_slot_permutation`).
-EMPTY_SLOT = -1
-
-
-def _slot_permutation(spec, pst) -> jax.Array:
-    """``perm [T]``: the model's table index of each slot of the sampler's partition state.
-
-    Label sweeps: the identity (the model reads the labels themselves).  Link sweeps: the
-    sampler keeps tables in slots of its own (a free list), while the model indexes its
-    per-table sites by ``prior.table_labels(links)`` (the smallest customer on each cycle), so
-    a used slot maps to that label and the empty slots, in order, to the labels left over (a
-    bijection: an empty slot's prior draw fills a table index no customer uses)."""
-    T = pst.table_sizes.shape[0]
-    if not _link_sweep(spec):
-        return jnp.arange(T, dtype=jnp.int32)
-    canon = spec.prior.table_labels(pst.links).astype(jnp.int32)  # [M] the model's labels
-    slot_label = jnp.full(T, EMPTY_SLOT, jnp.int32).at[pst.labels].set(canon)
-    used = slot_label != EMPTY_SLOT
-    taken = jnp.zeros(T, bool).at[canon].set(True)
-    free = jnp.argsort(taken, stable=True).astype(jnp.int32)  # untaken labels first, ascending
-    return jnp.where(used, slot_label, free[jnp.cumsum(~used) - 1])
-
-
 def _update(problem_spec, info, rng_key, data, params, gibbs_sites, hmc_sites):
     """:func:`collapsed_gibbs_update`, also returning the new collapsed state."""
-    k_build, k_step, k_theta = jax.random.split(rng_key, 3)
+    k_build, k_step = jax.random.split(rng_key)
     spec, state = _current_state(problem_spec, info, k_build, data, params, gibbs_sites, hmc_sites)
     new, _ = collapsed.step(spec, k_step, state)
     pst = new.partition
     psite = info["partition_site"]
     out = {psite: (pst.links if _link_sweep(spec) else pst.labels).astype(jnp.int32)}
-    perm = _slot_permutation(spec, pst)
-
-    def by_model_table(x):  # [T, ...] per slot -> per model table index
-        return jnp.zeros_like(x).at[perm].set(x, unique_indices=True)
-
-    if info["component_tag"] == DIRICHLET_CATEGORICAL:
-        action_site = info["action_site"]
-        out[action_site] = new.latent.astype(jnp.int32)
-        (parent,) = [n for n in gibbs_sites if n not in (psite, action_site)]
-        conc = new.params[spec.component.param_name] * data.component["concentration"]  # [A]
-        theta = dist.Dirichlet(conc + pst.table_stats).sample(k_theta)  # [T, A]
-        out[parent] = by_model_table(theta).astype(jnp.asarray(gibbs_sites[parent]).dtype)
-    else:
-        goals = by_model_table(new.table_draws)
-        out[info["subgoal_infer"]["subgoal"]] = goals.astype(jnp.int32)
+    model_labels = spec.prior.table_labels(pst.links) if _link_sweep(spec) else pst.labels
+    perm = model_table_permutation(pst, model_labels)
+    # The per-table site (Part I: each table's policy θ_k ~ Dir(α c + n_k); Part II: each
+    # table's subgoal), drawn fresh by the step's table block, in the model's table order.
+    table_site = spec.component.table_site
+    draws = by_model_table(perm, new.table_draws)
+    out[table_site] = draws.astype(jnp.asarray(gibbs_sites[table_site]).dtype)
     return out, new
 
 

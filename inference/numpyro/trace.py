@@ -48,6 +48,9 @@ __all__ = [
 ]
 
 DIRICHLET_CATEGORICAL = "dirichlet-categorical"
+#: The name under which the kernel reports Part I's augmented actions (not a model site: the
+#: model sums them out).
+ACTIONS = "actions"
 COLLAPSED_SUBGOAL = "subgoal"
 HYPER = "hyper"
 
@@ -123,21 +126,30 @@ class CollapsedProblem(NamedTuple):
 
 # -- components, read from the trace -----------------------------------------------------------
 def _read_dirichlet_categorical(model, model_args, model_kwargs, tr):
-    """Part I: latent/observed action sites whose probabilities are rows of a Dirichlet.
+    """Part I: an observed site whose steps' actions are categorical with probabilities given
+    by rows of a Dirichlet site (``parent``), the actions summed out of its likelihood.
 
-    The likelihood of each candidate action value is found by re-running the model with the
-    latent site set to that value at every step (one ``vmap`` over the ``A`` values) and adding
-    up the log-probabilities of the observed sites in the same plate.  This is valid because a
-    step's action influences only its own step's children.
+    The site's distribution (``models.distributions.PolicyTrajectories``) gives, at the
+    observed value, every step's move log-likelihood under each action (``move_log_lik [n,
+    A]``) and its masks: which steps have a latent action to augment, which an observed one.
     """
     latent_names, observed_names = _collapsed_sites(tr, DIRICHLET_CATEGORICAL)
-    if len(latent_names) != 1:
+    if latent_names or len(observed_names) != 1:
         raise ValueError(
-            "model: expected exactly one latent site marked "
-            f"infer={{'collapsed': '{DIRICHLET_CATEGORICAL}'}}, found {latent_names}"
+            "model: expected exactly one observed site marked "
+            f"infer={{'collapsed': '{DIRICHLET_CATEGORICAL}'}}, found "
+            f"{latent_names + observed_names}"
         )
-    latent_name = latent_names[0]
-    site = tr[latent_name]
+    name = observed_names[0]
+    site = tr[name]
+    lik = site["fn"]
+    for attr in ("move_log_lik", "latent", "observed", "observed_action"):
+        if not hasattr(lik, attr):
+            raise ValueError(
+                f"model: the distribution of site {name!r} needs a {attr!r} attribute "
+                "(models.distributions.PolicyTrajectories has them), got "
+                f"{type(lik).__name__}"
+            )
     parent_name = site["infer"]["parent"]
     parent = tr[parent_name]
     if not isinstance(parent["fn"], dist.Dirichlet):
@@ -148,31 +160,10 @@ def _read_dirichlet_categorical(model, model_args, model_kwargs, tr):
     fn = parent["fn"]
     concentration = jnp.broadcast_to(fn.concentration, fn.batch_shape + fn.event_shape)
     num_actions = concentration.shape[-1]
-    (num_steps,) = site["fn"].batch_shape
-    latent = _site_mask(site)
-    plate_names = {f.name for f in site["cond_indep_stack"]}
-    collapsed_names = {latent_name, *observed_names}
-    observed_mask = jnp.zeros(num_steps, bool)
-    observed_actions = jnp.zeros(num_steps, jnp.int32)
-    for name in observed_names:
-        m = _site_mask(tr[name])
-        observed_mask = observed_mask | m
-        observed_actions = jnp.where(m, tr[name]["value"], observed_actions).astype(jnp.int32)
-
-    def child_log_lik(value):
-        sub = trace_model(
-            model, model_args, model_kwargs, {latent_name: jnp.full(num_steps, value, jnp.int32)}
-        )
-        total = jnp.zeros(num_steps, concentration.dtype)
-        for name, s in sub.items():
-            if s["type"] != "sample" or not s["is_observed"] or name in collapsed_names:
-                continue
-            if not plate_names & {f.name for f in s["cond_indep_stack"]}:
-                continue
-            total = total + jnp.broadcast_to(s["fn"].log_prob(s["value"]), (num_steps,))
-        return total
-
-    log_lik = jax.vmap(child_log_lik)(jnp.arange(num_actions)).T  # [N, A]
+    log_lik = lik.move_log_lik(site["value"]).astype(concentration.dtype)  # [n, A]
+    latent = jnp.asarray(lik.latent, bool)
+    observed_mask = jnp.asarray(lik.observed, bool)
+    observed_actions = jnp.where(observed_mask, lik.observed_action, 0).astype(jnp.int32)
     customer = jnp.asarray(site["infer"]["customer"], jnp.int32)
     data = {
         "customer": customer,
@@ -191,16 +182,16 @@ def _read_dirichlet_categorical(model, model_args, model_kwargs, tr):
     }
     return {
         "make": lambda param, latent_sweeps=components.LATENT_SWEEPS: (
-            components.DirichletCategorical(param, latent_name, latent_sweeps)
+            components.DirichletCategorical(param, ACTIONS, latent_sweeps, table_site=parent_name)
         ),
         "default_param": ("alpha", jnp.asarray(1.0, concentration.dtype)),
         # A sampled parameter of the Dirichlet site is its symmetric concentration α itself.
         "data_if_sampled": {"concentration": jnp.ones(num_actions, concentration.dtype)},
         "data": data,
         "partition_site": site["infer"].get("partition"),
-        "sites": {latent_name, parent_name, *observed_names},
+        "sites": {name, parent_name},
         "constant": constant,
-        "info": {"action_site": latent_name},
+        "info": {"action_site": ACTIONS, "likelihood_site": name, "policy_site": parent_name},
     }
 
 
@@ -215,7 +206,7 @@ def _read_subgoal(model, model_args, model_kwargs, tr):
     name = observed_names[0]
     site = tr[name]
     infer, lik = site["infer"], site["fn"]
-    for attr in ("scores", "state", "beta"):
+    for attr in ("scores", "state", "beta", "step_values"):
         if not hasattr(lik, attr):
             raise ValueError(
                 f"model: the distribution of site {name!r} needs a {attr!r} attribute (scores "
@@ -230,7 +221,7 @@ def _read_subgoal(model, model_args, model_kwargs, tr):
     data = {
         "scores": scores,
         "state": jnp.asarray(lik.state, jnp.int32),
-        "action": jnp.asarray(site["value"], jnp.int32),
+        "action": jnp.asarray(lik.step_values(site["value"]), jnp.int32),
         "customer": customer,
         "log_prior_g": log_pg,
         "candidates": candidates,
@@ -241,12 +232,14 @@ def _read_subgoal(model, model_args, model_kwargs, tr):
         "candidates": candidates,
         "step_state": data["state"],
     }
-    info = {"subgoal_site": name, "subgoal_infer": infer}
+    info = {"subgoal_site": name, "subgoal_infer": infer, "likelihood_site": name}
     if "trajectory" in infer:
         constant["step_trajectory"] = jnp.asarray(infer["trajectory"])
         constant["step_time"] = jnp.asarray(infer["time"])
     return {
-        "make": lambda param, latent_sweeps=None: components.SubgoalEvidence(param),
+        "make": lambda param, latent_sweeps=None: components.SubgoalEvidence(
+            param, table_site=infer["subgoal"]
+        ),
         "default_param": ("beta", jnp.asarray(lik.beta, scores.dtype)),
         "data": data,
         "partition_site": infer["partition"],

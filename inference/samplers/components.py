@@ -10,8 +10,11 @@ pure functions of its problem ``data`` (a dict of arrays) and its scalar ``param
   (the unobserved actions of Part I; none for the subgoal models);
 * ``log_likelihood(data, params, latent)``: what the table evidences leave out (constant in
   the partition, e.g. ``log T(s' | s, a)`` of the chosen actions);
-* ``draw_tables(rng_key, data, params, table_stats) -> [T]``: per-table parameters drawn
-  from their exact conditional (each table's subgoal), or an empty array;
+* ``draw_tables(rng_key, data, params, table_stats) -> [T, ...]``: per-table parameters drawn
+  from their exact conditional given the partition and the latent values (each table's
+  subgoal; each table's policy), the values a model's per-table site takes at that draw;
+* ``table_site``: the name of that per-table site in the model (the kernel reports the draws
+  under it, indexed as the model indexes its tables), or None;
 * ``outputs(data, labels, latent, table_draws) -> dict``: the draws reported to the user;
 * ``latent_blocks`` / ``table_blocks``: names of those blocks (``CollapsedSpec.blocks``).
 
@@ -50,13 +53,14 @@ class DirichletCategorical:
     """
 
     latent_blocks = ("latent actions",)
-    table_blocks = ()
+    table_blocks = ("table policies",)
 
     def __init__(
         self,
         param_name: str = "alpha",
         action_site: str = "actions",
         latent_sweeps: int = LATENT_SWEEPS,
+        table_site: str | None = None,
     ):
         if isinstance(latent_sweeps, bool) or not isinstance(latent_sweeps, int):
             raise ValueError(f"latent_sweeps: expected an integer >= 1, got {latent_sweeps!r}")
@@ -65,6 +69,7 @@ class DirichletCategorical:
         self.param_name = param_name
         self.action_site = action_site
         self.latent_sweeps = latent_sweeps
+        self.table_site = table_site
         self.latent_blocks = (f"latent actions ({latent_sweeps} sweeps)",)
 
     def _concentration(self, data, params):
@@ -110,7 +115,10 @@ class DirichletCategorical:
         return jnp.sum(jnp.where(data["counted"], chosen, 0.0))
 
     def draw_tables(self, rng_key, data, params, table_stats):
-        return jnp.zeros((0,), jnp.int32)
+        """Every table's policy from its exact conditional ``θ_k ~ Dir(α c + n_k)`` (the
+        prior ``Dir(α c)`` at an empty table): ``[T, A]``."""
+        conc = self._concentration(data, params) + table_stats
+        return jax.random.dirichlet(rng_key, conc).astype(table_stats.dtype)
 
     def outputs(self, data, labels, latent, table_draws):
         return {self.action_site: latent}
@@ -170,8 +178,9 @@ class SubgoalEvidence:
     latent_blocks = ()
     table_blocks = ("table subgoals",)
 
-    def __init__(self, param_name: str = "beta"):
+    def __init__(self, param_name: str = "beta", table_site: str | None = None):
         self.param_name = param_name
+        self.table_site = table_site
 
     def step_log_lik(self, data, params):
         return subgoal_log_lik(

@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from numpyro.infer.util import log_density
-from scipy.special import gammaln
+from scipy.special import gammaln, logsumexp
 from scipy.stats import dirichlet
 from stats_helpers import chi_square_pvalue
 
@@ -170,17 +170,18 @@ def test_model_log_density_equals_collapsed_log_joint():
             np.asarray(info.observed_actions),
             rng.integers(0, 2, size=problem.latent.shape[0]),
         )
-        joint, _ = log_density(
-            static_model,
-            (demos,),
-            kwargs,
-            {"policy": jnp.asarray(theta), "actions": jnp.asarray(actions)},
-        )
+        # The model sums the actions out: its density is p(θ, s').  With p(a | θ, s') (each
+        # latent action's conditional) it gives p(θ, a, s') = p(a, s') p(θ | a): the collapsed
+        # joint is what is left after the Dirichlet conditional of θ.
+        joint, _ = log_density(static_model, (demos,), kwargs, {"policy": jnp.asarray(theta)})
+        logits = np.log(theta[np.asarray(problem.parent_index)]) + np.asarray(problem.log_lik)
+        chosen = np.take_along_axis(logits, actions[:, None], 1)[:, 0]
+        latent = np.asarray(problem.latent)
+        log_actions = np.sum(np.where(latent, chosen - logsumexp(logits, axis=1), 0.0))
         counts = np.asarray(gibbs.action_counts(problem, jnp.asarray(actions)))
-        # p(θ, a, s') = p(a, s') p(θ | a): the collapsed joint is what is left.
         log_cond = sum(dirichlet.logpdf(theta[s], 0.5 + counts[s]) for s in range(3))
         want = float(gibbs.collapsed_log_joint(problem, jnp.asarray(actions)))
-        np.testing.assert_allclose(float(joint) - log_cond, want, rtol=1e-10)
+        np.testing.assert_allclose(float(joint) + log_actions - log_cond, want, rtol=1e-9)
 
 
 def test_jitted_and_unjitted_sweeps_agree_and_trace_once():

@@ -24,6 +24,7 @@ from stats_helpers import chi_square_pvalue, set_partitions
 from behaviorzoo.datasets import MDP, Trajectories
 from behaviorzoo.inference import fit, predictive_policy, summary_table
 from behaviorzoo.inference.numpyro import nuts_within_gibbs as nwg
+from behaviorzoo.inference.numpyro.kernels import model_table_permutation
 from behaviorzoo.inference.numpyro.nuts_within_gibbs import collapsed_gibbs_sites, nuts_within_gibbs
 from behaviorzoo.inference.numpyro.trace import trace_model
 from behaviorzoo.models import policy_recognition as pr
@@ -136,7 +137,7 @@ def test_bnirl_beta_by_nuts_in_gibbs_matches_slice_block_and_quadrature():
     assert p_quad > FALSE_ALARM / 2, p_quad
     # The model's sites hold consistent values: every subgoal is a candidate index and the
     # partition labels are slots of the CRP.
-    assert nuts["subgoal"].min() >= 0 and nuts["subgoal"].max() < 3
+    assert nuts["table_subgoal"].min() >= 0 and nuts["table_subgoal"].max() < 3
     assert nuts["partition"].min() >= 0 and nuts["partition"].max() < len(STEPS)
 
 
@@ -165,21 +166,17 @@ def test_slot_permutation_maps_sampler_slots_to_the_model_tables():
     model table and be a bijection (empty slots fill the unused indices)."""
     from types import SimpleNamespace
 
-    from behaviorzoo.inference.samplers import partition as part
     from behaviorzoo.models.priors import link_components
 
     links = jnp.array([1, 1, 4, 2, 4, 0])  # tables {0, 1, 5} (cycle 1) and {2, 3, 4} (cycle 4)
     labels = jnp.array([3, 3, 0, 0, 0, 3])  # the sampler's slots: 3 and 0
     pst = SimpleNamespace(links=links, labels=labels, table_sizes=jnp.array([3, 0, 0, 3, 0, 0]))
-    spec = SimpleNamespace(
-        sweep=part.SWEEP_LINKS, prior=SimpleNamespace(table_labels=link_components)
-    )
-    perm = np.asarray(nwg._slot_permutation(spec, pst))
+    perm = np.asarray(model_table_permutation(pst, link_components(links)))
     canon = np.asarray(link_components(links))
     assert sorted(perm) == list(range(6))
     np.testing.assert_array_equal(perm[np.asarray(labels)], canon)
-    spec_labels = SimpleNamespace(sweep=part.SWEEP_LABELS, prior=None)
-    np.testing.assert_array_equal(nwg._slot_permutation(spec_labels, pst), np.arange(6))
+    # Label sweeps: the model reads the sampler's labels themselves, the identity.
+    np.testing.assert_array_equal(model_table_permutation(pst, labels), np.arange(6))
 
 
 def _stale_beta(update):
@@ -241,10 +238,10 @@ def test_dpmm_alpha_and_concentration_by_nuts_in_gibbs_match_slice_block():
 def test_gibbs_sites_read_from_the_trace():
     mdp, demos = tiny_subgoal()
     tr = trace_model(sg.bnirl_model, (demos,), {"mdp": mdp, "beta": dist.Gamma(2.0, 1.0)})
-    assert set(collapsed_gibbs_sites(tr)) == {"partition", "subgoal"}
+    assert set(collapsed_gibbs_sites(tr)) == {"partition", "table_subgoal"}
     mdp, demos = tiny_policy()
     tr = trace_model(pr.ddcrp_model, (demos,), {"mdp": mdp, "alpha": dist.Gamma(2.0, 2.0)})
-    assert set(collapsed_gibbs_sites(tr)) == {"links", "actions", "policy"}
+    assert set(collapsed_gibbs_sites(tr)) == {"links", "policy"}  # the actions: summed out
     assert isinstance(nuts_within_gibbs(pr.ddcrp_model), HMCGibbs)
 
 

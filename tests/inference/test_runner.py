@@ -290,8 +290,10 @@ def test_fit_reads_the_model_once(name):
         chain_method="sequential",
         progress_bar=False,
     )
-    # kernel_for traces once to choose the kernel and hands that trace to read_model.
-    assert len(calls) == one_read
+    # kernel_for traces once to choose the kernel and hands that trace to read_model; the
+    # pointwise log-likelihood of the stored draws replays the model once more (one vmapped
+    # replay per chunk of LOG_LIKELIHOOD_CHUNK draws; the 10 draws here are one chunk).
+    assert len(calls) == one_read + 1
 
 
 def test_collapsed_gibbs_is_exported_and_the_old_names_are_gone():

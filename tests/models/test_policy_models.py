@@ -199,9 +199,10 @@ def test_model_log_density_equals_kernel_collapsed_joint(name):
         value = pst.links if name == "ddcrp" else pst.labels
         theta = rng.dirichlet(np.ones(2), size=T)
         actions = state.z["actions"]
-        joint, _ = log_density(
-            model, (demos,), kw, {site: value, "policy": jnp.asarray(theta), "actions": actions}
-        )
+        # The model sums the actions out: its density is p(z, θ, D).  With the kernel's
+        # augmented actions a, p(z, θ, D) p(a | z, θ, D) = p(z, a, D) p(θ | z, a): the
+        # collapsed joint times the Dirichlet conditional of θ.
+        joint, _ = log_density(model, (demos,), kw, {site: value, "policy": jnp.asarray(theta)})
         problem_k = base._replace(parent_index=pst.labels[customer])
         # The model labels ddCRP tables by link_components, the kernel by slots: the joint is
         # label-invariant, the conditional of θ must use the model's labels.
@@ -209,10 +210,17 @@ def test_model_log_density_equals_kernel_collapsed_joint(name):
         model_problem = base._replace(parent_index=model_labels[customer])
         counts = np.asarray(gibbs.action_counts(model_problem, actions))
         log_cond = sum(dirichlet.logpdf(theta[k], ALPHA + counts[k]) for k in range(T))
+        logits = np.log(theta[np.asarray(model_labels)[np.asarray(customer)]]) + np.asarray(
+            comp["log_lik"]
+        )
+        chosen = np.take_along_axis(logits, np.asarray(actions)[:, None], 1)[:, 0]
+        log_actions = np.sum(
+            np.where(np.asarray(comp["latent"]), chosen - logsumexp(logits, axis=1), 0.0)
+        )
         want = float(gibbs.collapsed_log_joint(problem_k, actions)) + float(
             partition.log_prior(problem.spec.prior, pst, problem.data.prior)
         )
-        np.testing.assert_allclose(float(joint) - log_cond, want, rtol=1e-9)
+        np.testing.assert_allclose(float(joint) + log_actions - log_cond, want, rtol=1e-7)
         np.testing.assert_allclose(float(state.log_joint), want, rtol=1e-9)
 
 

@@ -266,20 +266,19 @@ def test_fisher_information_of_actions_dominates_state_only(planted):
         model = handlers.substitute(handlers.seed(boltzmann_irl_model, 0), data={"w": w})
         tr = handlers.trace(model).get_trace(demos, mdp=mdp, features=phi)
         site = tr[name]
-        return site["fn"].log_prob(site["value"]) if name == "actions" else site["fn"].log_factor
+        return site["fn"].log_prob(site["value"])  # one term per trajectory
 
     log_prob_fn = jax.jit(site_log_prob, static_argnums=2)
     jac_fn = jax.jit(jax.jacobian(site_log_prob), static_argnums=2)
     # Every (s, a) as a one-step trajectory; every (s, s') as a two-step state-only one.
     s_of, a_of = np.divmod(np.arange(S * A), A)
     pairs = Trajectories(states=s_of[:, None], actions=a_of[:, None])
-    jac = np.asarray(jac_fn(w0, pairs, "actions")).reshape(S, A, -1)
-    probs = np.exp(np.asarray(log_prob_fn(w0, pairs, "actions"))).reshape(S, A)
+    jac = np.asarray(jac_fn(w0, pairs, "trajectories")).reshape(S, A, -1)
+    probs = np.exp(np.asarray(log_prob_fn(w0, pairs, "trajectories"))).reshape(S, A)
     s_of, s_next = np.divmod(np.arange(S * S), S)
     moves = Trajectories(states=np.stack([s_of, s_next], 1))
-    log_p = np.asarray(log_prob_fn(w0, moves, "next_states")).reshape(S, S, 2)[..., 0]
-    jac_s = np.asarray(jac_fn(w0, moves, "next_states"))
-    jac_s = jac_s.reshape(S, S, 2, -1)[:, :, 0]
+    log_p = np.asarray(log_prob_fn(w0, moves, "trajectories")).reshape(S, S)
+    jac_s = np.asarray(jac_fn(w0, moves, "trajectories")).reshape(S, S, -1)
     np.testing.assert_allclose(np.exp(log_p).sum(-1), 1.0, rtol=1e-10)
     for s in range(S):
         info_sa = (probs[s][:, None] * jac[s]).T @ jac[s]

@@ -267,7 +267,7 @@ def test_model_log_density_marginalised_over_subgoals_equals_kernel_joint(name):
     for goals in itertools.product(range(3), repeat=len(occupied)):
         g = np.zeros(M, np.int32)
         g[occupied] = goals
-        lp, _ = log_density(model, (demos,), mkw, {site: value, "subgoal": jnp.asarray(g)})
+        lp, _ = log_density(model, (demos,), mkw, {site: value, "table_subgoal": jnp.asarray(g)})
         dens.append(float(lp))
     # An empty slot's subgoal is drawn from its prior and summed out: log 3 each.
     marginal = logsumexp(dens) + (M - len(occupied)) * np.log(3)

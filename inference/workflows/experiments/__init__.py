@@ -26,6 +26,7 @@ from .continuum_tasks import (
     reproduce_continuum_partial_observability,
 )
 from .em import reproduce_em_noisy_observations
+from .model_comparison import reproduce_model_comparison
 from .policy_recognition import reproduce_circular_continuous, reproduce_circular_grid
 from .subgoal_active import reproduce_subgoal_active
 from .subgoal_gridworld import reproduce_subgoal_gridworld
@@ -88,6 +89,13 @@ EXPERIMENTS: dict[str, Experiment] = {
         "BNIRL vs ddBNIRL-S on grid worlds, and the normalised subgoal likelihood",
         14,
         0.6,
+    ),
+    "model-comparison": Experiment(
+        reproduce_model_comparison,
+        "Part I, ch. 6.2 and Part II, ch. 11",
+        "PSIS-LOO ranking of the priors (static/CRP/ddCRP/Potts; BNIRL/ddBNIRL-S/-T)",
+        4,
+        None,
     ),
     "subgoal-loop": Experiment(
         reproduce_subgoal_loop,
