@@ -218,6 +218,41 @@ class MDP(_Validated):
 MAX_ID = int(np.iinfo(np.int32).max) - 1
 
 
+def _trajectory_rows(index, num: int) -> np.ndarray:
+    """Row numbers ``[K]`` in ``[0, num)`` that ``index`` selects (see
+    :meth:`Trajectories.__getitem__`).  An integer out of range raises ``IndexError`` (so that
+    iteration stops there); other bad indices raise ``IndexError`` or ``TypeError`` naming
+    what was given."""
+    expected = (
+        "an integer, a slice, a sequence of integers or a boolean mask of length "
+        f"{num} (trajectories are selected by row only)"
+    )
+    if isinstance(index, slice):
+        return np.arange(num)[index]
+    if isinstance(index, tuple) or index is None or index is Ellipsis:
+        raise TypeError(f"index: expected {expected}, got {index!r}")
+    try:
+        rows = np.asarray(index)
+    except Exception:  # e.g. a traced value: the selection must be known when it is made
+        raise TypeError(f"index: expected {expected}, got {type(index).__name__}") from None
+    if rows.dtype == bool:
+        if rows.shape != (num,):
+            raise IndexError(
+                f"index: a boolean mask must have shape ({num},) (one entry per trajectory), "
+                f"got shape {rows.shape}"
+            )
+        return np.flatnonzero(rows)
+    if rows.size == 0 and rows.ndim == 1:
+        return rows.astype(np.int64)
+    if not np.issubdtype(rows.dtype, np.integer) or rows.ndim > 1:
+        raise TypeError(f"index: expected {expected}, got {index!r}")
+    out_of_range = (rows < -num) | (rows >= num)
+    if np.any(out_of_range):
+        bad = int(np.atleast_1d(rows)[np.atleast_1d(out_of_range)][0])
+        raise IndexError(f"index: trajectory {bad} is out of range for {num} trajectories")
+    return np.atleast_1d(rows % num).astype(np.int64)
+
+
 def _check_ids(name: str, values: np.ndarray, mask: np.ndarray, *, minimum: int) -> None:
     """Integer ids in ``[minimum, MAX_ID]`` at the valid steps, checked on the values as given
     (before any cast, so a large id can never wrap around to a small one)."""
@@ -403,6 +438,42 @@ class Trajectories(_Validated):
     @property
     def num_steps(self) -> int:
         return int(np.asarray(self.mask).sum())
+
+    # -- selecting trajectories ----------------------------------------------------------
+    def __len__(self) -> int:
+        """The number of trajectories ``N`` (not of steps: see :attr:`num_steps`)."""
+        return self.num_trajectories
+
+    def __getitem__(self, index) -> Trajectories:
+        """The trajectories that ``index`` selects, as a :class:`Trajectories`.
+
+        ``index`` picks rows (trajectories) only, as NumPy picks the first axis: an integer
+        (``demos[1]``: one trajectory, ``N = 1``), a slice (``demos[2:5]``), a sequence or
+        array of integers (``demos[[0, 3]]``, repeats allowed) or a boolean mask of length
+        ``N``.  ``states``, ``actions`` and ``mask`` are indexed together, so the result is as
+        valid as the original; the time axis keeps its length ``T``.
+
+        Example:
+          >>> demos = Trajectories.from_sequences([[0, 1], [1, 2, 3], [3]])
+          >>> len(demos), len(demos[1:]), demos[1].num_steps, demos[[True, False, True]].num_steps
+          (3, 2, 3, 3)
+        """
+        rows = _trajectory_rows(index, self.num_trajectories)
+        if rows.size == 0:
+            raise ValueError(
+                f"index: {index!r} selects no trajectory of the {self.num_trajectories}; "
+                "a Trajectories holds at least one"
+            )
+        mask = np.asarray(self.mask)[rows]
+        if not mask.any():
+            raise ValueError(
+                f"index: the trajectories {rows.tolist()} have no valid step (their mask is "
+                "all False); a Trajectories holds at least one step"
+            )
+        # Rows of validated arrays are valid: rebuild without re-running the checks, keeping
+        # each field's dtype and array type.
+        fields = (self.states[rows], None if self.actions is None else self.actions[rows])
+        return self.tree_unflatten(None, (*fields, jnp.asarray(mask)))
 
     def validate_for(self, mdp: MDP, *, argument: str = "demos") -> None:
         """Check that these trajectories live on ``mdp``'s finite state and action spaces."""

@@ -7,6 +7,7 @@ environment is rebuilt by code, and :func:`regenerate` re-creates every file fro
 
 from __future__ import annotations
 
+import difflib
 from collections.abc import Callable
 from importlib import resources
 from pathlib import Path
@@ -38,7 +39,12 @@ class Dataset(NamedTuple):
 class DatasetSpec(NamedTuple):
     """How a bundled dataset is made: its environment, its expert and the simulation that
     drew the shipped file (from ``seed``), with the thesis section it comes from and the
-    models or experiment it is meant for."""
+    models or experiment it is meant for.
+
+    ``only_for`` names the one ``behaviorzoo reproduce`` experiment that can use the dataset
+    when none of the ``fit`` models can (``""`` when they can); ``behaviorzoo list`` says so
+    and ``behaviorzoo fit`` refuses it with ``used_by`` as the reason.
+    """
 
     description: str
     make_env: Callable[[], Any]
@@ -51,6 +57,7 @@ class DatasetSpec(NamedTuple):
     simulate: Callable[[Any, Any], Trajectories] | None = None
     source: str = ""
     used_by: str = ""
+    only_for: str = ""
 
 
 class NoisyGridTask(NamedTuple):
@@ -211,6 +218,7 @@ DATASETS: dict[str, DatasetSpec] = {
             "some observed moves are impossible under the MDP, and the `fit` models take "
             "states as exact"
         ),
+        only_for="em-noisy-observations",
     ),
 }
 
@@ -224,8 +232,15 @@ def describe_datasets() -> dict[str, str]:
     out = {}
     for name in dataset_names():
         spec = DATASETS[name]
-        out[name] = f"{spec.description} [{spec.source}; for {spec.used_by}]"
+        only = f"only for `reproduce {spec.only_for}`: " if spec.only_for else ""
+        out[name] = f"{spec.description} [{spec.source}; {only or 'for '}{spec.used_by}]"
     return out
+
+
+def did_you_mean(name: str, choices) -> str:
+    """`` (did you mean 'x'?)`` for the choice closest to ``name``, or ``""`` if none is close."""
+    close = difflib.get_close_matches(str(name), list(choices), n=1)
+    return f" (did you mean {close[0]!r}?)" if close else ""
 
 
 def _file(name: str) -> Path:
@@ -253,7 +268,10 @@ def simulate_dataset(name: str) -> Trajectories:
 def load_dataset(name: str) -> Dataset:
     """Load the bundled dataset ``name`` (see :func:`dataset_names`)."""
     if name not in DATASETS:
-        raise ValueError(f"dataset: unknown name {name!r}; expected one of {dataset_names()}")
+        raise ValueError(
+            f"dataset: unknown name {name!r}{did_you_mean(name, dataset_names())}; expected "
+            f"one of {dataset_names()}"
+        )
     spec = DATASETS[name]
     mdp = spec.make_env()
     demos = load_trajectories(_file(name))

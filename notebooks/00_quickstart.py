@@ -13,6 +13,9 @@
 # %% [markdown]
 # # behaviorzoo quick start: the static policy-recognition model
 #
+# **Run time:** about 2 min (115 s measured) at the default size on a 2-core CPU machine shared with
+# other jobs; 40 s to 100 s with `BEHAVIORZOO_TOY=1` (the size the tests run).
+#
 # We watch an expert circle the origin on a 21 × 21 grid (the thesis' finite circular task,
 # thesis ch. 6.2).  Only its **states** are recorded; its actions are latent.  The static
 # model (thesis ch. 4.1) puts an independent Dirichlet prior on the policy of every state and
@@ -23,21 +26,30 @@
 
 # %%
 import os
+import time
 
-import jax
-import numpy as np
+import numpyro
 
-from behaviorzoo.datasets import (
+numpyro.set_host_device_count(2)  # two CPU devices: the two chains run side by side
+
+import arviz as az  # noqa: E402
+import jax  # noqa: E402
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from behaviorzoo import plots  # noqa: E402
+from behaviorzoo.datasets import (  # noqa: E402
     circular_grid_expert,
     circular_task_grid,
     load_trajectories,
     sample_trajectories,
     save_trajectories,
 )
-from behaviorzoo.inference import fit, planning, predictive_policy, summary_table
-from behaviorzoo.inference.workflows.report import write_report
-from behaviorzoo.models import policy_recognition
+from behaviorzoo.inference import fit, planning, predictive_policy  # noqa: E402
+from behaviorzoo.inference.workflows.report import write_report  # noqa: E402
+from behaviorzoo.models import policy_recognition  # noqa: E402
 
+START = time.perf_counter()
 TOY = os.environ.get("BEHAVIORZOO_TOY") == "1"
 OUT = os.environ.get("BEHAVIORZOO_OUT", "out/quickstart")
 num_trajectories, num_samples = (10, 100) if TOY else (100, 1000)
@@ -54,6 +66,8 @@ demos = demos.replace(actions=None)  # the actions are latent
 print(demos)
 
 # %% [markdown]
+# `demos` holds `num_trajectories` state sequences of 10 steps each; "actions latent" means
+# the model has to infer which action moved the agent from one state to the next.
 # Demonstrations go to and come back from `.npz` or `.csv` files:
 
 # %%
@@ -63,6 +77,9 @@ demos = load_trajectories(f"{OUT}/demos.csv")
 
 # %% [markdown]
 # ## Fit the static model
+#
+# `fit` reads the model, picks the collapsed Gibbs kernel and runs it under
+# `numpyro.infer.MCMC` (the progress bar is numpyro's); it returns an `arviz.InferenceData`.
 
 # %%
 idata = fit(
@@ -74,25 +91,61 @@ idata = fit(
     num_warmup=num_samples // 5,
     num_chains=2,
     seed=0,
-    progress_bar=False,
+    progress_bar=True,
 )
-for row in summary_table(idata):
-    print(f"{row['name']:>15}: R-hat {row['r_hat']:.3f}, bulk ESS {row['ess_bulk']:.0f}")
+print(idata)
+
+# %% [markdown]
+# ## Convergence, with ArviZ
+#
+# The posterior holds the latent actions, one per step: their draws are discrete and
+# per-step, so their R-hat says little.  We judge convergence on two scalars per draw: the
+# log joint density `log p(actions, states)` (in `sample_stats`) and the mean policy entropy
+# over the states (in `posterior`).  (The static model's number of tables is constant: one
+# table per state.)
+
+# %%
+print(az.summary(idata, var_names=["policy_entropy"], round_to=3).to_string())
+print(az.summary(idata.sample_stats, var_names=["log_joint"], round_to=2).to_string())
+
+# %% [markdown]
+# How to read the rows: `mean`, `sd` and the 94 % interval `hdi_3%`–`hdi_97%` describe the
+# posterior of the quantity (the entropy is in nats, at most log 8 ≈ 2.08 for a uniform
+# policy); `mcse_mean` is the Monte Carlo error of the mean; `ess_bulk` and `ess_tail` are
+# the effective sample sizes (aim for 100 or more per chain); `r_hat` compares the two chains
+# (above 1.01: they disagree, run longer).
+
+# %%
+az.plot_trace(idata.sample_stats, var_names=["log_joint"], figsize=(10, 2.5))
+plt.tight_layout()
+az.plot_rank(idata, var_names=["policy_entropy"], figsize=(7, 3))
+
+# %% [markdown]
+# Both chains' traces should overlap with no trend, and each chain's rank histogram should be
+# flat.
 
 # %% [markdown]
 # ## Posterior predictive policy and its error
 #
-# The static model cannot generalise: where the expert never went the prediction stays
-# uniform.  We measure the total-variation distance to the expert over visited and unvisited
-# states.
+# The posterior predictive policy (black arrows: the mean move under `π(·|s)`; colour: its
+# entropy) against the expert's (red).  The static model cannot generalise: where the expert
+# never went the prediction stays uniform (entropy 1, no arrow).
 
 # %%
 pi_hat = predictive_policy(idata)
+plots.plot_policy(idata, expert=np.asarray(expert_policy), title="static model vs expert")
 visited = np.zeros(mdp.num_states, bool)
 visited[np.asarray(demos.states)[np.asarray(demos.mask)]] = True
 tv = 0.5 * np.abs(pi_hat - np.asarray(expert_policy)).sum(-1)
+print(f"states visited: {visited.sum()} of {mdp.num_states}")
 print(f"TV error, visited states:   {tv[visited].mean():.3f}")
 print(f"TV error, unvisited states: {tv[~visited].mean():.3f} (uniform prediction)")
+
+# %% [markdown]
+# The TV error is the total-variation distance `½ Σ_a |π̂(a|s) − π_E(a|s)|` between the
+# predicted and the expert's action distributions (0: identical, 1: disjoint), averaged over
+# the visited and over the unvisited states.  On unvisited states it is the distance of the
+# uniform policy to the expert: the static model learns nothing there.
 
 # %% [markdown]
 # ## Planning: the same MDP with a reward
@@ -107,11 +160,26 @@ V, Q = planning.soft_value_iteration(mdp, reward, 0.9, temperature=0.1)
 grad = jax.grad(lambda r: planning.soft_value_iteration(mdp, r, 0.9, temperature=0.1)[0].sum())(
     reward
 )
-print("value range", float(V.min()), float(V.max()), "| gradient norm", float(np.linalg.norm(grad)))
+print(f"value range [{float(V.min()):.3f}, {float(V.max()):.3f}]")
+print(f"gradient norm {float(np.linalg.norm(grad)):.3f}")
+plots.plot_state_map(
+    np.asarray(V),
+    mdp.coords,
+    label="soft value V(s) (reward units)",
+    title="reward 1 at the origin",
+)
+
+# %% [markdown]
+# The value range is the smallest and largest soft value `V(s)` (discount 0.9, temperature
+# 0.1) of a reward of 1 at the origin; the gradient norm is `‖∂ Σ_s V(s) / ∂R‖`, computed by
+# `jax.grad` through the planner (how much the total value moves per unit of reward).
 
 # %% [markdown]
 # ## Report
+#
+# The same pictures and diagnostics as one self-contained HTML page (what `behaviorzoo
+# report` writes for a saved posterior).
 
 # %%
 write_report(idata, f"{OUT}/report.html", title="quick start: static model, circular grid")
-print("wrote", f"{OUT}/report.html")
+print("wrote", f"{OUT}/report.html", f"in {time.perf_counter() - START:.0f} s")

@@ -13,11 +13,14 @@
 # %% [markdown]
 # # Part III: inverse reinforcement learning in a swarm (Vicsek)
 #
+# **Run time:** about 4 min (217 s measured) at the default size on a 2-core CPU machine shared with
+# other jobs; 2 min with `BEHAVIORZOO_TOY=1` (the size the tests run).
+#
 # Šošić, KhudaBukhsh, Zoubir & Koeppl (AAMAS 2017) learn *one* reward shared by all agents of
 # a swarm from a demonstration of the whole swarm.  This notebook runs their Vicsek experiment
 # end to end at a small size, then goes beyond the paper with a Bayesian posterior over the
-# reward.  `BEHAVIORZOO_TOY=1` shrinks every size (the tests run the notebook that way, in well
-# under a minute); without it the swarm has the paper's N = 200 agents.
+# reward.  `BEHAVIORZOO_TOY=1` shrinks every size (the tests run the notebook that way);
+# without it the swarm has the paper's N = 200 agents.
 #
 # ## The swarMDP
 #
@@ -55,24 +58,25 @@
 # neighbourhood) with fewer agents in a smaller torus of side `√(N/200)`.
 
 # %%
-import base64
-import html
 import os
 import time
 from pathlib import Path
 
-import jax
-import matplotlib.pyplot as plt
-import numpy as np
-from numpyro.infer import MCMC, NUTS
+import numpyro
 
-from behaviorzoo.datasets import swarm as sw
-from behaviorzoo.datasets.io import atomic_path
-from behaviorzoo.inference import swarm as irl
-from behaviorzoo.inference.diagnostics import draw_diagnostics
-from behaviorzoo.inference.workflows.experiments.swarm_paper import curve_figure, snapshot_figure
-from behaviorzoo.inference.workflows.results import figure_png
-from behaviorzoo.models import swarm as sm
+numpyro.set_host_device_count(2)  # two CPU devices: the two NUTS chains run side by side
+
+import arviz as az  # noqa: E402
+import jax  # noqa: E402
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from numpyro.infer import MCMC, NUTS  # noqa: E402
+
+from behaviorzoo import plots  # noqa: E402
+from behaviorzoo.datasets import swarm as sw  # noqa: E402
+from behaviorzoo.inference import swarm as irl  # noqa: E402
+from behaviorzoo.inference.workflows import report  # noqa: E402
+from behaviorzoo.models import swarm as sm  # noqa: E402
 
 TOY = os.environ.get("BEHAVIORZOO_TOY") == "1"
 OUT = Path(os.environ.get("BEHAVIORZOO_OUT", "out/swarm_irl"))
@@ -105,8 +109,15 @@ curves = {
     "random": np.asarray(sw.simulate_runs(k_random, system, random, EVAL_STEPS, ROLLOUTS).metric_t),
 }
 print(f"ω(0) = {curves['expert'][:, 0].mean():.3f} (theory {np.sqrt(np.pi / (4 * N)):.3f})")
-fig = curve_figure(curves, "ω_t", f"Vicsek, N = {N}: expert vs random")
-figures["order parameter of the expert and of the random policy (mean, 10/90 % band)"] = fig
+ax = plots.plot_order_parameter(
+    curves, ylabel="order parameter ω_t", title=f"Vicsek, N = {N}: expert vs random"
+)
+figures["order parameter of the expert and of the random policy (mean, 10/90 % band)"] = ax.figure
+
+# %% [markdown]
+# The printed ω(0) is the order parameter at the start, averaged over the rollouts, beside
+# its expectation for N independent uniform headings; ω is between 0 (headings cancel) and 1
+# (all agents move in the same direction).
 
 # %% [markdown]
 # ## Swarm IRL: swarm vs single-agent estimator
@@ -177,15 +188,16 @@ figures["IRL iterations: feature distance and order parameter of each iteration'
 # sharply at 0° misalignment.
 
 # %%
-theta = np.deg2rad(np.arange(system.num_observations + 1) * 10.0)
-fig = plt.figure(figsize=(10, 4.5))
+deg = np.arange(system.num_observations) * 10
+deg = np.where(deg > 180, deg - 360, deg)  # misalignment in (−180°, 180°]
+order = np.argsort(deg)
+fig, ax = plt.subplots(figsize=(8, 3.8))
 for i, (name, res) in enumerate(learned.items()):
-    ax = fig.add_subplot(1, 2, i + 1, projection="polar")
-    w = res.best_weights
-    ax.plot(theta, np.r_[w, w[:1]], color=f"C{i}", lw=2)
-    ax.plot(theta, np.zeros_like(theta), color="k", lw=0.5)
-    ax.set_title(f"{name}: R(o) over misalignment", fontsize=10)
-figures["learned reward w (best policy of each estimator), polar over misalignment"] = fig
+    ax.plot(deg[order], res.best_weights[order], "o-", ms=3, color=f"C{i}", label=name)
+ax.axhline(0, color="k", lw=0.5)
+ax.set(xlabel="misalignment o (degrees)", ylabel="learned reward R(o) = w_o")
+ax.legend(fontsize=8)
+figures["learned reward w (best policy of each estimator) over the misalignment"] = fig
 print(
     "swarm estimator, reward at −20°…+20°:",
     np.round(learned["irl_swarm"].best_weights[[34, 35, 0, 1, 2]], 3),
@@ -232,11 +244,15 @@ mcmc = MCMC(
     num_samples=NUM_DRAWS,
     num_chains=2,
     chain_method="parallel" if jax.local_device_count() >= 2 else "sequential",
-    progress_bar=False,
+    progress_bar=True,
 )
 mcmc.run(k_mcmc, psi, obs_all[pick], act_all[pick], beta=1.0)
-diag = draw_diagnostics(np.asarray(mcmc.get_samples(group_by_chain=True)["w"]))
-print(f"max R-hat {np.nanmax(diag['r_hat']):.3f}, min bulk ESS {np.nanmin(diag['ess_bulk']):.0f}")
+idata = az.from_numpyro(mcmc)  # posterior, sample_stats, log_likelihood (one term per pair)
+max_rhat = float(az.rhat(idata, var_names=["w"])["w"].max())
+min_ess = float(az.ess(idata, var_names=["w"])["w"].min())
+print(f"over the 36 weights: max R-hat {max_rhat:.3f}, min bulk ESS {min_ess:.0f}")
+near_zero = {"w_dim_0": [34, 35, 0, 1, 2]}  # the bins −20°, −10°, 0°, +10°, +20°
+print(az.summary(idata, var_names=["w"], coords=near_zero, round_to=3).to_string())
 draws = np.asarray(mcmc.get_samples()["w"])  # [S, 36]
 
 
@@ -246,14 +262,14 @@ def direction(w):
     return c / np.linalg.norm(c, axis=-1, keepdims=True)
 
 
+az.plot_trace(idata, var_names=["w"], coords=near_zero, compact=True, figsize=(10, 3))
+plt.gcf().suptitle("reward weights of the bins −20° … +20°: trace and density per chain")
+plt.tight_layout()
 post = direction(draws)
 lo, hi = np.quantile(post, [0.05, 0.95], axis=0)
 mm = direction(learned["irl_swarm"].best_weights)
 inside = np.mean((lo <= mm) & (mm <= hi))
 print(f"max-margin reward inside the 90 % band in {inside:.0%} of the bins")
-deg = np.arange(system.num_observations) * 10
-deg = np.where(deg > 180, deg - 360, deg)
-order = np.argsort(deg)
 fig, ax = plt.subplots(figsize=(8, 4))
 ax.fill_between(deg[order], lo[order], hi[order], alpha=0.3, label="posterior 90 % interval")
 ax.plot(deg[order], post.mean(0)[order], label="posterior mean")
@@ -271,6 +287,16 @@ curves["bayes_posterior"] = np.asarray(
 )
 
 # %% [markdown]
+# How to read the numbers of this section: R-hat (above 1.01: the chains disagree) and bulk
+# ESS (effective draws; aim for 100 per chain) are taken over all 36 weights, worst case;
+# the ArviZ table shows the five bins around 0° (`mean`, `sd` and the 94 % interval
+# `hdi_3%`–`hdi_97%` in reward units, Monte Carlo errors, ESS, R-hat).  Every element of `w`
+# is label-invariant (there are no tables here), but only the prior pins the constant that
+# the likelihood cannot see, so the raw weights mix more slowly than their centred direction.
+# The last number is the fraction of bins where the max-margin direction lies inside the
+# 90 % posterior band of the direction.
+
+# %% [markdown]
 # ## The comparison and the report
 #
 # A caveat on the ranking: this is one learning run on a small swarm with a handful of
@@ -285,38 +311,66 @@ tail = min(100, EVAL_STEPS // 2)
 ending = {m: c[:, -tail:].mean() for m, c in curves.items()}
 for m in sorted(ending, key=ending.get, reverse=True):
     print(f"{m:<16} ω over the last {tail} steps: {ending[m]:.3f}")
-fig = curve_figure(curves, "ω_t", f"Vicsek, N = {N}: all policies")
-figures["order parameter of every policy (mean, 10/90 % band)"] = fig
-figures["snapshots from one start: expert vs IRL (swarm estimator)"] = snapshot_figure(
-    system,
-    {"expert": expert, "irl_swarm": learned["irl_swarm"].best_policy},
-    jax.random.key(1),
-    (0, 10, 50),
+ax = plots.plot_order_parameter(
+    curves, ylabel="order parameter ω_t", title=f"Vicsek, N = {N}: all policies"
 )
+figures["order parameter of every policy (mean, 10/90 % band)"] = ax.figure
 
+# %% [markdown]
+# Each printed number is the order parameter ω averaged over the last steps of every
+# rollout and over the rollouts (0: disordered, 1: all agents aligned).
+#
+# ### One start, two policies
+#
+# The same start state rolled out under the expert and under the learned policy (swarm
+# estimator): agents as arrows along their headings, coloured by heading.
 
-def png(fig):
-    return base64.b64encode(figure_png(fig)).decode("ascii")
+# %%
+k_start = jax.random.key(1)
+initial = system.init(k_start)
+snapshots = {
+    name: sw.simulate(k_start, system, policy, 50, initial=initial, keep="all")
+    for name, policy in (("expert", expert), ("IRL, swarm", learned["irl_swarm"].best_policy))
+}
+fig, axes = plt.subplots(2, 3, figsize=(15, 8.4))
+for row, (name, traj) in enumerate(snapshots.items()):
+    for col, t in enumerate((0, 10, 50)):
+        plots.plot_swarm(traj, t=t, box=system.box, ax=axes[row, col], title=f"{name}, t = {t}")
+fig.tight_layout()
+figures["snapshots from one start: expert (top) vs IRL with the swarm estimator (bottom)"] = fig
+gif = plots.animate_swarm(snapshots["expert"], OUT / "expert.gif", box=system.box, fps=8)
 
+# %% [markdown]
+# ## The report
+#
+# One page in the style of every behaviorzoo report (the shared writer of
+# `behaviorzoo.inference.workflows.report`): the settings, the table of order parameters and
+# the figures above.
 
-rows = "".join(
-    f"<tr><td>{html.escape(m)}</td><td>{ending[m]:.3f}</td></tr>"
+# %%
+settings = {
+    "size": f"{'toy' if TOY else 'full'}: N = {N} agents, box side {system.box:.3f}",
+    "demonstration": f"{DEMO_STEPS} steps of the binned alignment expert",
+    "IRL": f"at most {IRL_ITERATIONS} iterations, {Q_ITERATIONS} Q-learning steps, γ = {GAMMA}",
+    "evaluation": f"{ROLLOUTS} rollouts of {EVAL_STEPS} steps per policy",
+    "Bayesian reward": f"NUTS, 2 chains × {NUM_DRAWS} draws on {NUM_PAIRS} pairs",
+}
+rows = [
+    {"policy": m, f"ω over the last {tail} steps": ending[m]}
     for m in sorted(ending, key=ending.get, reverse=True)
-)
-parts = [
-    "<!doctype html><html><head><meta charset='utf-8'><title>Swarm IRL, Vicsek</title></head>",
-    "<body><h1>Swarm IRL on a Vicsek swarm (Šošić et al., AAMAS 2017)</h1>",
-    f"<p>{'toy' if TOY else 'full'} size: N = {N}, box {system.box:.3f}, demonstration "
-    f"{DEMO_STEPS} steps, {IRL_ITERATIONS} IRL iterations at most, {Q_ITERATIONS} Q-learning "
-    f"steps, {ROLLOUTS} rollouts of {EVAL_STEPS} steps, γ = {GAMMA}. NUTS: 2 chains × "
-    f"{NUM_DRAWS} draws on {NUM_PAIRS} expert (observation, action) pairs; max R-hat "
-    f"{np.nanmax(diag['r_hat']):.3f}, min bulk ESS {np.nanmin(diag['ess_bulk']):.0f}; the "
-    f"max-margin reward lies inside the 90 % posterior band in {inside:.0%} of the bins.</p>",
-    f"<table border='1'><tr><th>policy</th><th>ω, last {tail} steps</th></tr>{rows}</table>",
+]
+blocks = [
+    "<h2>Does the learned policy flock?</h2>",
+    report.table_html(rows),
+    f"<p class='note'>Reward posterior: max R-hat {max_rhat:.3f}, min bulk ESS {min_ess:.0f} "
+    f"over the 36 weights; the max-margin reward lies inside the 90 % posterior band in "
+    f"{inside:.0%} of the bins.</p>",
 ]
 for caption, fig in figures.items():
-    parts.append(f"<h2>{html.escape(caption)}</h2><img src='data:image/png;base64,{png(fig)}'>")
-parts.append("</body></html>")
-with atomic_path(OUT / "report.html") as tmp:
-    tmp.write_text("\n".join(parts), encoding="utf-8")
+    blocks.append(report.figure_html(fig, caption))
+blocks += ["<h2>The expert swarm</h2>", report.animation_html(gif, "expert, one start, 50 steps")]
+page = report.html_page(
+    "Swarm IRL on a Vicsek swarm (Šošić et al., AAMAS 2017)", blocks, settings=settings
+)
+report.write_page(OUT / "report.html", page)
 print(f"report in {OUT / 'report.html'}; {time.perf_counter() - START:.1f} s")

@@ -13,6 +13,12 @@
 # %% [markdown]
 # # Part IV: a continuum of agents
 #
+# **Run time:** about 4 min (248 s measured) at the default size on a 2-core CPU machine
+# shared with other jobs; 100 s to 150 s with `BEHAVIORZOO_TOY=1` (the size the tests run).
+# The default size is a demonstration size; the paper-size runs (10 000 agents, 512 cells,
+# 20 swarms with D inferred) take about half an hour and are `behaviorzoo reproduce`'s
+# continuum experiments.
+#
 # Šošić, Zoubir & Koeppl ("Reinforcement learning in a continuum of agents", Swarm
 # Intelligence 2018; thesis ch. 18–22) replace a swarm of N agents by its density and learn a
 # controller for all of them through the density's evolution equation.  This notebook (1)
@@ -20,7 +26,7 @@
 # model), (2) learns an aggregation controller by gradient ascent through the equation, and
 # (3) goes beyond the paper: from a few snapshots of a swarm's angles it infers the swarm's
 # local rule with NUTS.  `BEHAVIORZOO_TOY=1` shrinks every size (the tests run the notebook
-# that way, in well under a minute).
+# that way).
 #
 # **The paper's model.** Agents live on the circle of angles,
 # `dX_n = u_n dt + √(2D) dW_n`, with a deterministic reactive policy `u_n = π_θ(Y_n)` (an RBF
@@ -42,30 +48,32 @@
 # (`models/continuum.py`) — none of which is in the paper.
 
 # %%
-import base64
-import html
 import math
 import os
 import time
 from pathlib import Path
 
-import jax
+import numpyro
+
+numpyro.set_host_device_count(2)  # two CPU devices: the two NUTS chains run side by side
+
+import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)  # the physics checks below are at the 1e-3 level
 
+import arviz as az  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from numpyro.infer import MCMC, NUTS  # noqa: E402
 from scipy import optimize, special  # noqa: E402
 
+from behaviorzoo import plots  # noqa: E402
 from behaviorzoo.datasets import continuum as dc  # noqa: E402
-from behaviorzoo.datasets.io import atomic_path  # noqa: E402
 from behaviorzoo.inference import continuum as ic  # noqa: E402
-from behaviorzoo.inference.diagnostics import draw_diagnostics  # noqa: E402
 from behaviorzoo.inference.keys import seed_key  # noqa: E402
+from behaviorzoo.inference.workflows import report  # noqa: E402
 from behaviorzoo.inference.workflows.experiments import continuum_tasks as ct  # noqa: E402
-from behaviorzoo.inference.workflows.results import figure_png
 from behaviorzoo.models import continuum as mc  # noqa: E402
 
 TOY = os.environ.get("BEHAVIORZOO_TOY") == "1"
@@ -75,13 +83,13 @@ START = time.perf_counter()
 if TOY:
     CELLS, AGENTS, AGENT_RUNS, KURAMOTO_T, GRID_SIZES = 64, 1000, 4, 8.0, (64, 128)
     HORIZON, ITERATIONS, ES_ITERATIONS, EVAL_AGENTS, EVAL_RUNS = 5.0, 30, 10, 1000, 4
-    SNAP_CELLS, SNAP_AGENTS, NUM_DRAWS, NUM_SWARMS, NUM_CHAINS = 32, 1000, 80, 3, 1
+    SNAP_CELLS, SNAP_AGENTS, NUM_DRAWS, NUM_SWARMS, NUM_CHAINS = 32, 1000, 80, 3, 2
     SNAP_TIMES, INFER_D = (0.5, 1.0, 2.0), False  # D known: NUTS on a ridge is slow
 else:
-    CELLS, AGENTS, AGENT_RUNS, KURAMOTO_T, GRID_SIZES = 256, 10_000, 20, 30.0, (64, 128, 256, 512)
-    HORIZON, ITERATIONS, ES_ITERATIONS, EVAL_AGENTS, EVAL_RUNS = 10.0, 150, 100, 10_000, 100
-    SNAP_CELLS, SNAP_AGENTS, NUM_DRAWS, NUM_SWARMS, NUM_CHAINS = 64, 2000, 1000, 20, 2
-    SNAP_TIMES, INFER_D = (0.5, 1.0, 2.0), True
+    CELLS, AGENTS, AGENT_RUNS, KURAMOTO_T, GRID_SIZES = 128, 4000, 8, 20.0, (64, 128, 256)
+    HORIZON, ITERATIONS, ES_ITERATIONS, EVAL_AGENTS, EVAL_RUNS = 10.0, 60, 30, 4000, 10
+    SNAP_CELLS, SNAP_AGENTS, NUM_DRAWS, NUM_SWARMS, NUM_CHAINS = 32, 2000, 200, 4, 2
+    SNAP_TIMES, INFER_D = (0.5, 1.0, 2.0), False
 figures = {}  # caption -> figure, for the report
 facts = {}  # name -> printed number, for the report
 key = seed_key(0)
@@ -159,23 +167,26 @@ for m in GRID_SIZES:
     print(f"K = 2, {m:>3} cells: r_G(T) − r* = {err:+.1e}")
     facts[f"K = 2, {m} cells: r_G(T) − Bessel root {root:.4f}"] = f"{err:+.1e}"
 
-fig, axes = plt.subplots(1, 2, figsize=(11, 3.8))
-for i, (gain, (t, r_pde, r_agents, *_)) in enumerate(curves.items()):
-    axes[0].plot(t, r_pde, color=f"C{i}", lw=2, label=f"PDE, K = {gain}")
-    lo, hi = np.quantile(r_agents, [0.0, 1.0], axis=0)
-    axes[0].fill_between(t, lo, hi, color=f"C{i}", alpha=0.25, label=f"agents (range), K = {gain}")
-    root = kuramoto_root(gain / D_K)
-    if root:
-        axes[0].axhline(root, color="k", ls=":", lw=1, label="Bessel root r*")
-axes[0].set(xlabel="time t", ylabel="r_G(t)", ylim=(0, 1), title=f"noisy Kuramoto, D = {D_K}")
-axes[0].legend(fontsize=7)
-x = dc.cell_centers(CELLS)
-for j in range(pos.shape[0]):
-    (line,) = axes[1].plot(x, p_t[j * every], lw=2, label=f"t = {j * every * dt:.1f}")
+fig, axes = plt.subplots(1, 2, figsize=(13, 4))
+order_curves = {}
+for gain, (_t, r_pde, r_agents, *_) in curves.items():
+    order_curves[f"PDE, K = {gain}"] = r_pde
+    order_curves[f"agents, K = {gain}"] = r_agents  # [runs, steps + 1]: a 10–90 % band
+plots.plot_order_parameter(
+    order_curves, times=np.arange(steps + 1) * dt, ylabel="order parameter r_G(t)",
+    ax=axes[0], title=f"noisy Kuramoto, D = {D_K} (dotted: Bessel root at K = 2)",
+)  # fmt: skip
+axes[0].axhline(kuramoto_root(2.0 / D_K), color="k", ls=":", lw=1)
+axes[0].set(xlabel="time t", ylim=(0, 1))
+snap_labels = [f"t = {j * every * dt:.1f}" for j in range(pos.shape[0])]
+plots.plot_density(
+    p_t[::every][: pos.shape[0]], labels=snap_labels, ax=axes[1],
+    title="K = 2: PDE density (lines) vs agents (histograms)",
+)  # fmt: skip
+for j, line in enumerate(axes[1].lines[: pos.shape[0]]):
     axes[1].hist(pos[j], bins=32, range=(0, 2 * np.pi), density=True, histtype="step",
                  color=line.get_color(), alpha=0.7)  # fmt: skip
-axes[1].set(xlabel="angle x", ylabel="density", title="K = 2: PDE density (lines) vs agents")
-axes[1].legend(fontsize=7)
+fig.tight_layout()
 figures["Noisy Kuramoto: order parameter over time (PDE vs agents) and densities"] = fig
 
 # %% [markdown]
@@ -300,6 +311,8 @@ axes[1].legend(fontsize=8)
 figures["Density from a near-uniform start under the learned controller; r_G in PDE and agents"] = (
     fig
 )
+frames = np.arange(0, rl_steps + 1, max(1, rl_steps // 60))  # about 60 frames
+gif = plots.animate_density(p_learned[frames], OUT / "density.gif", times=frames * rl_dt, fps=12)
 
 # %% [markdown]
 # ## Beyond the paper: behavioural inference from snapshots
@@ -325,28 +338,21 @@ swarms = dc.simulate_agents(k_sim, snap_system, dc.linear_policy(K_TRUE), SNAP_A
                             num_runs=NUM_SWARMS)  # fmt: skip
 snapshots = swarms.positions_t[:, jnp.array(snap_steps)]  # [B, 3, n]
 mcmc = MCMC(NUTS(mc.continuum_model), num_warmup=NUM_DRAWS, num_samples=NUM_DRAWS,
-            num_chains=NUM_CHAINS, chain_method="sequential", progress_bar=False)  # fmt: skip
+            num_chains=NUM_CHAINS, progress_bar=True,
+            chain_method="parallel" if jax.local_device_count() >= NUM_CHAINS else "sequential",
+            )  # fmt: skip
 t0 = time.perf_counter()
 mcmc.run(k_mcmc, snapshots, system=snap_system, density0=snap_p0, snapshot_steps=snap_steps,
          dt=snap_dt, gain_max=3.0, infer_diffusion=INFER_D)  # fmt: skip
 samples = jax.block_until_ready(mcmc.get_samples())  # dispatch is asynchronous: wait
 t_mcmc = time.perf_counter() - t0
-# diagnostics straight from the draws [chains, draws, B] (all ArviZ calls live in diagnostics)
-summary_rows = []
-for name, draws in mcmc.get_samples(group_by_chain=True).items():
-    draws = np.asarray(draws)  # [chains, draws, B]
-    diag = draw_diagnostics(draws)  # with one chain, R-hat compares its two halves
-    q5, q95 = np.quantile(draws, [0.05, 0.95], axis=(0, 1))
-    for b in range(draws.shape[-1]):
-        summary_rows.append({
-            "variable": f"{name}[{b}]", "mean": draws[..., b].mean(), "sd": draws[..., b].std(),
-            "q5": q5[b], "q95": q95[b], "r_hat": diag["r_hat"][b],
-            "ess_bulk": diag["ess_bulk"][b], "ess_tail": diag["ess_tail"][b],
-        })  # fmt: skip
-columns = list(summary_rows[0])
-print(" ".join(f"{c:>9}" for c in columns))
-for row in summary_rows:
-    print(f"{row['variable']:>9} " + " ".join(f"{row[c]:9.3f}" for c in columns[1:]))
+idata = az.from_numpyro(mcmc)  # posterior [chain, draw, swarm], sample_stats, log_likelihood
+parameters = ["gain", "diffusion"] if INFER_D else ["gain"]
+summary = az.summary(idata, var_names=parameters, round_to=3)
+print(summary.to_string())
+az.plot_trace(idata, var_names=parameters, figsize=(10, 2.5 * len(parameters)))
+plt.gcf().suptitle("NUTS: trace and density of every swarm's parameters, per chain")
+plt.tight_layout()
 k_draws = np.asarray(samples["gain"])  # [S, B]
 d_draws = np.asarray(samples["diffusion"]) if INFER_D else np.full_like(k_draws, D_TRUE)
 k_lo, k_hi = np.quantile(k_draws, [0.05, 0.95], axis=0)
@@ -407,6 +413,16 @@ axes[2].legend(fontsize=8)
 figures["Behavioural inference: posteriors of K and D against the planted values"] = fig
 
 # %% [markdown]
+# How to read the summary: one row per swarm (`gain[b]` is swarm b's K; with D inferred also
+# `diffusion[b]`): `mean`, `sd` and the 94 % interval `hdi_3%`–`hdi_97%` of the posterior,
+# the Monte Carlo errors, the effective sample sizes `ess_bulk`, `ess_tail` (aim for 100 per
+# chain) and `r_hat` (above 1.01: the chains disagree).  K and D are identifiable
+# parameters, so their summary is meaningful as it is.  The lines after it give each swarm's
+# posterior mean ± sd of K with its 90 % interval, how many of these intervals cover the
+# planted K, the spread of the posterior means across swarms and the typical posterior sd
+# (if the posterior is calibrated, the two are about equal).
+
+# %% [markdown]
 # K and D are far from independent in the posterior: the snapshots mostly constrain how fast
 # the swarm contracts, and a larger gain with more noise contracts at a similar rate (near the
 # uniform state the first mode grows at `K/2 − D`), so each posterior is a tilted ridge and a
@@ -424,42 +440,35 @@ figures["Behavioural inference: posteriors of K and D against the planted values
 
 # %% [markdown]
 # ## The report
+#
+# One page in the style of every behaviorzoo report (the shared writer of
+# `behaviorzoo.inference.workflows.report`): the settings, the printed numbers, the ArviZ
+# summary, the figures and an animation of the density under the learned controller.
 
 # %%
-
-
-def png(fig):
-    return base64.b64encode(figure_png(fig)).decode("ascii")
-
-
-rows = "".join(
-    f"<tr><td>{html.escape(k)}</td><td>{html.escape(v)}</td></tr>" for k, v in facts.items()
-)
-parts = [
-    "<!doctype html><html><head><meta charset='utf-8'><title>Continuum of agents</title></head>",
-    "<body><h1>A continuum of agents (Šošić, Zoubir, Koeppl, Swarm Intelligence 2018)</h1>",
-    f"<p>{'toy' if TOY else 'full'} size: {CELLS} cells; Kuramoto D = {D_K}, {AGENTS} agents × "
-    f"{AGENT_RUNS} runs, T = {KURAMOTO_T}; aggregation D = {ct.DIFFUSION}, u_max = {ct.U_MAX}, "
-    f"T = {HORIZON}, {ITERATIONS} gradient / {ES_ITERATIONS} OpenES iterations, evaluated with "
-    f"{EVAL_AGENTS} agents × {EVAL_RUNS} runs; inference: {NUM_SWARMS} swarms of "
-    f"{SNAP_AGENTS} agents at t = {SNAP_TIMES}, D {'inferred' if INFER_D else 'known'}, "
-    f"{SNAP_CELLS} cells, NUTS {NUM_CHAINS} chain(s) × {NUM_DRAWS} draws.</p>",
-    f"<table border='1'><tr><th>quantity</th><th>value</th></tr>{rows}</table>",
-    "<h2>Posterior summary (rank-normalised R-hat and ESS)</h2>",
-    "<table border='1'><tr>"
-    + "".join(f"<th>{c}</th>" for c in columns)
-    + "</tr>"
-    + "".join(
-        f"<tr><td>{r['variable']}</td>"
-        + "".join(f"<td>{r[c]:.3f}</td>" for c in columns[1:])
-        + "</tr>"
-        for r in summary_rows
-    )
-    + "</table>",
+settings = {
+    "size": f"{'toy' if TOY else 'default'}: {CELLS} cells",
+    "Kuramoto check": f"D = {D_K}, {AGENTS} agents × {AGENT_RUNS} runs, T = {KURAMOTO_T}",
+    "aggregation": f"D = {ct.DIFFUSION}, u_max = {ct.U_MAX}, T = {HORIZON}, "
+    f"{ITERATIONS} gradient / {ES_ITERATIONS} OpenES iterations, evaluated with "
+    f"{EVAL_AGENTS} agents × {EVAL_RUNS} runs",
+    "inference": f"{NUM_SWARMS} swarms of {SNAP_AGENTS} agents at t = {SNAP_TIMES}, D "
+    f"{'inferred' if INFER_D else 'known'}, {SNAP_CELLS} cells, NUTS {NUM_CHAINS} chain(s) × "
+    f"{NUM_DRAWS} draws",
+}
+summary_rows = [{"variable": name, **row} for name, row in summary.to_dict("index").items()]
+blocks = [
+    "<h2>Numbers</h2>",
+    report.table_html([{"quantity": k, "value": v} for k, v in facts.items()]),
+    "<h2>Behavioural inference: posterior summary (ArviZ)</h2>",
+    report.table_html(summary_rows),
 ]
-for caption, fig in figures.items():
-    parts.append(f"<h2>{html.escape(caption)}</h2><img src='data:image/png;base64,{png(fig)}'>")
-parts.append("</body></html>")
-with atomic_path(OUT / "report.html") as tmp:
-    tmp.write_text("\n".join(parts), encoding="utf-8")
+blocks += [report.figure_html(fig, caption) for caption, fig in figures.items()]
+blocks.append(report.animation_html(gif, "density under the learned controller"))
+page = report.html_page(
+    "A continuum of agents (Šošić, Zoubir, Koeppl, Swarm Intelligence 2018)",
+    blocks,
+    settings=settings,
+)
+report.write_page(OUT / "report.html", page)
 print(f"report in {OUT / 'report.html'}; {time.perf_counter() - START:.1f} s")

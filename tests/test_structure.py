@@ -5,7 +5,8 @@
   rule covers the package, the notebooks, the benchmarks and the committed scripts under
   ``docs/results/``; tests may reach into the module they test.
 * Every module of the package has at most :data:`MAX_LINES` lines.
-* ``importlib.import_module`` (and ``__import__``) of a project module appear only where
+* ``importlib.import_module`` (and ``__import__``, and loading a file by path with
+  ``importlib.util.spec_from_file_location``) appear only where
   :data:`DYNAMIC_IMPORTS` says why, so ``tests/test_layers.py``'s import arrows are the whole
   dependency graph.
 * A static analyser resolves the package from a plain checkout (no install, no import hooks).
@@ -32,6 +33,10 @@ DYNAMIC_IMPORTS = {
     # A saved posterior names its partition prior's class; a user's prior class that no
     # import has registered yet is loaded from the module the posterior names.
     "inference/numpyro/predict.py": "rebuilding a saved posterior's prior class",
+    # `behaviorzoo fit --model FILE.py:FUNCTION` runs a user's model file, which is no module
+    # of the project and has no import name: it is loaded by path
+    # (importlib.util.spec_from_file_location), so it adds no arrow to the layer graph.
+    "inference/workflows/cli.py": "loading a user's model file by path (fit --model)",
 }
 
 
@@ -123,7 +128,7 @@ def _dynamic_imports(path: Path) -> list[int]:
             continue
         f = node.func
         name = f.attr if isinstance(f, ast.Attribute) else getattr(f, "id", None)
-        if name in ("import_module", "__import__"):
+        if name in ("import_module", "__import__", "spec_from_file_location"):
             lines.append(node.lineno)
     return lines
 

@@ -2,19 +2,25 @@
 
 Errors in the user's input print one line (no traceback) and exit with status 2, and no
 output file is written: the posterior and the report are rendered in memory first and then
-written atomically.
+written atomically.  ``fit`` takes a registered model's short name or a model function in a
+file of the user's (``--model FILE.py:FUNCTION``); either way :func:`behaviorzoo.inference.fit`
+chooses the kernel from the model's trace.  ``fit MODEL --help`` lists the model's keyword
+arguments (its ``--set`` names) with their defaults, read from its signature and docstring.
 """
 
 from __future__ import annotations
 
 import argparse
-import difflib
+import importlib.util
 import inspect
 import os
+import re
 import sys
 from pathlib import Path
 
 import numpy as np
+
+from .model_help import PRIOR_ARGUMENTS
 
 
 def _set_host_devices(num_chains: int) -> None:
@@ -115,7 +121,7 @@ SPECIAL_VALUES = {
     "decay": _parse_decay,
     "candidates": _parse_candidates,
     "relative_self_weight": _parse_flag("relative_self_weight"),
-    **{k: _parse_number_or_prior(k) for k in ("beta", "alpha", "concentration")},
+    **{k: _parse_number_or_prior(k) for k in PRIOR_ARGUMENTS},
 }
 
 
@@ -158,34 +164,142 @@ def _check_seed(seed: int) -> int:
     return seed
 
 
+def _looks_like_a_path(text: str) -> bool:
+    return bool(Path(text).suffix) or os.sep in text or "/" in text
+
+
+def _bundled(name: str, option: str):
+    """The bundled dataset ``name`` for ``option``, refused when only an experiment can use it."""
+    from behaviorzoo.datasets import load_dataset
+    from behaviorzoo.datasets.registry import DATASETS
+
+    only = DATASETS[name].only_for
+    if only:
+        raise ValueError(
+            f"{option}: the bundled dataset {name!r} is only for the experiment "
+            f"`behaviorzoo reproduce {only}` ({DATASETS[name].used_by}); no `fit` model can use it"
+        )
+    return load_dataset(name)
+
+
 def _load_data(data: str, mdp_arg: str | None):
-    from behaviorzoo.datasets import dataset_names, load_dataset, load_mdp, load_trajectories
+    from behaviorzoo.datasets import dataset_names, load_mdp, load_trajectories
+    from behaviorzoo.inference.workflows.registry import did_you_mean
 
     if data in dataset_names():
-        ds = load_dataset(data)
+        ds = _bundled(data, "--data")
         mdp = ds.mdp
         demos = ds.demos
     elif Path(data).exists():
         demos = load_trajectories(data)
         mdp = None
     else:
+        hint = "" if _looks_like_a_path(data) else did_you_mean(data, dataset_names())
         raise ValueError(
-            f"--data: {data!r} is neither a bundled dataset {dataset_names()} nor an existing file"
+            f"--data: {data!r} is neither a bundled dataset {dataset_names()} nor an existing "
+            f"file{hint}"
         )
     if mdp_arg is not None:
         if mdp_arg in dataset_names():
-            mdp = load_dataset(mdp_arg).mdp
+            mdp = _bundled(mdp_arg, "--mdp").mdp
         elif Path(mdp_arg).exists():
             mdp = load_mdp(mdp_arg)
         else:
+            hint = "" if _looks_like_a_path(mdp_arg) else did_you_mean(mdp_arg, dataset_names())
             raise ValueError(
-                f"--mdp: {mdp_arg!r} is neither a bundled dataset nor an existing file"
+                f"--mdp: {mdp_arg!r} is neither a bundled dataset nor an existing file{hint}"
             )
     if mdp is None:
         raise ValueError(
             "--mdp: a data file needs its MDP (an .npz file or a bundled dataset name)"
         )
     return demos, mdp
+
+
+def load_model_file(text: str):
+    """The function ``FUNCTION`` of the Python file ``FILE.py`` named by ``FILE.py:FUNCTION``.
+
+    The file runs as a fresh module (``importlib.util.spec_from_file_location``) registered in
+    ``sys.modules`` under ``behaviorzoo_model_file_<stem>``, so that the classes it defines (a
+    prior of your own, say) can be found by name in this process.  Errors name ``--model``:
+    a malformed argument, a missing file, a file that fails to run, a missing name, and a
+    name that is not a function.
+    """
+    path_text, sep, name = text.rpartition(":")
+    if not sep or not path_text or not name.isidentifier():
+        raise ValueError(f"--model: expected FILE.py:FUNCTION, got {text!r}")
+    path = Path(path_text)
+    if path.suffix != ".py":
+        raise ValueError(
+            f"--model: expected a Python file FILE.py before the ':', got {path_text!r}"
+        )
+    if not path.is_file():
+        raise ValueError(f"--model: no such file {str(path)!r}")
+    stem = re.sub(r"\W", "_", path.stem)
+    module_name = f"behaviorzoo_model_file_{stem}"
+    spec = importlib.util.spec_from_file_location(module_name, path)
+    if spec is None or spec.loader is None:
+        raise ValueError(f"--model: {str(path)!r} cannot be loaded as a Python module")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[module_name] = module
+    try:
+        spec.loader.exec_module(module)
+    except Exception as err:  # the user's file: report its failure in one line
+        sys.modules.pop(module_name, None)
+        where = f" (line {err.lineno})" if isinstance(err, SyntaxError) else ""
+        raise ValueError(
+            f"--model: running {str(path)!r} raised {type(err).__name__}{where}: {err}"
+        ) from None
+    if not hasattr(module, name):
+        from behaviorzoo.inference.workflows.registry import did_you_mean
+
+        functions = sorted(
+            k
+            for k, v in vars(module).items()
+            if inspect.isfunction(v) and v.__module__ == module_name and not k.startswith("_")
+        )
+        raise ValueError(
+            f"--model: {str(path)!r} defines no {name!r}{did_you_mean(name, functions)}; its "
+            f"functions are {functions}"
+        )
+    fn = getattr(module, name)
+    if not callable(fn) or inspect.isclass(fn):
+        raise ValueError(
+            f"--model: {name!r} in {str(path)!r} is a {type(fn).__name__}, not a model function "
+            "model(demos, *, mdp, ...)"
+        )
+    return fn
+
+
+def _resolve_model(args):
+    """``(name, function)`` of the model that ``fit`` is asked for (a short name or a file)."""
+    from behaviorzoo.inference.workflows.registry import get_model
+
+    given = [x for x in (args.model, getattr(args, "model_file", None)) if x is not None]
+    if len(given) != 1:
+        what = "both a model name and --model" if given else "no model"
+        raise ValueError(
+            f"model: expected a model name (see `behaviorzoo list`) or --model FILE.py:FUNCTION, "
+            f"got {what}"
+        )
+    spec = given[0]
+    if args.model is None or ".py:" in spec or spec.endswith(".py"):
+        return spec, load_model_file(spec)
+    return spec, get_model(spec)
+
+
+def _check_callable_as_model(model, name: str, kwargs: dict) -> None:
+    """A model file's function must take ``(demos, *, mdp, ...)`` as ``fit`` calls it."""
+    try:
+        inspect.signature(model).bind(None, mdp=None, **kwargs)
+    except TypeError as err:
+        raise ValueError(
+            f"--model: {name} cannot be called as model(demos, mdp=..., "
+            f"{''.join(f'{k}=..., ' for k in kwargs)}...) ({err}); a model takes the "
+            "demonstrations first and the MDP as the keyword mdp"
+        ) from None
+    except ValueError:  # no signature (a builtin): fit will say what is wrong
+        pass
 
 
 def _write_outputs(idata, folder, title: str, manifest: dict) -> None:
@@ -203,24 +317,48 @@ def _write_outputs(idata, folder, title: str, manifest: dict) -> None:
     print(f"wrote {folder.path / 'posterior.nc'} and {folder.path / 'report.html'}")
 
 
-def _did_you_mean(name: str, choices) -> str:
-    close = difflib.get_close_matches(name, list(choices), n=1)
-    return f" (did you mean {close[0]!r}?)" if close else ""
+class _FitHelp(argparse.Action):
+    """``-h/--help`` of ``fit``: the usual help, then the named model's ``--set`` arguments."""
+
+    def __init__(
+        self, option_strings, dest=argparse.SUPPRESS, default=argparse.SUPPRESS, help=None
+    ):
+        super().__init__(option_strings, dest=dest, default=default, nargs=0, help=help)
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        parser.print_help()
+        if namespace.model is not None or getattr(namespace, "model_file", None) is not None:
+            try:
+                name, model = _resolve_model(namespace)
+            except (ValueError, OSError) as err:
+                parser.exit(2, f"behaviorzoo: error: {' '.join(str(err).split())}\n")
+            from .model_help import model_help
+
+            print()
+            print(model_help(name, model))
+        else:
+            print("\n`behaviorzoo fit MODEL --help` lists MODEL's --set arguments.")
+        parser.exit()
 
 
 def cmd_list(args) -> None:
-    from behaviorzoo.datasets import describe_datasets
+    from behaviorzoo.datasets.registry import DATASETS, dataset_names
+    from behaviorzoo.inference.workflows.experiments import EXPERIMENTS
     from behaviorzoo.inference.workflows.registry import model_entries
 
-    print("models (behaviorzoo fit NAME):")
+    print("models (behaviorzoo fit NAME; NAME --help lists its --set arguments):")
     for name, entry in model_entries().items():
-        about = "; ".join(x for x in (entry.source, entry.cost and f"fit: {entry.cost}") if x)
+        fit_time = entry.run_time and f"fit {entry.run_time}" + (
+            f" on {entry.default_data}" if entry.default_data else ""
+        ) + "".join(f" --set {x}" for x in entry.fit_settings)
+        about = "; ".join(x for x in (entry.source, fit_time) if x)
         print(f"  {name:<24} {entry.summary}" + (f" [{about}]" if about else ""))
-    print("datasets:")
-    for name, doc in describe_datasets().items():
-        print(f"  {name:<24} {doc}")
-    from behaviorzoo.inference.workflows.experiments import EXPERIMENTS
-
+    print("datasets (--data NAME):")
+    for name in dataset_names():
+        spec = DATASETS[name]
+        only = f"ONLY for `reproduce {spec.only_for}`, not `fit`" if spec.only_for else ""
+        about = "; ".join(x for x in (spec.source, only or f"for {spec.used_by}") if x)
+        print(f"  {name:<24} {spec.description} [{about}]")
     print("experiments (behaviorzoo reproduce NAME [--full]):")
     for name, exp in EXPERIMENTS.items():
         full = f", --full {exp.full_hours:g} h" if exp.full_hours is not None else ""
@@ -230,14 +368,19 @@ def cmd_list(args) -> None:
 def cmd_fit(args) -> None:
     from behaviorzoo.inference.numpyro.fit import fit
     from behaviorzoo.inference.workflows.outputs import RunFolder
-    from behaviorzoo.inference.workflows.registry import get_model
+    from behaviorzoo.inference.workflows.registry import model_entry
 
     seed = _check_seed(args.seed)
-    model = get_model(args.model)
+    name, model = _resolve_model(args)
     kwargs = _model_kwargs(args.set or [])
-    _check_required(model, args.model, kwargs)
-    folder = RunFolder(args.out, model=args.model, overwrite=args.overwrite)
-    demos, mdp = _load_data(args.data, args.mdp)
+    _check_required(model, name, kwargs)
+    if getattr(args, "model_file", None) is not None:
+        _check_callable_as_model(model, name, kwargs)
+    data = args.data or model_entry(name, model).default_data
+    if not data:
+        raise ValueError(f"--data: model {name!r} has no default dataset; give --data")
+    folder = RunFolder(args.out, model=name, overwrite=args.overwrite)
+    demos, mdp = _load_data(data, args.mdp)
     idata = fit(
         model,
         demos,
@@ -251,8 +394,8 @@ def cmd_fit(args) -> None:
         parameter_sampler=getattr(args, "parameter_sampler", "slice"),
         **kwargs,
     )
-    manifest = {"data": args.data, "mdp": args.mdp, "set": args.set or [], "seed": seed}
-    _write_outputs(idata, folder, f"behaviorzoo: {args.model} on {args.data}", manifest)
+    manifest = {"data": data, "mdp": args.mdp, "set": args.set or [], "seed": seed}
+    _write_outputs(idata, folder, f"behaviorzoo: {name} on {data}", manifest)
 
 
 def cmd_report(args) -> None:
@@ -270,14 +413,21 @@ def cmd_report(args) -> None:
     print(f"wrote {path}")
 
 
+def cmd_compare(args) -> None:
+    from behaviorzoo.inference.workflows.compare import compare_runs, format_table
+
+    print(format_table(compare_runs(args.runs, ic=args.ic)))
+
+
 def cmd_reproduce(args) -> None:
     from behaviorzoo.inference.workflows.experiments import EXPERIMENTS
     from behaviorzoo.inference.workflows.outputs import check_writable_folder
+    from behaviorzoo.inference.workflows.registry import did_you_mean
 
     if args.experiment not in EXPERIMENTS:
         raise ValueError(
             f"experiment: unknown experiment {args.experiment!r}"
-            f"{_did_you_mean(args.experiment, EXPERIMENTS)}; expected one of {sorted(EXPERIMENTS)}"
+            f"{did_you_mean(args.experiment, EXPERIMENTS)}; expected one of {sorted(EXPERIMENTS)}"
         )
     seed = _check_seed(args.seed)
     check_writable_folder(args.out)
@@ -293,16 +443,22 @@ def cmd_demo(args) -> None:
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="behaviorzoo",
-        description="Fit the models of Šošić's thesis (policy recognition, subgoal inverse RL, "
-        "swarm and continuum models) to demonstrations, write posterior reports and reproduce "
-        "the thesis' experiments. Bad input prints one line and exits with status 2.",
+        description="Fit the models of Šošić's thesis to demonstrations with `fit`: policy "
+        "recognition (Part I), subgoal inverse RL and Bayesian IRL (Part II), or a model "
+        "function of your own (--model FILE.py:FUNCTION); write posterior reports; and "
+        "reproduce the thesis' experiments with `reproduce`, which is also where the swarm "
+        "(Part III: `reproduce swarm-...`) and continuum (Part IV: `reproduce continuum-...`) "
+        "models run. `behaviorzoo list` shows everything by name. Bad input prints one line "
+        "and exits with status 2.",
     )
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND", help="what to do")
     sub.add_parser(
         "list",
-        help="list models and bundled datasets",
-        description="List the models `fit` accepts and the bundled datasets `--data` accepts, "
-        "each with a one-line description.",
+        help="list models, bundled datasets and experiments",
+        description="List the models `fit` accepts, the bundled datasets `--data` accepts and "
+        "the experiments `reproduce` runs, each with its thesis section and run time (a "
+        "model's: `fit` at its default settings on its default dataset; an experiment's: "
+        "quick and --full). Datasets that only one experiment can use say so.",
     ).set_defaults(fn=cmd_list)
 
     def sampling(q, out_default=None):
@@ -358,13 +514,29 @@ def build_parser() -> argparse.ArgumentParser:
         help="fit a model and write posterior.nc and report.html",
         description="Sample a model's posterior given demonstrations and write the draws "
         "(posterior.nc), an HTML report and run.json into --out; nothing is written if the "
-        "input is bad.",
+        "input is bad. `behaviorzoo fit MODEL --help` also lists MODEL's --set arguments.",
+        add_help=False,
     )
-    f.add_argument("model", help="model short name (see `behaviorzoo list`)")
+    f.add_argument(
+        "-h", "--help", action=_FitHelp, help="show this help (and MODEL's --set arguments)"
+    )
+    f.add_argument(
+        "model",
+        nargs="?",
+        help="model short name (see `behaviorzoo list`), or FILE.py:FUNCTION (as --model)",
+    )
+    f.add_argument(
+        "--model",
+        dest="model_file",
+        metavar="FILE.py:FUNCTION",
+        help="fit the model function FUNCTION(demos, *, mdp, ...) of your own Python file "
+        "(e.g. a shipped model with another prior); the kernel is chosen from its trace as "
+        "for the shipped models",
+    )
     f.add_argument(
         "--data",
-        required=True,
-        help="bundled dataset name (see `behaviorzoo list`), or a .npz/.csv file of "
+        help="bundled dataset name (see `behaviorzoo list`; default: the model's own), or a "
+        ".npz/.csv file of "
         "demonstrations (CSV columns trajectory,t,state[,action] or "
         "trajectory,t,x,y,...[,action])",
     )
@@ -378,7 +550,7 @@ def build_parser() -> argparse.ArgumentParser:
         action="append",
         metavar="NAME=VALUE",
         help="a keyword argument of the model (repeatable): a number or word, or "
-        "beta/alpha/concentration=Gamma(2, 1) (a prior), decay=exponential:SCALE | "
+        "beta/alpha/concentration/self_weight=Gamma(2, 1) (a prior), decay=exponential:SCALE | "
         "window:WIDTH | logistic:MIDPOINT,WIDTH | knn:K, candidates=all | visited | 0,5,9, "
         "relative_self_weight=true | false",
     )
@@ -400,6 +572,20 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("posterior", help="a posterior.nc file written by `behaviorzoo fit`")
     r.add_argument("--out", required=True, help="folder for report.html (created if missing)")
     r.set_defaults(fn=cmd_report)
+    c = sub.add_parser(
+        "compare",
+        help="rank fitted runs by PSIS-LOO (az.compare's table)",
+        description="Compare runs of `fit` on the same demonstrations by the expected log "
+        "predictive density of a left-out trajectory (PSIS-LOO, arviz.compare), best first.",
+    )
+    c.add_argument("runs", nargs="+", help="run folders of `behaviorzoo fit` (or posterior.nc)")
+    c.add_argument(
+        "--ic",
+        choices=("loo", "waic"),
+        default="loo",
+        help="information criterion (default: %(default)s)",
+    )
+    c.set_defaults(fn=cmd_compare)
     e = sub.add_parser(
         "reproduce",
         help="reproduce a thesis experiment (CSV, figure, report)",

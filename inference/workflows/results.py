@@ -6,7 +6,6 @@ at all (:func:`behaviorzoo.datasets.io.atomic_path`).
 
 from __future__ import annotations
 
-import base64
 import csv
 import hashlib
 import html
@@ -49,23 +48,15 @@ def csv_text(rows: list[dict]) -> str:
 
 
 def html_table(rows: list[dict]) -> str:
-    """An HTML table of ``rows``; floats with three decimals."""
-    fields = _fields(rows)
-    head = "".join(f"<th>{html.escape(str(k))}</th>" for k in fields)
-
-    def cell(v):
-        return f"<td>{v:.3f}</td>" if isinstance(v, float) else f"<td>{html.escape(str(v))}</td>"
-
-    body = "".join("<tr>" + "".join(cell(r.get(k, "")) for k in fields) + "</tr>" for r in rows)
-    return f"<table><tr>{head}</tr>{body}</table>"
+    """An HTML table of ``rows`` in the reports' one style (:func:`.report.table_html`: human
+    headers, ``x_mean``/``x_se`` shown as mean ± s.e., scrolling inside its box)."""
+    return report.table_html(rows)
 
 
 def figure_png(fig) -> bytes:
-    """A matplotlib figure as PNG bytes (the figure is closed)."""
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=100, bbox_inches="tight")
-    report.pyplot().close(fig)
-    return buf.getvalue()
+    """A matplotlib figure (or axes) as PNG bytes; the figure is closed
+    (:func:`.report.figure_png`)."""
+    return report.figure_png(fig)
 
 
 def write_results(
@@ -77,33 +68,40 @@ def write_results(
     csvs: dict[str, list[dict]],
     sections=(),
     intro: str = "",
+    settings: dict | None = None,
+    animations=(),
+    tables=(),
 ) -> None:
     """Write the CSV files ``csvs`` (name -> rows), ``figure.png`` (the first section's
-    figure) and ``report.html`` (title, setting, ``intro``, ``table``, then every
-    ``(caption, figure)`` of ``sections``) into the folder ``out``."""
+    figure) and ``report.html`` into the folder ``out``.
+
+    The report (:func:`.report.html_page`, the style of every report) shows ``title``, the
+    ``settings`` used (name -> value; the quick/full setting is always among them),
+    ``intro`` (HTML), ``table``, every ``(caption, rows)`` of ``tables``, every ``(caption,
+    figure)`` of ``sections`` (figures or axes) and every ``(caption, gif)`` of
+    ``animations`` (GIF bytes or file)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    parts = [
-        f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>",
-        f"<style>{report.CSS}</style></head><body><h1>{html.escape(title)}</h1>",
-        f"<p>{'full' if full else 'quick'} setting. {intro}</p>",
-        html_table(table),
-    ]
+    shown = {"setting": "full" if full else "quick", **(settings or {})}
+    blocks = [report.table_html(table)]
+    for caption, rows in tables:
+        blocks += [f"<h2>{html.escape(caption)}</h2>", report.table_html(list(rows))]
     first_png = None
     for caption, fig in sections:
-        png = figure_png(fig)
+        png = report.figure_png(fig)
         first_png = first_png or png
-        parts.append(f"<h2>{html.escape(caption)}</h2>")
-        parts.append("<img src='data:image/png;base64," + base64.b64encode(png).decode() + "'>")
-    parts.append("</body></html>")
+        blocks += [f"<h2>{html.escape(caption)}</h2>", report.figure_html(png, alt=caption)]
+    for caption, gif in animations:
+        blocks += [f"<h2>{html.escape(caption)}</h2>", report.animation_html(gif, caption)]
     for name, rows in csvs.items():
         with atomic_path(out / name) as tmp:
             tmp.write_text(csv_text(rows))
     if first_png is not None:
         with atomic_path(out / "figure.png") as tmp:
             tmp.write_bytes(first_png)
-    with atomic_path(out / "report.html") as tmp:
-        tmp.write_text("\n".join(parts), encoding="utf-8")
+    report.write_page(
+        out / "report.html", report.html_page(title, blocks, settings=shown, intro=intro)
+    )
 
 
 def read_cells(path: Path, fields, experiment: str) -> list[dict]:

@@ -98,3 +98,82 @@ def test_validate_for_mdp():
         Trajectories(states=[[0, 1]], actions=[[7, 0]]).validate_for(mdp)
     with pytest.raises(ValueError, match="continuous-state"):
         Trajectories(states=np.zeros((1, 2, 2))).validate_for(mdp)
+
+
+def _ragged_demos():
+    """Five trajectories of lengths 3, 1, 2, 3, 1 with some actions missing."""
+    states = [[0, 1, 2], [3], [2, 1], [1, 1, 0], [2]]
+    actions = [[1, 0, MISSING_ACTION], [2], [3, 0], [0, 1, 2], [MISSING_ACTION]]
+    return Trajectories.from_sequences(states, actions=actions)
+
+
+@pytest.mark.parametrize(
+    "index, rows",
+    [
+        (1, [1]),
+        (-1, [4]),
+        (np.int64(3), [3]),
+        (slice(2, 5), [2, 3, 4]),
+        (slice(None, None, -2), [4, 2, 0]),
+        ([0, 3], [0, 3]),
+        ([3, 3, 0], [3, 3, 0]),
+        (np.array([4, -5]), [4, 0]),
+        ([True, False, True, False, True], [0, 2, 4]),
+        (np.array([False, True, False, True, False]), [1, 3]),
+    ],
+)
+def test_trajectories_index_by_trajectory(index, rows):
+    """Every field follows the selected rows, exactly as NumPy indexes the first axis."""
+    demos = _ragged_demos()
+    assert len(demos) == 5
+    picked = demos[index]
+    assert isinstance(picked, Trajectories) and len(picked) == len(rows)
+    assert picked.max_length == demos.max_length
+    for field in ("states", "actions", "mask"):
+        got, full = getattr(picked, field), getattr(demos, field)
+        np.testing.assert_array_equal(got, np.asarray(full)[rows], err_msg=field)
+        assert got.dtype == full.dtype and isinstance(got, jax.Array), field
+    expected_steps = int(np.asarray(demos.lengths)[rows].sum())
+    assert picked.num_steps == expected_steps
+
+
+def test_trajectories_index_keeps_continuous_states_and_absent_actions():
+    states = np.arange(3 * 2 * 2, dtype=float).reshape(3, 2, 2)
+    demos = Trajectories(states=states, mask=[[1, 1], [1, 0], [1, 1]])
+    one = demos[1]
+    assert one.is_continuous and one.actions is None and len(one) == 1
+    np.testing.assert_array_equal(one.states, [[[4.0, 5.0], [0.0, 0.0]]])
+    np.testing.assert_array_equal(one.mask, [[True, False]])
+    # the sequence protocol: iteration gives one-trajectory batches and stops at the end
+    assert [t.num_steps for t in demos] == [2, 1, 2]
+    # a selection is an ordinary pytree that jit accepts
+    total = jax.jit(lambda d: d.states.sum())(demos[[0, 2]])
+    assert float(total) == states[[0, 2]].sum()
+
+
+@pytest.mark.parametrize(
+    "index, error, match",
+    [
+        (5, IndexError, "index: trajectory 5 is out of range for 5 trajectories"),
+        (-6, IndexError, "trajectory -6 is out of range"),
+        ([0, 9], IndexError, "trajectory 9 is out of range"),
+        ([True, False], IndexError, r"boolean mask must have shape \(5,\).*got shape \(2,\)"),
+        (slice(3, 3), ValueError, "selects no trajectory of the 5"),
+        ([], ValueError, "selects no trajectory"),
+        ([False] * 5, ValueError, "selects no trajectory"),
+        ((0, 1), TypeError, "selected by row only"),
+        (1.5, TypeError, "got 1.5"),
+        ([[0, 1]], TypeError, "expected an integer, a slice"),
+        ("a", TypeError, "index: expected"),
+    ],
+)
+def test_trajectories_bad_index(index, error, match):
+    with pytest.raises(error, match=match):
+        _ragged_demos()[index]
+
+
+def test_trajectories_index_refuses_a_selection_without_steps():
+    demos = Trajectories(states=[[0, 1], [2, 3]], mask=[[True, True], [False, False]])
+    assert demos[0].num_steps == 2
+    with pytest.raises(ValueError, match=r"index: the trajectories \[1\] have no valid step"):
+        demos[1]

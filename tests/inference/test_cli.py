@@ -337,3 +337,254 @@ def test_misspelled_csv_column_exits_2_naming_the_closest_name(tmp_path, capsys)
     assert "d.csv: unexpected column 'stat' (did you mean 'state'?)" in err, err
     assert "Traceback" not in err
     assert not out.exists() and sorted(p.name for p in tmp_path.iterdir()) == ["d.csv"]
+
+
+# -- exploring the command line (list, fit MODEL --help, did you mean, model files) -----------
+
+
+def test_list_shows_thesis_source_and_run_time_of_every_model_and_dataset(capsys):
+    from behaviorzoo.datasets.registry import DATASETS
+    from behaviorzoo.inference.workflows.registry import MODEL_INFO, model_entries, model_names
+
+    assert cli.main(["list"]) == 0
+    out = capsys.readouterr().out
+    models = out.split("models")[1].split("datasets (")[0]
+    datasets = out.split("datasets (")[1].split("experiments")[0]
+    assert set(MODEL_INFO) == set(model_names())  # every shipped model has its catalogue entry
+    for name, entry in model_entries().items():
+        assert entry.source.startswith("Part ") and entry.run_time.startswith("~"), name
+        assert entry.default_data in DATASETS, name
+        line = next(x for x in models.splitlines() if x.split()[0] == name)
+        assert entry.source in line and f"fit {entry.run_time} on {entry.default_data}" in line
+    for name, spec in DATASETS.items():
+        line = next(x for x in datasets.splitlines() if x.split()[0] == name)
+        assert spec.source in line, name
+        assert ("ONLY for `reproduce" in line) == bool(spec.only_for), name
+    assert DATASETS["noisy-grid"].only_for == "em-noisy-observations"
+    assert "ONLY for `reproduce em-noisy-observations`, not `fit`" in datasets
+
+
+def _fit_help(capsys, *argv):
+    with pytest.raises(SystemExit) as exc:
+        cli.main(["fit", *argv, "--help"])
+    captured = capsys.readouterr()
+    return exc.value.code, captured.out, captured.err
+
+
+def test_fit_model_help_lists_its_set_arguments_from_signature_and_docstring(capsys):
+    code, out, _ = _fit_help(capsys, "ddcrp")
+    assert code == 0 and "usage: behaviorzoo fit" in out
+    section = out.split("model 'ddcrp':")[1]
+    assert "Part I, ch. 5.2" in section and "default --data circular-grid" in section
+    # every keyword argument but mdp, in signature order, with its default and its Args entry
+    names = ["alpha", "self_weight", "decay", "distances", "relative_self_weight"]
+    positions = [section.index(f"  {n} [default ") for n in names]
+    assert positions == sorted(positions) and "  mdp [" not in section
+    assert "alpha [default 1.0]" in section and "relative_self_weight [default False]" in section
+    assert "Dirichlet concentration of the local policies" in section  # from the docstring
+    assert "exponential:SCALE | window:WIDTH" in section  # how --set spells a decay
+    assert "``" not in section and ":func:" not in section  # markup rendered as text
+    # a wrapper's "Others as :func:`bnirl_model`" and a required argument
+    _, out, _ = _fit_help(capsys, "ddbnirl-t")
+    assert "γ of the subgoal MDPs" in out and "Others as" not in out
+    assert "set it in a model file of your own" in out.split("  scores [")[1]
+    _, out, _ = _fit_help(capsys, "clustering")
+    assert "num_clusters [required]" in out
+    # without a model: the general help points at the per-model one
+    code, out, _ = _fit_help(capsys)
+    assert code == 0 and "`behaviorzoo fit MODEL --help` lists MODEL's --set" in out
+    code, _, err = _fit_help(capsys, "ddcpr")
+    assert code == 2 and "unknown model 'ddcpr' (did you mean 'ddcrp'?)" in err
+
+
+def test_docstring_arguments_reads_google_style_args():
+    from behaviorzoo.inference.workflows.registry import docstring_arguments
+
+    def model(demos, *, mdp, a=1, b=2, c=3):
+        """Summary.
+
+        Args:
+          a, b: two numbers
+            on two lines.
+          c: the third (see :func:`model`).
+          Others as usual.
+
+        Returns:
+          d: not an argument.
+        """
+
+    docs = docstring_arguments(model)
+    assert docs == {"a": "two numbers on two lines.", "b": docs["a"], "c": docs["c"]}
+    assert docs["c"] == "the third (see :func:`model`)."
+
+
+def test_top_level_help_claims_only_what_fit_can_do(capsys):
+    with pytest.raises(SystemExit):
+        cli.main(["--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    # swarm and continuum models are reached through `reproduce`, which the help says
+    assert "(Part III: `reproduce swarm-...`)" in text
+    assert "(Part IV: `reproduce continuum-...`)" in text
+    from behaviorzoo.inference.workflows.experiments import EXPERIMENTS
+    from behaviorzoo.inference.workflows.registry import model_names
+
+    assert any(n.startswith("swarm-") for n in EXPERIMENTS)
+    assert any(n.startswith("continuum-") for n in EXPERIMENTS)
+    assert not [n for n in model_names() if "swarm" in n or "continuum" in n]
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["fit", "statc", "--data", "circular-grid"], "unknown model 'statc' (did you mean"),
+        (["fit", "static", "--data", "circular-grd"], "(did you mean 'circular-grid'?)"),
+        (["fit", "static", "--data", "x.npz", "--mdp", "circular-grd"], "did you mean 'circular"),
+        (
+            ["fit", "static", "--data", "noisy-grid"],
+            "--data: the bundled dataset 'noisy-grid' is only for the experiment "
+            "`behaviorzoo reproduce em-noisy-observations`",
+        ),
+        (["fit", "--data", "circular-grid"], "model: expected a model name"),
+        (["fit", "static", "--model", "m.py:f"], "got both a model name and --model"),
+    ],
+)
+def test_misspelled_or_unusable_names_exit_2_with_a_hint(
+    tmp_path, capsys, monkeypatch, argv, message
+):
+    save_trajectories(tmp_path / "x.npz", Trajectories(states=[[0, 1]]))
+    monkeypatch.chdir(tmp_path)  # the data file x.npz is found by its relative name
+    out = tmp_path / "o"
+    assert cli.main([*argv, "--out", str(out), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert message in err and "Traceback" not in err, err
+    assert not out.exists()
+
+
+def test_unknown_dataset_name_in_python_gets_a_suggestion():
+    from behaviorzoo.datasets import load_dataset
+
+    with pytest.raises(
+        ValueError, match=r"unknown name 'subgoal-lop' \(did you mean 'subgoal-loop'"
+    ):
+        load_dataset("subgoal-lop")
+
+
+#: A user's model file: the ddCRP model of Part I with a Pitman-Yor prior swapped in, and
+#: functions that are not models, for the error messages.
+MODEL_FILE = '''
+from behaviorzoo.models import policy_recognition, priors
+
+SIZE = 3
+
+
+def pitman_yor(demos, *, mdp, discount=0.3):
+    """Policy recognition with a Pitman-Yor partition prior."""
+    prior = priors.PitmanYorProcess(mdp.num_states, 1.0, discount)
+    policy_recognition.partition_model(demos, mdp=mdp, prior=prior)
+
+
+def no_latent(demos, *, mdp):
+    """Nothing to sample."""
+    import numpyro
+    import numpyro.distributions as dist
+
+    numpyro.sample("x", dist.Normal(0.0, 1.0), obs=0.0)
+
+
+def no_mdp(demos):
+    return None
+'''
+
+
+@pytest.fixture(scope="module")
+def user_files(tmp_path_factory):
+    """A model file, a 3 x 3 grid MDP and four state-only walks on it (each move to a
+    neighbouring cell, so possible under the MDP), in one folder shared by the tests."""
+    folder = tmp_path_factory.mktemp("user")
+    walks = [[0, 1, 2, 5, 8], [0, 3, 6, 7, 8], [4, 5, 4, 3, 4], [8, 7, 6, 3, 0]]
+    save_trajectories(folder / "d.npz", Trajectories(states=walks))
+    save_mdp(folder / "m.npz", gridworld(3, 3, actions=4, slip=0.1))
+    (folder / "my_models.py").write_text(MODEL_FILE)
+    (folder / "broken.py").write_text("def f(:\n")
+    (folder / "my_models.txt").write_text("")
+    return folder, ["--data", str(folder / "d.npz"), "--mdp", str(folder / "m.npz")]
+
+
+def test_fit_a_model_of_your_own_file(tmp_path, capsys, user_files):
+    """`fit --model FILE.py:FUNCTION` fits the file's model with the kernel read from its
+    trace (here the collapsed Gibbs sweep of a label prior), like a shipped model; `report`
+    on its posterior prints where it wrote."""
+    folder, data = user_files
+    spec = f"{folder / 'my_models.py'}:pitman_yor"
+    out = tmp_path / "o"
+    argv = ["fit", "--model", spec, *data, "--chains", "1", "--samples", "20", "--warmup", "5"]
+    assert cli.main([*argv, "--set", "discount=0.5", "--out", str(out), "--no-progress"]) == 0, (
+        capsys.readouterr().err
+    )
+    idata = load_posterior(out / "posterior.nc")
+    assert idata.posterior["partition"].shape[:2] == (1, 20)
+    assert "log_joint" in idata.sample_stats
+    import json
+
+    assert json.loads((out / "run.json").read_text())["model"] == spec
+    # `report` says where it wrote, in one line
+    capsys.readouterr()
+    assert cli.main(["report", str(out / "posterior.nc"), "--out", str(tmp_path / "r")]) == 0
+    assert capsys.readouterr().out.splitlines() == [f"wrote {tmp_path / 'r' / 'report.html'}"]
+    assert (tmp_path / "r" / "report.html").stat().st_size > 0
+    # its --help lists the file's own arguments
+    code, text, _ = _fit_help(capsys, "--model", spec)
+    assert code == 0 and "discount [default 0.3]" in text
+
+
+@pytest.mark.parametrize(
+    "spec, message",
+    [
+        ("{d}/missing.py:f", "--model: no such file"),
+        ("{d}/my_models.py", "--model: expected FILE.py:FUNCTION"),
+        ("{d}/my_models.txt:f", "expected a Python file FILE.py"),
+        ("{d}/my_models.py:pitman_yr", "defines no 'pitman_yr' (did you mean 'pitman_yor'?)"),
+        ("{d}/my_models.py:SIZE", "'SIZE' in"),
+        ("{d}/my_models.py:no_mdp", "cannot be called as model(demos, mdp=..."),
+        ("{d}/my_models.py:no_latent", "declares no site that a behaviorzoo kernel can sample"),
+        ("{d}/broken.py:f", "raised SyntaxError (line 1)"),
+    ],
+)
+def test_bad_model_file_exits_2_naming_the_problem(tmp_path, capsys, user_files, spec, message):
+    folder, data = user_files
+    out = tmp_path / "o"
+    argv = ["fit", "--model", spec.format(d=folder), *data, "--samples", "5"]
+    assert cli.main([*argv, "--out", str(out), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert message in err and "Traceback" not in err, err
+    assert not out.exists()
+
+
+def test_readme_catalogue_is_the_registries_table():
+    """The README's catalogue table is what the registries produce (regenerate it with
+    ``registry.catalogue_markdown()`` when a model, dataset or experiment changes)."""
+    from behaviorzoo.inference.workflows.registry import catalogue_markdown
+
+    lines = (Path(__file__).parents[2] / "README.md").read_text(encoding="utf-8").splitlines()
+    start = lines.index("## Catalogue")
+    table = []
+    for line in lines[start + 1 :]:
+        if line.startswith("|"):
+            table.append(line)
+        elif table:
+            break
+    assert "\n".join(table) + "\n" == catalogue_markdown()
+    assert len(lines) <= 250
+
+
+def test_catalogue_has_every_model_dataset_and_experiment():
+    from behaviorzoo.datasets.registry import DATASETS
+    from behaviorzoo.inference.workflows.experiments import EXPERIMENTS
+    from behaviorzoo.inference.workflows.registry import catalogue_markdown, model_names
+
+    text = catalogue_markdown()
+    for name in [*model_names(), *DATASETS, *EXPERIMENTS]:
+        assert f"`{name}`" in text, name
+    rows = text.splitlines()[2:]
+    assert [r.split(" | ")[1] for r in rows if r.startswith("| models")] == ["Part I", "Part II"]
+    assert "`noisy-grid` (ch. 3.3): only for `reproduce em-noisy-observations`" in text

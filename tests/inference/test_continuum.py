@@ -125,6 +125,9 @@ def test_gradient_matches_central_differences():
     p0 = ic.von_mises_density(m, 0.5, 0.5)
     w0 = jnp.array([-0.5, -0.2, 0.1, 0.4, 0.3])
 
+    # jitted: the 13 evaluations below share one compiled program (run eagerly, each of the
+    # return's small operations outside the solver would compile on its own)
+    @jax.jit
     def value(w, log_d):
         s = system.replace(diffusion=jnp.exp(log_d))
         return ic.continuum_return(s, _rbf(w), p0, horizon=2.0, dt=0.04, objective="discounted")

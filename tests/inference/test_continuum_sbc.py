@@ -56,11 +56,12 @@ def test_sampler_chart_is_a_bijection_with_its_log_jacobian():
     assert jnp.all((k > 0) & (k < 3)) and jnp.all(jnp.diff(k) > 0)
     inside = (w > 1.0) & (w < 2.0)
     np.testing.assert_allclose(k[inside], w[inside], atol=1e-4)  # the identity away from bounds
-    slope = jax.vmap(jax.grad(lambda v: cs._soft_interval(v, 0.0, 3.0, 0.1)[0]))(w)
+    # (jitted: one compiled program each, not one per operation)
+    slope = jax.jit(jax.vmap(jax.grad(lambda v: cs._soft_interval(v, 0.0, 3.0, 0.1)[0])))(w)
     # (far outside, autodiff of the value loses digits to cancellation; the closed form does not)
     np.testing.assert_allclose(log_jac, jnp.log(slope), rtol=1e-6, atol=1e-12)
     d, log_jac_d = cs._soft_positive(w, 0.1)
-    slope_d = jax.vmap(jax.grad(lambda v: cs._soft_positive(v, 0.1)[0]))(w)
+    slope_d = jax.jit(jax.vmap(jax.grad(lambda v: cs._soft_positive(v, 0.1)[0])))(w)
     assert jnp.all(d > 0)
     np.testing.assert_allclose(log_jac_d, jnp.log(slope_d), rtol=1e-6, atol=1e-12)
 
@@ -82,9 +83,8 @@ def test_both_charts_target_the_same_posterior():
     np.testing.assert_allclose(to_params(init_lin)["diffusion"], cfg["diffusion_loc"])
     assert 0 < constrain_np(init_np)["gain"] < cfg["gain_max"]
     supports = _supports(cfg)
-    for w in ({"gain": 0.05, "diffusion": 0.3}, {"gain": 1.7, "diffusion": 0.02},
-              {"gain": 2.98, "diffusion": 1.5}):  # fmt: skip
-        w = {k: jnp.asarray(v) for k, v in w.items()}
+
+    def both_charts(w):
         params = to_params(w)
         z = {n: biject_to(supports[n]).inv(v) for n, v in params.items()}
         log_jac_np = sum(
@@ -95,12 +95,23 @@ def test_both_charts_target_the_same_posterior():
         potential_lin = gen_lin(snapshots[0])(w)
         joint_lin = -potential_lin - log_jac_lin
         joint_np = -gen_np(snapshots[0])(z) - log_jac_np
-        np.testing.assert_allclose(joint_lin, joint_np, rtol=1e-10)
         dropped = gen_broken(snapshots[0])(w) - potential_lin
-        # (a difference of two potentials: round-off of their size, not of the term's)
-        np.testing.assert_allclose(
-            dropped, cs._soft_positive(w["diffusion"], bend)[1], atol=1e-12 * abs(potential_lin)
+        return (
+            joint_lin,
+            joint_np,
+            dropped,
+            cs._soft_positive(w["diffusion"], bend)[1],
+            potential_lin,
         )
+
+    # the three points in one compiled program (run eagerly, each of the potentials' many
+    # small operations would compile on its own)
+    points = {"gain": jnp.array([0.05, 1.7, 2.98]), "diffusion": jnp.array([0.3, 0.02, 1.5])}
+    joint_lin, joint_np, dropped, log_jac_d, potential_lin = jax.jit(jax.vmap(both_charts))(points)
+    np.testing.assert_allclose(joint_lin, joint_np, rtol=1e-10)
+    for i in range(3):
+        # (a difference of two potentials: round-off of their size, not of the term's)
+        np.testing.assert_allclose(dropped[i], log_jac_d[i], atol=1e-12 * abs(potential_lin[i]))
     assert set(truth) == {"gain", "diffusion"}
 
 

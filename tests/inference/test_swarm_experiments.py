@@ -135,7 +135,9 @@ def test_posterior_predictive_of_an_expert_swarm_beats_random():
     expert = sw.ising_expert(system)
     cfg = _settings("ising", **{**TINY, "side": ISING_SIDE, "posterior_draws": 4})
     times = se.record_times(cfg["record_times"], cfg["num_steps"])
-    keys = jax.random.split(jax.random.key(0), 4)
+    # raw uint32 keys, as the experiment's (``seed_key``): typed keys (``jax.random.key``) give
+    # the same random bits but other argument types, so every program would compile again
+    keys = jax.random.split(jax.random.PRNGKey(0), 4)
     learned = [
         {"demo": sw.simulate(k, system, expert, cfg["demo_steps"], keep="observations")}
         for k in keys[:2]

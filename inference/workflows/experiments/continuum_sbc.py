@@ -37,7 +37,7 @@ from behaviorzoo.inference import continuum as ic
 from behaviorzoo.inference.keys import seed_key
 from behaviorzoo.models import continuum as mc
 
-from .. import sbc
+from .. import plots, sbc
 from ..results import write_results
 
 __all__ = ["reproduce_continuum_sbc", "run_sbc", "sbc_settings", "simulate_sbc_datasets"]
@@ -324,6 +324,24 @@ def run_sbc(key, cfg, log=print) -> sbc.SBCResult:
     )  # fmt: skip
 
 
+def _rank_figure(result, summary, num_bins, kind):
+    """One :func:`behaviorzoo.plots.plot_sbc` panel per parameter, titled with the χ² p-value
+    and the coverage of :func:`~behaviorzoo.inference.workflows.sbc.sbc_summary`'s rows."""
+    names = list(result.ranks)
+    fig, axes = plots.pyplot().subplots(
+        1, len(names), figsize=(5.5 * len(names), 4.2), squeeze=False, layout="constrained"
+    )
+    for ax, name, row in zip(axes[0], names, summary, strict=True):
+        coverage = next(k for k in row if k.startswith("coverage_") and k[9:].isdigit())
+        interval = f"[{row['coverage_ci_low']:.2f}, {row['coverage_ci_high']:.2f}]"
+        title = (
+            f"{name}: χ² p = {row['uniformity_pvalue']:.3f}, {coverage[9:]} % coverage "
+            f"{row[coverage]:.2f} {interval}"
+        )
+        plots.plot_sbc(result, parameter=name, kind=kind, num_bins=num_bins, ax=ax, title=title)
+    return fig
+
+
 def reproduce_continuum_sbc(out, *, full=False, seed=0, log=print, **overrides):
     """Simulation-based calibration of the behavioural-inference model (``--full``: 100 data
     sets, quick: 20): rank histograms with χ² uniformity p-values, coverage of 90 % posterior
@@ -366,7 +384,7 @@ def reproduce_continuum_sbc(out, *, full=False, seed=0, log=print, **overrides):
     )  # fmt: skip
     sections = [
         ("Rank histograms (uniform if the inference is calibrated)",
-         sbc.rank_figure(result, summary, num_bins=cfg["num_bins"])),
+         _rank_figure(result, summary, cfg["num_bins"], "hist")),
         ("Recovery of the planted parameters",
          sbc.recovery_figure(result, log_scale=_LOG_SCALE)),
     ]  # fmt: skip

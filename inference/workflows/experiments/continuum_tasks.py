@@ -42,7 +42,7 @@ from behaviorzoo.datasets.checks import float_dtype
 from behaviorzoo.inference import continuum as ic
 from behaviorzoo.inference.keys import seed_key
 
-from .. import report
+from .. import plots, report
 from ..results import CellStore, write_results
 
 __all__ = [
@@ -289,12 +289,34 @@ def _train_and_evaluate(task, methods, key, log, store, extra=None, order=None):
 # --------------------------------------------------------------------------- output
 
 
-def _write(out: Path, title: str, full: bool, rows, sections, intro=""):
+def _write(out: Path, title: str, full: bool, rows, sections, intro="", animations=()):
     """``results.csv``, ``figure.png`` (the first figure) and ``report.html``, each atomic."""
     csvs = {"results.csv": rows}
     write_results(
-        out, title=title, full=full, table=rows, csvs=csvs, sections=sections, intro=intro
+        out,
+        title=title,
+        full=full,
+        table=rows,
+        csvs=csvs,
+        sections=sections,
+        intro=intro,
+        animations=animations,
     )
+
+
+def _density_animation(task, w, max_frames: int = 40):
+    """``(caption, GIF bytes)``: the PDE density under the controller ``w`` over the horizon,
+    on the circle (:func:`behaviorzoo.plots.animate_density`, at most ``max_frames``)."""
+    import tempfile
+
+    p_t, _, _ = task.pde_path(jnp.asarray(w))
+    p_t = np.asarray(p_t)
+    every = max(1, len(p_t) // max_frames)
+    times = np.arange(len(p_t)) * task.dt
+    with tempfile.TemporaryDirectory() as tmp:
+        path = plots.animate_density(p_t, Path(tmp) / "density.gif", times=times, polar=True,
+                                     fps=8, every=every)  # fmt: skip
+        return (f"the density p(x, t) on the circle, t = 0…{times[-1]:.3g}", path.read_bytes())
 
 
 def _controller_figure(task, learned):
@@ -453,6 +475,7 @@ def reproduce_continuum_aggregation(
          _heatmap_figure(task, w_best, jax.random.fold_in(seed_key(seed), 1), "ε = π")),
     ]  # fmt: skip
     _write(out, "Continuum: aggregation (ε = π)", full, rows, sections,
+           animations=[_density_animation(task, w_best)],
            intro=f"D = {DIFFUSION}, u_max = {U_MAX}, T = {task.horizon}, "
            f"M = {cfg['num_cells']} cells; agents evaluated with N = {cfg['eval_agents']} "
            f"over {cfg['eval_runs']} runs.")  # fmt: skip
@@ -547,5 +570,6 @@ def reproduce_continuum_localization(out, *, full=False, seed=0, log=print, targ
          _heatmap_figure(task, w, jax.random.fold_in(seed_key(seed), 1), f"x* = {target:.3f}")),
     ]  # fmt: skip
     _write(out, "Continuum: aggregation and localisation", full, rows, sections,
+           animations=[_density_animation(task, w)],
            intro=f"Target x* = {target:.3f}; reward r cos(ψ − x*).")  # fmt: skip
     return rows

@@ -10,9 +10,7 @@ and a self-contained HTML report, and has a quick default and a ``full`` setting
 
 from __future__ import annotations
 
-import csv
 import html
-import io
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -31,7 +29,7 @@ from behaviorzoo.models import priors
 
 from .. import report
 from ..registry import get_model
-from ..results import CellStore, csv_text, figure_png, html_table
+from ..results import CellStore, csv_text, figure_png
 from ..stats import mean_se
 from .common import fit_method, nuts_convergence, nuts_log_text
 
@@ -218,7 +216,14 @@ def reproduce_circular_grid(
     )
     store = CellStore(out, experiment="circular-grid", key_fields=CELL_KEY, settings=settings)
     rows, nuts_rows = _emd_sweep(
-        plan, seed, make_demos, predict, expert, log, store, _example_saver(out, mdp, settings)
+        plan,
+        seed,
+        make_demos,
+        predict,
+        expert,
+        log,
+        store,
+        _example_saver(out, mdp, settings, expert=expert),
     )
     title = "finite circular task (thesis ch. 6.2)"
     _write_outputs(out, rows, plan, settings, full, title, nuts_rows)
@@ -350,10 +355,11 @@ def _example_path(out: Path, settings: str, method: str, name: str) -> Path:
     return out / "cells" / f"{method}-{name}-{tag}.png"
 
 
-def _example_saver(out: Path, mdp, settings: str):
+def _example_saver(out: Path, mdp, settings: str, expert=None):
     """``example_figures`` of :func:`_emd_sweep`: a method's example posterior (policy map,
-    and partition maps where there is a partition) as PNG files under ``<out>/cells`` (named
-    by method, figure and run settings), which :func:`_write_outputs` embeds."""
+    with the ``expert [S, A]`` overlaid when given, and partition maps where there is a
+    partition) as PNG files under ``<out>/cells`` (named by method, figure and run settings),
+    which :func:`_write_outputs` embeds."""
 
     def save(m, idata):
         pi, sd = predictive_policy(idata, return_sd=True)
@@ -361,7 +367,7 @@ def _example_saver(out: Path, mdp, settings: str):
         visits = report.visits(idata, mdp.num_states)
         figures = {
             "policy": report.policy_figure(
-                pi, sd, coords, np.asarray(mdp.action_displacement()), visits
+                pi, sd, coords, np.asarray(mdp.action_displacement()), visits, expert=expert
             )
         }
         if "partition" in idata.posterior:
@@ -446,11 +452,9 @@ def reproduce_circular_continuous(
     return rows
 
 
-def _write_outputs(out: Path, rows, plan, settings, full, title, nuts_rows=()):
-    """``results.csv``, ``emd.png``, ``report.html`` (and ``nuts_diagnostics.csv``) from the
-    summary rows and the example figures the sweep saved under ``<out>/cells``."""
-    plt = report.pyplot()
-    fig, ax = plt.subplots(figsize=(7, 4.5))
+def _emd_figure(rows, title):
+    """Mean EMD ± s.e. against the number of trajectories, one line per method."""
+    ax = report.pyplot().figure(figsize=(7, 4.5)).add_subplot()
     for m in dict.fromkeys(r["method"] for r in rows):
         sel = [r for r in rows if r["method"] == m]
         ax.errorbar(
@@ -467,53 +471,40 @@ def _write_outputs(out: Path, rows, plan, settings, full, title, nuts_rows=()):
         ylabel="mean EMD to the expert (rad)",
         title=title,
     )
-    ax.legend(fontsize=8)
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
-    plt.close(fig)
-    png = buf.getvalue()
-    text = io.StringIO()
-    w = csv.DictWriter(text, fieldnames=list(rows[0]))
-    w.writeheader()
-    w.writerows(rows)
-    table = "".join(
-        f"<tr><td>{html.escape(r['method'])}</td><td>{r['num_trajectories']}</td>"
-        f"<td>{r['emd_mean']:.3f}</td><td>{r['emd_se']:.3f}</td></tr>"
-        for r in rows
-    )
-    import base64
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8, frameon=False)
+    return ax.figure
 
-    parts = [
-        "<!doctype html><html><head><meta charset='utf-8'><title>circular grid</title>",
-        f"<style>{report.CSS}</style></head><body>",
-        f"<h1>{html.escape(title)}: EMD against the number of trajectories</h1>",
-        f"<p>{'full' if full else 'quick'} setting; mean ± s.e. over repetitions.</p>",
-        "<img src='data:image/png;base64," + base64.b64encode(png).decode() + "'>",
-        "<table><tr><th>method</th><th>trajectories</th><th>EMD mean</th><th>s.e.</th></tr>",
-        table,
-        "</table>",
+
+def _write_outputs(out: Path, rows, plan, settings, full, title, nuts_rows=()):
+    """``results.csv``, ``emd.png``, ``report.html`` (and ``nuts_diagnostics.csv``) from the
+    summary rows and the example figures the sweep saved under ``<out>/cells``; the page is
+    written by the reports' one writer (:func:`.report.html_page`)."""
+    png = figure_png(_emd_figure(rows, title))
+    blocks = [
+        report.figure_html(png, "mean EMD to the expert ± s.e. over repetitions"),
+        report.table_html(rows, headers={"emd": "EMD (rad)"}),
     ]
     if nuts_rows:
-        parts.append("<h2>NUTS fits: R-hat and ESS of the reward weights w</h2>")
-        parts.append(html_table(list(nuts_rows)))
+        blocks.append("<h2>NUTS fits: R-hat and ESS of the reward weights w</h2>")
+        blocks.append(report.table_html(list(nuts_rows)))
     for m, (ns, _) in plan.items():
         for name in ("policy", "partition"):
             path = _example_path(out, settings, m, name)
             if path.exists():
                 caption = f"{m}: example posterior ({name}, {ns[-1]} trajectories, repetition 0)"
-                parts.append(f"<h2>{html.escape(caption)}</h2>")
-                parts.append(
-                    "<img src='data:image/png;base64,"
-                    + base64.b64encode(path.read_bytes()).decode()
-                    + "'>"
-                )
-    parts.append("</body></html>")
+                blocks.append(f"<h2>{html.escape(caption)}</h2>")
+                blocks.append(report.figure_html(path.read_bytes(), alt=caption))
+    page = report.html_page(
+        f"{title}: EMD against the number of trajectories",
+        blocks,
+        settings={"setting": "full" if full else "quick", "cells": settings},
+        intro="Mean ± s.e. over repetitions.",
+    )
     with atomic_path(out / "results.csv") as tmp:
-        tmp.write_text(text.getvalue())
+        tmp.write_text(csv_text(rows))
     if nuts_rows:
         with atomic_path(out / "nuts_diagnostics.csv") as tmp:
             tmp.write_text(csv_text(list(nuts_rows)))
     with atomic_path(out / "emd.png") as tmp:
         tmp.write_bytes(png)
-    with atomic_path(out / "report.html") as tmp:
-        tmp.write_text("\n".join(parts), encoding="utf-8")
+    report.write_page(out / "report.html", page)

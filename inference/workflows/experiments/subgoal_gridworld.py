@@ -24,7 +24,7 @@ from behaviorzoo.inference.metrics import policy_error
 from behaviorzoo.inference.numpyro.predict import predictive_policy
 from behaviorzoo.models import subgoal as sg
 
-from .. import report
+from .. import plots, report
 from ..results import CellStore, write_results
 from .common import collapsed_sampling, fit_method, sampling_text, summarise_errors, visited_states
 
@@ -34,11 +34,17 @@ GRIDWORLD_METHODS = ("bnirl", "ddbnirl_s")
 GRIDWORLD_FULL_REPETITIONS = 10
 
 
-def _policy_section(name, pi, sd, mdp, visits):
+def _policy_section(name, pi, sd, mdp, visits, expert=None):
     return (
-        f"{name}: predicted policy over all cells",
+        f"{name}: predicted policy over all cells"
+        + (" (red arrows: the expert)" if expert is not None else ""),
         report.policy_figure(
-            pi, sd, np.asarray(mdp.coords), np.asarray(mdp.action_displacement()), visits
+            pi,
+            sd,
+            np.asarray(mdp.coords),
+            np.asarray(mdp.action_displacement()),
+            visits,
+            expert=expert,
         ),
     )
 
@@ -54,15 +60,26 @@ def _subgoal_posterior_exact(mdp, demos, likelihood, discount=0.9, beta=sg.DEFAU
     return np.exp(ll - jax.nn.logsumexp(ll))
 
 
-def _gridworld_sections(method, idata, pi, sd, mdp, visits):
-    """The report's panels of one proof-of-concept fit: policy, subgoals (and partition)."""
+def _gridworld_sections(method, idata, pi, sd, task, visits):
+    """The report's panels of one proof-of-concept fit: policy, subgoals (and partition),
+    with the task's expert, true subgoals and true regions overlaid."""
+    mdp = task.mdp
     coords = np.asarray(mdp.coords)
+    truth = task.assignment if method == "ddbnirl_s" else None
     out = [
-        _policy_section(method, pi, sd, mdp, visits.astype(float)),
-        (f"{method}: subgoals", report.subgoal_figure(idata, coords)),
+        _policy_section(method, pi, sd, mdp, visits.astype(float), expert=task.expert),
+        (
+            f"{method}: subgoals (stars: the true subgoals)",
+            report.subgoal_figure(idata, coords, task.goals, truth),
+        ),
     ]
     if method == "ddbnirl_s":
-        out.append((f"{method}: partition of the states", report.partition_figure(idata, coords)))
+        out.append(
+            (
+                f"{method}: partition of the states (black edges: the true regions)",
+                report.partition_figure(idata, coords, task.assignment),
+            )
+        )
     return out
 
 
@@ -135,7 +152,7 @@ def reproduce_subgoal_gridworld(
                 )
                 if r == 0:
                     visits = np.bincount(np.asarray(demos.states).ravel(), minlength=S)
-                    sections += _gridworld_sections(method, idata, pi, sd, mdp, visits)
+                    sections += _gridworld_sections(method, idata, pi, sd, task, visits)
             else:
                 log(f"  rep={r} {method:<10} kept from {store.path.name}")
             got = CellStore.floats(store.get(**cell), ("error_all", "error_unvisited"))
@@ -156,11 +173,16 @@ def reproduce_subgoal_gridworld(
     goal = int(wall.goals[0])
     lik_rows = []
     plt = report.pyplot()
-    fig, axes = plt.subplots(1, 3, figsize=(18, 4.8))
+    fig, axes = plt.subplots(1, 3, figsize=(18, 4.8), layout="constrained")
     wv = np.bincount(np.asarray(wdemos.states).ravel(), minlength=wall.mdp.num_states)
-    sc = report.grid_scatter(axes[0], coords, wv, "Greys")
-    fig.colorbar(sc, ax=axes[0], shrink=0.8)
-    axes[0].set_title("visits: the flow runs east, towards the wall")
+    plots.plot_state_map(
+        wv,
+        coords,
+        label="visits (count)",
+        cmap="Greys",
+        ax=axes[0],
+        title="visits: the flow runs east, towards the wall",
+    )
     for ax, lik in zip(axes[1:], ("bnirl", "normalized"), strict=True):
         post = np.asarray(_subgoal_posterior_exact(wall.mdp, wdemos, lik), np.float64)
         mode = int(np.argmax(post))
@@ -177,10 +199,13 @@ def reproduce_subgoal_gridworld(
             f"  likelihood {lik:<10} P(true subgoal) {post[goal]:.3f}, mode {dist_mode:.0f} "
             "cells away"
         )
-        sc = report.grid_scatter(ax, coords, post, "inferno", vmin=0)
-        fig.colorbar(sc, ax=ax, shrink=0.8)
-        ax.scatter(*coords[goal], marker="*", s=250, c="cyan", edgecolors="black")
-        ax.set_title(f"subgoal posterior, {lik} likelihood (star: truth)")
+        plots.plot_subgoals(
+            post,
+            coords=coords,
+            true_subgoals=[goal],
+            ax=ax,
+            title=f"subgoal posterior, {lik} likelihood",
+        )
     sections.append(
         (
             "§10.1: subgoal posterior under BNIRL's exp(αQ*) vs the normalised exp(βQ•) likelihood",

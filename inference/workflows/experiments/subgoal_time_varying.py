@@ -376,22 +376,29 @@ def _example_sections(task, example):
     coords = np.asarray(mdp.coords)
     S = mdp.num_states
     out = []
-    for m, (idata, pred, _truth, demos, _intent) in example.items():
+    for m, (idata, pred, truth_t, demos, _intent) in example.items():
         visits = np.bincount(np.asarray(demos.states)[np.asarray(demos.mask)], minlength=S)
         out.append(
             (
-                f"{m}: predicted policy of the last demonstration's current intention",
+                f"{m}: predicted policy of the last demonstration's current intention (red "
+                "arrows: the true intention's policy)",
                 report.policy_figure(
                     pred[-1],
                     np.zeros_like(pred[-1]),
                     coords,
                     np.asarray(mdp.action_displacement()),
                     visits.astype(float),
+                    expert=np.asarray(truth_t[-1]),
                 ),
             )
         )
         if idata is not None:
-            out.append((f"{m}: subgoals and segmentation", report.subgoal_figure(idata, coords)))
+            out.append(
+                (
+                    f"{m}: subgoals (stars: the true subgoals) and segmentation",
+                    report.subgoal_figure(idata, coords, task.goals),
+                )
+            )
     if example:
         _, _, truth, demos, intent = next(iter(example.values()))
         plt = report.pyplot()

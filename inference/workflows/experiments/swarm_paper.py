@@ -39,7 +39,7 @@ from behaviorzoo.datasets import swarm as sw
 from behaviorzoo.inference import swarm as irl
 from behaviorzoo.inference.keys import MAX_SEED, seed_key
 
-from .. import report
+from .. import plots, report
 from ..results import ArrayCellStore, write_results
 from .swarm_posterior import (
     POSTERIOR_POLICIES,
@@ -342,20 +342,33 @@ def _summary(curves, higher_is_better, tail, times):
 
 def curve_figure(curves, ylabel, title, logx=False, times=None):
     """Mean and 10/90 % band of each ``curves[m] [R, G]`` over the steps ``times [G]``
-    (default every step from 0), against ``t + 1`` on a log axis with ``logx``."""
-    plt = report.pyplot()
-    fig, ax = plt.subplots(figsize=(8, 4.8))
-    for m, c in curves.items():
-        t = np.arange(c.shape[1]) if times is None else np.asarray(times)
-        q10, q90 = np.quantile(c, [0.1, 0.9], axis=0)
-        x = t + 1 if logx else t
-        ax.plot(x, c.mean(0), label=m)
-        ax.fill_between(x, q10, q90, alpha=0.2)
-    if logx:
-        ax.set_xscale("log")
-    ax.set(xlabel="t + 1" if logx else "t", ylabel=ylabel, title=title)
-    ax.legend(fontsize=8)
-    return fig
+    (default every step from 0), against ``t + 1`` on a log axis with ``logx``
+    (:func:`behaviorzoo.plots.plot_order_parameter`)."""
+    ax = plots.plot_order_parameter(
+        dict(curves), times=times, logx=logx, ylabel=ylabel, title=title
+    )
+    return ax.figure
+
+
+def swarm_animation(system, policy, key, num_steps: int, max_frames: int = 60) -> bytes:
+    """A GIF of one rollout of ``policy`` from ``system.init(key)`` over ``num_steps``
+    (:func:`behaviorzoo.plots.animate_swarm`, at most ``max_frames`` frames); b"" for a
+    system whose states the plot cannot draw."""
+    import tempfile
+
+    traj = sw.simulate(key, system, policy, num_steps)
+    with tempfile.TemporaryDirectory() as tmp:
+        try:
+            path = plots.animate_swarm(
+                traj,
+                Path(tmp) / "swarm.gif",
+                box=getattr(system, "box", None),
+                fps=8,
+                every=max(1, num_steps // max_frames),
+            )
+        except ValueError:
+            return b""
+        return path.read_bytes()
 
 
 def _reward_figure(learned, system):
@@ -368,12 +381,17 @@ def _reward_figure(learned, system):
     for i, est in enumerate(("irl_swarm", "irl_single")):
         w = np.stack([res[est].best_weights for res in learned])
         if system.circular_observations:
+            # radius R(o) − min R over every run: a polar radius is never negative
             ax = fig.add_subplot(1, 2, i + 1, projection="polar")
             theta = np.deg2rad(np.arange(O + 1) * 360.0 / O)
-            for row in w:
+            radius = w - w.min()
+            for row in radius:
                 ax.plot(theta, np.r_[row, row[:1]], alpha=0.3, color="grey")
-            mean = w.mean(0)
+            mean = radius.mean(0)
             ax.plot(theta, np.r_[mean, mean[:1]], color="C0", lw=2)
+            ax.set_rlim(0.0, float(radius.max()) * 1.05 or 1.0)
+            ax.set_xlabel(system.observation_label)
+            ax.set_ylabel(f"R(o) − min R ({w.min():.3g})", labelpad=25)
             ax.set_title(f"{est}: learned reward over {system.observation_label}")
         else:
             ax = fig.add_subplot(1, 2, i + 1)
@@ -494,9 +512,10 @@ def _experiment(out, name, entry, system, cfg, seed, log, *, full):
             posterior_figure(post, learned, curves, times, system),
         ),
     ]
-    settings = ", ".join(f"{k} = {v}" for k, v in cfg.items())
+    gif = swarm_animation(system, expert, snap_key, max(snap_times))
+    animations = [(f"the expert swarm from the snapshots' start, t = 0…{max(snap_times)}", gif)]
     intro = (
-        f"{settings}; γ = {DISCOUNT}. {html.escape(ranking)} "
+        f"γ = {DISCOUNT}. {html.escape(ranking)} "
         "The first table summarises the end of the runs "
         + html.escape(_end_text(system, times, first_tail))
         + f"; results.csv holds the curves (method, t, metric_mean, metric_q10, metric_q90) "
@@ -519,6 +538,8 @@ def _experiment(out, name, entry, system, cfg, seed, log, *, full):
         csvs=csvs,
         sections=sections,
         intro=intro,
+        settings={"system": system.title, **{k: str(v) for k, v in cfg.items()}, "seed": seed},
+        animations=[a for a in animations if a[1]],
     )
     return rows
 
