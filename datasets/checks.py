@@ -86,6 +86,26 @@ def real(
     return v
 
 
+def in_interval(
+    name: str,
+    value: Any,
+    low: float,
+    high: float,
+    *,
+    closed_low: bool = True,
+    closed_high: bool = True,
+) -> float:
+    """``value`` as a finite Python ``float`` in the interval from ``low`` to ``high`` (each end
+    closed or open), e.g. a discount in ``[0, 1)`` or a probability in ``[0, 1]``."""
+    v = real(name, value)
+    above = v >= low if closed_low else v > low
+    below = v <= high if closed_high else v < high
+    if not (above and below):
+        interval = f"{'[' if closed_low else '('}{low}, {high}{']' if closed_high else ')'}"
+        raise ValueError(f"{name}: expected a number in {interval}, got {value!r}")
+    return v
+
+
 def is_distribution(value: Any) -> bool:
     """Duck test for a NumPyro distribution (code below the glue never imports numpyro)."""
     return hasattr(value, "log_prob") and hasattr(value, "support")

@@ -53,7 +53,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from behaviorzoo.datasets.checks import integer, real
+from behaviorzoo.datasets.checks import in_interval, integer
 
 __all__ = [
     "IRLResult",
@@ -123,16 +123,6 @@ def _check_reward(system, reward):
     if not np.all(np.isfinite(r)):
         raise ValueError("reward: expected finite values")
     return jnp.asarray(r)
-
-
-def _check_unit(name, value, lo, hi, *, closed_hi=True):
-    v = real(name, value)
-    ok = lo <= v <= hi if closed_hi else lo <= v < hi
-    if not ok:
-        raise ValueError(
-            f"{name}: expected a value in [{lo}, {hi}{']' if closed_hi else ')'}, got {value}"
-        )
-    return v
 
 
 def _random_argmax(rng_key, values):
@@ -221,9 +211,9 @@ def heterogeneous_q_learning(
     _check_system(system)
     reward = _check_reward(system, reward)
     num_iterations = integer("num_iterations", num_iterations, minimum=1)
-    discount = _check_unit("discount", discount, 0.0, 1.0, closed_hi=False)
-    initial_explore = _check_unit("initial_explore", initial_explore, 0.0, 1.0)
-    initial_learning_rate = _check_unit("initial_learning_rate", initial_learning_rate, 0.0, 1.0)
+    discount = in_interval("discount", discount, 0.0, 1.0, closed_high=False)
+    initial_explore = in_interval("initial_explore", initial_explore, 0.0, 1.0)
+    initial_learning_rate = in_interval("initial_learning_rate", initial_learning_rate, 0.0, 1.0)
     shape = (system.num_observations, system.num_actions)
     q0 = jnp.zeros(shape, reward.dtype) if q_init is None else jnp.asarray(q_init, reward.dtype)
     if q0.shape != shape:
@@ -605,9 +595,9 @@ def successor_features(
     """
     _check_system(system)
     policy = _check_policy(system, expert_policy)
-    discount = _check_unit("discount", discount, 0.0, 1.0, closed_hi=False)
+    discount = in_interval("discount", discount, 0.0, 1.0, closed_high=False)
     num_steps = integer("num_steps", num_steps, minimum=1)
-    explore_fraction = _check_unit("explore_fraction", explore_fraction, 0.0, 1.0)
+    explore_fraction = in_interval("explore_fraction", explore_fraction, 0.0, 1.0)
     keys = jax.random.split(rng_key, integer("num_runs", num_runs, minimum=1))
     counts, overflow = jax.vmap(
         lambda k: _transition_counts(k, system, policy, explore_fraction, num_steps)

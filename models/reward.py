@@ -42,6 +42,7 @@ import numpyro
 import numpyro.distributions as dist
 from numpyro.distributions import Distribution
 
+from behaviorzoo.datasets.checks import in_interval, positive_parameter, real
 from behaviorzoo.datasets.core import MDP, MISSING_ACTION, Trajectories
 from behaviorzoo.inference import planning
 
@@ -126,18 +127,6 @@ def _weight_prior(weight_prior, num_features: int) -> Distribution:
             f"{weight_prior.event_shape}"
         )
     return weight_prior
-
-
-def _check_scalar(name: str, value, low: float, high: float, closed_low: bool) -> float:
-    try:
-        x = float(np.asarray(value))
-    except (TypeError, ValueError) as err:
-        raise ValueError(f"{name}: expected a number, got {value!r}") from err
-    inside = (x >= low if closed_low else x > low) and x < high and np.isfinite(x)
-    if np.ndim(value) != 0 or not inside:
-        interval = f"{'[' if closed_low else '('}{low}, {high})"
-        raise ValueError(f"{name}: expected a finite number in {interval}, got {value!r}")
-    return x
 
 
 def _check_demos(demos, mdp) -> None:
@@ -225,9 +214,9 @@ def boltzmann_irl_model(
     phi = check_features(features, mdp)
     prior_w = _weight_prior(weight_prior, phi.shape[-1])
     if not priors.check_parameter_prior("beta", beta):
-        _check_scalar("beta", beta, 0.0, np.inf, closed_low=False)
-    discount = _check_scalar("discount", discount, 0.0, 1.0, closed_low=True)
-    temperature = _check_scalar("temperature", temperature, 0.0, np.inf, closed_low=False)
+        positive_parameter("beta", beta)
+    discount = in_interval("discount", discount, 0.0, 1.0, closed_high=False)
+    temperature = real("temperature", temperature, positive=True)
     if gradient not in planning.GRADIENTS:
         raise ValueError(f"gradient: expected one of {planning.GRADIENTS}, got {gradient!r}")
 

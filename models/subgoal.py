@@ -35,6 +35,7 @@ import numpy as np
 import numpyro
 import numpyro.distributions as dist
 
+from behaviorzoo.datasets.checks import in_interval, positive_parameter, real
 from behaviorzoo.datasets.core import MDP, MISSING_ACTION, Trajectories
 from behaviorzoo.inference import planning
 
@@ -182,12 +183,8 @@ def score_tables(
         raise ValueError(f"likelihood: expected one of {LIKELIHOODS}, got {likelihood!r}")
     if q not in Q_KINDS:
         raise ValueError(f"q: expected one of {Q_KINDS}, got {q!r}")
-    d = _number("discount", discount, "a number in [0, 1)")
-    if not 0.0 <= d < 1.0:
-        raise ValueError(f"discount: expected a number in [0, 1), got {discount!r}")
-    t = _number("temperature", temperature, "a finite number > 0")
-    if not np.isfinite(t) or t <= 0:
-        raise ValueError(f"temperature: expected a finite number > 0, got {temperature!r}")
+    in_interval("discount", discount, 0.0, 1.0, closed_high=False)
+    real("temperature", temperature, positive=True)
     _check_concrete_mdp(mdp)
     cand = np.asarray(candidates, np.int32)
     with jax.ensure_compile_time_eval():
@@ -220,22 +217,7 @@ def subgoal_scores(
 def _check_beta(beta) -> None:
     if priors.check_parameter_prior("beta", beta):  # a prior: scalar, on (0, inf)
         return
-    b = _number("beta", beta, "a finite number > 0 (or a prior on it)")
-    if not np.isfinite(b) or b <= 0:
-        raise ValueError(f"beta: expected a finite number > 0 (or a prior on it), got {beta!r}")
-
-
-def _number(name: str, value, expected: str) -> float:
-    """``value`` as a float; anything that is not one scalar number is an error naming it."""
-    if isinstance(value, bool):
-        raise ValueError(f"{name}: expected {expected}, got {value!r}")
-    try:
-        v = np.asarray(value, dtype=float)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name}: expected {expected}, got {value!r}") from None
-    if v.ndim != 0:
-        raise ValueError(f"{name}: expected {expected}, got an array of shape {v.shape}")
-    return float(v)
+    positive_parameter("beta", beta)
 
 
 def _state_points(mdp: MDP, states):

@@ -1,5 +1,7 @@
 """fit -> InferenceData -> predictive_policy, reports, and their contracts."""
 
+import re
+
 import jax
 import numpy as np
 import pytest
@@ -155,7 +157,7 @@ def test_report_flags_unconverged_chains(small_fit):
     idata.sample_stats["log_joint"].values[:] = lj
     row = summary_table(idata)[0]
     assert row["r_hat"] > 1.01 and any("R-hat" in f for f in row["flags"])
-    assert 'class="flag"' in render_report(idata)
+    assert re.search(r"<tr class=[\"']flag[\"']>", render_report(idata))  # the row is flagged
 
 
 def test_summary_table_reports_continuous_parameters():
