@@ -1,7 +1,11 @@
 """Continuum of agents: solver cost, its gradient, cost at equal error against agent Monte
 Carlo, and the O(N log N) window against the dense one.
 
-    python benchmarks/continuum.py [--quick]
+    python benchmarks/continuum.py [--quick] [--only PART ...] [--csv FILE]
+
+``--csv`` writes the cost-at-equal-error lines (one row per PDE grid and one for the agents)
+to FILE; the load average is printed before and after, since timings on a shared machine
+move with it.
 
 Everything is measured in one run, after compilation, in the library's default precision
 (float32 unless JAX_ENABLE_X64 is set).  Timings on a shared machine are noisy.
@@ -10,7 +14,9 @@ Everything is measured in one run, after compilation, in the library's default p
 from __future__ import annotations
 
 import argparse
+import csv
 import math
+import os
 import time
 
 import jax
@@ -57,7 +63,7 @@ def solve_and_gradient(num_cells=256, num_steps=500):
           f"(vs the densities-kept solve {t_grad / t_solve:.2f}); target <= 5")  # fmt: skip
 
 
-def equal_error(quick=False, tol=1e-3):
+def equal_error(quick=False, tol=1e-3, rows=None):
     """Time-average r_G over T = 5 of the noisy Kuramoto model (D = 0.5, K = 2) from a von
     Mises start: coarsest PDE grid within ``tol`` of a fine reference, against the runs of
     N = 10⁴ agents whose standard error reaches ``tol``."""
@@ -78,9 +84,13 @@ def equal_error(quick=False, tol=1e-3):
     for m in (16, 32, 64, 128, 256, 512):
         v, f = pde_value(m)
         err = abs(v - ref)
-        print(f"  PDE {m:4d} cells: V = {v:.6f}, |error| = {err:.2e}")
+        seconds = _best_time(f)
+        print(f"  PDE {m:4d} cells: V = {v:.6f}, |error| = {err:.2e}, {seconds * 1e3:.2f} ms")
+        if rows is not None:
+            rows.append({"method": "pde", "size": m, "value": v, "abs_error": err,
+                         "seconds_each": seconds, "repeats": 1, "cost_s": seconds})  # fmt: skip
         if err <= tol and chosen is None:
-            chosen = (m, _best_time(f))
+            chosen = (m, seconds)
     m, t_pde = chosen
     print(f"  coarsest grid within tol: {m} cells, {t_pde * 1e3:.2f} ms per solve")
 
@@ -108,6 +118,11 @@ def equal_error(quick=False, tol=1e-3):
         "(finite-N and Euler-Maruyama bias do not average away)"
     )
     print(f"  cost ratio agents/PDE at equal error: {t_mc / t_pde:.0f}x (goal >= 100x)")
+    if rows is not None:
+        rows.append({"method": f"agents N={n}", "size": n, "value": float(vals.mean()),
+                     "abs_error": abs(bias), "seconds_each": t_batch / runs, "repeats": need,
+                     "cost_s": t_mc, "sd_per_run": float(sd), "pde_cells": m,
+                     "pde_cost_s": t_pde, "ratio": t_mc / t_pde})  # fmt: skip
 
 
 def agent_throughput(quick=False):
@@ -140,14 +155,36 @@ def agent_throughput(quick=False):
               f"ratio {rates[0] / rates[1]:.1f}x")  # fmt: skip
 
 
+PARTS = ("solve", "equal-error", "throughput")
+
+
+def _load():
+    return "load average " + ", ".join(f"{x:.2f}" for x in os.getloadavg())
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer runs and sizes")
+    ap.add_argument("--only", nargs="+", choices=PARTS, default=PARTS, help="parts to run")
+    ap.add_argument("--csv", help="write the cost-at-equal-error rows to this file")
     args = ap.parse_args()
     print(f"jax {jax.__version__}, device {jax.devices()[0]}, x64 = {jax.config.jax_enable_x64}")
-    solve_and_gradient()
-    equal_error(args.quick)
-    agent_throughput(args.quick)
+    print(f"{time.strftime('%Y-%m-%d %H:%M:%S UTC', time.gmtime())}, {os.cpu_count()} CPUs, "
+          f"{_load()}")  # fmt: skip
+    rows = []
+    if "solve" in args.only:
+        solve_and_gradient()
+    if "equal-error" in args.only:
+        equal_error(args.quick, rows=rows)
+    if "throughput" in args.only:
+        agent_throughput(args.quick)
+    print(f"\n{time.strftime('%Y-%m-%d %H:%M:%S UTC', time.gmtime())}, {_load()}")
+    if args.csv and rows:
+        fields = list(dict.fromkeys(k for r in rows for k in r))
+        with open(args.csv, "w", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=fields)
+            writer.writeheader()
+            writer.writerows(rows)
 
 
 if __name__ == "__main__":

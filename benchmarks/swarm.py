@@ -47,6 +47,7 @@ from scipy.spatial import cKDTree
 from behaviorzoo.datasets import swarm as sw
 from behaviorzoo.datasets.swarm import neighbours as nb
 from behaviorzoo.inference import swarm as irl
+from behaviorzoo.inference import swarm_irl as mm
 
 
 def best_of(fn, repeats=3):
@@ -364,7 +365,7 @@ def irl_iteration(system, label, horizon=50):
         res = irl.heterogeneous_q_learning(jax.random.key(4), system, w)
         obs = irl.rollout_observations(jax.random.key(5), system, np.asarray(res.policy), horizon)
         mu = np.asarray(irl.feature_expectations(obs, O, 0.9))
-        return irl.max_margin(mu_e, np.stack([*mus, mu]))
+        return mm.max_margin(mu_e, np.stack([*mus, mu]))
 
     def q_only():
         return irl.heterogeneous_q_learning(jax.random.key(4), system, w).q

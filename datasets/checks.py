@@ -124,3 +124,54 @@ def positive_parameter(name: str, value: Any):
     if isinstance(value, bool) or v.ndim != 0 or not np.isfinite(v) or v <= 0:
         raise ValueError(f"{name}: expected a finite number > 0 (or a prior on it), got {value!r}")
     return float(v)
+
+
+def policy_log_table(system, policy) -> jax.Array:
+    """Validate a swarm's policy table (``[O]`` actions or ``[O, A]`` probabilities, for a
+    ``system`` with ``num_observations`` O and ``num_actions`` A) and return log-probabilities
+    ``[O, A]``."""
+    O, A = system.num_observations, system.num_actions
+    p = np.asarray(policy)
+    if p.ndim == 1:
+        if p.shape != (O,):
+            raise ValueError(
+                f"policy: expected a table of {O} actions (one per observation) or "
+                f"[{O}, {A}] probabilities, got shape {p.shape}"
+            )
+        if not np.issubdtype(p.dtype, np.integer) or p.min() < 0 or p.max() >= A:
+            raise ValueError(f"policy: expected integer actions in 0..{A - 1}, got {p}")
+        p = np.eye(A)[p]
+    elif p.shape == (O, A):
+        p = p.astype(float)
+        if not np.all(np.isfinite(p)) or p.min() < 0 or np.abs(p.sum(1) - 1).max() > 1e-5:
+            raise ValueError("policy: expected non-negative rows summing to one")
+    else:
+        raise ValueError(
+            f"policy: expected shape ({O},) or ({O}, {A}) for this system, got {p.shape}"
+        )
+    with np.errstate(divide="ignore"):
+        return jnp.asarray(np.log(p), jnp.float32)
+
+
+def policy_table(system, policy) -> jax.Array:
+    """Validate a policy table and return what a rollout draws actions from: ``[O]`` int32
+    actions for a deterministic policy (a table of actions, or 0/1 probability rows), else
+    ``[O, A]`` log-probabilities (:func:`policy_log_table`).
+
+    The two give the same actions for a deterministic policy (the draw of a one-hot row is its
+    one action, whatever the key; see
+    :func:`~behaviorzoo.datasets.swarm.random.action_thresholds`); the table skips the draw.
+
+    Example:
+      >>> from behaviorzoo.datasets.swarm import ising_system, random_policy
+      >>> s = ising_system(10)
+      >>> policy_table(s, np.eye(2)[[0] * 13 + [1] * 12]).shape, policy_table(s, random_policy(s)).shape
+      ((25,), (25, 2))
+    """  # noqa: E501
+    log_p = policy_log_table(system, policy)
+    p = np.asarray(policy)
+    if p.ndim == 2 and np.all((p == 0) | (p == 1)):
+        p = np.argmax(p, 1)
+    if p.ndim == 1:
+        return jnp.asarray(p, jnp.int32)
+    return log_p

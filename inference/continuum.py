@@ -33,7 +33,10 @@ Reinforcement learning (thesis ch. 21; the method here is ours): the return of t
 parameter ``r_G(t) = |∫ e^{ix} p(x, t) dx|`` over a horizon ``T`` is a deterministic function of
 θ; :func:`gradient_ascent` follows its gradient through the solver with optax, and
 :func:`openes` is a gradient-free baseline.  Both take any ``value_fn(params, key)``, so the
-same optimisers run on noisy agent-based estimates of the return.
+same optimisers run on noisy agent-based estimates of the return.  Each reports the evaluations
+it made (:class:`TrainResult` ``num_values``, ``num_gradients``), so methods can be compared at
+equal budgets; their compiled loops are kept per static configuration (see
+:func:`gradient_ascent`), so repeated runs, other starts and other step sizes do not recompile.
 """
 
 from __future__ import annotations
@@ -348,29 +351,43 @@ def continuum_return(
 
 class TrainResult(NamedTuple):
     """``params [P]`` after training; ``value_t [I]`` the value estimate at each iteration's
-    parameters (before its update); ``params_t [I, P]`` those parameters."""
+    parameters (before its update; NaN where it was not computed); ``params_t [I, P]`` those
+    parameters; ``num_values`` and ``num_gradients`` the evaluations of ``value_fn`` the
+    optimiser made (forward evaluations, and value-and-gradient evaluations), the budget it
+    spent: with the continuum return a forward evaluation is one PDE solve, a gradient one
+    solve and one reverse sweep through it."""
 
     params: jax.Array
     value_t: jax.Array
     params_t: jax.Array
+    num_values: int = 0
+    num_gradients: int = 0
 
 
-def gradient_ascent(
-    key,
-    value_fn: Callable,
-    params0,
-    *,
-    num_iterations: int,
-    learning_rate: float = 0.05,
-) -> TrainResult:
-    """Maximise ``value_fn(params, key)`` with Adam on its gradient (a fresh key each iteration;
-    a deterministic ``value_fn``, such as the continuum return, ignores it).
+def _as_pytree_fn(value_fn):
+    """``value_fn`` as a pytree whose tree structure names the function and whose leaves are
+    its arrays: a registered pytree callable (``jax.tree_util.Partial``, a dataclass) is used
+    as it is, any other callable becomes a leafless ``Partial``.  Passed to a jitted function
+    as an ordinary argument, calls with equal structures (the same function, array leaves of
+    the same shapes) share one compilation; the leaves are traced, not baked in."""
+    if not callable(value_fn):
+        raise ValueError(f"value_fn: expected a callable value_fn(params, key), got {value_fn!r}")
+    leaves, _ = jax.tree_util.tree_flatten(value_fn)
+    if len(leaves) == 1 and leaves[0] is value_fn:  # not a pytree: a plain function
+        return jax.tree_util.Partial(value_fn)
+    return value_fn
 
-    On agent simulations the gradient is the pathwise (reparameterised) derivative of the
-    estimate with its noise held fixed.
-    """
-    num_iterations = integer("num_iterations", num_iterations, minimum=1)
-    params0 = jnp.asarray(params0, dtype=float)
+
+def _check_rate(name, value):
+    return real(name, value, positive=True, allow_traced=True)
+
+
+# The compiled training loops live at module level, keyed (by jit) on the static sizes and the
+# tree structure of ``value_fn``: a repeated call with the same function, shapes and sizes runs
+# the compiled scan again instead of tracing and compiling it anew.  Step sizes and σ are
+# traced, so a sweep over them compiles once.
+@partial(jax.jit, static_argnames=("num_iterations",))
+def _ascent_scan(value_fn, key, params0, learning_rate, num_iterations):
     opt = optax.adam(learning_rate)
     vg = jax.value_and_grad(lambda p, k: -value_fn(p, k))
 
@@ -381,10 +398,43 @@ def gradient_ascent(
         return (optax.apply_updates(params, updates), state), (-loss, params)
 
     keys = jax.random.split(key, num_iterations)
-    (params, _), (values, params_t) = jax.jit(lambda p: lax.scan(body, (p, opt.init(p)), keys))(
-        params0
-    )
-    return TrainResult(params, values, params_t)
+    (params, _), (values, params_t) = lax.scan(body, (params0, opt.init(params0)), keys)
+    return params, values, params_t
+
+
+def gradient_ascent(
+    key,
+    value_fn: Callable,
+    params0,
+    *,
+    num_iterations: int,
+    learning_rate=0.05,
+) -> TrainResult:
+    """Maximise ``value_fn(params, key)`` with Adam on its gradient (a fresh key each iteration;
+    a deterministic ``value_fn``, such as the continuum return, ignores it).
+
+    Budget: one value-and-gradient evaluation per iteration (``num_gradients =
+    num_iterations``); ``value_t`` is the value that comes with each gradient.  On agent
+    simulations the gradient is the pathwise (reparameterised) derivative of the estimate with
+    its noise held fixed.  ``learning_rate`` may be traced (e.g. ``vmap`` over a grid of
+    them).  ``value_fn`` may be a pytree callable (``jax.tree_util.Partial``, a registered
+    dataclass): its array leaves are then arguments of the compiled loop, so another callable
+    of the same tree structure and leaf shapes reuses it; a plain function is its own key.
+
+    Example:
+      >>> res = gradient_ascent(jax.random.key(0), lambda w, k: -jnp.sum((w - 1.0) ** 2),
+      ...                       jnp.zeros(2), num_iterations=200, learning_rate=0.1)
+      >>> bool(jnp.allclose(res.params, 1.0, atol=1e-2))
+      True
+    """
+    num_iterations = integer("num_iterations", num_iterations, minimum=1)
+    learning_rate = _check_rate("learning_rate", learning_rate)
+    params0 = jnp.asarray(params0, dtype=float)
+    params, values, params_t = _ascent_scan(
+        _as_pytree_fn(value_fn), key, params0, jnp.asarray(learning_rate, params0.dtype),
+        num_iterations,
+    )  # fmt: skip
+    return TrainResult(params, values, params_t, 0, num_iterations)
 
 
 def _centred_ranks(x):
@@ -392,27 +442,9 @@ def _centred_ranks(x):
     return ranks / (x.shape[0] - 1) - 0.5
 
 
-def openes(
-    key,
-    value_fn: Callable,
-    params0,
-    *,
-    num_iterations: int,
-    population: int = 16,
-    sigma: float = 0.1,
-    learning_rate: float = 0.05,
-) -> TrainResult:
-    """OpenAI-style evolution strategy (Salimans et al. 2017), gradient-free.
-
-    Each iteration draws ``population/2`` antithetic pairs ``θ ± σε``, scores them with one
-    common key (common random numbers for noisy estimates), replaces scores by centred ranks
-    and steps Adam along ``ĝ = Σ_i rank_i ε_i / (population σ)``.
-    """
-    population = integer("population", population, minimum=2)
-    if population % 2:
-        raise ValueError(f"population: expected an even int ≥ 2, got {population}")
-    num_iterations = integer("num_iterations", num_iterations, minimum=1)
-    params0 = jnp.asarray(params0, dtype=float)
+@partial(jax.jit, static_argnames=("num_iterations", "population", "monitor"))
+def _openes_scan(value_fn, key, params0, sigma, learning_rate, num_iterations, population,
+                 monitor):  # fmt: skip
     opt = optax.adam(learning_rate)
     half = population // 2
 
@@ -424,10 +456,47 @@ def openes(
         scores = jax.vmap(lambda e: value_fn(params + sigma * e, kv))(eps)
         g = _centred_ranks(scores) @ eps / (population * sigma)
         updates, state = opt.update(-g, state, params)
-        return (optax.apply_updates(params, updates), state), (value_fn(params, kv), params)
+        value = value_fn(params, kv) if monitor else jnp.full((), jnp.nan, params.dtype)
+        return (optax.apply_updates(params, updates), state), (value, params)
 
     keys = jax.random.split(key, num_iterations)
-    (params, _), (values, params_t) = jax.jit(lambda p: lax.scan(body, (p, opt.init(p)), keys))(
-        params0
-    )
-    return TrainResult(params, values, params_t)
+    (params, _), (values, params_t) = lax.scan(body, (params0, opt.init(params0)), keys)
+    return params, values, params_t
+
+
+def openes(
+    key,
+    value_fn: Callable,
+    params0,
+    *,
+    num_iterations: int,
+    population: int = 16,
+    sigma=0.1,
+    learning_rate=0.05,
+    monitor: bool = True,
+) -> TrainResult:
+    """OpenAI-style evolution strategy (Salimans et al. 2017), gradient-free.
+
+    Each iteration draws ``population/2`` antithetic pairs ``θ ± σε``, scores them with one
+    common key (common random numbers for noisy estimates), replaces scores by centred ranks
+    and steps Adam along ``ĝ = Σ_i rank_i ε_i / (population σ)``.
+
+    Budget: ``population`` evaluations of ``value_fn`` per iteration, plus one at the centre
+    ``θ`` for ``value_t`` when ``monitor`` (``monitor=False``: ``value_t`` is NaN and the
+    centre is never evaluated), so ``num_values = num_iterations · (population + monitor)``.
+    ``sigma`` and ``learning_rate`` may be traced.
+    """
+    population = integer("population", population, minimum=2)
+    if population % 2:
+        raise ValueError(f"population: expected an even int ≥ 2, got {population}")
+    num_iterations = integer("num_iterations", num_iterations, minimum=1)
+    sigma = _check_rate("sigma", sigma)
+    learning_rate = _check_rate("learning_rate", learning_rate)
+    monitor = bool(monitor)
+    params0 = jnp.asarray(params0, dtype=float)
+    params, values, params_t = _openes_scan(
+        _as_pytree_fn(value_fn), key, params0, jnp.asarray(sigma, params0.dtype),
+        jnp.asarray(learning_rate, params0.dtype), num_iterations, population, monitor,
+    )  # fmt: skip
+    num_values = num_iterations * (population + int(monitor))
+    return TrainResult(params, values, params_t, num_values, 0)

@@ -1,12 +1,14 @@
-"""Inverse reinforcement learning in swarms (Šošić et al., AAMAS 2017; thesis Part III).
+"""Learning in swarms (Šošić et al., AAMAS 2017; thesis Part III): the policy update, rollouts
+and successor features.
 
 Algorithms only (jax/numpy/scipy).  A *system* is any object with the part of the swarm
 protocol of :mod:`behaviorzoo.datasets.swarm` that learning needs -- ``num_agents``,
 ``num_observations``, ``num_actions``, ``init(key)``, ``observe(state) -> (obs [N],
 overflow)``, ``transition(key, state, actions)`` -- hashable, so it is a static ``jit``
-argument; an object without them is refused with the names of what it lacks.  Rewards live
-on the local observation, ``R(o) = wᵀφ(o)`` with one-hot features φ, so a reward is a vector
-``w [O]``.
+argument; an object without them is refused with the names of what it lacks
+(:func:`check_learning_system`).  Rewards live on the local observation, ``R(o) = wᵀφ(o)``
+with one-hot features φ, so a reward is a vector ``w [O]``.  The max-margin IRL loop built
+on these is :mod:`behaviorzoo.inference.swarm_irl`.
 
 **Heterogeneous Q-learning** (:func:`heterogeneous_q_learning`).  One shared table ``Q(o, a)``.
 At iteration k = 0…K−1 (one system step each) with ``c_k = (1 − k/K)²``, the first
@@ -21,20 +23,6 @@ ranking every step, the ablation).  The system steps once and all N transitions
 **Feature expectations** (:func:`feature_expectations`).  Swarm estimator
 ``μ̂ = (1/N) Σ_n Σ_t γ^t φ(o_{n,t})``; single-agent estimator ``Σ_t γ^t φ(o_{1,t})``.
 
-**Max-margin step** (:func:`max_margin`).  With ``d_j = μ_E − μ_j``,
-``max_{‖w‖≤1} min_j wᵀd_j = min_{λ∈Δ} ‖Σ_j λ_j d_j‖`` (minimax theorem on two compact convex
-sets), so the optimal w is the minimum-norm point ``p*`` of the convex hull of the ``d_j``,
-normalised, and the margin is ``‖p*‖`` (zero, with w = 0, when ``μ_E`` lies in the hull of the
-``μ_j``).  :func:`min_norm_point` finds ``p*`` exactly (Wolfe 1976, an active-set method that
-ends after finitely many steps); ``method="projection"`` is Abbeel & Ng's projection method.
-
-**IRL meta-loop** (:func:`swarm_irl`).  ``w₀ = μ_E / ‖μ_E‖``; repeat: policy update
-(heterogeneous Q-learning for ``R = w``), value estimation (feature expectations of one simulated
-trajectory), reward update (max margin over all policies so far); stop when the margin is at
-most ``tol ‖μ_E‖``, when it has not shrunk for ``patience`` iterations, or after
-``num_iterations``.  Returns the last policy and the best one (the
-smallest estimated ``‖μ_E − μ_j‖``).
-
 **Successor features** (:func:`successor_features`), for the Bayesian reward posterior of
 :mod:`behaviorzoo.models.swarm`: ``ψ(o, a) = φ(o) + γ Σ_o' P(o'|o, a) ψ_E(o')`` with
 ``ψ_E = (I − γ P_E)⁻¹ Φ`` under the expert's policy, the transition frequencies ``P(o'|o, a)``
@@ -46,27 +34,24 @@ a demonstration (:func:`action_counts`).
 from __future__ import annotations
 
 from functools import partial
-from typing import Any, NamedTuple
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from behaviorzoo.datasets.checks import in_interval, integer
+from behaviorzoo.datasets.checks import in_interval, integer, policy_table
 
 __all__ = [
-    "IRLResult",
     "QLearningResult",
     "action_counts",
+    "check_learning_system",
     "feature_expectations",
     "greedy_policy",
     "heterogeneous_q_learning",
-    "max_margin",
-    "min_norm_point",
     "rollout_observations",
     "successor_features",
-    "swarm_irl",
 ]
 
 
@@ -95,7 +80,9 @@ _LEARNING_MEMBERS = ("num_agents", "num_observations", "num_actions", "init", "o
                      "transition")  # fmt: skip
 
 
-def _check_system(system):
+def check_learning_system(system):
+    """``system`` if it has what the learners use of a swarm system (the members above) and
+    is hashable, else a ``ValueError`` naming what it lacks."""
     missing = [m for m in _LEARNING_MEMBERS if not hasattr(system, m)]
     if missing:
         raise ValueError(
@@ -147,8 +134,14 @@ def _sequential_update(q, obs, actions, rewards, obs_next, rate, discount):
     return lax.scan(update, q, (obs, actions, rewards, obs_next))[0]
 
 
-@partial(jax.jit, static_argnames=("system", "num_iterations", "redraw"))
-def _q_learning(rng_key, system, reward, q0, discount, explore0, rate0, num_iterations, redraw):
+def _where_tree(flag, new, old):
+    return jax.tree.map(lambda a, b: jnp.where(flag, a, b), new, old)
+
+
+@partial(jax.jit, static_argnames=("system", "num_iterations", "redraw", "episode_length"))
+def _q_learning(
+    rng_key, system, reward, q0, discount, explore0, rate0, num_iterations, redraw, episode_length
+):
     N, A = system.num_agents, system.num_actions
     k_init, k_rank, k_run, k_pol = jax.random.split(rng_key, 4)
     state = system.init(k_init)
@@ -173,6 +166,12 @@ def _q_learning(rng_key, system, reward, q0, discount, explore0, rate0, num_iter
         obs_next, flag = system.observe(state)
         q = _sequential_update(q, obs, actions, reward[obs], obs_next, rate, discount)
         visits = visits.at[obs, actions].add(1)
+        if episode_length is not None:  # a fresh start after every episode_length steps
+            restart = (k + 1) % episode_length == 0
+            state = _where_tree(restart, system.init(jax.random.fold_in(key, 1)), state)
+            obs_restart, flag_restart = system.observe(state)
+            obs_next = jnp.where(restart, obs_restart, obs_next)
+            flag = flag | flag_restart
         return (state, obs_next, q, visits, overflow | flag), (num_explore, explore)
 
     carry = (state, obs, q0, jnp.zeros(q0.shape, jnp.int32), overflow)
@@ -192,13 +191,18 @@ def heterogeneous_q_learning(
     initial_learning_rate: float = 1.0,
     redraw: bool = False,
     q_init=None,
+    episode_length: int | None = None,
 ) -> QLearningResult:
     """The optimal homogeneous policy for ``R(o) = reward[o]`` by heterogeneous Q-learning.
 
     See the module docstring for the update.  Args: ``reward [O]``; ``num_iterations`` K
     (system steps); ``initial_explore`` f₀ (fraction of N exploring at k = 0);
     ``initial_learning_rate`` α₀; ``redraw`` re-draws the explorers every step (ablation);
-    ``q_init [O, A]`` (default zeros).  Returns a :class:`QLearningResult`.
+    ``q_init [O, A]`` (default zeros; a warm start); ``episode_length`` L: the swarm restarts
+    from a fresh ``system.init`` after every L steps (each episode's last transition is
+    learned from, none links two episodes; the schedules ``c_k`` run over all K steps), None:
+    one episode of K steps.
+    Returns a :class:`QLearningResult`.
 
     Example:
       >>> import jax
@@ -208,7 +212,7 @@ def heterogeneous_q_learning(
       >>> res.q.shape, res.policy.shape
       ((25, 2), (25,))
     """
-    _check_system(system)
+    check_learning_system(system)
     reward = _check_reward(system, reward)
     num_iterations = integer("num_iterations", num_iterations, minimum=1)
     discount = in_interval("discount", discount, 0.0, 1.0, closed_high=False)
@@ -218,6 +222,10 @@ def heterogeneous_q_learning(
     q0 = jnp.zeros(shape, reward.dtype) if q_init is None else jnp.asarray(q_init, reward.dtype)
     if q0.shape != shape:
         raise ValueError(f"q_init: expected shape {shape}, got {tuple(q0.shape)}")
+    if not bool(jnp.all(jnp.isfinite(q0))):
+        raise ValueError("q_init: expected finite values")
+    if episode_length is not None:
+        episode_length = integer("episode_length", episode_length, minimum=1)
     res = _q_learning(
         rng_key,
         system,
@@ -228,6 +236,7 @@ def heterogeneous_q_learning(
         initial_learning_rate,
         int(num_iterations),
         bool(redraw),
+        episode_length,
     )
     _raise_overflow(res.overflow)
     return res
@@ -241,15 +250,24 @@ def _raise_overflow(flag):
         )
 
 
-@partial(jax.jit, static_argnames=("system", "num_steps"))
-def _rollout(rng_key, system, policy, num_steps):
+def _actions(key, policy, obs):
+    """The actions of a table at ``obs``: looked up (``[O]`` actions) or drawn (``[O, A]``
+    log-probabilities; ``policy.ndim`` is static)."""
+    if policy.ndim == 1:
+        return policy[obs]
+    return jax.random.categorical(key, policy[obs]).astype(jnp.int32)
+
+
+def _rollout_impl(rng_key, system, policy, num_steps):
     k0, krun = jax.random.split(rng_key)
     state = system.init(k0)
     obs, overflow = system.observe(state)
 
     def body(carry, key):
         state, obs, overflow = carry
-        state = system.transition(key, state, policy[obs])
+        # a stochastic table draws from its own key; a deterministic one keeps the step key
+        actions = _actions(jax.random.fold_in(key, 1), policy, obs)
+        state = system.transition(key, state, actions)
         obs, flag = system.observe(state)
         return (state, obs, overflow | flag), obs
 
@@ -259,26 +277,26 @@ def _rollout(rng_key, system, policy, num_steps):
     return jnp.concatenate([obs[None], obs_t]), overflow
 
 
-def rollout_observations(rng_key, system, policy, num_steps: int):
-    """Observations ``[T+1, N]`` of one rollout from ``system.init`` under a table ``[O]``."""
-    _check_system(system)
-    policy = _check_policy(system, policy)
+_rollout = jax.jit(_rollout_impl, static_argnames=("system", "num_steps"))
+#: Rollouts under one table, a leading key axis.
+_rollouts = jax.jit(jax.vmap(_rollout_impl, in_axes=(0, None, None, None)), static_argnums=(1, 3))
+
+
+def rollout_observations(rng_key, system, policy, num_steps: int, *, num_runs: int | None = None):
+    """Observations ``[T+1, N]`` of one rollout from ``system.init`` under a table (``[O]``
+    actions or ``[O, A]`` probabilities); with ``num_runs`` R, ``[R, T+1, N]`` of R rollouts
+    (keys ``jax.random.split(rng_key, R)``)."""
+    check_learning_system(system)
+    policy = policy_table(system, policy)  # [O] actions or [O, A] log-probabilities
     num_steps = integer("num_steps", num_steps, minimum=1)
-    obs, overflow = _rollout(rng_key, system, policy, num_steps)
+    if num_runs is None:
+        obs, overflow = _rollout(rng_key, system, policy, num_steps)
+    else:
+        keys = jax.random.split(rng_key, integer("num_runs", num_runs, minimum=1))
+        obs, overflow = _rollouts(keys, system, policy, num_steps)
+        overflow = jnp.any(overflow)
     _raise_overflow(overflow)
     return obs
-
-
-def _check_policy(system, policy):
-    p = np.asarray(policy)
-    if p.shape != (system.num_observations,) or not np.issubdtype(p.dtype, np.integer):
-        raise ValueError(
-            f"policy: expected {system.num_observations} integer actions (one per observation), "
-            f"got shape {p.shape} dtype {p.dtype}"
-        )
-    if p.min() < 0 or p.max() >= system.num_actions:
-        raise ValueError(f"policy: expected actions in 0..{system.num_actions - 1}")
-    return jnp.asarray(p, jnp.int32)
 
 
 def feature_expectations(
@@ -304,223 +322,6 @@ def feature_expectations(
     weight = jnp.broadcast_to((discount ** jnp.arange(T))[:, None] / N, obs.shape[-2:])
     onehot = jax.nn.one_hot(obs, num_observations, dtype=weight.dtype)
     return jnp.einsum("...tno,tn->...o", onehot, weight)
-
-
-# --------------------------------------------------------------------------- max margin
-
-
-def _affine_minimizer(points):
-    """Coefficients ``μ`` (summing to one) of the min-norm point of the affine hull."""
-    k = len(points)
-    gram = points @ points.T
-    kkt = np.zeros((k + 1, k + 1))
-    kkt[:k, :k] = gram
-    kkt[:k, k] = kkt[k, :k] = 1.0
-    rhs = np.zeros(k + 1)
-    rhs[k] = 1.0
-    sol = np.linalg.lstsq(kkt, rhs, rcond=None)[0]
-    mu = sol[:k]
-    return mu / mu.sum()
-
-
-def min_norm_point(points, *, tol: float = 1e-12, max_steps: int = 10_000):
-    """Exact minimum-norm point of the convex hull of ``points [J, K]`` (Wolfe's algorithm).
-
-    Returns ``(λ [J], p [K])`` with ``λ`` in the simplex and ``p = λ @ points`` minimising
-    ``‖p‖``.  Wolfe's active-set method visits finitely many affinely independent corral sets;
-    each step solves the affine problem of the current set exactly.
-
-    Example:
-      >>> lam, p = min_norm_point(np.array([[1.0, 1.0], [1.0, -1.0]]))
-      >>> bool(np.allclose(p, [1.0, 0.0])), np.round(lam, 6).tolist()
-      (True, [0.5, 0.5])
-    """
-    P = np.asarray(points, dtype=float)
-    if P.ndim != 2 or len(P) == 0 or not np.all(np.isfinite(P)):
-        raise ValueError(f"points: expected a finite [J, K] array, J >= 1, got {P.shape}")
-    J = len(P)
-    scale = max(float(np.max(np.sum(P * P, 1))), 1e-300)
-    j0 = int(np.argmin(np.sum(P * P, 1)))
-    active, lam = [j0], np.array([1.0])
-    x = P[j0].copy()
-    for _ in range(max_steps):
-        j = int(np.argmin(P @ x))
-        if x @ x - P[j] @ x <= tol * scale or j in active:
-            break
-        active.append(j)
-        lam = np.append(lam, 0.0)
-        while True:  # minor cycles: move towards the affine minimiser, dropping points
-            mu = _affine_minimizer(P[active])
-            if np.all(mu > tol):
-                lam = mu
-                break
-            neg = mu <= tol
-            theta = np.min(lam[neg] / np.maximum(lam[neg] - mu[neg], 1e-300))
-            theta = min(max(theta, 0.0), 1.0)
-            lam = lam + theta * (mu - lam)
-            keep = lam > tol
-            keep[np.argmax(lam)] = True
-            active = [a for a, k in zip(active, keep, strict=True) if k]
-            lam = lam[keep] / lam[keep].sum()
-        x = lam @ P[active]
-    full = np.zeros(J)
-    full[active] = lam
-    return full, full @ P
-
-
-def max_margin(expert_mu, mus, *, method: str = "exact", tol: float = 1e-10):
-    """Reward update ``w = argmax_{‖w‖≤1} min_j wᵀ(μ_E − μ_j)``: ``(w [K], margin)``.
-
-    ``method="exact"``: the normalised minimum-norm point of the hull of the ``μ_E − μ_j``
-    (margin = its norm; w = 0, margin 0 when ``μ_E`` is in the hull of the ``μ_j``).
-    ``method="projection"``: Abbeel & Ng's projection method over the ``μ_j`` in order:
-    ``μ̄₀ = μ₀``, ``μ̄_j`` = the projection of ``μ_E`` on the line through ``μ̄_{j−1}`` and ``μ_j``;
-    ``w ∝ μ_E − μ̄``, margin ``‖μ_E − μ̄‖``.
-
-    Example:
-      >>> w, t = max_margin(np.array([1.0, 0.0]), np.array([[0.0, 0.0]]))
-      >>> w.tolist(), t
-      ([1.0, 0.0], 1.0)
-    """
-    mu_e = np.asarray(expert_mu, dtype=float)
-    mus = np.atleast_2d(np.asarray(mus, dtype=float))
-    if mu_e.ndim != 1 or mus.shape[1] != mu_e.shape[0]:
-        raise ValueError(
-            f"mus: expected [J, {mu_e.shape[0]}] feature expectations, got {mus.shape}"
-        )
-    if method == "exact":
-        _, p = min_norm_point(mu_e[None] - mus)
-    elif method == "projection":
-        bar = mus[0]
-        for mu in mus[1:]:
-            step = mu - bar
-            denom = step @ step
-            if denom > 0:
-                bar = bar + np.clip(step @ (mu_e - bar) / denom, 0.0, 1.0) * step
-        p = mu_e - bar
-    else:
-        raise ValueError(f"method: expected 'exact' or 'projection', got {method!r}")
-    margin = float(np.linalg.norm(p))
-    if margin <= tol * max(1.0, float(np.linalg.norm(mu_e))):
-        return np.zeros_like(mu_e), 0.0
-    return p / margin, margin
-
-
-# --------------------------------------------------------------------------- meta-loop
-
-
-class IRLResult(NamedTuple):
-    """Result of :func:`swarm_irl` (J = iterations run).
-
-    Attributes:
-      weights: ``[O]`` the last reward weights (the ones the last policy was *not* trained on
-        if the loop ran to its end: the reward the next iteration would use).
-      policy: ``[O]`` the last learned policy.
-      best_policy: ``[O]`` the policy with the smallest estimated ``‖μ_E − μ_j‖``.
-      best_index: its iteration.
-      best_weights: ``[O]`` the reward it was trained on.
-      expert_mu: ``[O]``; mus: ``[J, O]``; weights_t: ``[J, O]`` (reward of iteration j);
-      margins: ``[J]`` max-margin value after iteration j; distances: ``[J]`` ``‖μ_E − μ_j‖``;
-      policies: ``[J, O]``.
-    """
-
-    weights: np.ndarray
-    policy: np.ndarray
-    best_policy: np.ndarray
-    best_index: int
-    best_weights: np.ndarray
-    expert_mu: np.ndarray
-    mus: np.ndarray
-    weights_t: np.ndarray
-    margins: np.ndarray
-    distances: np.ndarray
-    policies: np.ndarray
-
-
-def swarm_irl(
-    rng_key,
-    system,
-    expert_observations,
-    *,
-    discount: float = 0.9,
-    num_iterations: int = 20,
-    horizon: int | None = None,
-    estimator: str = "swarm",
-    method: str = "exact",
-    tol: float = 1e-2,
-    patience: int | None = 3,
-    q_learning: dict[str, Any] | None = None,
-    log=None,
-) -> IRLResult:
-    """Max-margin IRL in a swarm (module docstring): ``(μ_E, policy update, value, reward)``.
-
-    Args:
-      rng_key: PRNG key.
-      system: a swarm system (protocol above).
-      expert_observations: ``[T+1, N]`` observations of one expert run (its estimator is the
-        same as the learner's: ``estimator``).
-      discount: γ of the feature expectations and of Q-learning.
-      num_iterations: at most this many policy updates.
-      horizon: steps of each learner rollout (default ``T``).
-      estimator: ``"swarm"`` or ``"single"`` (feature expectations of agent 0 only).
-      method: ``"exact"`` or ``"projection"`` max-margin step.
-      tol: stop when the margin is at most ``tol ‖μ_E‖``.
-      patience: also stop when the margin has not shrunk for this many iterations (the new
-        policies add nothing to the hull; None: never).  With one-shot Q-learning this is
-        the rule that usually ends the loop.
-      q_learning: keyword arguments of :func:`heterogeneous_q_learning`.
-      log: optional callable receiving one progress line per iteration.
-    """
-    _check_system(system)
-    obs_e = jnp.asarray(expert_observations)
-    if obs_e.ndim != 2 or obs_e.shape[1] != system.num_agents:
-        raise ValueError(
-            f"expert_observations: expected [T+1, {system.num_agents}], got {tuple(obs_e.shape)}"
-        )
-    O = system.num_observations
-    horizon = int(horizon or obs_e.shape[0] - 1)
-    mu_e = np.asarray(feature_expectations(obs_e, O, discount, estimator=estimator))
-    w = mu_e / np.linalg.norm(mu_e)
-    qkw = {"discount": discount, **(q_learning or {})}
-    mus, ws, margins, policies = [], [], [], []
-    best_margin, stale = np.inf, 0
-    for j in range(integer("num_iterations", num_iterations, minimum=1)):
-        rng_key, k_q, k_roll = jax.random.split(rng_key, 3)
-        res = heterogeneous_q_learning(k_q, system, w, **qkw)
-        policy = np.asarray(res.policy)
-        obs = rollout_observations(k_roll, system, policy, horizon)
-        mus.append(np.asarray(feature_expectations(obs, O, discount, estimator=estimator)))
-        ws.append(w)
-        policies.append(policy)
-        w, margin = max_margin(mu_e, np.stack(mus), method=method)
-        margins.append(margin)
-        if log is not None:
-            log(
-                f"irl {estimator} it {j}: margin {margin:.4f} "
-                f"dist {np.linalg.norm(mu_e - mus[-1]):.4f}"
-            )
-        if margin <= tol * np.linalg.norm(mu_e):
-            break
-        stale = 0 if margin < best_margin * (1 - 1e-9) else stale + 1
-        best_margin = min(best_margin, margin)
-        if patience is not None and stale >= patience:
-            break
-    mus = np.stack(mus)
-    distances = np.linalg.norm(mu_e[None] - mus, axis=1)
-    best = int(np.argmin(distances))
-    return IRLResult(
-        weights=w,
-        policy=policies[-1],
-        best_policy=policies[best],
-        best_index=best,
-        best_weights=ws[best],
-        expert_mu=mu_e,
-        mus=mus,
-        weights_t=np.stack(ws),
-        margins=np.asarray(margins),
-        distances=distances,
-        policies=np.stack(policies),
-    )
 
 
 # --------------------------------------------------------------------------- successor features
@@ -562,7 +363,8 @@ def _transition_counts(rng_key, system, policy, explore_fraction, num_steps):
         state, obs, counts, overflow = carry
         ke, ka, ks = jax.random.split(key, 3)
         explore = jax.random.uniform(ke, (N,)) < explore_fraction
-        actions = jnp.where(explore, jax.random.randint(ka, (N,), 0, A), policy[obs])
+        chosen = _actions(jax.random.fold_in(ka, 1), policy, obs)
+        actions = jnp.where(explore, jax.random.randint(ka, (N,), 0, A), chosen)
         state = system.transition(ks, state, actions)
         obs_next, flag = system.observe(state)
         counts = counts.at[obs, actions, obs_next].add(1)
@@ -587,14 +389,16 @@ def successor_features(
 ):
     """Successor features ``ψ [O, A, O]`` under the expert's swarm, and the counts behind them.
 
-    ``P(o'|o, a)`` is counted over ``num_runs`` runs of ``num_steps`` steps in which each agent
-    takes a uniform random action with probability ``explore_fraction`` (else the expert's);
+    ``expert_policy`` is ``[O]`` actions or ``[O, A]`` probabilities.  ``P(o'|o, a)`` is
+    counted over ``num_runs`` runs of ``num_steps`` steps in which each agent takes a uniform
+    random action with probability ``explore_fraction`` (else the expert's);
     ``ψ_E = (I − γ P_E)⁻¹`` (rows: observations, columns: features) with
-    ``P_E(o'|o) = P(o'|o, π_E(o))``; ``ψ(o, a) = φ(o) + γ P(·|o, a) ψ_E``.  A pair never tried
-    has ``ψ(o, a) = φ(o)`` (its row of ``counts`` sums to 0).  Returns ``(psi, counts)``.
+    ``P_E(o'|o) = Σ_a π_E(a|o) P(o'|o, a)``; ``ψ(o, a) = φ(o) + γ P(·|o, a) ψ_E``.  A pair
+    never tried has ``ψ(o, a) = φ(o)`` (its row of ``counts`` sums to 0).  Returns
+    ``(psi, counts)``.
     """
-    _check_system(system)
-    policy = _check_policy(system, expert_policy)
+    check_learning_system(system)
+    policy = policy_table(system, expert_policy)
     discount = in_interval("discount", discount, 0.0, 1.0, closed_high=False)
     num_steps = integer("num_steps", num_steps, minimum=1)
     explore_fraction = in_interval("explore_fraction", explore_fraction, 0.0, 1.0)
@@ -608,7 +412,10 @@ def successor_features(
     totals = counts.sum(-1, keepdims=True)
     trans = np.where(totals > 0, counts / np.maximum(totals, 1), 0.0)  # [O, A, O]
     pol = np.asarray(policy)
-    p_e = trans[np.arange(O), pol]  # [O, O]
+    if pol.ndim == 1:
+        p_e = trans[np.arange(O), pol]  # [O, O]
+    else:  # a stochastic expert: P_E(o'|o) = Σ_a π_E(a|o) P(o'|o, a)
+        p_e = np.einsum("oa,oap->op", np.exp(pol.astype(float)), trans)
     # an observation whose expert action was never tried ends there (row of zeros): fine,
     # (I − γ P_E) stays invertible since γ < 1 and rows sum to at most one
     psi_e = np.linalg.solve(np.eye(O) - discount * p_e, np.eye(O))

@@ -75,6 +75,7 @@ from numpyro.infer import MCMC, NUTS  # noqa: E402
 from behaviorzoo import plots  # noqa: E402
 from behaviorzoo.datasets import swarm as sw  # noqa: E402
 from behaviorzoo.inference import swarm as irl  # noqa: E402
+from behaviorzoo.inference.swarm_irl import swarm_irl  # noqa: E402
 from behaviorzoo.inference.workflows import report  # noqa: E402
 from behaviorzoo.models import swarm as sm  # noqa: E402
 
@@ -131,7 +132,7 @@ key, k_demo, k_swarm, k_single, k_hand = jax.random.split(key, 5)
 demo = sw.simulate(k_demo, system, expert, DEMO_STEPS, keep="observations")
 learned = {}
 for name, k, estimator in (("irl_swarm", k_swarm, "swarm"), ("irl_single", k_single, "single")):
-    learned[name] = irl.swarm_irl(
+    learned[name] = swarm_irl(
         k,
         system,
         demo.observations,

@@ -73,7 +73,7 @@ from behaviorzoo.datasets import continuum as dc  # noqa: E402
 from behaviorzoo.inference import continuum as ic  # noqa: E402
 from behaviorzoo.inference.keys import seed_key  # noqa: E402
 from behaviorzoo.inference.workflows import report  # noqa: E402
-from behaviorzoo.inference.workflows.experiments import continuum_tasks as ct  # noqa: E402
+from behaviorzoo.inference.workflows.experiments import continuum_common as cc  # noqa: E402
 from behaviorzoo.models import continuum as mc  # noqa: E402
 
 TOY = os.environ.get("BEHAVIORZOO_TOY") == "1"
@@ -206,13 +206,13 @@ figures["Noisy Kuramoto: order parameter over time (PDE vs agents) and densities
 # method; OpenES (antithetic pairs, centred ranks) is the gradient-free baseline.
 
 # %%
-system = dc.circle_system(num_cells=CELLS, diffusion=ct.DIFFUSION)  # ε = π
-centers = jnp.linspace(-1.0, 1.0, ct.RBF_CENTERS)
-density0 = ct.near_uniform(CELLS)
+system = dc.circle_system(num_cells=CELLS, diffusion=cc.DIFFUSION)  # ε = π
+centers = jnp.linspace(-1.0, 1.0, cc.RBF_CENTERS)
+density0 = cc.near_uniform(CELLS)
 
 
 def controller(w):
-    return dc.rbf_policy(w, centers=centers, width=ct.RBF_WIDTH, u_max=ct.U_MAX)
+    return dc.rbf_policy(w, centers=centers, width=cc.RBF_WIDTH, u_max=cc.U_MAX)
 
 
 rl_steps = int(math.ceil(HORIZON / ic.cfl_max_dt(system, controller(jnp.zeros(7)))))
@@ -224,7 +224,7 @@ def pde_return(w, key=None):
 
 
 key, k0, k1, k2 = jax.random.split(key, 4)
-w0 = 0.1 * jax.random.normal(k0, (ct.RBF_CENTERS,))
+w0 = 0.1 * jax.random.normal(k0, (cc.RBF_CENTERS,))
 t0 = time.perf_counter()
 grad_fit = ic.gradient_ascent(k1, pde_return, w0, num_iterations=ITERATIONS, learning_rate=0.1)
 t_grad = time.perf_counter() - t0
@@ -255,7 +255,7 @@ axes[0].plot(y, np.asarray(controller(es_fit.params)(y, 0 * y)), lw=2, label="Op
 axes[0].plot(y, np.asarray(controller(w0)(y, 0 * y)), "k:", label="initial")
 axes[0].axhline(0, color="k", lw=0.5)
 axes[0].axvline(0, color="k", lw=0.5)
-axes[0].set(xlim=(-1, 1), ylim=(-1.05 * ct.U_MAX, 1.05 * ct.U_MAX), xlabel="observation y",
+axes[0].set(xlim=(-1, 1), ylim=(-1.05 * cc.U_MAX, 1.05 * cc.U_MAX), xlabel="observation y",
             ylabel="control u", title="learned aggregation controllers")  # fmt: skip
 axes[0].legend(fontsize=8)
 axes[1].plot(np.asarray(grad_fit.value_t), label="gradient")
@@ -449,7 +449,7 @@ figures["Behavioural inference: posteriors of K and D against the planted values
 settings = {
     "size": f"{'toy' if TOY else 'default'}: {CELLS} cells",
     "Kuramoto check": f"D = {D_K}, {AGENTS} agents × {AGENT_RUNS} runs, T = {KURAMOTO_T}",
-    "aggregation": f"D = {ct.DIFFUSION}, u_max = {ct.U_MAX}, T = {HORIZON}, "
+    "aggregation": f"D = {cc.DIFFUSION}, u_max = {cc.U_MAX}, T = {HORIZON}, "
     f"{ITERATIONS} gradient / {ES_ITERATIONS} OpenES iterations, evaluated with "
     f"{EVAL_AGENTS} agents × {EVAL_RUNS} runs",
     "inference": f"{NUM_SWARMS} swarms of {SNAP_AGENTS} agents at t = {SNAP_TIMES}, D "

@@ -19,7 +19,8 @@ metric is reported), so they never ask which system they run.
 
 Every agent shares one reactive policy ``π: O → A`` given as a table: ``[O]`` action indices
 for a deterministic policy, ``[O, A]`` probabilities for a stochastic one
-(:func:`policy_log_table`, :func:`policy_table`).  :class:`SwarmEntry` is one line of the
+(:func:`policy_log_table`, :func:`policy_table`; both live in :mod:`behaviorzoo.datasets.checks`,
+where the learning algorithms may use them).  :class:`SwarmEntry` is one line of the
 registry of systems (``behaviorzoo.datasets.swarm.SYSTEMS``).
 """
 
@@ -32,6 +33,8 @@ from typing import Any, NamedTuple, Protocol
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from ..checks import policy_log_table, policy_table
 
 __all__ = [
     "DESCRIPTION_MEMBERS",
@@ -268,55 +271,6 @@ def check_overflow(trajectory: SwarmTrajectory, system) -> None:
 def random_policy(system) -> np.ndarray:
     """The uniform stochastic policy table ``[O, A]``."""
     return np.full((system.num_observations, system.num_actions), 1.0 / system.num_actions)
-
-
-def policy_log_table(system, policy) -> jax.Array:
-    """Validate a policy table and return log-probabilities ``[O, A]``."""
-    O, A = system.num_observations, system.num_actions
-    p = np.asarray(policy)
-    if p.ndim == 1:
-        if p.shape != (O,):
-            raise ValueError(
-                f"policy: expected a table of {O} actions (one per observation) or "
-                f"[{O}, {A}] probabilities, got shape {p.shape}"
-            )
-        if not np.issubdtype(p.dtype, np.integer) or p.min() < 0 or p.max() >= A:
-            raise ValueError(f"policy: expected integer actions in 0..{A - 1}, got {p}")
-        p = np.eye(A)[p]
-    elif p.shape == (O, A):
-        p = p.astype(float)
-        if not np.all(np.isfinite(p)) or p.min() < 0 or np.abs(p.sum(1) - 1).max() > 1e-5:
-            raise ValueError("policy: expected non-negative rows summing to one")
-    else:
-        raise ValueError(
-            f"policy: expected shape ({O},) or ({O}, {A}) for this system, got {p.shape}"
-        )
-    with np.errstate(divide="ignore"):
-        return jnp.asarray(np.log(p), jnp.float32)
-
-
-def policy_table(system, policy) -> jax.Array:
-    """Validate a policy table and return what a rollout draws actions from: ``[O]`` int32
-    actions for a deterministic policy (a table of actions, or 0/1 probability rows), else
-    ``[O, A]`` log-probabilities (:func:`policy_log_table`).
-
-    The two give the same actions for a deterministic policy (the draw of a one-hot row is its
-    one action, whatever the key; see
-    :func:`~behaviorzoo.datasets.swarm.random.action_thresholds`); the table skips the draw.
-
-    Example:
-      >>> from behaviorzoo.datasets.swarm import ising_system
-      >>> s = ising_system(10)
-      >>> policy_table(s, np.eye(2)[[0] * 13 + [1] * 12]).shape, policy_table(s, random_policy(s)).shape
-      ((25,), (25, 2))
-    """  # noqa: E501
-    log_p = policy_log_table(system, policy)
-    p = np.asarray(policy)
-    if p.ndim == 2 and np.all((p == 0) | (p == 1)):
-        p = np.argmax(p, 1)
-    if p.ndim == 1:
-        return jnp.asarray(p, jnp.int32)
-    return log_p
 
 
 def policy_tables(system, policies) -> jax.Array:

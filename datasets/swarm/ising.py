@@ -8,7 +8,9 @@ sum (separable box sums of shifted slices, in int8); actions keep (0) or flip (1
 synchronously.  Metric: the global energy ``E = Σ_n d_n`` (= the Hamiltonian
 ``−Σ_{pairs} s_i s_j`` + 12 N, so the ground state has E = 0).  The expert
 (:func:`ising_expert`) is the synchronous local majority vote: flip when more than half of the
-neighbours disagree; ties keep.
+neighbours disagree, keep when fewer do, and on a tie (half of them) flip with probability ½
+(a stochastic table ``[O, 2]``); ``ties="keep"`` gives the deterministic vote that keeps the
+spin on a tie.
 
 Rollouts have their own path (:meth:`IsingSystem.rollout`): the same deterministic rollouts,
 and for a stochastic table one uniform 32-bit word per agent and step compared with an
@@ -136,16 +138,26 @@ class IsingSystem:
         return ising_energy(self, spins)
 
     def expert_policy(self) -> np.ndarray:
-        """Synchronous local majority vote: flip (1) iff more than half the neighbours
-        disagree (a tie keeps); a deterministic table ``[O]``."""
-        d = np.arange(self.num_observations)
-        return (2 * d > self.num_neighbours).astype(np.int32)
+        """Synchronous local majority vote, ties broken at random: ``p(flip | d) = 1`` for
+        ``2d > b² − 1``, ``0`` for ``2d < b² − 1`` and ``½`` at the tie ``2d = b² − 1``; a
+        stochastic table ``[O, 2]`` (columns keep, flip)."""
+        return ising_expert(self)
 
     def handcrafted_reward(self) -> np.ndarray:
-        """Positive only at zero local energy (no disagreeing neighbour)."""
+        """The paper's: positive only at zero local energy (no disagreeing neighbour).
+
+        Q-learning cannot learn from it on a random start: a cell sees local energy 0 only
+        when all ``b² − 1`` neighbours agree with it (probability ``2^−24`` per fair random
+        cell at b = 5), and until one does every reward is 0, so the Q table stays 0 and the
+        greedy policy is an arbitrary tie-break."""
         reward = np.zeros(self.num_observations)
         reward[0] = 1.0
         return reward
+
+    def signal_reward(self) -> np.ndarray:
+        """A hand-crafted reward with a learning signal (ours, not the paper's): the negative
+        normalised local energy ``R(d) = −d / (b² − 1)``."""
+        return -np.arange(self.num_observations) / self.num_neighbours
 
     def observation_values(self) -> np.ndarray:
         """The number of disagreeing neighbours of each observation, ``0 … b² − 1``."""
@@ -253,12 +265,30 @@ def ising_system(side: int = 100, *, block: int = 5) -> IsingSystem:
     return IsingSystem(side, block)
 
 
-def ising_expert(system: IsingSystem) -> np.ndarray:
-    """Synchronous local majority vote (:meth:`IsingSystem.expert_policy`): flip (1) iff more
-    than half the neighbours disagree."""
+def ising_expert(system: IsingSystem, *, ties: str = "random") -> np.ndarray:
+    """Synchronous local majority vote: flip iff more than half the neighbours disagree.
+
+    ``ties="random"`` (the paper's expert, :meth:`IsingSystem.expert_policy`): on a tie
+    (``2d = b² − 1``) flip with probability ½, a stochastic table ``[O, 2]`` of
+    ``(p(keep | d), p(flip | d))``; ``ties="keep"``: keep the spin on a tie, a deterministic
+    table ``[O]`` of actions (this rule freezes a 100 × 100 grid at about an eighth of its
+    starting energy).
+
+    Example:
+      >>> s = ising_system(10, block=3)
+      >>> ising_expert(s)[3:6].tolist(), ising_expert(s, ties="keep")[3:6].tolist()
+      ([[1.0, 0.0], [0.5, 0.5], [0.0, 1.0]], [0, 0, 1])
+    """
     if not isinstance(system, IsingSystem):
-        raise ValueError(f"system: expected a IsingSystem, got {type(system).__name__}")
-    return system.expert_policy()
+        raise ValueError(f"system: expected an IsingSystem, got {type(system).__name__}")
+    d = np.arange(system.num_observations)
+    flip = (2 * d > system.num_neighbours).astype(np.int32)
+    if ties == "keep":
+        return flip
+    if ties != "random":
+        raise ValueError(f"ties: expected 'random' or 'keep', got {ties!r}")
+    p_flip = np.where(2 * d == system.num_neighbours, 0.5, flip.astype(float))
+    return np.stack([1.0 - p_flip, p_flip], axis=1)
 
 
 def _experiment_settings(full: bool) -> dict:
@@ -268,9 +298,13 @@ def _experiment_settings(full: bool) -> dict:
         "num_steps": 1000,
         "demo_steps": 50,
         "irl_iterations": 20 if full else 8,
-        "q_iterations": 200,
-        "learning_runs": 100 if full else 4,
-        "rollouts": 100 if full else 8,
+        "q_iterations": 2000,
+        "q_learning_rate": 0.1,
+        "q_episode_length": 50,
+        "warm_start": False,
+        "mu_rollouts": 8,
+        "learning_runs": 100 if full else 20,
+        "rollouts": 100 if full else 4,
         "record_times": "log 60" if full else "all",  # the figure's log time axis
     }
 
@@ -284,6 +318,6 @@ ENTRY = SwarmEntry(
     summary="swarm IRL on the Ising model",
     reference="Šošić et al., AAMAS 2017",
     ranking="expert ≳ irl_swarm ≫ irl_single ≫ handcrafted > random",
-    quick_minutes=2,
-    full_hours=0.8,
+    quick_minutes=12,
+    full_hours=None,  # not measured since the learning settings changed
 )

@@ -180,10 +180,15 @@ class HeadingSwarm:
         return np.argmin(np.abs(delta[:, None] - self.turns[None, :]), axis=1).astype(np.int32)
 
     def handcrafted_reward(self) -> np.ndarray:
-        """Positive only in the 0° misalignment bin."""
+        """The paper's: positive only in the 0° misalignment bin."""
         reward = np.zeros(self.num_observations)
         reward[0] = 1.0
         return reward
+
+    def signal_reward(self) -> np.ndarray:
+        """A hand-crafted reward with a graded signal (ours, not the paper's): the cosine of
+        the misalignment, ``R(k) = cos(k · 360° / O)``."""
+        return np.cos(np.deg2rad(np.arange(self.num_observations) * 360.0 / self.num_observations))
 
     def observation_values(self) -> np.ndarray:
         """The misalignment of each bin in degrees, in ``(−180, 180]``."""
@@ -413,9 +418,13 @@ def _experiment_settings(full: bool) -> dict:
         "num_steps": 500,
         "demo_steps": 50,
         "irl_iterations": 20 if full else 8,
-        "q_iterations": 200,
-        "learning_runs": 100 if full else 4,
-        "rollouts": 100 if full else 10,
+        "q_iterations": 2000,
+        "q_learning_rate": 0.1,
+        "q_episode_length": None,
+        "warm_start": False,
+        "mu_rollouts": 8,
+        "learning_runs": 100 if full else 20,
+        "rollouts": 100 if full else 4,
         # the dense search in both settings: at N = 200 under vmap ≈ 2.5x faster than the
         # cell lists since the rollouts' own path (simulator 2)
         "neighbours": "dense" if full else "auto",
@@ -432,7 +441,7 @@ ENTRY = SwarmEntry(
     summary="swarm IRL on the Vicsek model: learned vs expert vs hand-crafted policies",
     reference="Šošić et al., AAMAS 2017",
     ranking="expert ≳ irl_swarm ≫ irl_single ≫ handcrafted > random",
-    quick_minutes=3,
-    full_hours=1.6,
+    quick_minutes=9,
+    full_hours=None,  # not measured since the learning settings changed
     version={"simulator": VICSEK_SIMULATOR},
 )

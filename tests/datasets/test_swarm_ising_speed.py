@@ -198,7 +198,7 @@ def test_deterministic_rows_stay_deterministic(stochastic_rollout):
     # one-hot probability rows (a mixed stack runs them as log tables) draw their one action;
     # the fixture's program (same static arguments) runs the log table
     system, _, traj = stochastic_rollout
-    expert = sw.ising_expert(system)
+    expert = sw.ising_expert(system, ties="keep")
     key = jax.random.key(5)
     T = traj.actions.shape[0]
     looked_up = sw.simulate(key, system, expert, T)

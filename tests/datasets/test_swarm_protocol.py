@@ -134,7 +134,7 @@ def test_the_generic_path_is_the_vicsek_rollout_bit_for_bit(stochastic):
 
 def test_simulate_each_is_one_rollout_per_key_and_table():
     system = sw.ising_system(8)
-    expert, rand = sw.ising_expert(system), sw.random_policy(system)
+    expert, rand = sw.ising_expert(system, ties="keep"), sw.random_policy(system)
     keys = jax.random.split(jax.random.key(3), 3)
     traj = sw.simulate_each(list(keys), system, [rand, expert, rand], 6, keep="observations")
     for j, policy in enumerate((rand, expert, rand)):

@@ -194,8 +194,13 @@ def test_ising_box_sums_and_expert():
     np.testing.assert_array_equal(d, _ising_disagreements_by_hand(spins))
     obs, _ = system.observe(jnp.asarray(spins))
     assert obs.shape == (49,) and int(obs.max()) <= 24
-    expert = sw.ising_expert(system)
+    expert = sw.ising_expert(system, ties="keep")
     np.testing.assert_array_equal(expert, (np.arange(25) > 12).astype(int))  # tie (12) keeps
+    paper = sw.ising_expert(system)  # the paper's: a tie flips with probability ½
+    np.testing.assert_array_equal(paper[:, 1], np.r_[np.zeros(12), 0.5, np.ones(12)])
+    np.testing.assert_array_equal(system.expert_policy(), paper)
+    with pytest.raises(ValueError, match="ties"):
+        sw.ising_expert(system, ties="flip")
     traj = sw.simulate(jax.random.key(0), system, expert, 1, initial=spins)
     flip = d > 12
     np.testing.assert_array_equal(np.asarray(traj.states[1]), np.where(flip, -spins, spins))
@@ -217,17 +222,75 @@ ENERGY_RISE = np.array(
 
 
 def test_ising_majority_vote_energy():
-    # From fair random starts on the 100 x 100 grid the energy never rose in the first 20
-    # steps (10 runs; 50 runs x 50 steps when checked by hand) ...
+    # Keeping the spin on a tie: from fair random starts on the 100 x 100 grid the energy never
+    # rose in the first 20 steps (10 runs; 50 runs x 50 steps when checked by hand) ...
     system = sw.ising_system(100)
-    traj = sw.simulate_runs(jax.random.key(5), system, sw.ising_expert(system), 20, 10)
+    keep = sw.ising_expert(system, ties="keep")
+    traj = sw.simulate_runs(jax.random.key(5), system, keep, 20, 10)
     energy = np.asarray(traj.metric_t)
     assert np.all(np.diff(energy, axis=1) <= 0)
     assert np.all(energy[:, -1] < 0.3 * energy[:, 0])
     # ... but synchronous updates can raise it: a small periodic grid where they do.
     small = sw.ising_system(6)
-    rise = sw.simulate(jax.random.key(0), small, sw.ising_expert(small), 1, initial=ENERGY_RISE)
+    rise = sw.simulate(
+        jax.random.key(0), small, sw.ising_expert(small, ties="keep"), 1, initial=ENERGY_RISE
+    )
     assert int(rise.metric_t[1]) > int(rise.metric_t[0])
+
+
+def test_ising_expert_breaks_ties_at_random():
+    """One synchronous step of the paper's expert from a fair random 100 × 100 start, drawn
+    with 4 keys: every cell off a tie does what the majority says; of the cells on a tie
+    (12 of 24 disagree, ≈ 16 % of them) each flips with probability ½, independently across
+    keys.  Checked as binomial counts at a two-sided false-alarm rate of 1e-5 each (z = 4.42).
+    The expert that keeps on ties flips none of them and fails."""
+    system = sw.ising_system(100)
+    spins = system.init(jax.random.key(3))
+    d = np.asarray(system.disagreements(spins))
+    tie = d == 12
+    z = 4.42
+
+    def flips(policy):
+        out = []
+        for k in jax.random.split(jax.random.key(4), 4):
+            traj = sw.simulate(k, system, policy, 1, initial=spins)
+            out.append(np.asarray(traj.states[1]) != np.asarray(spins))
+        return np.stack(out)
+
+    def ties_look_random(f):
+        n = 4 * int(tie.sum())
+        k = int(f[:, tie].sum())
+        agree = int((f[0, tie] == f[1, tie]).sum())  # two keys' draws agree half the time
+        m = int(tie.sum())
+        return abs(k - n / 2) <= z * np.sqrt(n) / 2 and abs(agree - m / 2) <= z * np.sqrt(m) / 2
+
+    f = flips(system.expert_policy())
+    assert tie.sum() > 1000
+    np.testing.assert_array_equal(f[:, ~tie], np.broadcast_to(d[~tie] > 12, f[:, ~tie].shape))
+    assert ties_look_random(f)
+    assert not ties_look_random(flips(sw.ising_expert(system, ties="keep")))
+
+
+def test_ising_expert_energy_decreases_in_expectation():
+    """The paper's expert drives the energy close to zero; keeping on ties freezes it.
+
+    8 runs of 300 steps on a 60 × 60 grid (measured on 3 seeds: the mean E_300 / E_0 is
+    0.032–0.043 with random ties, the largest run 0.115; 0.120–0.130 keeping on ties).  The
+    expected change of E per step over t = 20…300 is negative (its mean over runs more than 3
+    standard errors below 0; measured −14 to −16, 5 to 7 s.e.), and the mean E_300 / E_0 is
+    below 0.07, which the tie-keeping rule (≥ 0.12) fails."""
+    system = sw.ising_system(60)
+
+    def run(policy):
+        traj = sw.simulate_runs(jax.random.key(8), system, policy, 300, 8)
+        e = np.asarray(traj.metric_t, float)
+        step = np.diff(e, axis=1)[:, 20:].mean(1)
+        return (e[:, -1] / e[:, 0]).mean(), step.mean(), step.std(ddof=1) / np.sqrt(len(step))
+
+    end, drift, se = run(system.expert_policy())
+    assert drift < -3 * se and end < 0.07
+    end_keep, _, _ = run(sw.ising_expert(system, ties="keep"))
+    assert end_keep > 0.07
 
 
 def test_bad_inputs():

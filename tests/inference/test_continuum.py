@@ -233,3 +233,65 @@ def test_openes_improves_the_return(aggregation):
     res = ic.openes(jax.random.key(1), value, jnp.zeros(5), num_iterations=40, population=8,
                     sigma=0.2, learning_rate=0.1)  # fmt: skip
     assert res.value_t[-1] > res.value_t[0] + 0.5
+
+
+def test_optimisers_compile_once_per_configuration():
+    """A second call with the same function and shapes, another step size or σ, or another
+    pytree value function of the same structure runs the compiled loop: nothing is traced."""
+    traces = []
+
+    def quadratic(w, key, centre):
+        traces.append(1)  # runs only while JAX traces
+        return -jnp.sum((w - centre) ** 2)
+
+    fn = jax.tree_util.Partial(quadratic, centre=jnp.ones(3))
+    kw = {"num_iterations": 30}
+    ic.gradient_ascent(jax.random.key(0), fn, jnp.zeros(3), learning_rate=0.1, **kw)
+    first = len(traces)
+    assert first > 0
+    ic.gradient_ascent(jax.random.key(1), fn, jnp.ones(3), learning_rate=0.3, **kw)
+    other = jax.tree_util.Partial(quadratic, centre=2 * jnp.ones(3))
+    res = ic.gradient_ascent(jax.random.key(1), other, jnp.zeros(3), learning_rate=0.3, **kw)
+    assert len(traces) == first
+    assert float(res.value_t[-1]) > float(res.value_t[0])  # the leaves are used, not baked in
+    np.testing.assert_allclose(res.params, 2.0, atol=0.5)
+    ic.gradient_ascent(jax.random.key(0), fn, jnp.zeros(3), num_iterations=31)  # a new size
+    assert len(traces) > first
+    count = len(traces)
+    ic.openes(jax.random.key(0), fn, jnp.zeros(3), num_iterations=5, population=4, sigma=0.1)
+    assert len(traces) > count
+    count = len(traces)
+    ic.openes(jax.random.key(3), fn, jnp.ones(3), num_iterations=5, population=4, sigma=0.3,
+              learning_rate=0.2)  # fmt: skip
+    ic.openes(jax.random.key(0), other, jnp.zeros(3), num_iterations=5, population=4)
+    assert len(traces) == count
+
+
+def test_optimisers_report_their_budget():
+    def value(w, k):
+        return -jnp.sum(w**2)
+
+    res = ic.gradient_ascent(jax.random.key(0), value, jnp.ones(2), num_iterations=7)
+    assert (res.num_values, res.num_gradients) == (0, 7)
+    res = ic.openes(jax.random.key(0), value, jnp.ones(2), num_iterations=5, population=6)
+    assert (res.num_values, res.num_gradients) == (5 * 7, 0)  # 6 perturbations + the centre
+    assert np.all(np.isfinite(res.value_t))
+    quiet = ic.openes(jax.random.key(0), value, jnp.ones(2), num_iterations=5, population=6,
+                      monitor=False)  # fmt: skip
+    assert quiet.num_values == 5 * 6 and np.all(np.isnan(quiet.value_t))
+    np.testing.assert_array_equal(quiet.params, res.params)  # monitoring changes nothing
+    # same key, same result
+    again = ic.openes(jax.random.key(0), value, jnp.ones(2), num_iterations=5, population=6)
+    np.testing.assert_array_equal(again.params, res.params)
+
+
+def test_optimiser_arguments_are_checked():
+    value = lambda w, k: -jnp.sum(w**2)  # noqa: E731
+    for bad in (0.0, -0.1, float("nan")):
+        with pytest.raises(ValueError, match="learning_rate"):
+            ic.gradient_ascent(jax.random.key(0), value, jnp.zeros(2), num_iterations=2,
+                               learning_rate=bad)  # fmt: skip
+        with pytest.raises(ValueError, match="sigma"):
+            ic.openes(jax.random.key(0), value, jnp.zeros(2), num_iterations=2, sigma=bad)
+    with pytest.raises(ValueError, match="value_fn"):
+        ic.gradient_ascent(jax.random.key(0), 3.0, jnp.zeros(2), num_iterations=2)

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from behaviorzoo.inference import swarm as irl
+from behaviorzoo.inference import swarm_irl as mm
 
 
 @dataclasses.dataclass(frozen=True)
@@ -166,7 +167,7 @@ def test_max_margin_against_brute_force(dim):
         J = int(rng.integers(1, 6))
         mu_e = rng.normal(size=dim) + 1.5 * (rng.uniform() < 0.7)
         mus = rng.normal(size=(J, dim))
-        w, margin = irl.max_margin(mu_e, mus)
+        w, margin = mm.max_margin(mu_e, mus)
         D = mu_e[None] - mus
         exact = _brute_min_norm(D)
         assert margin == pytest.approx(exact, abs=1e-9)
@@ -178,15 +179,15 @@ def test_max_margin_against_brute_force(dim):
             assert np.max(np.min(grid @ D.T, axis=1)) >= margin - (0.02 if dim == 2 else 0.1)
         else:
             assert np.all(w == 0)
-        wp, tp = irl.max_margin(mu_e, mus, method="projection")
+        wp, tp = mm.max_margin(mu_e, mus, method="projection")
         assert tp >= margin - 1e-9  # the projection's point lies in the hull
 
 
 def test_max_margin_expert_inside_hull():
     mus = np.array([[1.0, 0.0], [-1.0, 1.0], [-1.0, -1.0]])
-    w, margin = irl.max_margin(np.array([0.0, 0.0]), mus)
+    w, margin = mm.max_margin(np.array([0.0, 0.0]), mus)
     assert margin == 0.0 and np.all(w == 0)
-    lam, p = irl.min_norm_point(np.array([[2.0, 1.0], [2.0, -1.0], [3.0, 0.0]]))
+    lam, p = mm.min_norm_point(np.array([[2.0, 1.0], [2.0, -1.0], [3.0, 0.0]]))
     np.testing.assert_allclose(p, [2.0, 0.0], atol=1e-12)
     np.testing.assert_allclose(lam, [0.5, 0.5, 0.0], atol=1e-12)
 
@@ -212,7 +213,7 @@ def test_irl_loop_recovers_the_chain_expert():
     system = ChainSwarm()
     expert = np.full(system.length, 2, dtype=np.int32)
     obs = irl.rollout_observations(jax.random.key(2), system, expert, 30)
-    res = irl.swarm_irl(jax.random.key(3), system, obs, num_iterations=4, discount=GAMMA)
+    res = mm.swarm_irl(jax.random.key(3), system, obs, num_iterations=4, discount=GAMMA)
     np.testing.assert_array_equal(res.best_policy[:-1], 2)
     assert res.best_index == int(np.argmin(res.distances))
     assert res.mus.shape == (len(res.margins), system.length)
@@ -220,7 +221,7 @@ def test_irl_loop_recovers_the_chain_expert():
     np.testing.assert_allclose(res.weights_t[0], res.expert_mu / np.linalg.norm(res.expert_mu))
     # stopping rule: the loop ends at the first iteration whose margin has not shrunk for
     # `patience` iterations in a row (or at num_iterations)
-    res = irl.swarm_irl(jax.random.key(4), system, obs, num_iterations=8, patience=2)
+    res = mm.swarm_irl(jax.random.key(4), system, obs, num_iterations=8, patience=2)
     m, stale, stop = res.margins, 0, None
     for j in range(len(m)):
         stale = 0 if j == 0 or m[j] < m[:j].min() * (1 - 1e-9) else stale + 1
@@ -244,8 +245,161 @@ def test_bad_inputs():
     with pytest.raises(ValueError, match="policy"):
         irl.rollout_observations(key, system, np.zeros(4, int), 3)
     with pytest.raises(ValueError, match="mus"):
-        irl.max_margin(np.zeros(3), np.zeros((2, 2)))
+        mm.max_margin(np.zeros(3), np.zeros((2, 2)))
     with pytest.raises(ValueError, match="method"):
-        irl.max_margin(np.zeros(2), np.ones((2, 2)), method="svm")
+        mm.max_margin(np.zeros(2), np.ones((2, 2)), method="svm")
     with pytest.raises(ValueError, match="expert_observations"):
-        irl.swarm_irl(key, system, np.zeros((10, 3), int))
+        mm.swarm_irl(key, system, np.zeros((10, 3), int))
+
+
+@dataclasses.dataclass(frozen=True)
+class PushSwarm:
+    """N agents on a ring (agent n's neighbours are n − 1 and n + 1 mod N), each in a cell of
+    a line of L; an agent sees its own cell; actions left / stay / right.  A move right
+    succeeds only when a ring neighbour pushes too (chose right, or sits in the last cell);
+    left and stay always succeed.
+
+    With the reward 1 in the last cell only, the symmetric policy "right in every other cell"
+    moves every agent right at every step (each has a neighbour pushing), so its value is
+    ``γ^(L−1−o) / (1 − γ)``, and no symmetric policy does better (no agent can move faster).
+    An agent learns it only from steps in which its neighbours act: alone, "right" is "stay".
+    """
+
+    num_agents: int = 40
+    length: int = 5
+    num_actions: int = 3
+    isolated: bool = False  # the broken variant: every agent moves as if it had no neighbours
+
+    @property
+    def num_observations(self):
+        return self.length
+
+    def init(self, key):
+        return jax.random.randint(key, (self.num_agents,), 0, self.length)
+
+    def observe(self, state):
+        return state.astype(jnp.int32), jnp.asarray(False)
+
+    def transition(self, key, state, actions):
+        del key
+        pushes = (actions == 2) | (state == self.length - 1)
+        partner = jnp.roll(pushes, 1) | jnp.roll(pushes, -1)
+        if self.isolated:
+            partner = jnp.zeros_like(partner)
+        step = jnp.where((actions == 2) & ~partner, 0, actions - 1)
+        return jnp.clip(state + step, 0, self.length - 1)
+
+
+def test_q_learning_of_interacting_agents_finds_the_known_optimum():
+    """Heterogeneous Q-learning where an agent's move succeeds only through its neighbours'
+    concurrent actions: the greedy policy is the optimum ("right" below the goal) and the
+    greedy values approach ``γ^(L−1−o)/(1−γ)``.  The same learner on agents that ignore their
+    neighbours (``isolated``) cannot reach the goal and fails both checks."""
+    system = PushSwarm()
+    L = system.length
+    reward = np.eye(L)[-1]
+    target = GAMMA ** (L - 1 - np.arange(L)) / (1 - GAMMA)
+    res = irl.heterogeneous_q_learning(
+        jax.random.key(0), system, reward, num_iterations=400, initial_learning_rate=0.3
+    )
+    policy, q = np.asarray(res.policy), np.asarray(res.q)
+    np.testing.assert_array_equal(policy[: L - 1], 2)
+    np.testing.assert_allclose(q.max(1)[1:], target[1:], rtol=0.1)
+    # in every cell below the goal, pushing beats waiting by about (1 − γ) V(o) = γ^(L−1−o)
+    gain = q[: L - 1, 2] - q[: L - 1, 1]
+    assert np.all(gain > 0.5 * GAMMA ** (L - 1 - np.arange(L - 1)))
+    broken = irl.heterogeneous_q_learning(
+        jax.random.key(0), PushSwarm(isolated=True), reward, num_iterations=400,
+        initial_learning_rate=0.3,
+    )  # fmt: skip
+    bq = np.asarray(broken.q)
+    assert not np.all(bq[: L - 1, 2] - bq[: L - 1, 1] > 0.5 * GAMMA ** (L - 1 - np.arange(L - 1)))
+    assert not np.allclose(bq.max(1)[1:], target[1:], rtol=0.1)
+
+
+def test_episodes_restart_the_swarm():
+    """With ``episode_length`` the swarm starts afresh every L steps: under a reward that
+    drives every agent to the last cell, the first cells are visited again after each
+    restart (without restarts, hardly after the first steps)."""
+    system, reward = ChainSwarm(), np.eye(5)[-1]
+    kw = {"num_iterations": 300, "initial_explore": 0.0}
+    one = irl.heterogeneous_q_learning(jax.random.key(1), system, reward, **kw)
+    many = irl.heterogeneous_q_learning(jax.random.key(1), system, reward, episode_length=10, **kw)
+    assert int(many.visits[0].sum()) > 5 * int(one.visits[0].sum())
+    with pytest.raises(ValueError, match="episode_length"):
+        irl.heterogeneous_q_learning(jax.random.key(1), system, reward, episode_length=0)
+    with pytest.raises(ValueError, match="q_init"):
+        irl.heterogeneous_q_learning(
+            jax.random.key(1), system, reward, q_init=np.full((5, 3), np.inf)
+        )
+
+
+def test_irl_records_scores_mixture_and_warm_starts():
+    system = ChainSwarm()
+    expert = np.full(system.length, 2, dtype=np.int32)
+    obs = irl.rollout_observations(jax.random.key(2), system, expert, 30, num_runs=3)
+    assert obs.shape == (3, 31, system.num_agents)
+    res = mm.swarm_irl(
+        jax.random.key(3), system, obs, num_iterations=4, patience=None, num_rollouts=4,
+        q_learning={"num_iterations": 50},
+    )  # fmt: skip
+    J = len(res.margins)
+    np.testing.assert_allclose(res.scores, res.weights_t @ res.mus.T, rtol=1e-12)
+    assert res.score_se.shape == (J, J) and np.all(np.isfinite(res.score_se))
+    lam = res.mixture_weights
+    assert lam.shape == (J,) and np.all(lam >= 0) and abs(lam.sum() - 1) < 1e-9
+    # the mixture's feature expectations are the hull's point nearest μ_E
+    nearest = np.linalg.norm(res.expert_mu - lam @ res.mus)
+    for j in range(J):
+        assert nearest <= np.linalg.norm(res.expert_mu - res.mus[j]) + 1e-9
+    gap, floor = mm.policy_step_margins(res)
+    for j in range(1, J):
+        assert gap[j - 1] == pytest.approx(res.scores[j, j] - res.scores[j, :j].max())
+    assert np.all(floor > 0)
+    draws = mm.mixture_draws(jax.random.key(0), np.array([0.25, 0.0, 0.75]), 4000)
+    counts = np.bincount(draws, minlength=3)
+    assert counts[1] == 0 and abs(counts[0] - 1000) < 4 * np.sqrt(4000 * 0.25 * 0.75)
+    with pytest.raises(ValueError, match="mixture_weights"):
+        mm.mixture_draws(jax.random.key(0), np.array([0.5, 0.6]), 3)
+    # a warm start hands each update the previous Q table
+    calls = []
+    real = mm.heterogeneous_q_learning  # the name the loop calls (from inference.swarm)
+
+    def spy(key, system, reward, **kw):
+        calls.append(kw.get("q_init"))
+        return real(key, system, reward, **kw)
+
+    mm.heterogeneous_q_learning = spy
+    try:
+        warm = mm.swarm_irl(
+            jax.random.key(3), system, obs[0], num_iterations=3, patience=None, warm_start=True,
+            q_learning={"num_iterations": 50},  # the programs compiled above
+        )  # fmt: skip
+    finally:
+        mm.heterogeneous_q_learning = real
+    assert calls[0] is None and all(c is not None for c in calls[1:])
+    assert len(calls) == len(warm.margins)
+
+
+def test_stochastic_tables_roll_out_and_give_successor_features():
+    """A probability table ``[O, A]`` runs in the learner's rollouts and in ψ: one-hot rows
+    give the deterministic table's rollout, and ψ's expert transition matrix mixes the actions'
+    transitions with the table's probabilities."""
+    system = ChainSwarm(num_agents=30)
+    L = system.length
+    det = np.full(L, 2, dtype=np.int32)
+    a = irl.rollout_observations(jax.random.key(4), system, det, 8)
+    b = irl.rollout_observations(jax.random.key(4), system, np.eye(3)[det], 8)
+    np.testing.assert_array_equal(a, b)
+    half = np.tile([0.5, 0.0, 0.5], (L, 1))  # left or right, half each
+    obs = np.asarray(irl.rollout_observations(jax.random.key(5), system, half, 40))
+    moves = np.diff(obs, axis=0)[(obs[:-1] > 0) & (obs[:-1] < L - 1)]
+    assert set(np.unique(moves)) == {-1, 1} and abs(np.mean(moves == 1) - 0.5) < 0.1
+    psi, counts = irl.successor_features(
+        jax.random.key(1), system, half, num_steps=60, explore_fraction=0.3
+    )
+    trans = counts / np.maximum(counts.sum(-1, keepdims=True), 1)
+    p_e = 0.5 * trans[:, 0] + 0.5 * trans[:, 2]
+    psi_e = np.linalg.inv(np.eye(L) - GAMMA * p_e)
+    # (the table is stored as float32 log-probabilities: ½ to about 1e-7)
+    np.testing.assert_allclose(psi, np.eye(L)[:, None] + GAMMA * trans @ psi_e, rtol=1e-6)

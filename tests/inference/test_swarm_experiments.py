@@ -12,6 +12,7 @@ import pytest
 from behaviorzoo.datasets import swarm as sw
 from behaviorzoo.inference.keys import seed_key
 from behaviorzoo.inference.workflows.experiments import EXPERIMENTS
+from behaviorzoo.inference.workflows.experiments import swarm_learning as sl
 from behaviorzoo.inference.workflows.experiments import swarm_paper as se
 from behaviorzoo.inference.workflows.experiments import swarm_posterior as sp
 
@@ -20,6 +21,7 @@ TINY = {
     "demo_steps": 8,
     "irl_iterations": 2,
     "q_iterations": 10,
+    "mu_rollouts": 2,
     "learning_runs": 2,
     "rollouts": 1,  # the predictive's one rollout per draw: one compiled rollout for all rows
     "psi_steps": 20,
@@ -75,7 +77,7 @@ def test_swarm_experiment_writes_its_outputs(tmp_path, name, size):
     rows = EXPERIMENTS[name](tmp_path, seed=1, log=lambda s: None, **TINY, **size)
     table = _table(tmp_path / "results.csv")
     times = se.record_times(size.get("record_times", "all"), TINY["num_steps"])
-    assert list(table[0]) == COLUMNS and len(table) == len(rows) == 6 * len(times)
+    assert list(table[0]) == COLUMNS and len(table) == len(rows) == len(se.METHODS) * len(times)
     assert {r["method"] for r in table} == set(se.METHODS)
     for m in se.METHODS:  # a row per recorded step, in order
         assert [int(r["t"]) for r in table if r["method"] == m] == times.tolist()
@@ -92,10 +94,27 @@ def test_swarm_experiment_writes_its_outputs(tmp_path, name, size):
     if name == "swarm-ising":  # energy normalised to 1 at the start
         assert all(float(r["metric_mean"]) == 1.0 for r in table if r["t"] == "0")
     summary = _table(tmp_path / "summary.csv")
-    assert sorted(int(r["rank"]) for r in summary) == [1, 2, 3, 4, 5, 6]
+    assert sorted(int(r["rank"]) for r in summary) == list(range(1, len(se.METHODS) + 1))
     assert {r["method"] for r in summary} == set(se.METHODS)
     runs = _table(tmp_path / "irl_runs.csv")
     assert len(runs) == 2 * TINY["learning_runs"]
+    # every IRL iteration of every run, the policy-step check and the paired comparison
+    its = _table(tmp_path / "irl_iterations.csv")
+    assert len(its) == sum(int(r["iterations"]) for r in runs)
+    for r in its:
+        assert len(r["weights"].split()) == (25 if name == "swarm-ising" else 36)
+        assert len(r["scores_earlier"].split()) == int(r["iteration"])
+    steps = _table(tmp_path / "irl_policy_step.csv")
+    assert [r["method"] for r in steps] == list(sl.ESTIMATORS)
+    paired = _table(tmp_path / "irl_paired.csv")
+    assert [(r["method"], r["returned"]) for r in paired] == [
+        (m, k) for m in sl.ESTIMATORS for k in sl.RETURNED
+    ]
+    for r in paired:
+        lo, mean, hi = (
+            float(r[c]) for c in ("improvement_lo", "improvement_mean", "improvement_hi")
+        )
+        assert lo <= mean <= hi and int(r["runs"]) == TINY["learning_runs"]
     # the reward posterior: one row per learning run and observation, diagnostics per run
     num_obs = 25 if name == "swarm-ising" else 36
     post = _table(tmp_path / "posterior.csv")
@@ -181,15 +200,20 @@ def test_settings_text_is_the_committed_cells():
     vicsek = _settings("vicsek")
     assert list(vicsek) == [
         "num_agents", "num_steps", "demo_steps", "irl_iterations", "q_iterations",
-        "learning_runs", "rollouts", "neighbours", "record_times", "psi_steps", "psi_runs",
-        "posterior_chains", "posterior_warmup", "posterior_samples", "posterior_draws",
-        "posterior_policy", "cell_dtype", "simulator",
+        "q_learning_rate", "q_episode_length", "warm_start", "mu_rollouts", "learning_runs",
+        "rollouts", "neighbours", "record_times", "psi_steps", "psi_runs", "posterior_chains",
+        "posterior_warmup", "posterior_samples", "posterior_draws", "posterior_policy",
+        "cell_dtype", "simulator",
     ]  # fmt: skip
     assert vicsek["simulator"] == sw.VICSEK_SIMULATOR == 2
-    assert list(_settings("ising"))[:8] == [
-        "side", "num_steps", "demo_steps", "irl_iterations", "q_iterations", "learning_runs",
-        "rollouts", "record_times",
+    assert list(_settings("ising"))[:12] == [
+        "side", "num_steps", "demo_steps", "irl_iterations", "q_iterations", "q_learning_rate",
+        "q_episode_length", "warm_start", "mu_rollouts", "learning_runs", "rollouts",
+        "record_times",
     ]  # fmt: skip
+    # a system whose entry names no learning settings runs the paper's one-shot loop
+    topo = _settings("topological")
+    assert {k: topo[k] for k in se.LEARNING_DEFAULTS} == se.LEARNING_DEFAULTS
     assert "simulator" not in _settings("ising")
     with pytest.raises(ValueError, match="unknown setting"):
         _settings("vicsek", simulator=1)
@@ -236,6 +260,33 @@ def test_learning_keys_are_the_typed_key_stream_and_tell_large_seeds_apart():
             np.testing.assert_array_equal(jax.random.key_data(a), jax.random.key_data(b))
     low, high = se._learn_keys(5, 0)[0], se._learn_keys(5 + 2**32, 0)[0]
     assert not np.array_equal(jax.random.key_data(low), jax.random.key_data(high))
+
+
+def test_paired_comparison_by_hand():
+    """irl_paired.csv's improvement: the per-run mean of (returned − iteration 0), signed so
+    that > 0 is better, with a t interval over runs (by hand: runs improving by 1, 2, 3 give
+    2 ± t_{0.975, 2} · 1 / √3)."""
+    from scipy import stats
+
+    def record(it0, best, last, mixture):
+        ends = {"it0": np.array([it0]), "best": np.array([best]), "last": np.array([last]),
+                "mixture": np.array([mixture])}  # fmt: skip
+        return {"iterations": {est: {"ends": ends} for est in sl.ESTIMATORS}}
+
+    learned = [
+        record(0.0, 1.0, 0.0, -1.0),
+        record(0.0, 2.0, 0.0, -2.0),
+        record(0.0, 3.0, 0.0, -3.0),
+    ]
+    rows = {(r["method"], r["returned"]): r for r in sl.paired_rows(learned, True)}
+    best = rows["irl_swarm", "best"]
+    half = stats.t.ppf(0.975, 2) / np.sqrt(3)
+    assert best["improvement_mean"] == pytest.approx(2.0)
+    assert best["improvement_hi"] - best["improvement_mean"] == pytest.approx(half)
+    assert (best["runs_improved"], best["runs_worse"]) == (3, 0)
+    assert rows["irl_single", "last"]["runs_improved"] == 0
+    lower = {(r["method"], r["returned"]): r for r in sl.paired_rows(learned, False)}
+    assert lower["irl_swarm", "mixture"]["improvement_mean"] == pytest.approx(2.0)
 
 
 def test_normalised_reward_removes_shift_and_scale():

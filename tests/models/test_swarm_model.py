@@ -24,7 +24,7 @@ NUM_STEPS = 60  # observed expert actions per data set
 def ising_psi():
     """Successor features of the majority-vote expert on an 8 x 8 Ising swarm, 3 x 3 blocks."""
     system = sw.ising_system(8, block=3)
-    expert = sw.ising_expert(system)
+    expert = sw.ising_expert(system, ties="keep")
     psi, counts = irl.successor_features(
         jax.random.key(0), system, expert, num_steps=60, num_runs=4, explore_fraction=0.2
     )
@@ -199,7 +199,7 @@ def test_count_log_joint_keeps_its_precision_in_float32(ising_psi):
     psi, _, obs_pool = ising_psi
     n_o = np.bincount(obs_pool, minlength=NUM_WEIGHTS)
     counts = np.zeros((NUM_WEIGHTS, 2), np.int64)
-    expert = np.asarray(sw.ising_expert(sw.ising_system(8, block=3)))
+    expert = np.asarray(sw.ising_expert(sw.ising_system(8, block=3), ties="keep"))
     counts[np.arange(NUM_WEIGHTS), expert] = np.round(n_o / n_o.sum() * 500_000)
     mode = _mode_reference(psi, counts)
     u = np.random.default_rng(6).normal(size=NUM_WEIGHTS)

@@ -24,7 +24,7 @@ import numpy as np
 from scipy import stats
 
 from behaviorzoo.datasets import swarm as sw
-from behaviorzoo.inference import swarm as irl
+from behaviorzoo.inference.swarm_irl import swarm_irl
 
 RUNS, SEED = 20, 11
 
@@ -56,7 +56,7 @@ def main():
             demo = sw.simulate(k_demo, system, expert, 50, keep="observations")
             row = {"system": name, "run": r}
             for rule, redraw in (("persistent", False), ("redrawn", True)):
-                res = irl.swarm_irl(
+                res = swarm_irl(
                     k_irl,
                     system,
                     demo.observations,

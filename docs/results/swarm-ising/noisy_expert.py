@@ -6,7 +6,9 @@ table ``(1 − ε) · expert + ε / A``).  This script measures the latter at th
 of ``reproduce swarm-ising --full`` (100 × 100 grid, 5 × 5 block, 100 Monte Carlo rollouts of
 10³ steps, energy normalised to 1 at t = 0) and writes ``noisy_expert.csv`` beside itself:
 one row per ε with the mean, its standard error and the 10 / 90 % quantiles of E/E₀ at t = 10³.
-The rollouts of every ε share the key, so the starts are the same.
+The rollouts of every ε share the key, so the starts are the same.  The expert here is the
+majority vote that keeps the spin on a tie (``ties="keep"``), the rule the committed CSV was
+made with; the paper's expert breaks ties at random, which is itself a noise of this kind.
 
     python docs/results/swarm-ising/noisy_expert.py
 """
@@ -24,7 +26,7 @@ EPSILONS = (0.0, 0.005, 0.01, 0.02, 0.05)
 
 def main():
     system = sw.ising_system(100, block=5)
-    expert = np.eye(system.num_actions)[sw.ising_expert(system)]
+    expert = np.eye(system.num_actions)[sw.ising_expert(system, ties="keep")]
     rows = []
     for eps in EPSILONS:
         policy = (1.0 - eps) * expert + eps / system.num_actions

@@ -18,7 +18,7 @@ Sweeps (each value one *setting*, a system of its own):
 For each setting and learning run: one expert demonstration (``demo_steps`` steps of the
 expert swarm, :func:`~behaviorzoo.inference.swarm.rollout_observations`), max-margin IRL with
 the swarm estimator and (unless ``irl_single=False``) with the single-agent estimator
-(:func:`~behaviorzoo.inference.swarm.swarm_irl`, heterogeneous Q-learning of ``q_iterations``
+(:func:`~behaviorzoo.inference.swarm_irl.swarm_irl`, heterogeneous Q-learning of ``q_iterations``
 steps per policy update, γ = :data:`DISCOUNT`; the *best* policy of the run, Abbeel & Ng's
 selection), then ``rollouts`` Monte Carlo runs of the expert, of each IRL policy and of the
 uniform random policy.  Every policy of a learning run is rolled out with *the same keys* (the
@@ -74,6 +74,7 @@ from scipy import stats
 from behaviorzoo.datasets import swarm as sw
 from behaviorzoo.inference import swarm as irl
 from behaviorzoo.inference.keys import seed_key
+from behaviorzoo.inference.swarm_irl import swarm_irl
 
 from .. import report
 from ..results import ArrayCellStore, write_results
@@ -258,7 +259,7 @@ def _learning_cell(key, system, cfg, steps, tail):
     if cfg["irl_single"]:
         estimators.append(("irl_single", k_single, "single"))
     for method, k, estimator in estimators:
-        res = irl.swarm_irl(
+        res = swarm_irl(
             k,
             system,
             demo,

@@ -4,12 +4,22 @@
 Contract.  Each run compares the paper's five policies on one system -- the expert, max-margin
 IRL with the swarm and with the single-agent feature-expectation estimator (the *best* policy
 of each learning run), Q-learning on the system's hand-crafted reward and the uniform random
-policy -- and the reward posterior's predictive (:mod:`.swarm_posterior`).  Every learning run
-draws its own expert demonstration, learns, and its policies are rolled out in fresh Monte
-Carlo runs; ``results.csv`` holds, per method and recorded step (:func:`record_times`), the
-mean and the 10/90 % quantiles of the system's reported metric over all (learning run,
-rollout) pairs, ``summary.csv`` the ranking at the end of the runs (the system's
-``end_window``), ``irl_runs.csv`` the best and the last IRL policy of each learning run.
+policy -- with three rows of ours (:data:`OUR_METHODS`: Q-learning on the system's
+``signal_reward``, a hand-crafted reward with a learning signal, and Abbeel & Ng's mixture
+policy of each IRL run) and the reward posterior's predictive (:mod:`.swarm_posterior`).
+Every learning run draws its own expert demonstration, learns, and its policies are rolled out
+in fresh Monte Carlo runs; ``results.csv`` holds, per method and recorded step
+(:func:`record_times`), the mean and the 10/90 % quantiles of the system's reported metric over
+all (learning run, rollout) pairs, ``summary.csv`` the ranking at the end of the runs (the
+system's ``end_window``), ``irl_runs.csv`` the best and the last IRL policy of each learning
+run, ``irl_iterations.csv`` every IRL iteration, ``irl_policy_step.csv`` how many policy
+updates were near-optimal for their own reward, and ``irl_paired.csv`` the returned policies
+(mixture, best, last) against iteration 0's, paired over learning runs (these three, and the
+figures of the loop, :mod:`.swarm_learning`).
+
+Learning settings (the entry's, else :data:`LEARNING_DEFAULTS`, the paper's one-shot loop):
+``q_iterations``, ``q_learning_rate`` (α₀) and ``q_episode_length`` for every Q-learning run,
+``warm_start`` and ``mu_rollouts`` for :func:`~behaviorzoo.inference.swarm_irl.swarm_irl`.
 
 The system comes from the registry ``behaviorzoo.datasets.swarm.SYSTEMS``: its entry gives
 the default sizes (quick, or the paper's with ``full=True``), the system itself its expert,
@@ -38,9 +48,19 @@ import numpy as np
 from behaviorzoo.datasets import swarm as sw
 from behaviorzoo.inference import swarm as irl
 from behaviorzoo.inference.keys import MAX_SEED, seed_key
+from behaviorzoo.inference.swarm_irl import IRLResult, mixture_draws, swarm_irl
 
 from .. import plots, report
 from ..results import ArrayCellStore, write_results
+from .swarm_learning import (
+    ESTIMATORS,
+    iteration_rows,
+    learning_text,
+    margin_figure,
+    paired_rows,
+    policy_step_rows,
+    reward_figure,
+)
 from .swarm_posterior import (
     POSTERIOR_POLICIES,
     posterior_figure,
@@ -66,8 +86,19 @@ __all__ = [
 
 #: the paper's five rows: a policy each, learned per learning run
 PAPER_METHODS = ("expert", "irl_swarm", "irl_single", "handcrafted", "random")
+#: rows that are ours: Q-learning on the system's ``signal_reward`` (a hand-crafted reward
+#: with a learning signal) and Abbeel & Ng's mixture policy of each IRL run
+OUR_METHODS = ("handcrafted_signal", "irl_swarm_mixture", "irl_single_mixture")
 #: every row of results.csv
-METHODS = (*PAPER_METHODS, "bayesian_posterior")
+METHODS = (*PAPER_METHODS, *OUR_METHODS, "bayesian_posterior")
+#: the learning settings a system's entry may leave out, and their defaults (the paper's
+#: one-shot loop)
+LEARNING_DEFAULTS = {
+    "q_learning_rate": 1.0,
+    "q_episode_length": None,
+    "warm_start": False,
+    "mu_rollouts": 1,
+}
 #: γ of the feature expectations, of Q-learning and of the posterior's successor features
 DISCOUNT = 0.9
 #: precisions a cell may store its metric curves in (``cell_dtype``)
@@ -79,6 +110,8 @@ def _settings(entry, full, overrides):
     posterior's, the cell format, the overrides, and the simulator's version (not a setting:
     an override of it raises)."""
     base = entry.settings(full)
+    for k, v in LEARNING_DEFAULTS.items():
+        base.setdefault(k, v)
     base.update(posterior_settings(full, base["rollouts"]))
     base["cell_dtype"] = "float32" if full else "float64"
     unknown = set(overrides) - set(base)
@@ -150,14 +183,25 @@ def _quantile_rows(method, curves, times):
     ]
 
 
+def _q_settings(cfg):
+    """The keywords of every Q-learning run of the experiment (IRL's policy steps and the
+    hand-crafted baselines alike)."""
+    return {
+        "num_iterations": cfg["q_iterations"],
+        "initial_learning_rate": cfg["q_learning_rate"],
+        "episode_length": cfg["q_episode_length"],
+    }
+
+
 def _learn(key, system, expert, cfg, log):
-    """One learning run: demonstration, IRL (swarm and single), hand-crafted Q-learning."""
+    """One learning run: demonstration, IRL (swarm and single), Q-learning on the
+    hand-crafted rewards (the paper's and the one with a signal)."""
     k_demo, k_swarm, k_single, k_hand = jax.random.split(key, 4)
     demo = sw.simulate(k_demo, system, expert, cfg["demo_steps"], keep="observations")
     out = {"demo": demo}
-    qkw = {"num_iterations": cfg["q_iterations"]}
+    qkw = _q_settings(cfg)
     for name, k, est in (("irl_swarm", k_swarm, "swarm"), ("irl_single", k_single, "single")):
-        out[name] = irl.swarm_irl(
+        out[name] = swarm_irl(
             k,
             system,
             demo.observations,
@@ -165,10 +209,14 @@ def _learn(key, system, expert, cfg, log):
             num_iterations=cfg["irl_iterations"],
             estimator=est,
             q_learning=qkw,
+            warm_start=cfg["warm_start"],
+            num_rollouts=cfg["mu_rollouts"],
         )
-    hand = system.handcrafted_reward()
     out["handcrafted"] = irl.heterogeneous_q_learning(
-        k_hand, system, hand, discount=DISCOUNT, **qkw
+        k_hand, system, system.handcrafted_reward(), discount=DISCOUNT, **qkw
+    )
+    out["handcrafted_signal"] = irl.heterogeneous_q_learning(
+        jax.random.fold_in(k_hand, 1), system, system.signal_reward(), discount=DISCOUNT, **qkw
     )
     return out
 
@@ -221,19 +269,34 @@ class _Cells(ArrayCellStore):
 
 
 _IRL_FIELDS = ("weights", "policy", "best_policy", "best_index", "best_weights", "expert_mu",
-               "mus", "weights_t", "margins", "distances", "policies")  # fmt: skip
+               "mus", "weights_t", "margins", "distances", "policies", "mixture_weights",
+               "scores", "score_se")  # fmt: skip
+
+
+def _end_values(curves, system, cfg):
+    """The end of each run of ``curves [R, G]``: the mean over its recorded steps of the last
+    ``end_window`` steps (as summary.csv), ``[R]``."""
+    times = record_times(cfg["record_times"], cfg["num_steps"])
+    return curves[:, _tail_start(times, system.end_window) :].mean(1)
 
 
 def _learning_cell(run, system, expert, cfg, seed):
     """One learning run (:func:`_learn`) and its Monte Carlo evaluation, as the arrays of its
-    cell: the metric curves ``[rollouts, G]`` of the five paper rows at the recorded steps
-    (:func:`record_times`), stored as ``cell_dtype``, the IRL iteration log of both estimators
-    (every :class:`~behaviorzoo.inference.swarm.IRLResult` field, as computed), the end metric
-    of the last IRL policies, the hand-crafted policy and the demonstration's action counts
-    (the data of the reward posterior)."""
+    cell: the metric curves ``[rollouts, G]`` of the paper's rows and of ours at the recorded
+    steps (:func:`record_times`), stored as ``cell_dtype``, the IRL iteration log of both
+    estimators (every :class:`~behaviorzoo.inference.swarm_irl.IRLResult` field, as computed),
+    the end metric of *every* iteration's policy ``[J, rollouts]`` (all rolled out with the
+    same keys, so they are paired), the rollouts' draws of the mixture policy, the
+    hand-crafted policies and the demonstration's action counts (the data of the reward
+    posterior).
+
+    Keys: ``split(k_eval, 8)``; the paper's rows use the first five (in
+    :data:`PAPER_METHODS` order), every iteration's policy the sixth, the signal baseline the
+    seventh, the mixture draws the eighth.  The mixture's rollout r runs ``π_{j_r}`` with the
+    sixth key's rollout r (``j_r ~ λ``), so it is paired with the iteration policies."""
     k_learn, k_eval = _learn_keys(seed, run)
     res = _learn(k_learn, system, expert, cfg, None)
-    keys = jax.random.split(k_eval, 6)
+    keys = jax.random.split(k_eval, 8)
     policies = {
         "expert": expert,
         "irl_swarm": res["irl_swarm"].best_policy,
@@ -249,29 +312,47 @@ def _learning_cell(run, system, expert, cfg, seed):
             system.num_actions,
         ),
         "handcrafted_policy": policies["handcrafted"],
+        "handcrafted_signal_policy": np.asarray(res["handcrafted_signal"].policy),
     }
     for k, m in zip(keys, PAPER_METHODS, strict=False):
         curves = _metric_curves(k, system, policies[m], cfg)
         arrays[f"curves_{m}"] = curves.astype(cfg["cell_dtype"])
-    for est in ("irl_swarm", "irl_single"):
+    arrays["curves_handcrafted_signal"] = _metric_curves(
+        keys[6], system, arrays["handcrafted_signal_policy"], cfg
+    ).astype(cfg["cell_dtype"])
+    for i, est in enumerate(ESTIMATORS):
         ir = res[est]
-        last = _metric_curves(keys[5], system, ir.policy, cfg)
-        arrays[f"{est}_metric_end_last"] = np.float64(last[:, -1].mean())
+        each = np.stack([_metric_curves(keys[5], system, p, cfg) for p in ir.policies])
+        draws = mixture_draws(jax.random.fold_in(keys[7], i), ir.mixture_weights, cfg["rollouts"])
+        mixture = each[draws, np.arange(cfg["rollouts"])]
+        arrays[f"curves_{est}_mixture"] = mixture.astype(cfg["cell_dtype"])
+        arrays[f"{est}_mixture_draws"] = draws
+        arrays[f"{est}_iteration_end"] = np.stack([_end_values(c, system, cfg) for c in each])
+        arrays[f"{est}_metric_end_last"] = np.float64(each[-1][:, -1].mean())
         for field in _IRL_FIELDS:
             arrays[f"{est}_{field}"] = np.asarray(getattr(ir, field))
     return arrays
 
 
-def _unpack_learning(arrays):
+def _unpack_learning(arrays, system, cfg):
     """A learning cell's arrays -> the record the tables and figures read."""
-    out = {"counts": arrays["counts"], "curves": {}, "runs": []}
-    for m in PAPER_METHODS:  # the statistics in float64, whatever the cell stores
+    out = {"counts": arrays["counts"], "curves": {}, "runs": [], "iterations": {}}
+    for m in (*PAPER_METHODS, *OUR_METHODS):  # the statistics in float64, whatever the cell stores
         out["curves"][m] = np.ascontiguousarray(arrays[f"curves_{m}"], dtype=float)
-    for est in ("irl_swarm", "irl_single"):
+    for est in ESTIMATORS:
         fields = {f: arrays[f"{est}_{f}"] for f in _IRL_FIELDS}
         fields["best_index"] = int(fields["best_index"])
-        ir = irl.IRLResult(**fields)
+        ir = IRLResult(**fields)
         out[est] = ir
+        end = np.asarray(arrays[f"{est}_iteration_end"], dtype=float)  # [J, rollouts]
+        draws = np.asarray(arrays[f"{est}_mixture_draws"])
+        ends = {
+            "it0": end[0],
+            "best": end[ir.best_index],
+            "last": end[-1],
+            "mixture": end[draws, np.arange(end.shape[1])],
+        }
+        out["iterations"][est] = {"end": end, "ends": ends}
         out["runs"].append(
             {
                 "method": est,
@@ -281,6 +362,11 @@ def _unpack_learning(arrays):
                 "best_distance": float(ir.distances[ir.best_index]),
                 "metric_end_best": float(out["curves"][est][:, -1].mean()),
                 "metric_end_last": float(arrays[f"{est}_metric_end_last"]),
+                "heldout_end_it0": float(ends["it0"].mean()),
+                "heldout_end_best": float(ends["best"].mean()),
+                "heldout_end_last": float(ends["last"].mean()),
+                "heldout_end_mixture": float(ends["mixture"].mean()),
+                "mixture_support": int(np.sum(ir.mixture_weights > 1e-9)),
             }
         )
     return out
@@ -300,10 +386,13 @@ def _run(system, expert, cfg, seed, log, cells):
             log(f"learning run {r + 1}/{R}: {seconds:.1f} s")
         else:
             log(f"learning run {r + 1}/{R}: kept from cells.csv")
-        res = _unpack_learning(arrays)
+        res = _unpack_learning(arrays, system, cfg)
         learned.append(res)
         runs += [{"method": row["method"], "run": r, **row} for row in res["runs"]]
-    curves = {m: np.concatenate([res["curves"][m] for res in learned], 0) for m in PAPER_METHODS}
+    curves = {
+        m: np.concatenate([res["curves"][m] for res in learned], 0)
+        for m in (*PAPER_METHODS, *OUR_METHODS)
+    }
     return curves, runs, learned
 
 
@@ -371,39 +460,6 @@ def swarm_animation(system, policy, key, num_steps: int, max_frames: int = 60) -
         return path.read_bytes()
 
 
-def _reward_figure(learned, system):
-    """The best policy's reward of every learning run (grey) and their mean (blue), per
-    estimator: polar over the observation circle when the observations lie on one (class k at
-    ``k · 360° / O``), else against the observations' values."""
-    plt = report.pyplot()
-    O = system.num_observations
-    fig = plt.figure(figsize=(11, 4.5))
-    for i, est in enumerate(("irl_swarm", "irl_single")):
-        w = np.stack([res[est].best_weights for res in learned])
-        if system.circular_observations:
-            # radius R(o) − min R over every run: a polar radius is never negative
-            ax = fig.add_subplot(1, 2, i + 1, projection="polar")
-            theta = np.deg2rad(np.arange(O + 1) * 360.0 / O)
-            radius = w - w.min()
-            for row in radius:
-                ax.plot(theta, np.r_[row, row[:1]], alpha=0.3, color="grey")
-            mean = radius.mean(0)
-            ax.plot(theta, np.r_[mean, mean[:1]], color="C0", lw=2)
-            ax.set_rlim(0.0, float(radius.max()) * 1.05 or 1.0)
-            ax.set_xlabel(system.observation_label)
-            ax.set_ylabel(f"R(o) − min R ({w.min():.3g})", labelpad=25)
-            ax.set_title(f"{est}: learned reward over {system.observation_label}")
-        else:
-            ax = fig.add_subplot(1, 2, i + 1)
-            x = np.asarray(system.observation_values())
-            for row in w:
-                ax.plot(x, row, alpha=0.3, color="grey")
-            ax.plot(x, w.mean(0), color="C0", lw=2)
-            ax.axhline(0, color="k", lw=0.5)
-            ax.set(xlabel=system.observation_label, ylabel="R(o)", title=est)
-    return fig
-
-
 def snapshot_figure(system, policies, key, times):
     """Snapshots of one start state ``system.init(key)`` under each of ``policies`` (name ->
     table; a row each) at the steps ``times`` (a column each), drawn by the system's
@@ -421,24 +477,6 @@ def snapshot_figure(system, policies, key, times):
             ax.set_xticks([])
             ax.set_yticks([])
             ax.set_title(f"{name}, t = {t}", fontsize=8)
-    return fig
-
-
-def _margin_figure(learned):
-    plt = report.pyplot()
-    fig, ax = plt.subplots(figsize=(7, 4))
-    for est, color in (("irl_swarm", "C0"), ("irl_single", "C1")):
-        for i, res in enumerate(learned):
-            r = res[est]
-            ax.plot(
-                np.arange(len(r.distances)),
-                r.distances / np.linalg.norm(r.expert_mu),
-                color=color,
-                alpha=0.5,
-                label=est if i == 0 else None,
-            )
-    ax.set(xlabel="IRL iteration j", ylabel="‖μ_E − μ_j‖ / ‖μ_E‖", title="feature distance")
-    ax.legend(fontsize=8)
     return fig
 
 
@@ -485,6 +523,11 @@ def _experiment(out, name, entry, system, cfg, seed, log, *, full):
     first_tail = _tail_start(times, tail)
     ranking = _ranking_text(summary, entry.ranking)
     log(ranking)
+    iterations = iteration_rows(learned, system)
+    step_rows = policy_step_rows(iterations)
+    paired = paired_rows(learned, system.higher_is_better)
+    loop_text = learning_text(step_rows, paired, system)
+    log(loop_text)
     best = learned[0]["irl_swarm"].best_policy
     snap_times = tuple(t for t in system.snapshot_times if t <= cfg["num_steps"])
     # the snapshots' start: the key of seed + 1 (wrapping at 2**64, the seeds' range)
@@ -498,14 +541,15 @@ def _experiment(out, name, entry, system, cfg, seed, log, *, full):
             ),
         ),
         (
-            "learned reward (best policy's reward, every learning run in grey, mean in blue)",
-            _reward_figure(learned, system),
+            "learned rewards: the start w₀, the best policy's reward and the final weights "
+            "(means over learning runs, 10–90 % bands)",
+            reward_figure(learned, system),
         ),
         (
             "snapshots from one start: expert vs IRL (swarm estimator)",
             snapshot_figure(system, {"expert": expert, "irl_swarm": best}, snap_key, snap_times),
         ),
-        ("IRL iterations: feature distance of each iteration's policy", _margin_figure(learned)),
+        ("IRL iterations: feature distance of each iteration's policy", margin_figure(learned)),
         (
             "Bayesian reward posterior: the normalised reward (90 % band) with the max-margin "
             f"reward, and the posterior-predictive {system.metric_caption} beside the expert's",
@@ -520,13 +564,20 @@ def _experiment(out, name, entry, system, cfg, seed, log, *, full):
         + html.escape(_end_text(system, times, first_tail))
         + f"; results.csv holds the curves (method, t, metric_mean, metric_q10, metric_q90) "
         f"at the {len(times)} recorded steps (record_times = {cfg['record_times']}); "
-        "irl_runs.csv scores the best and the last IRL policy of each learning run. "
+        "irl_runs.csv scores the best and the last IRL policy of each learning run, "
+        "irl_iterations.csv every iteration, irl_policy_step.csv the policy steps, "
+        "irl_paired.csv the returned policies against iteration 0. "
+        + html.escape(loop_text)
+        + " "
         + html.escape(posterior_text(post_runs, post, cfg))
     )
     csvs = {
         "results.csv": rows,
         "summary.csv": summary,
         "irl_runs.csv": runs,
+        "irl_iterations.csv": iterations,
+        "irl_policy_step.csv": step_rows,
+        "irl_paired.csv": paired,
         "posterior.csv": post_rows,
         "posterior_runs.csv": post_runs,
     }
@@ -559,10 +610,12 @@ def reproduce_swarm(system: str, out, *, full: bool = False, seed: int = 0, log=
 
     Writes ``results.csv`` (``method, t, metric_mean, metric_q10, metric_q90``; a row per
     recorded t, :func:`record_times`), ``summary.csv`` (the ranking), ``irl_runs.csv``,
+    ``irl_iterations.csv``, ``irl_policy_step.csv``, ``irl_paired.csv``,
     ``posterior.csv``, ``posterior_runs.csv``, ``cells.csv`` and ``cells/``, ``figure.png``
     and ``report.html`` to ``out``.  ``settings`` override the system's default sizes (its
     entry's ``settings``, e.g. ``num_agents, num_steps, demo_steps, irl_iterations,
-    q_iterations, learning_runs, rollouts``), the cell format (``record_times, cell_dtype``)
+    q_iterations, q_learning_rate, q_episode_length, warm_start, mu_rollouts, learning_runs,
+    rollouts``), the cell format (``record_times, cell_dtype``)
     and the reward posterior's (``psi_steps, psi_runs, posterior_chains, posterior_warmup,
     posterior_samples, posterior_draws, posterior_policy``).  Returns the rows of results.csv.
     """
