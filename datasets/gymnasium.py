@@ -13,8 +13,6 @@ values ``Q(s, a) = Σ p (r + γ (1 − terminated) V(s'))`` at every state Gymna
 
 from __future__ import annotations
 
-import math
-import numbers
 from collections import deque
 from typing import Any, NamedTuple
 
@@ -22,7 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .checks import float_dtype
+from .checks import float_dtype, integer, real
 from .core import MDP
 
 #: How a terminating transition is represented (see :func:`from_gymnasium`).
@@ -208,24 +206,19 @@ def _discrete_size(attribute: str, base, name: str) -> int:
     return int(space.n)
 
 
-def _integer(value) -> int | None:
-    if isinstance(value, bool | np.bool_):
-        return None
-    if isinstance(value, numbers.Integral):
-        return int(value)
-    if isinstance(value, np.ndarray) and value.ndim == 0 and np.issubdtype(value.dtype, np.integer):
-        return int(value)
-    return None
+def _scalar(value):
+    """A 0-d NumPy array as its Python scalar (environments written with NumPy return them);
+    anything else unchanged."""
+    return value.item() if isinstance(value, np.ndarray) and value.ndim == 0 else value
 
 
-def _real(value) -> float | None:
-    if isinstance(value, bool | np.bool_) or not isinstance(value, numbers.Real | np.ndarray):
-        return None
+def _field(where: str, expected: str, check, value, **bounds):
+    """``check(where, value, **bounds)``, one of :mod:`.checks`; a refusal is reworded as
+    ``"{where}: expected {expected}, got {value!r}"``, which says what the field is for."""
     try:
-        x = float(value)
-    except (TypeError, ValueError):
-        return None
-    return x if math.isfinite(x) else None
+        return check(where, _scalar(value), **bounds)
+    except ValueError as err:
+        raise ValueError(f"{where}: expected {expected}, got {value!r}") from err
 
 
 def _read_table(base, name: str, S: int, A: int) -> list[list[list[tuple]]]:
@@ -277,15 +270,12 @@ def _read_table(base, name: str, S: int, A: int) -> list[list[list[tuple]]]:
                         f"got {entry!r}"
                     )
                 p, s_next, r, d = entry
-                p_val, s_val, r_val = _real(p), _integer(s_next), _real(r)
-                if p_val is None or p_val < 0:
-                    raise ValueError(f"{where}[{k}]: expected a probability >= 0 first, got {p!r}")
-                if s_val is None or not 0 <= s_val < S:
-                    raise ValueError(
-                        f"{where}[{k}]: expected a next state in [0, {S}), got {s_next!r}"
-                    )
-                if r_val is None:
-                    raise ValueError(f"{where}[{k}]: expected a finite real reward, got {r!r}")
+                at = f"{where}[{k}]"
+                p_val = _field(at, "a probability >= 0 first", real, p, nonnegative=True)
+                s_val = _field(
+                    at, f"a next state in [0, {S})", integer, s_next, minimum=0, maximum=S - 1
+                )
+                r_val = _field(at, "a finite real reward", real, r)
                 if not isinstance(d, bool | np.bool_):
                     raise ValueError(f"{where}[{k}]: expected a bool terminated flag, got {d!r}")
                 total += p_val
@@ -323,9 +313,7 @@ def _initial(initial, env, base, S: int) -> np.ndarray:
             )
         return init
     obs = env.reset(seed=0)[0]
-    s0 = _integer(obs)
-    if s0 is None or not 0 <= s0 < S:
-        raise ValueError(f"env.reset(): expected a state in [0, {S}), got {obs!r}")
+    s0 = _field("env.reset()", f"a state in [0, {S})", integer, obs, minimum=0, maximum=S - 1)
     return np.eye(S)[s0]
 
 
@@ -349,13 +337,19 @@ def _terminal_states(table, init: np.ndarray, S: int) -> set[int]:
 
 
 def _grid_shape(base, S: int) -> tuple[int, int] | None:
-    nrow, ncol = _integer(getattr(base, "nrow", None)), _integer(getattr(base, "ncol", None))
-    if nrow is not None and ncol is not None and nrow * ncol == S:
-        return nrow, ncol
+    """``(rows, cols)`` of a grid world with ``rows * cols == S``, read from ``nrow``/``ncol``
+    (FrozenLake) or ``shape`` (CliffWalking); ``None`` where the environment has neither."""
+    candidates = [(getattr(base, "nrow", None), getattr(base, "ncol", None))]
     shape = getattr(base, "shape", None)
     if isinstance(shape, tuple) and len(shape) == 2:
-        rows, cols = _integer(shape[0]), _integer(shape[1])
-        if rows is not None and cols is not None and rows * cols == S:
+        candidates.append(shape)
+    for rows, cols in candidates:
+        try:
+            rows = integer("rows", _scalar(rows), minimum=1)
+            cols = integer("cols", _scalar(cols), minimum=1)
+        except ValueError:
+            continue  # optional attributes: without them coords="auto" has no grid to read
+        if rows * cols == S:
             return rows, cols
     return None
 

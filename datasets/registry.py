@@ -253,6 +253,8 @@ def simulate_dataset(name: str) -> Trajectories:
     """Draw dataset ``name`` afresh from its seed (the shipped file equals this draw)."""
     spec = DATASETS[name]
     mdp = spec.make_env()
+    # ``PRNGKey(seed)`` equals ``behaviorzoo.inference.keys.seed_key(seed)`` for seeds below
+    # 2**32, as every seed here is; datasets sit below the glue and do not import ``keys``.
     if spec.simulate is not None:
         return spec.simulate(jax.random.PRNGKey(spec.seed), mdp)
     demos = sample_trajectories(

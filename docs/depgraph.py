@@ -3,8 +3,10 @@ arrows between layers, the largest modules (the design page quotes its output).
 
     python docs/depgraph.py
 
-Layers and imports are read exactly as ``tests/test_layers.py`` reads them (module-level
-and lazy imports alike, relative imports resolved).
+Modules, layers and imports are read exactly as ``tests/test_layers.py`` reads them: every
+module of the package (``behaviorzoo/plots.py`` beside the three linked folders), module-level
+and lazy imports alike, relative imports resolved, and a module reached as an attribute of a
+package (``inference.keys``) counted as imported.
 """
 
 from __future__ import annotations

@@ -3,7 +3,8 @@
 Three layers (``tests/test_layers.py`` checks them):
 
 * algorithms -- :mod:`.planning`, :mod:`.baselines`, :mod:`.metrics`, :mod:`.swarm`,
-  :mod:`.continuum`, ``samplers/``: jax/numpy only, arrays and functions in, arrays out;
+  :mod:`.swarm_irl`, :mod:`.continuum`, ``samplers/``: jax/numpy only, arrays and functions
+  in, arrays out;
 * the numpyro glue -- ``numpyro/`` (trace reading, kernels, ``fit``, predictions) and the
   other modules here (diagnostics, the compilation cache, seeds); it never imports
   :mod:`behaviorzoo.models` (models are found through the protocols their objects implement,
@@ -28,6 +29,7 @@ _LAZY = {
     "planning": ".planning",
     "continuum": ".continuum",
     "swarm": ".swarm",
+    "swarm_irl": ".swarm_irl",
     "partition": ".samplers.partition",
     # numpyro glue
     "CollapsedGibbs": ".numpyro.kernels:CollapsedGibbs",
@@ -38,6 +40,8 @@ _LAZY = {
     "predictive_policy": ".numpyro.predict:predictive_policy",
     "coclustering": ".numpyro.predict:coclustering",
     "representative_partition": ".numpyro.predict:representative_partition",
+    "draws": ".numpyro.predict:draws",
+    "from_numpyro": ".diagnostics:from_numpyro",
     "load_posterior": ".diagnostics:load_posterior",
     "save_posterior": ".diagnostics:save_posterior",
     "summary_table": ".diagnostics:summary_table",
@@ -51,7 +55,11 @@ __all__ = sorted(_LAZY)
 def __getattr__(name: str):
     target = _LAZY.get(name)
     if target is None:
-        # Any other submodule (``behaviorzoo.inference.keys`` ...) on attribute access.
+        # Any other submodule on attribute access: ``behaviorzoo.inference.keys.seed_key``
+        # works after ``import behaviorzoo.inference`` alone, as the docs write it, whether or
+        # not something imported ``keys`` before.  Kept rather than listed because no arrow it
+        # makes is hidden: tests/test_layers.py reads ``inference.<submodule>`` reached
+        # through the package as an import of that submodule.
         if not name.startswith("_") and importlib.util.find_spec(f"{__name__}.{name}"):
             return importlib.import_module(f".{name}", __name__)
         raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -18,6 +18,7 @@ with warnings.catch_warnings():
 import numpy as np
 
 from behaviorzoo.datasets.io import atomic_path
+from behaviorzoo.inference.numpyro.predict import ASSIGNMENT_VARIABLES, ASSIGNMENTS_GROUP
 
 #: R-hat above this is flagged (Vehtari et al. 2021).
 RHAT_THRESHOLD = 1.01
@@ -65,10 +66,12 @@ def to_inference_data(
     attrs: dict[str, Any],
     predictive: dict[str, np.ndarray] | None = None,
     log_likelihood: dict[str, np.ndarray] | None = None,
+    assignments: dict[str, np.ndarray] | None = None,
 ):
-    """Assemble an ``arviz.InferenceData`` (``[chain, draw, ...]`` arrays in the first two and
-    in ``log_likelihood``: one term per trajectory at each observed site, dimension
-    ``"trajectory"``)."""
+    """Assemble an ``arviz.InferenceData`` (``[chain, draw, ...]`` arrays in the first two, in
+    ``log_likelihood`` -- one term per trajectory at each observed site, dimension
+    ``"trajectory"`` -- and in the group :data:`ASSIGNMENTS_GROUP`, which holds the discrete
+    assignments ``assignments``)."""
     dims = dict(_DIMS)
     if observed_data["states"].ndim == 3:
         dims["states"] = ["trajectory", "time", "coord"]
@@ -85,6 +88,14 @@ def to_inference_data(
         dims={**dims, **{k: ["trajectory"] for k in (log_likelihood or {})}},
         attrs=attrs,
     )
+    if assignments:
+        idata.add_groups(
+            {
+                ASSIGNMENTS_GROUP: az.dict_to_dataset(
+                    assignments, dims={k: dims[k] for k in assignments if k in dims}
+                )
+            }
+        )
     if predictive:
         # Summaries over all draws (not per draw): a group of their own, "predictive".
         import xarray as xr
@@ -98,6 +109,38 @@ def to_inference_data(
         )
     # Group attributes survive a netCDF round trip in every ArviZ 0.23 release.
     idata.posterior.attrs.update(attrs)
+    return idata
+
+
+def from_numpyro(mcmc, **kwargs):
+    """``arviz.from_numpyro(mcmc, **kwargs)`` of a plain ``MCMC`` run, in the layout of
+    :func:`~behaviorzoo.inference.numpyro.fit.fit`: the discrete assignments (partition,
+    links, latent actions, per-customer subgoals) and, in a partition model, the per-table
+    draws (each table's policy or subgoal, indexed by table label) move from ``posterior`` to
+    the group :data:`ASSIGNMENTS_GROUP`; ``log_joint`` (and, in a partition model,
+    ``num_tables``) join the posterior from ``sample_stats``.
+    So ``az.summary(idata)`` and ``az.plot_trace(idata)`` show label-invariant quantities only,
+    while ``log_likelihood`` (computed before the move) is ArviZ's own.
+
+    ``az.from_numpyro(mcmc)`` itself keeps every site in ``posterior``; its ``az.summary``
+    then includes partition labels and latent actions, whose entries may be constant over
+    the run (R-hat undefined: NumPy warns of a division by zero).
+    """
+    idata = az.from_numpyro(mcmc, **kwargs)
+    post = idata.posterior
+    moved = [name for name in ASSIGNMENT_VARIABLES if name in post]
+    spec = getattr(mcmc.sampler, "spec", None)
+    table_site = getattr(getattr(spec, "component", None), "table_site", None)
+    partitioned = "partition" in post
+    if partitioned and table_site in post:
+        moved.append(table_site)
+    stats = idata.sample_stats if "sample_stats" in idata.groups() else {}
+    # The number of tables is a summary of the partition (one table per state without one).
+    summaries = ("log_joint", "num_tables") if partitioned else ("log_joint",)
+    extra = {name: stats[name] for name in summaries if name in stats and name not in post}
+    if moved:
+        idata.add_groups({ASSIGNMENTS_GROUP: post[moved]})
+    idata.posterior = post.drop_vars(moved).assign(extra)
     return idata
 
 
@@ -122,16 +165,17 @@ def load_posterior(path: str | os.PathLike):
     return idata
 
 
-def label_invariant_variables(idata) -> list[str]:
-    """Scalar-per-draw variables on which convergence is judged."""
+def label_invariant_variables(idata) -> list[tuple[str, str]]:
+    """``(group, name)`` of the scalar-per-draw variables on which convergence is judged (log
+    joint, mean policy entropy, number of tables), each once: from ``posterior`` where it is
+    there, else from ``sample_stats``."""
     out = []
-    for group in ("sample_stats", "posterior"):
-        ds = getattr(idata, group, None)
-        if ds is None:
-            continue
-        for name in ("log_joint", "policy_entropy", "num_tables"):
-            if name in ds and ds[name].ndim == 2:
+    for name in ("log_joint", "policy_entropy", "num_tables"):
+        for group in ("posterior", "sample_stats"):
+            ds = getattr(idata, group, None)
+            if ds is not None and name in ds and ds[name].ndim == 2:
                 out.append((group, name))
+                break
     return out
 
 
@@ -141,7 +185,7 @@ MAX_ELEMENT_ROWS = 12
 
 #: Per-draw float variables that are summaries, not parameters (listed by the label-invariant
 #: rows already, or derived).
-_NOT_PARAMETERS = ("policy_entropy",)
+_NOT_PARAMETERS = ("policy_entropy", "log_joint")
 
 
 def _continuous_parameters(idata) -> list[str]:

@@ -27,6 +27,7 @@ import numpy as np
 from jax import lax
 from jax.custom_derivatives import CustomVJPPrimal, SymbolicZero
 
+from behaviorzoo.datasets.checks import in_interval, is_concrete
 from behaviorzoo.datasets.core import MDP
 
 __all__ = [
@@ -46,19 +47,19 @@ __all__ = [
 
 
 def default_num_iterations(discount: float, tol: float = 1e-6, cap: int = 100_000) -> int:
-    """Backups after which the contraction factor ``γ^n`` is below ``tol``."""
-    if not 0.0 <= float(discount) < 1.0:
-        raise ValueError(
-            f"discount: expected a value in [0, 1) for an infinite horizon, got {discount}"
-        )
+    """Backups after which the contraction factor ``γ^n`` is below ``tol``; ``discount`` is a
+    number in ``[0, 1)`` (an infinite horizon needs ``γ < 1``)."""
+    discount = in_interval("discount", discount, 0, 1, closed_high=False)
     if discount == 0.0:
         return 1
     return int(min(cap, max(1, math.ceil(math.log(tol) / math.log(discount)))))
 
 
 def _check_discount(discount) -> None:
-    if isinstance(discount, int | float) and not 0.0 <= discount < 1.0:
-        raise ValueError(f"discount: expected a value in [0, 1), got {discount}")
+    # A discount traced by jit, or batched by the caller, cannot be inspected here; the
+    # caller vouches for it.
+    if is_concrete(discount) and np.ndim(discount) == 0:
+        in_interval("discount", discount, 0, 1, closed_high=False)
 
 
 def _reward_sa(mdp: MDP, reward: jax.Array) -> jax.Array:

@@ -416,7 +416,8 @@ def ddbnirl_s_model(
         ``prior(num_customers, points)`` (``points``: ``mdp.coords`` or None); it replaces the
         default ddCRP, so ``self_weight``, ``decay``, ``distances`` and
         ``relative_self_weight`` are not given with it.
-      Others as :func:`bnirl_model`.
+
+    The other arguments are those of :func:`bnirl_model`.
     """
     priors.check_no_prior_options(
         prior,
@@ -489,7 +490,8 @@ def ddbnirl_t_model(
         (``points``: the steps' states' ``mdp.coords``, or None); it replaces the default
         sequential ddCRP, so ``self_weight``, ``decay`` and ``relative_self_weight`` are not
         given with it.
-      Others as :func:`bnirl_model`.
+
+    The other arguments are those of :func:`bnirl_model`.
     """
     priors.check_no_prior_options(
         prior, self_weight=self_weight, decay=decay, relative_self_weight=relative_self_weight

@@ -98,15 +98,14 @@ print(idata)
 # %% [markdown]
 # ## Convergence, with ArviZ
 #
-# The posterior holds the latent actions, one per step: their draws are discrete and
-# per-step, so their R-hat says little.  We judge convergence on two scalars per draw: the
-# log joint density `log p(actions, states)` (in `sample_stats`) and the mean policy entropy
-# over the states (in `posterior`).  (The static model's number of tables is constant: one
-# table per state.)
+# The latent actions, one per step, are discrete and per-step draws whose R-hat says little:
+# `fit` keeps them in a group of their own, `idata.assignments`.  The `posterior` group holds
+# two scalars per draw on which to judge convergence: the log joint density
+# `log p(actions, states)` and the mean policy entropy over the states.  (The static model has
+# no partition to summarise: one table per state.)
 
 # %%
-print(az.summary(idata, var_names=["policy_entropy"], round_to=3).to_string())
-print(az.summary(idata.sample_stats, var_names=["log_joint"], round_to=2).to_string())
+print(az.summary(idata, round_to=3).to_string())
 
 # %% [markdown]
 # How to read the rows: `mean`, `sd` and the 94 % interval `hdi_3%`–`hdi_97%` describe the
@@ -116,7 +115,7 @@ print(az.summary(idata.sample_stats, var_names=["log_joint"], round_to=2).to_str
 # (above 1.01: they disagree, run longer).
 
 # %%
-az.plot_trace(idata.sample_stats, var_names=["log_joint"], figsize=(10, 2.5))
+az.plot_trace(idata, var_names=["log_joint"], figsize=(10, 2.5))
 plt.tight_layout()
 az.plot_rank(idata, var_names=["policy_entropy"], figsize=(7, 3))
 

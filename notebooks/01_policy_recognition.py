@@ -36,7 +36,6 @@ import arviz as az  # noqa: E402
 import jax  # noqa: E402
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
-import xarray as xr  # noqa: E402
 
 from behaviorzoo import plots  # noqa: E402
 from behaviorzoo.datasets import (  # noqa: E402
@@ -46,7 +45,7 @@ from behaviorzoo.datasets import (  # noqa: E402
     circular_task_grid,
     sample_trajectories,
 )
-from behaviorzoo.inference import coclustering, diagnostics, fit, predictive_policy  # noqa: E402
+from behaviorzoo.inference import coclustering, fit, predictive_policy  # noqa: E402
 from behaviorzoo.inference.metrics import circular_emd  # noqa: E402
 from behaviorzoo.inference.workflows.report import write_report  # noqa: E402
 from behaviorzoo.models import policy_recognition, priors  # noqa: E402
@@ -137,18 +136,14 @@ print(table[columns].round(2).to_string())
 # ## Convergence of the ddCRP fit, with ArviZ
 #
 # Partition labels, links and latent actions switch labels from draw to draw, so their R-hat
-# means nothing; `az.summary(idata)` on everything would warn about them.  We summarise the
-# label-invariant quantities instead: the number of tables, the log joint density and the
-# mean policy entropy (`diagnostics.label_invariant_variables` says in which group of the
-# InferenceData each one lives).
+# means nothing: `fit` keeps them in the group `assignments` (`draws(idata, "partition")`
+# reads them).  The `posterior` group holds the label-invariant quantities -- the number of
+# tables, the log joint density and the mean policy entropy -- and `az.summary` reports them.
 
 # %%
 ddcrp = fits["ddCRP"]
-invariant = xr.merge(
-    [getattr(ddcrp, group)[name] for group, name in diagnostics.label_invariant_variables(ddcrp)]
-)
-print(az.summary(invariant, round_to=3).to_string())
-az.plot_rank(invariant, figsize=(12, 3))
+print(az.summary(ddcrp, round_to=3).to_string())
+az.plot_rank(ddcrp, figsize=(12, 3))
 
 # %% [markdown]
 # `mean` and `sd` are the posterior mean and standard deviation (tables: a count; log joint:
@@ -178,7 +173,7 @@ plots.plot_coclustering(
 axes[1, 0].set(xlabel="visited state (sorted by angle)", ylabel="visited state (sorted by angle)")
 plots.plot_num_tables(ddcrp, ax=axes[1, 1])
 fig.tight_layout()
-tables = invariant["num_tables"].values.ravel()
+tables = ddcrp.posterior["num_tables"].values.ravel()
 lo, hi = np.quantile(tables, [0.05, 0.95])
 centre = int(np.argmin(np.abs(np.asarray(mdp.coords)).sum(1)))
 print(f"tables: mean {tables.mean():.1f}, 90% interval [{lo:.0f}, {hi:.0f}]")

@@ -36,12 +36,11 @@ import arviz as az  # noqa: E402
 import jax  # noqa: E402
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
-import xarray as xr  # noqa: E402
 
 from behaviorzoo import plots  # noqa: E402
 from behaviorzoo.datasets import sample_trajectories  # noqa: E402
 from behaviorzoo.datasets import subgoal_tasks as tasks  # noqa: E402
-from behaviorzoo.inference import diagnostics, fit, predictive_policy  # noqa: E402
+from behaviorzoo.inference import fit, predictive_policy  # noqa: E402
 from behaviorzoo.inference.metrics import adjusted_rand_index, policy_error  # noqa: E402
 from behaviorzoo.inference.workflows.report import write_report  # noqa: E402
 from behaviorzoo.models import priors, subgoal  # noqa: E402
@@ -121,20 +120,13 @@ print(f"with posterior probabilities {[round(float(p), 3) for p in post[centre, 
 # %% [markdown]
 # ## Convergence, with ArviZ
 #
-# The partition labels and the tables' subgoals switch labels between draws, so we
-# summarise the label-invariant quantities: the number of tables and the log joint density
-# (`diagnostics.label_invariant_variables` lists them with the group that holds each).
-
+# The partition labels and each customer's subgoal switch labels between draws: `fit` keeps
+# them in the group `assignments`.  The `posterior` group holds the label-invariant
+# quantities -- the number of tables and the log joint density -- which `az.summary` reports.
 
 # %%
-def label_invariant(idata):
-    """The label-invariant quantities of a fit, as one dataset [chain, draw] for ArviZ."""
-    pairs = diagnostics.label_invariant_variables(idata)
-    return xr.merge([getattr(idata, group)[name] for group, name in pairs])
-
-
-print(az.summary(label_invariant(ddbnirl_s), round_to=2).to_string())
-az.plot_trace(label_invariant(ddbnirl_s), figsize=(10, 4))
+print(az.summary(ddbnirl_s, round_to=2).to_string())
+az.plot_trace(ddbnirl_s, figsize=(10, 4))
 plt.tight_layout()
 
 # %% [markdown]
@@ -201,7 +193,7 @@ plots.plot_partition(ddbnirl_t, ax=axes[0], title="ddBNIRL-T: best draw's segmen
 axes[1].imshow(intent, aspect="auto", cmap="coolwarm", interpolation="nearest")
 axes[1].set(xlabel="time step", ylabel="trajectory", title="true intention (red: east end)")
 fig.tight_layout()
-z = ddbnirl_t.posterior["partition"].values.reshape(-1, intent.size)
+z = ddbnirl_t.assignments["partition"].values.reshape(-1, intent.size)
 # links stay inside a demonstration, so a table never spans two: the reference segmentation
 # labels every step by its (trajectory, intention) pair
 segments = (intent + len(loop.goals) * np.arange(num_demos)[:, None]).ravel()
@@ -213,7 +205,7 @@ err_t = np.mean([policy_error(current[r], truth[r]) for r in range(num_demos)])
 err_s = np.mean([policy_error(pi_s, truth[r]) for r in range(num_demos)])
 print(f"segmentation ARI over the draws: mean {ari.mean():.3f}, last draw {ari[-1]:.3f}")
 print(f"current-intention policy error: ddBNIRL-T {err_t:.3f}, ddBNIRL-S {err_s:.3f}")
-print(az.summary(label_invariant(ddbnirl_t), round_to=2).to_string())
+print(az.summary(ddbnirl_t, round_to=2).to_string())
 
 # %% [markdown]
 # The ARI (adjusted Rand index) compares a draw's segmentation of the steps with the true

@@ -3,17 +3,21 @@
 * datasets    -- ``behaviorzoo.datasets``: environments and data; may use the planning
   algorithms to build experts.
 * algorithms  -- ``inference/planning.py``, ``baselines.py``, ``metrics.py``, ``swarm.py``,
-  ``continuum.py`` and ``inference/samplers/``: jax/numpy/scipy/optax and the standard library
-  only (and the core types and argument checks of ``datasets``).
+  ``swarm_irl.py``, ``continuum.py`` and ``inference/samplers/``: jax/numpy/scipy/optax and
+  the standard library only (and the core types and argument checks of ``datasets``).
 * glue        -- ``inference/numpyro/`` and every other module directly in ``inference/``
   (diagnostics, keys, the compile cache, the package ``__init__``): never imports ``models``
   or the workflows.
 * models      -- ``behaviorzoo.models``: the stories and the priors; may use datasets, numpyro
   and the algorithms, never the glue or the workflows.
-* workflows   -- ``inference/workflows/``: may import anything.
+* workflows   -- ``inference/workflows/``, and ``behaviorzoo/plots.py`` (a short name for
+  the workflows' plotting functions): may import anything.
 
 Imports inside functions count (a lazy import is still a dependency); relative imports are
-resolved against the importing module.
+resolved against the importing module.  So does reaching a module through an attribute of a
+package: ``inference.keys.seed_key`` after ``from behaviorzoo import inference`` imports
+``behaviorzoo.inference.keys`` (the package's ``__getattr__`` loads it on that access), and
+``inference.fit`` imports the module its ``_LAZY`` table names.
 """
 
 from __future__ import annotations
@@ -33,6 +37,7 @@ ALGORITHM_MODULES = {
     "behaviorzoo.inference.baselines",
     "behaviorzoo.inference.metrics",
     "behaviorzoo.inference.swarm",
+    "behaviorzoo.inference.swarm_irl",
     "behaviorzoo.inference.continuum",
 }
 ALGORITHM_PACKAGES = ("behaviorzoo.inference.samplers",)
@@ -45,6 +50,8 @@ ALGORITHMS_MAY_USE = {"behaviorzoo.datasets.core", "behaviorzoo.datasets.checks"
 DATASETS_MAY_USE = {"behaviorzoo.inference.planning"}
 #: Imported at module level by neither ``models`` nor ``inference`` (checked in a subprocess).
 HEAVY = ("matplotlib", "arviz")
+#: Modules in ``behaviorzoo/`` itself (beside the links to the code folders), and their layer.
+TOP_LEVEL_MODULES = {"behaviorzoo.plots": "workflows"}
 #: Optional extras (``pip install behaviorzoo[gym]``): imported only inside the functions that
 #: need them, never when a module of the package is imported.
 OPTIONAL = ("gymnasium",)
@@ -70,6 +77,8 @@ def layer_of(module: str) -> str:
         return "external"
     if module == "behaviorzoo":
         return "root"
+    if module in TOP_LEVEL_MODULES:
+        return TOP_LEVEL_MODULES[module]
     if _within(module, "behaviorzoo.datasets"):
         return "datasets"
     if _within(module, "behaviorzoo.models"):
@@ -85,11 +94,16 @@ def layer_of(module: str) -> str:
 
 def _source_modules() -> dict[str, Path]:
     """Every module of the package: the files under ``behaviorzoo/``, whose links lead to the
-    three code folders at the repository root (paths are given in those folders)."""
+    three code folders at the repository root (paths are given in those folders), and the
+    modules that sit in ``behaviorzoo/`` itself (``plots.py``)."""
     base = ROOT / "behaviorzoo"
     out = {}
     for link in sorted(base.iterdir()):
         folder = link.resolve()
+        if folder.is_file() and folder.suffix == ".py" and link.stem != "__init__":
+            if link.stem.isidentifier():
+                out[f"behaviorzoo.{link.stem}"] = link
+            continue
         if not folder.is_dir():
             continue
         for path in sorted(folder.rglob("*.py")):
@@ -113,8 +127,9 @@ def _absolute(name: str, level: int, package: str) -> str:
     return f"{base}.{name}" if name else base
 
 
-def _lazy_table(module: str, path: Path) -> dict[str, str]:
-    """A package's PEP 562 table ``_LAZY = {name: "module[:attr]"}``: name -> its module."""
+def _lazy_table(module: str, path: Path, *, modules_only: bool = False) -> dict[str, str]:
+    """A package's PEP 562 table ``_LAZY = {name: "module[:attr]"}``: name -> its module
+    (with ``modules_only``, only the names that are modules, the entries without ``:attr``)."""
     if path.name != "__init__.py":
         return {}
     for node in ast.parse(path.read_text(encoding="utf-8")).body:
@@ -123,7 +138,9 @@ def _lazy_table(module: str, path: Path) -> dict[str, str]:
             table = ast.literal_eval(node.value)
             out = {}
             for name, spec in table.items():
-                target = spec.partition(":")[0]
+                target, _, attr = spec.partition(":")
+                if modules_only and attr:
+                    continue
                 level = len(target) - len(target.lstrip("."))
                 out[name] = _absolute(target.lstrip("."), level, module)
             return out
@@ -131,6 +148,74 @@ def _lazy_table(module: str, path: Path) -> dict[str, str]:
 
 
 LAZY = {m: _lazy_table(m, p) for m, p in MODULES.items()}
+#: Lazily exported names that are modules (``behaviorzoo.inference.partition``).
+LAZY_MODULES = {m: _lazy_table(m, p, modules_only=True) for m, p in MODULES.items()}
+
+
+def submodule(module: str, name: str) -> str | None:
+    """The module that the attribute ``name`` of the module ``module`` is, if it is one: a
+    submodule, or a lazily exported module."""
+    sub = f"{module}.{name}"
+    return sub if sub in MODULES else LAZY_MODULES.get(module, {}).get(name)
+
+
+def module_bindings(tree: ast.AST, package: str) -> dict[str, str]:
+    """The names a file binds to modules of the package, wherever it binds them (module
+    level or in a function): ``import a.b`` binds ``a``, ``import a.b as x`` binds ``x`` to
+    ``a.b``, and ``from a import b`` binds ``b`` to ``a.b`` when that is a module.  Names bound
+    to anything else (third-party modules, objects) are not followed.  ``package`` resolves
+    relative imports."""
+    out: dict[str, str] = {}
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            for a in node.names:
+                if a.asname and a.name in MODULES:
+                    out[a.asname] = a.name
+                elif not a.asname and (top := a.name.partition(".")[0]) in MODULES:
+                    out[top] = top
+        elif isinstance(node, ast.ImportFrom):
+            source = _absolute(node.module or "", node.level, package)
+            for a in node.names:
+                sub = submodule(source, a.name)
+                if sub is not None:
+                    out[a.asname or a.name] = sub
+    return out
+
+
+def as_attribute(node: ast.AST) -> ast.Attribute | None:
+    """``getattr(x, "name")`` (a string constant) as the attribute ``x.name`` it reads; an
+    attribute as itself; ``None`` for anything else."""
+    if isinstance(node, ast.Attribute):
+        return node
+    if (
+        isinstance(node, ast.Call)
+        and isinstance(node.func, ast.Name)
+        and node.func.id == "getattr"
+        and len(node.args) >= 2
+        and isinstance(node.args[1], ast.Constant)
+        and isinstance(node.args[1].value, str)
+    ):
+        return ast.copy_location(ast.Attribute(node.args[0], node.args[1].value, ast.Load()), node)
+    return None
+
+
+def module_chain(node: ast.expr, bindings: dict[str, str]) -> tuple[list[str], list[str]] | None:
+    """For ``name.a.b.c`` (an ``ast.Name`` or ``ast.Attribute``) whose ``name`` is bound to a
+    module of the package: the modules the chain walks through (the bound one first, then one
+    per attribute that is a module) and the attributes left after the last module.  ``None``
+    for any other expression."""
+    attrs = []
+    while isinstance(node, ast.Attribute):
+        attrs.append(node.attr)
+        node = node.value
+    if not isinstance(node, ast.Name) or node.id not in bindings:
+        return None
+    attrs.reverse()
+    modules = [bindings[node.id]]
+    while attrs and (sub := submodule(modules[-1], attrs[0])) is not None:
+        modules.append(sub)
+        attrs.pop(0)
+    return modules, attrs
 
 
 def _is_type_checking(test: ast.expr) -> bool:
@@ -143,9 +228,30 @@ def imports_of(module: str, path: Path) -> list[Import]:
     """All imports of a module (also inside functions), relative ones resolved."""
     tree = ast.parse(path.read_text(encoding="utf-8"), filename=str(path))
     package = module if path.name == "__init__.py" else module.rpartition(".")[0]
+    bindings = module_bindings(tree, package)
     found: list[Import] = []
+    seen: set[tuple] = set()
+
+    def via_attribute(node: ast.Attribute, module_level: bool) -> None:
+        chain = module_chain(node, bindings)
+        if chain is None:
+            return
+        modules, rest = chain
+        if rest and rest[0] in LAZY.get(modules[-1], {}):
+            source, name, target = modules[-1], rest[0], LAZY[modules[-1]][rest[0]]
+        elif len(modules) > 1:
+            steps = ast.unparse(node).split(".")[1:]  # the attributes after the bound name
+            source, name, target = modules[-2], steps[len(modules) - 2], modules[-1]
+        else:
+            return  # an attribute of the module the import statement already loads
+        key = (target, node.lineno, module_level)
+        if key not in seen:
+            seen.add(key)
+            found.append(Import(target, node.lineno, module_level, source, name))
 
     def visit(node: ast.AST, module_level: bool) -> None:
+        if (attribute := as_attribute(node)) is not None:
+            via_attribute(attribute, module_level)
         if isinstance(node, ast.Import):
             found.extend(
                 Import(a.name, node.lineno, module_level, a.name, None) for a in node.names
@@ -227,6 +333,7 @@ def test_every_layer_is_scanned():
         "behaviorzoo.inference.workflows.cli",
         "behaviorzoo.models.subgoal",
         "behaviorzoo.datasets.core",
+        "behaviorzoo.plots",
     ):
         assert name in MODULES, f"{name} not found among {sorted(MODULES)}"
     assert "unknown" not in layers
@@ -249,6 +356,34 @@ def _top_level_names(path: Path) -> set[str]:
         elif isinstance(node, ast.alias):
             names.add((node.asname or node.name).partition(".")[0])
     return names
+
+
+def test_a_module_reached_through_a_package_attribute_is_an_import(tmp_path):
+    """``behaviorzoo.inference.keys`` used as an attribute (the package's ``__getattr__``
+    imports the submodule on that access) is an import of it, and so is
+    ``getattr(inf, "diagnostics")``; ``inf.fit`` imports the module the package's ``_LAZY``
+    table names; a model doing so is caught."""
+    path = tmp_path / "scratch.py"
+    path.write_text(
+        "import behaviorzoo.inference.planning\n"
+        "from behaviorzoo import inference as inf\n"
+        "seed_key = behaviorzoo.inference.keys.seed_key\n"
+        "def f():\n"
+        "    return inf.fit, inf.partition.PartitionPrior, inf.planning.value_iteration\n"
+        'diagnostics = getattr(inf, "diagnostics")\n'
+    )
+    imports = imports_of("behaviorzoo.models.scratch", path)
+    by_attribute = {(i.target, i.line, i.module_level) for i in imports if i.line > 2}
+    assert by_attribute == {
+        ("behaviorzoo.inference", 3, True),
+        ("behaviorzoo.inference.keys", 3, True),
+        ("behaviorzoo.inference.numpyro.fit", 5, False),
+        ("behaviorzoo.inference.samplers.partition", 5, False),
+        ("behaviorzoo.inference.planning", 5, False),
+        ("behaviorzoo.inference.diagnostics", 6, True),
+    }
+    assert _forbidden("models", "behaviorzoo.inference.keys")
+    assert _forbidden("models", "behaviorzoo.inference.numpyro.fit")
 
 
 def test_imports_of_the_package_resolve():

@@ -26,7 +26,12 @@ from behaviorzoo.inference.keys import seed_key
 
 from .kernels import CollapsedGibbs, kernel_for
 from .nuts_within_gibbs import nuts_within_gibbs
-from .predict import dirichlet_scale_draws, draw_statistics, subgoal_predictions
+from .predict import (
+    ASSIGNMENT_VARIABLES,
+    dirichlet_scale_draws,
+    draw_statistics,
+    subgoal_predictions,
+)
 from .trace import COLLAPSED_SUBGOAL, CollapsedProblem, model_constant_data
 
 
@@ -104,8 +109,12 @@ def fit(
         collapsed site always run NUTS.
 
     Returns:
-      ``InferenceData`` with groups ``posterior`` (sampled latent sites and label-invariant
-      summaries), ``sample_stats`` (``log_joint``, ...), ``log_likelihood`` (the model's
+      ``InferenceData`` with groups ``posterior`` (label-invariant quantities: the
+      continuous parameters, ``log_joint``, ``num_tables``, ``policy_entropy``; what
+      ``az.summary(idata)`` reports), ``assignments`` (collapsed models: the per-draw
+      ``partition``, ``links``, latent ``actions`` and per-customer ``subgoal``, which switch
+      labels; read them with :func:`~.predict.draws`), ``sample_stats`` (``log_joint``,
+      ...), ``log_likelihood`` (the model's
       observed site, one term ``log p(trajectory i | draw)`` per trajectory, the values
       ``arviz.from_numpyro`` computes on a plain ``MCMC`` run: ready for ``az.loo`` and
       ``az.compare``), ``observed_data`` and ``constant_data`` (sizes and the arrays
@@ -195,6 +204,11 @@ def fit(
         coords[cust[counted]] = flat[counted]
         constant["customer_coords"] = coords
     _add_mdp_constants(constant, model_kwargs.get("mdp"))
+    # The discrete assignments get a group of their own; the posterior keeps label-invariant
+    # quantities, with the log joint beside them for trace and rank plots.
+    assignments = {k: posterior.pop(k) for k in ASSIGNMENT_VARIABLES if k in posterior}
+    if "log_joint" in sample_stats:
+        posterior["log_joint"] = sample_stats["log_joint"]
     attrs = {
         "model": getattr(model, "__name__", str(model)),
         "kernel": "NUTS within collapsed Gibbs" if nuts_block else type(kernel).__name__,
@@ -221,6 +235,7 @@ def fit(
         attrs=attrs,
         predictive=predictive,
         log_likelihood=log_lik,
+        assignments=assignments,
     )
 
 

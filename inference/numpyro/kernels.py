@@ -200,6 +200,12 @@ class CollapsedGibbs(MCMCKernel):
         """The problem given at construction (None: read from the model at each ``init``)."""
         return self._problem
 
+    @property
+    def spec(self):
+        """The sweep's specification of the current run (None before the first ``init``): the
+        component (with its ``table_site``), the blocks and the parameter names."""
+        return self._spec
+
     def init(self, rng_key, num_warmup, init_params, model_args, model_kwargs):
         problem = self._problem
         if problem is None:

@@ -45,12 +45,16 @@ from behaviorzoo.inference.samplers import actions as gibbs
 from behaviorzoo.inference.samplers.partition import prior_class_key, registered_prior_class
 
 __all__ = [
+    "ASSIGNMENTS_GROUP",
+    "ASSIGNMENT_VARIABLES",
     "CUSTOMERS_OBSERVATIONS",
     "CUSTOMERS_STATES",
     "CUSTOMERS_STEPS",
     "coclustering",
     "dirichlet_scale_draws",
     "draw_statistics",
+    "draws",
+    "has_draws",
     "predictive_policy",
     "prior_from_spec",
     "representative_partition",
@@ -220,8 +224,53 @@ def draw_statistics(
     return {"entropy": ent.reshape(lead), "mean": mean, "sd": jnp.sqrt(total_var)}
 
 
+#: The ``InferenceData`` group in which :func:`~.fit.fit` keeps the per-draw discrete
+#: assignments of a collapsed model: the partition labels, the ddCRP links, the latent actions
+#: and each customer's subgoal.  Labels switch between draws and many entries stay constant
+#: for long stretches, so R-hat and ESS are not defined for them; ``posterior`` keeps the
+#: label-invariant quantities (log joint, number of tables, policy entropy, the continuous
+#: parameters), which is what ``az.summary(idata)`` and ``az.plot_trace(idata)`` show by
+#: default.
+ASSIGNMENTS_GROUP = "assignments"
+#: The variables :func:`~.fit.fit` moves from ``posterior`` to :data:`ASSIGNMENTS_GROUP`.
+ASSIGNMENT_VARIABLES = ("partition", "links", "actions", "subgoal")
+
+
+def _holder(idata, name):
+    for group in (ASSIGNMENTS_GROUP, "posterior"):
+        if group in idata.groups() and name in idata[group]:
+            return idata[group]
+    return None
+
+
+def has_draws(idata, name: str) -> bool:
+    """Whether ``idata`` holds per-draw values of ``name`` (in :data:`ASSIGNMENTS_GROUP` or in
+    ``posterior``)."""
+    return _holder(idata, name) is not None
+
+
+def draws(idata, name: str) -> np.ndarray:
+    """The ``[chain, draw, ...]`` draws of ``name``, wherever they are kept: in
+    :data:`ASSIGNMENTS_GROUP` for the discrete assignments of a :func:`~.fit.fit` result, in
+    ``posterior`` for the parameters and for every site of a plain ``az.from_numpyro(mcmc)``.
+
+    Raises:
+      ValueError: ``idata`` has no such variable (the message lists the ones it has).
+    """
+    group = _holder(idata, name)
+    if group is None:
+        have = sorted(
+            v
+            for g in (ASSIGNMENTS_GROUP, "posterior")
+            if g in idata.groups()
+            for v in idata[g].data_vars
+        )
+        raise ValueError(f"idata: no draws of {name!r} (it has {', '.join(have) or 'none'})")
+    return np.asarray(group[name].values)
+
+
 def _partition_draws(idata):
-    return idata.posterior["partition"].values if "partition" in idata.posterior else None
+    return draws(idata, "partition") if has_draws(idata, "partition") else None
 
 
 def predictive_policy(idata, *, query_points=None, trajectory=None, return_sd: bool = False):
@@ -254,13 +303,13 @@ def predictive_policy(idata, *, query_points=None, trajectory=None, return_sd: b
         return _stored_policy(idata, query_points, trajectory, return_sd)
     if trajectory is not None:
         raise ValueError("trajectory: only ddBNIRL-T posteriors predict per trajectory")
-    if "actions" not in idata.posterior:
+    if not has_draws(idata, "actions"):
         raise ValueError("idata: expected a posterior with an 'actions' variable (from fit)")
     cd = idata.constant_data
     partition = _partition_draws(idata)
     if query_points is not None:
         return _query_policy(idata, np.asarray(query_points), return_sd)
-    acts = idata.posterior["actions"].values
+    acts = draws(idata, "actions")
     scale = dirichlet_scale_draws(idata.posterior, idata.posterior.attrs, acts[..., 0].size)
     stats = draw_statistics(acts, cd, partition, scale)
     mean = np.asarray(stats["mean"])
@@ -354,7 +403,7 @@ def _query_policy(idata, query_points, return_sd):
         )
     Q, M = len(query_points), len(coords)
     partition = _partition_draws(idata)
-    actions = idata.posterior["actions"].values
+    actions = draws(idata, "actions")
     problem = _problem_from_constants(cd)
     T, A = problem.concentration.shape
     flat_a = jnp.asarray(actions.reshape((-1, actions.shape[-1])), jnp.int32)
@@ -402,9 +451,9 @@ def _query_policy(idata, query_points, return_sd):
 
 def coclustering(idata) -> np.ndarray:
     """Posterior co-clustering matrix ``P(z_i = z_j | data)`` ``[M, M]`` (label-invariant)."""
-    if "partition" not in idata.posterior:
+    if not has_draws(idata, "partition"):
         raise ValueError("idata: the posterior has no 'partition' (not a partition model)")
-    z = jnp.asarray(idata.posterior["partition"].values)
+    z = jnp.asarray(draws(idata, "partition"))
     z = z.reshape((-1, z.shape[-1]))
 
     def body(acc, zi):
@@ -417,8 +466,8 @@ def coclustering(idata) -> np.ndarray:
 
 def representative_partition(idata) -> np.ndarray:
     """The sampled partition with the highest log joint (canonical labels) ``[M]``."""
-    if "partition" not in idata.posterior:
+    if not has_draws(idata, "partition"):
         raise ValueError("idata: the posterior has no 'partition' (not a partition model)")
     lj = idata.sample_stats["log_joint"].values.reshape(-1)
-    z = idata.posterior["partition"].values.reshape((lj.shape[0], -1))
+    z = draws(idata, "partition").reshape((lj.shape[0], -1))
     return z[int(np.argmax(lj))]

@@ -28,6 +28,7 @@ from behaviorzoo.datasets.core import MDP, Trajectories
 from behaviorzoo.inference.keys import seed_of
 from behaviorzoo.inference.metrics import policy_error
 from behaviorzoo.inference.numpyro.fit import fit
+from behaviorzoo.inference.numpyro.predict import draws as variable_draws
 from behaviorzoo.inference.numpyro.predict import predictive_policy
 
 STRATEGIES = ("entropy", "information", "random")
@@ -121,8 +122,8 @@ def _check_initial_posterior(idata, model, demos, seed, fit_kwargs, model_kwargs
     settings than ``fit(model, demos, seed=seed, **fit_kwargs, **model_kwargs)`` would use."""
     try:
         attrs, obs = idata.posterior.attrs, idata.observed_data
-        shape = idata.posterior["partition"].shape[:2]
-    except (AttributeError, KeyError) as err:
+        shape = variable_draws(idata, "partition").shape[:2]
+    except (AttributeError, KeyError, ValueError) as err:
         raise ValueError(
             f"initial_posterior: expected the InferenceData of a subgoal model's fit ({err})"
         ) from None

@@ -154,11 +154,10 @@ def _check_required(model, name: str, kwargs: dict) -> None:
         raise ValueError(f"{', '.join(missing)}: model {name!r} needs this argument; give {hint}")
 
 
-#: Seeds are honoured in full up to 64 bits (see ``behaviorzoo.inference.keys``).
-MAX_SEED = 2**64 - 1
-
-
 def _check_seed(seed: int) -> int:
+    # Imported here: ``keys`` loads jax, which ``behaviorzoo --help`` and ``list`` never need.
+    from behaviorzoo.inference.keys import MAX_SEED
+
     if not 0 <= seed <= MAX_SEED:
         raise ValueError(f"--seed: expected an integer in [0, 2**64 - 1], got {seed}")
     return seed

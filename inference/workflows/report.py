@@ -28,7 +28,12 @@ import numpy as np
 
 from behaviorzoo.datasets.io import atomic_path
 from behaviorzoo.inference import diagnostics
-from behaviorzoo.inference.numpyro.predict import coclustering, predictive_policy
+from behaviorzoo.inference.numpyro.predict import (
+    coclustering,
+    has_draws,
+    predictive_policy,
+)
+from behaviorzoo.inference.numpyro.predict import draws as variable_draws
 
 from . import plots
 from .plots import pyplot
@@ -410,7 +415,7 @@ def subgoal_figure(idata, coords=None, true_subgoals=None, true_partition=None):
     partition overlaid) and the number of tables."""
     fig, axes = _panels(3, width=5.4)
     plots.plot_subgoals(idata, true_subgoals=true_subgoals, ax=axes[0])
-    z_len = idata.posterior["partition"].shape[-1]
+    z_len = variable_draws(idata, "partition").shape[-1]
     truth = true_partition if true_partition is not None and len(true_partition) == z_len else None
     plots.plot_partition(idata, truth=truth, ax=axes[1])
     plots.plot_num_tables(idata, ax=axes[2])
@@ -546,7 +551,9 @@ def render_report(idata, *, title: str = "behaviorzoo posterior report", source=
                     "current intention",
                 ),
             ]
-    if "partition" in posterior and "subgoal_posterior" not in (pred if pred is not None else {}):
+    if has_draws(idata, "partition") and "subgoal_posterior" not in (
+        pred if pred is not None else {}
+    ):
         blocks += [
             "<h2>Partition (the learned state representation)</h2>",
             figure_html(partition_figure(idata, coords, truth.get("true_partition")), "partition"),

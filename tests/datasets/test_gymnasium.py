@@ -333,7 +333,7 @@ def test_ddbnirl_s_finds_the_goal_of_a_frozenlake_expert():
         progress_bar=False,
     )
     acting = np.setdiff1d(np.unique(states), lake.terminal)
-    subgoal = idata.posterior["subgoal"].values.reshape(-1, lake.mdp.num_states)
+    subgoal = idata.assignments["subgoal"].values.reshape(-1, lake.mdp.num_states)
     on_goal = (subgoal[:, acting] == goal).mean(0)
     # Measured 0.75-0.91 (0.97-0.98 next to the goal, where only the goal explains the
     # step); the prior puts 1/17 on each state.

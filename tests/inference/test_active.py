@@ -128,7 +128,7 @@ def test_a_round_0_posterior_from_a_paired_run_replaces_that_fit_and_no_other_is
     first = runs["entropy"].initial_posterior
     ref = runs["random"]
     np.testing.assert_array_equal(
-        ref.initial_posterior.posterior["partition"].values, first.posterior["partition"].values
+        ref.initial_posterior.assignments["partition"].values, first.assignments["partition"].values
     )
 
     def run(fit_kwargs=TOY, **kw):
@@ -150,7 +150,7 @@ def test_a_round_0_posterior_from_a_paired_run_replaces_that_fit_and_no_other_is
     for field in ("errors", "errors_unvisited", "max_entropy", "queried_states", "answers"):
         np.testing.assert_array_equal(getattr(again, field), getattr(ref, field))
     np.testing.assert_array_equal(
-        again.idata.posterior["partition"].values, ref.idata.posterior["partition"].values
+        again.idata.assignments["partition"].values, ref.idata.assignments["partition"].values
     )
     foreign = runs["callable"].initial_posterior  # key 1
     with pytest.raises(ValueError, match="initial_posterior: not the round-0 fit.*seed"):

@@ -14,8 +14,12 @@ import pytest
 from numpyro.infer import MCMC, NUTS, log_likelihood
 
 from behaviorzoo.datasets import Trajectories, gridworld, sample_trajectories
-from behaviorzoo.inference import fit
+from behaviorzoo.datasets import continuum as dc
+from behaviorzoo.inference import continuum as ic
+from behaviorzoo.inference import diagnostics, draws, fit
 from behaviorzoo.inference.numpyro.kernels import CollapsedGibbs
+from behaviorzoo.inference.numpyro.predict import ASSIGNMENT_VARIABLES
+from behaviorzoo.models import continuum as mc
 from behaviorzoo.models import policy_recognition as pr
 from behaviorzoo.models import priors, subgoal
 from behaviorzoo.models.reward import boltzmann_irl_model
@@ -96,6 +100,38 @@ def test_from_numpyro_on_a_plain_mcmc_run(case):
     np.testing.assert_allclose(
         np.asarray(again).reshape(2, 40, -1), idata.log_likelihood[name].values, rtol=1e-5
     )
+    _check_summaries(mcmc, idata, name)
+
+
+#: Label-switching or discrete per-draw variables, never in a tidy posterior.
+LABELLED = set(ASSIGNMENT_VARIABLES) | {"table_subgoal"}
+
+
+def _check_summaries(mcmc, idata, name):
+    """``az.summary`` with default arguments: on ArviZ's own conversion it covers every site
+    (partition labels, latent actions ...), and NumPy's division warning for entries constant
+    over the run is the only kind of warning; on ``diagnostics.from_numpyro`` (the layout of
+    ``fit``) it covers the label-invariant quantities only and warns of nothing."""
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        everything = az.summary(idata)
+    assert all(issubclass(w.category, RuntimeWarning) for w in caught), [
+        str(w.message) for w in caught
+    ]
+    tidy = diagnostics.from_numpyro(mcmc)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        table = az.summary(tidy)
+    assert "log_joint" in tidy.posterior
+    assert not LABELLED & set(tidy.posterior.data_vars)
+    assert len(table) < len(everything)
+    moved = LABELLED & set(idata.posterior.data_vars)
+    if "partition" in idata.posterior:
+        assert moved <= set(tidy.assignments.data_vars)
+        assert "num_tables" in tidy.posterior
+    np.testing.assert_array_equal(tidy.log_likelihood[name], idata.log_likelihood[name])
+    for var in moved & set(ASSIGNMENT_VARIABLES):
+        np.testing.assert_array_equal(draws(tidy, var), idata.posterior[var].values)
 
 
 @pytest.mark.parametrize("case", ["static", "bnirl"])
@@ -106,6 +142,18 @@ def test_fit_returns_the_same_pointwise_terms(case):
     # Recomputed from the stored draws alone, the terms agree: the per-table draws that the
     # pointwise term used were drawn from their full conditional at each stored iteration.
     assert idata.log_likelihood[name].dims == ("chain", "draw", "trajectory")
+    # A first summary: label-invariant quantities only, no warnings; the discrete
+    # assignments are in a group of their own, read with `draws`.
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        table = az.summary(idata)
+    assert not LABELLED & set(idata.posterior.data_vars)
+    assert {"log_joint"} <= set(table.index) <= {"log_joint", "num_tables", "policy_entropy"}
+    held = set(idata.assignments.data_vars)
+    assert held == ({"actions"} if case == "static" else {"partition", "subgoal"})
+    assert draws(idata, held.pop()).shape[:2] == (2, 40)
+    with pytest.raises(ValueError, match="no draws of 'links'"):
+        draws(idata, "links")
     lppd = np.log(np.mean(np.exp(idata.log_likelihood[name].values), axis=(0, 1))).sum()
     assert lppd < 0
 
@@ -143,3 +191,26 @@ def test_from_numpyro_on_nuts_models():
     mcmc.run(jax.random.PRNGKey(0), psi, obs, acts)
     loo = az.loo(az.from_numpyro(mcmc))
     assert np.isfinite(loo.elpd_loo)
+
+
+def test_from_numpyro_on_the_continuum_posterior():
+    """The continuum posterior (NUTS through the density PDE)."""
+    system = dc.circle_system(num_cells=16, diffusion=0.3)
+    p0 = ic.von_mises_density(16, 0.0, 1.0)
+    dt = mc.model_dt(system, max_speed=3.0)
+    steps = (4, 8)
+    traj = dc.simulate_agents(jax.random.key(0), system, dc.linear_policy(1.5), 60, steps[-1],
+                              dt, initial_density=p0)  # fmt: skip
+    x = traj.positions_t[jnp.array(steps)]
+    kw = {"system": system, "density0": p0, "snapshot_steps": steps, "dt": dt, "gain_max": 3.0}
+    mcmc = MCMC(NUTS(mc.continuum_model), num_warmup=20, num_samples=40, progress_bar=False)
+    mcmc.run(jax.random.PRNGKey(0), x, **kw)
+    idata = az.from_numpyro(mcmc)
+    for group in ("posterior", "sample_stats", "observed_data", "log_likelihood"):
+        assert group in idata.groups(), group
+    # One term for the swarm: its K snapshots are one event of the density's site.
+    ll = idata.log_likelihood["snapshots"].values
+    assert ll.shape == (1, 40) and np.all(np.isfinite(ll))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert set(az.summary(idata).index) == {"gain", "diffusion"}

@@ -522,7 +522,7 @@ def test_fit_a_model_of_your_own_file(tmp_path, capsys, user_files):
         capsys.readouterr().err
     )
     idata = load_posterior(out / "posterior.nc")
-    assert idata.posterior["partition"].shape[:2] == (1, 20)
+    assert idata.assignments["partition"].shape[:2] == (1, 20)
     assert "log_joint" in idata.sample_stats
     import json
 

@@ -316,13 +316,15 @@ def nuts_fit():
 def test_fit_with_nuts_parameter_sampler_has_the_slice_layout(nuts_fit):
     mdp, nuts, ref = nuts_fit
     assert set(nuts.posterior.data_vars) == set(ref.posterior.data_vars)
+    assert set(nuts.assignments.data_vars) == set(ref.assignments.data_vars)
     assert set(nuts.sample_stats.data_vars) >= {"log_joint", "diverging", "accept_prob"}
     assert nuts.posterior.attrs["kernel"] == "NUTS within collapsed Gibbs"
     assert "hyper beta (NUTS)" in nuts.posterior.attrs["blocks"]
-    for name in ("partition", "subgoal", "num_tables"):
-        assert nuts.posterior[name].dtype == ref.posterior[name].dtype, name
+    for group, name in (("assignments", "partition"), ("assignments", "subgoal")):
+        assert nuts[group][name].dtype == ref[group][name].dtype, name
+    assert nuts.posterior["num_tables"].dtype == ref.posterior["num_tables"].dtype
     # Canonical labels (first appearance order), as the slice kernel reports them.
-    z = nuts.posterior["partition"].values.reshape(-1, len(STEPS))
+    z = nuts.assignments["partition"].values.reshape(-1, len(STEPS))
     assert np.all(z[:, 0] == 0) and np.all(np.diff(np.maximum.accumulate(z, 1), axis=1) <= 1)
     # The reported log joint is the collapsed log joint (+ β's log prior) of the reported draw.
     beta = nuts.posterior["beta"].values.ravel()

@@ -201,7 +201,7 @@ def test_fit_seeds_do_not_repeat_every_2_to_the_32():
 
     def draws(seed):
         idata = fit(pr.static_model, demos, seed=seed, progress_bar=False, **kw)
-        return np.asarray(idata.posterior["actions"])
+        return np.asarray(idata.assignments["actions"])
 
     np.testing.assert_array_equal(draws(0), draws(0))
     assert not np.array_equal(draws(0), draws(2**32))

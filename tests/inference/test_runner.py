@@ -11,6 +11,7 @@ from behaviorzoo.datasets import MISSING_ACTION, Trajectories, gridworld, sample
 from behaviorzoo.inference import (
     CollapsedGibbs,
     fit,
+    from_numpyro,
     load_posterior,
     predictive_policy,
     save_posterior,
@@ -48,7 +49,7 @@ def test_fit_returns_inference_data_with_groups(small_fit, small_problem):
     idata = small_fit
     for group in ("posterior", "sample_stats", "observed_data", "constant_data"):
         assert group in idata.groups()
-    assert idata.posterior["actions"].shape == (2, 300, demos.states.size)
+    assert idata.assignments["actions"].shape == (2, 300, demos.states.size)
     assert idata.sample_stats["log_joint"].shape == (2, 300)
     assert idata.constant_data["num_states"].values.item() == 16
     assert idata.constant_data["coords"].shape == (16, 2)
@@ -68,7 +69,7 @@ def test_same_seed_same_result(small_problem, small_fit):
         seed=3,
         progress_bar=False,
     )
-    np.testing.assert_array_equal(again.posterior["actions"], small_fit.posterior["actions"])
+    np.testing.assert_array_equal(again.assignments["actions"], small_fit.assignments["actions"])
     other = fit(
         policy_recognition.static_model,
         demos.replace(actions=None),
@@ -79,7 +80,7 @@ def test_same_seed_same_result(small_problem, small_fit):
         seed=4,
         progress_bar=False,
     )
-    assert not np.array_equal(other.posterior["actions"], small_fit.posterior["actions"])
+    assert not np.array_equal(other.assignments["actions"], small_fit.assignments["actions"])
 
 
 def test_predictive_policy_shape_and_unvisited_states(small_fit, small_problem):
@@ -132,7 +133,7 @@ def test_partly_missing_actions(small_problem):
         seed=0,
         progress_bar=False,
     )
-    draws = idata.posterior["actions"].values.reshape(50, -1)
+    draws = idata.assignments["actions"].values.reshape(50, -1)
     observed = acts.ravel() != MISSING_ACTION
     assert np.all(draws[:, observed] == acts.ravel()[observed])
 
@@ -193,7 +194,7 @@ def test_netcdf_roundtrip_is_atomic(small_fit, tmp_path, monkeypatch):
     path = tmp_path / "posterior.nc"
     save_posterior(small_fit, path)
     back = load_posterior(path)
-    np.testing.assert_array_equal(back.posterior["actions"], small_fit.posterior["actions"])
+    np.testing.assert_array_equal(back.assignments["actions"], small_fit.assignments["actions"])
     np.testing.assert_allclose(predictive_policy(back), predictive_policy(small_fit))
     # An interrupted write leaves the previous file intact and no temporary behind.
     import arviz
@@ -207,7 +208,7 @@ def test_netcdf_roundtrip_is_atomic(small_fit, tmp_path, monkeypatch):
         save_posterior(small_fit, path)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["posterior.nc"]
     np.testing.assert_array_equal(
-        load_posterior(path).posterior["actions"], small_fit.posterior["actions"]
+        load_posterior(path).assignments["actions"], small_fit.assignments["actions"]
     )
 
 
@@ -227,8 +228,11 @@ def test_kernel_works_with_plain_numpyro_mcmc_and_arviz(small_problem):
         jax.random.PRNGKey(0), demos.replace(actions=None), mdp=mdp, extra_fields=("log_joint",)
     )
     assert mcmc.get_samples()["actions"].shape == (60, demos.states.size)
-    idata = arviz.from_numpyro(mcmc, log_likelihood=False)
-    assert idata.posterior["actions"].shape[:2] == (2, 30)
+    idata = arviz.from_numpyro(mcmc)
+    assert idata.posterior["actions"].shape[:2] == (2, 30)  # ArviZ keeps every site there
+    tidy = from_numpyro(mcmc)  # fit's layout
+    assert tidy.assignments["actions"].shape[:2] == (2, 30)
+    assert "actions" not in tidy.posterior and "log_likelihood" in tidy.groups()
 
 
 def test_fit_bad_arguments(small_problem):

@@ -49,7 +49,7 @@ def test_the_bnirl_row_is_michini_and_hows_original():
     for method in ("bnirl", "bnirl_normalized"):
         idata = common.fit_method(method, jax.random.fold_in(k_fit, 0), demos, task.mdp, TOY)
         spec = json.loads(idata.posterior.attrs["prior_spec"])
-        found[method] = (spec["likelihood"], np.unique(idata.posterior["subgoal"].values))
+        found[method] = (spec["likelihood"], np.unique(idata.assignments["subgoal"].values))
     assert found["bnirl"][0] == "bnirl" and np.isin(found["bnirl"][1], visited).all()
     assert found["bnirl_normalized"][0] == "normalized"
     assert not np.isin(found["bnirl_normalized"][1], visited).all()

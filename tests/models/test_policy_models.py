@@ -60,8 +60,8 @@ def exact_joint(mdp, demos, log_prior_of):
 
 def partition_action_counts(idata, keys):
     """Counts of the one-draw-per-chain ``(canonical partition, latent actions)`` over keys."""
-    z = idata.posterior["partition"].values[:, 0]
-    a = idata.posterior["actions"].values[:, 0]
+    z = idata.assignments["partition"].values[:, 0]
+    a = idata.assignments["actions"].values[:, 0]
     latent = np.asarray(idata.constant_data["latent_mask"].values).astype(bool)
     index = {k: i for i, k in enumerate(keys)}
     counts = np.zeros(len(keys))
@@ -145,8 +145,8 @@ def test_joint_posterior_over_partition_and_actions_matches_enumeration(name):
         progress_bar=False,
         **kwargs,
     )
-    z = idata.posterior["partition"].values[:, 0]
-    a = idata.posterior["actions"].values[:, 0]
+    z = idata.assignments["partition"].values[:, 0]
+    a = idata.assignments["actions"].values[:, 0]
     latent = np.asarray(idata.constant_data["latent_mask"].values).astype(bool)
     index = {k: i for i, k in enumerate(keys)}
     counts = np.zeros(len(keys))
@@ -236,8 +236,8 @@ def test_ddcrp_generalises_to_unvisited_states_and_reports_partition():
         seed=0,
         progress_bar=False,
     )
-    assert idata.posterior["partition"].shape == (2, 200, 3)
-    assert idata.posterior["links"].shape == (2, 200, 3)
+    assert idata.assignments["partition"].shape == (2, 200, 3)
+    assert idata.assignments["links"].shape == (2, 200, 3)
     assert idata.posterior["num_tables"].shape == (2, 200)
     pi = predictive_policy(idata)
     np.testing.assert_allclose(pi.sum(-1), 1.0, rtol=1e-6)
@@ -261,7 +261,7 @@ def test_continuous_ddcrp_fit_and_query_predictions():
         seed=0,
         progress_bar=False,
     )
-    assert idata.posterior["partition"].shape == (1, 40, 12)  # 3 x 4 points with a successor
+    assert idata.assignments["partition"].shape == (1, 40, 12)  # 3 x 4 points with a successor
     per_point = predictive_policy(idata)
     assert per_point.shape == (12, 16)
     query = np.array([[0.0, 5.0], [100.0, 100.0]])

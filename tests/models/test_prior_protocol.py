@@ -523,7 +523,7 @@ def test_a_protocol_only_prior_fits_and_predicts_at_new_points():
         seed=0,
         progress_bar=False,
     )
-    M = idata.posterior["partition"].shape[-1]
+    M = idata.assignments["partition"].shape[-1]
     assert seen[0] == (M, (M, 2))
     policy = predictive_policy(idata, query_points=np.array([[0.0, 1.0], [2.0, -3.0]]))
     assert policy.shape == (2, env.num_actions)

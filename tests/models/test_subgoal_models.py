@@ -192,8 +192,8 @@ def test_joint_posterior_over_partition_and_subgoals_matches_enumeration(name):
     ll, parts = case(mdp)
     keys, probs = exact_joint(parts, ll)
     idata = _fit_many(model, demos, mdp, beta=BETA, **kwargs)
-    z = idata.posterior["partition"].values[:, 0]
-    goals = idata.posterior["subgoal"].values[:, 0]
+    z = idata.assignments["partition"].values[:, 0]
+    goals = idata.assignments["subgoal"].values[:, 0]
     index = {k: i for i, k in enumerate(keys)}
     counts = np.zeros(len(keys))
     for zi, gi in zip(z, goals, strict=True):
@@ -375,7 +375,7 @@ def test_same_seed_same_result():
     kw = {"num_samples": 30, "num_chains": 1, "seed": 3, "progress_bar": False}
     a = fit(sg.ddbnirl_t_model, demos, mdp=mdp, **kw)
     b = fit(sg.ddbnirl_t_model, demos, mdp=mdp, **kw)
-    np.testing.assert_array_equal(a.posterior.partition.values, b.posterior.partition.values)
+    np.testing.assert_array_equal(a.assignments.partition.values, b.assignments.partition.values)
     np.testing.assert_array_equal(a.predictive.policy.values, b.predictive.policy.values)
 
 
@@ -563,7 +563,7 @@ def test_passed_in_scores_give_the_same_fit_and_must_match_the_settings():
     scores = sg.score_tables(mdp, np.arange(3), discount=GAMMA)
     a = fit(sg.ddbnirl_s_model, demos, mdp=mdp, discount=GAMMA, **kw)
     b = fit(sg.ddbnirl_s_model, demos, mdp=mdp, discount=GAMMA, scores=scores, **kw)
-    np.testing.assert_array_equal(a.posterior["partition"], b.posterior["partition"])
+    np.testing.assert_array_equal(a.assignments["partition"], b.assignments["partition"])
     np.testing.assert_array_equal(a.predictive["policy"], b.predictive["policy"])
     with pytest.raises(ValueError, match="discount: the scores were planned with discount=0.8"):
         _trace(sg.ddbnirl_s_model, demos, mdp=mdp, scores=scores)

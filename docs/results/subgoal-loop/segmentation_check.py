@@ -36,6 +36,7 @@ import numpy as np
 from behaviorzoo.datasets import subgoal_tasks as tasks
 from behaviorzoo.inference.keys import seed_key
 from behaviorzoo.inference.metrics import adjusted_rand_index
+from behaviorzoo.inference.numpyro import predict
 from behaviorzoo.inference.workflows.experiments import common
 from behaviorzoo.inference.workflows.experiments import subgoal_time_varying as stv
 from behaviorzoo.models import priors
@@ -63,8 +64,8 @@ def check_cell(task, n, r, sampling):
     steps = sg.observed_steps(demos, mdp)
     true = np.asarray(intent)[steps.trajectory, steps.time]
     lj = idata.sample_stats["log_joint"].values.reshape(-1)
-    z = idata.posterior["partition"].values.reshape((lj.shape[0], -1))
-    goal = idata.posterior["subgoal"].values.reshape((lj.shape[0], -1))  # state, per step
+    z = predict.draws(idata, "partition").reshape((lj.shape[0], -1))
+    goal = predict.draws(idata, "subgoal").reshape((lj.shape[0], -1))  # state, per step
     draws = range(0, len(z), max(1, len(z) // 200))
     width = 9  # loop_task(): a 9 × 3 corridor, state = x + 9 y
     x = goal % width

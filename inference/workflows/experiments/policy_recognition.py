@@ -24,7 +24,7 @@ from behaviorzoo.inference import baselines
 from behaviorzoo.inference.keys import seed_key, seed_of
 from behaviorzoo.inference.metrics import circular_emd
 from behaviorzoo.inference.numpyro.fit import fit
-from behaviorzoo.inference.numpyro.predict import predictive_policy
+from behaviorzoo.inference.numpyro.predict import has_draws, predictive_policy
 from behaviorzoo.models import priors
 
 from .. import report
@@ -370,7 +370,7 @@ def _example_saver(out: Path, mdp, settings: str, expert=None):
                 pi, sd, coords, np.asarray(mdp.action_displacement()), visits, expert=expert
             )
         }
-        if "partition" in idata.posterior:
+        if has_draws(idata, "partition"):
             figures["partition"] = report.partition_figure(idata, coords)
         for name, fig in figures.items():
             with atomic_path(_example_path(out, settings, m, name)) as tmp:

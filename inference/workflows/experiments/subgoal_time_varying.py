@@ -24,6 +24,7 @@ from behaviorzoo.datasets.checks import integer
 from behaviorzoo.inference import baselines
 from behaviorzoo.inference.keys import seed_key
 from behaviorzoo.inference.metrics import adjusted_rand_index, policy_error
+from behaviorzoo.inference.numpyro.predict import draws as variable_draws
 from behaviorzoo.inference.numpyro.predict import predictive_policy
 from behaviorzoo.models import priors
 from behaviorzoo.models import subgoal as sg
@@ -281,7 +282,7 @@ def _segmentation(idata, demos, intent, mdp) -> dict | None:
     if idata is None or "step_time" not in idata.constant_data:
         return None
     lj = idata.sample_stats["log_joint"].values.reshape(-1)
-    z = idata.posterior["partition"].values.reshape((lj.shape[0], -1))
+    z = variable_draws(idata, "partition").reshape((lj.shape[0], -1))
     steps = sg.observed_steps(demos, mdp)  # the model's customers, in its order
     true = np.asarray(intent)[steps.trajectory, steps.time]
     draws = z[:: max(1, len(z) // 200)]
