@@ -46,7 +46,6 @@ def test_segmentation_scores_each_demonstration_apart():
     """ddBNIRL-T tables never span demonstrations, so a perfect segmentation of each one
     scores 1 within demonstrations but far less pooled; random labels score about 0 both
     ways.  Fails if ``ari_within_mean`` pools the steps or mixes up the demonstrations."""
-    from types import SimpleNamespace
 
     from behaviorzoo.models import subgoal as sg
 
@@ -61,10 +60,12 @@ def test_segmentation_scores_each_demonstration_apart():
 
     def fake(z):
         z = np.asarray(z).reshape((1, -1, true.size))
-        return SimpleNamespace(
-            constant_data={"step_time": None},
-            sample_stats={"log_joint": SimpleNamespace(values=np.zeros(z.shape[:2]))},
-            posterior={"partition": SimpleNamespace(values=z)},
+        import arviz as az
+
+        return az.from_dict(
+            constant_data={"step_time": np.zeros(1)},
+            sample_stats={"log_joint": np.zeros(z.shape[:2])},
+            posterior={"partition": z},
         )
 
     good = stv._segmentation(fake(perfect), demos, intent, task.mdp)
